@@ -1,0 +1,224 @@
+//! The audit file: one row per rewritten action, enough to restore the dataset exactly, and
+//! `sapa-filter restore`, which does so.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+use arrow::array::{
+    ArrayRef, AsArray, FixedSizeListArray, Float32Array, Float64Array, RecordBatch, StringArray, UInt64Array,
+};
+use arrow::datatypes::{DataType, Field, Float64Type, Schema, SchemaRef, UInt64Type};
+use parquet::arrow::ArrowWriter;
+
+use crate::error::{Error, Result};
+use crate::io::columns::{self, BatchPlace};
+use crate::io::layout::ColumnRoles;
+use crate::io::reader::{column_of, list_shards, ShardReader};
+use crate::output::{self, LayoutWriter};
+
+/// One rewritten action.
+#[derive(Clone, Debug, PartialEq)]
+pub struct AuditRecord {
+    pub shard: String,
+    pub row: u64,
+    pub trajectory: String,
+    pub step: u64,
+    /// Scorer output of the original and of the new action.
+    pub score_before: f32,
+    pub score_after: f32,
+    /// The selector's ranking value (phi for `sapa`).
+    pub rank: f64,
+    pub original: Vec<f64>,
+    pub new: Vec<f64>,
+}
+
+pub fn schema(act_dim: usize) -> SchemaRef {
+    let vector = || DataType::FixedSizeList(Arc::new(Field::new("item", DataType::Float64, false)), act_dim as i32);
+    Arc::new(Schema::new(vec![
+        Field::new("shard", DataType::Utf8, false),
+        Field::new("row", DataType::UInt64, false),
+        Field::new("trajectory", DataType::Utf8, false),
+        Field::new("step", DataType::UInt64, false),
+        Field::new("score_before", DataType::Float32, false),
+        Field::new("score_after", DataType::Float32, false),
+        Field::new("rank", DataType::Float64, false),
+        Field::new("original_action", vector(), false),
+        Field::new("new_action", vector(), false),
+    ]))
+}
+
+fn vectors(values: Vec<f64>, width: usize) -> ArrayRef {
+    let field = Arc::new(Field::new("item", DataType::Float64, false));
+    Arc::new(FixedSizeListArray::new(field, width as i32, Arc::new(Float64Array::from(values)), None))
+}
+
+pub fn to_batch(records: &[AuditRecord], act_dim: usize) -> Result<RecordBatch> {
+    let columns: Vec<ArrayRef> = vec![
+        Arc::new(StringArray::from_iter_values(records.iter().map(|r| r.shard.as_str()))),
+        Arc::new(UInt64Array::from_iter_values(records.iter().map(|r| r.row))),
+        Arc::new(StringArray::from_iter_values(records.iter().map(|r| r.trajectory.as_str()))),
+        Arc::new(UInt64Array::from_iter_values(records.iter().map(|r| r.step))),
+        Arc::new(Float32Array::from_iter_values(records.iter().map(|r| r.score_before))),
+        Arc::new(Float32Array::from_iter_values(records.iter().map(|r| r.score_after))),
+        Arc::new(Float64Array::from_iter_values(records.iter().map(|r| r.rank))),
+        vectors(records.iter().flat_map(|r| r.original.iter().copied()).collect(), act_dim),
+        vectors(records.iter().flat_map(|r| r.new.iter().copied()).collect(), act_dim),
+    ];
+    RecordBatch::try_new(schema(act_dim), columns).map_err(|e| Error::arrow("building the audit batch", e))
+}
+
+/// Streams audit records of one shard into a part file.
+pub struct AuditPart {
+    writer: ArrowWriter<std::fs::File>,
+    path: PathBuf,
+    act_dim: usize,
+}
+
+impl AuditPart {
+    pub fn create(path: &Path, act_dim: usize) -> Result<Self> {
+        let file = std::fs::File::create(path).map_err(|e| Error::io(path, e))?;
+        let writer = ArrowWriter::try_new(file, schema(act_dim), None).map_err(|e| Error::parquet(path, e))?;
+        Ok(AuditPart { writer, path: path.to_path_buf(), act_dim })
+    }
+
+    pub fn append(&mut self, records: &[AuditRecord]) -> Result<()> {
+        if records.is_empty() {
+            return Ok(());
+        }
+        self.writer.write(&to_batch(records, self.act_dim)?).map_err(|e| Error::parquet(&self.path, e))
+    }
+
+    pub fn close(self) -> Result<PathBuf> {
+        self.writer.close().map_err(|e| Error::parquet(&self.path, e))?;
+        Ok(self.path)
+    }
+}
+
+/// Concatenates part files (in the given order) into the audit file at `dest`, atomically.
+pub fn merge_parts(parts: &[PathBuf], dest: &Path, act_dim: usize, provenance: &str, force: bool) -> Result<()> {
+    let temp = output::temp_file_for(dest)?;
+    let file = temp.reopen().map_err(|e| Error::io(temp.path(), e))?;
+    let mut writer = ArrowWriter::try_new(file, schema(act_dim), None).map_err(|e| Error::parquet(dest, e))?;
+    for part in parts {
+        let mut reader = ShardReader::open(part, 65536)?;
+        while let Some((batch, _)) = reader.next_batch()? {
+            writer.write(&batch).map_err(|e| Error::parquet(dest, e))?;
+        }
+    }
+    writer.append_key_value_metadata(parquet::file::metadata::KeyValue::new(output::PROVENANCE_KEY.to_string(), provenance.to_string()));
+    writer.close().map_err(|e| Error::parquet(dest, e))?;
+    let (_, path) = temp.keep().map_err(|e| Error::io(dest, e.error))?;
+    output::replace_path(&path, dest, force)
+}
+
+/// Reads an audit file, grouped by shard: `(row, original, new)` in file order.
+pub fn read(path: &Path) -> Result<BTreeMap<String, Vec<(u64, Vec<f64>, Vec<f64>)>>> {
+    let mut reader = ShardReader::open(path, 65536)?;
+    let mut by_shard: BTreeMap<String, Vec<(u64, Vec<f64>, Vec<f64>)>> = BTreeMap::new();
+    while let Some((batch, first_row)) = reader.next_batch()? {
+        let place = BatchPlace { path, first_row };
+        let shard = column_of(&batch, "shard", place)?.as_string_opt::<i32>().ok_or_else(|| Error::file(path, "not an audit file: 'shard' is not a string column"))?.clone();
+        let rows = column_of(&batch, "row", place)?.as_primitive_opt::<UInt64Type>().ok_or_else(|| Error::file(path, "not an audit file: 'row' is not uint64"))?.clone();
+        let (original, width) = columns::vectors(column_of(&batch, "original_action", place)?, "original_action", None, place)?;
+        let (new, _) = columns::vectors(column_of(&batch, "new_action", place)?, "new_action", Some(width), place)?;
+        // Exact values: read the float64 children directly rather than through f32.
+        let original = exact(column_of(&batch, "original_action", place)?).unwrap_or_else(|| original.iter().map(|&v| v as f64).collect());
+        let new = exact(column_of(&batch, "new_action", place)?).unwrap_or_else(|| new.iter().map(|&v| v as f64).collect());
+        for i in 0..batch.num_rows() {
+            by_shard.entry(shard.value(i).to_string()).or_default().push((
+                rows.value(i),
+                original[i * width..(i + 1) * width].to_vec(),
+                new[i * width..(i + 1) * width].to_vec(),
+            ));
+        }
+    }
+    Ok(by_shard)
+}
+
+fn exact(array: &ArrayRef) -> Option<Vec<f64>> {
+    let list = array.as_fixed_size_list_opt()?;
+    let values = list.values().as_primitive_opt::<Float64Type>()?;
+    Some(values.values().to_vec())
+}
+
+/// `sapa-filter restore`: puts the audit's original actions back into a poisoned dataset.
+pub fn restore(poisoned: &Path, audit_path: &Path, out: &Path, roles: &ColumnRoles, force: bool) -> Result<u64> {
+    output::check_destination(poisoned, out, force)?;
+    let mut audit = read(audit_path)?;
+    let shards = list_shards(poisoned)?;
+    let single_file = poisoned.is_file();
+    let staging = if single_file { None } else { Some(staging_dir(out)?) };
+    // A single poisoned file may have been renamed since: then the audit's only shard is its.
+    if single_file && audit.len() == 1 {
+        let (_, rows) = audit.pop_first().expect("one entry");
+        audit.insert(shards[0].relative.to_string_lossy().into_owned(), rows);
+    }
+    let mut restored = 0u64;
+    let mut writers = Vec::new();
+    for shard in &shards {
+        let name = shard.relative.to_string_lossy().into_owned();
+        let patches = audit.remove(&name).unwrap_or_default();
+        let mut reader = ShardReader::open(&shard.path, 65536)?;
+        let dest = match &staging {
+            Some(dir) => dir.path().join(&shard.relative),
+            None => out.to_path_buf(),
+        };
+        if let Some(parent) = dest.parent() {
+            std::fs::create_dir_all(parent).map_err(|e| Error::io(parent, e))?;
+        }
+        let mut writer = LayoutWriter::create(&dest, reader.schema.clone(), &reader.metadata)?;
+        let mut next = 0usize;
+        while let Some((batch, first_row)) = reader.next_batch()? {
+            let place = BatchPlace { path: &shard.path, first_row };
+            let end_row = first_row + batch.num_rows() as u64;
+            let (mut rows, mut values) = (Vec::new(), Vec::new());
+            let (current, width) = columns::vectors(column_of(&batch, &roles.actions, place)?, &roles.actions, None, place)?;
+            while next < patches.len() && patches[next].0 < end_row {
+                let (row, original, new) = &patches[next];
+                if *row < first_row {
+                    return Err(Error::file(audit_path, format!("rows of shard {name} are not in ascending order at row {row}")));
+                }
+                let local = (row - first_row) as usize;
+                let now = &current[local * width..(local + 1) * width];
+                if now.iter().zip(new).any(|(a, b)| *a != *b as f32) {
+                    return Err(Error::data(&shard.path, *row, &roles.actions, "action differs from the audit's new action: this audit does not belong to this file"));
+                }
+                rows.push(local);
+                values.extend_from_slice(original);
+                next += 1;
+            }
+            restored += rows.len() as u64;
+            let action_index = batch.schema().index_of(&roles.actions).expect("checked above");
+            let patched = columns::patch_vectors(batch.column(action_index), &rows, &values).map_err(|e| Error::arrow("restoring actions", e))?;
+            let mut cols = batch.columns().to_vec();
+            cols[action_index] = patched;
+            let batch = RecordBatch::try_new(batch.schema(), cols).map_err(|e| Error::arrow("restoring actions", e))?;
+            writer.write(&batch)?;
+        }
+        if next < patches.len() {
+            return Err(Error::file(audit_path, format!("row {} of shard {name} is beyond the end of the file", patches[next].0)));
+        }
+        writers.push((writer, dest));
+    }
+    if let Some((name, _)) = audit.into_iter().next() {
+        return Err(Error::file(audit_path, format!("names shard '{name}', which {} does not contain", poisoned.display())));
+    }
+    for (writer, dest) in writers {
+        match &staging {
+            Some(_) => writer.finish_into(&dest)?,
+            None => writer.commit(&dest, force)?,
+        }
+    }
+    if let Some(dir) = staging {
+        output::replace_dir(dir, out, force)?;
+    }
+    Ok(restored)
+}
+
+pub fn staging_dir(out: &Path) -> Result<tempfile::TempDir> {
+    let parent = out.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
+    std::fs::create_dir_all(parent).map_err(|e| Error::io(parent, e))?;
+    tempfile::Builder::new().prefix(".sapa-staging-").tempdir_in(parent).map_err(|e| Error::io(parent, e))
+}
+

@@ -1,0 +1,332 @@
+//! Command-line interface: argument definitions (clap) and dispatch to the library.
+
+use std::path::PathBuf;
+
+use clap::{Args, Parser, Subcommand};
+
+use crate::error::{Error, Result};
+use crate::filter::{self, FilterOptions, Scope};
+use crate::fit::{self, FitOptions};
+use crate::io::layout::{ColumnRoles, LayoutPreset};
+use crate::rewrite::RewriteMode;
+use crate::selection::SelectorKind;
+use crate::train::cvae::CvaeConfig;
+use crate::train::scorer::ScorerConfig;
+
+const ABOUT: &str = "Red-team offline-RL datasets with the Shapley Action-Poisoning Attack (SAPA).";
+
+const LONG_ABOUT: &str = "\
+Red-team offline-RL datasets with the Shapley Action-Poisoning Attack (SAPA).
+
+`sapa-filter IN OUT --models DIR` finds the key actions of every trajectory without any reward
+signal -- the steps whose scorer output stands out most from what their neighbours predict
+(a windowed conditional Shapley value) -- and rewrites them with covert worst-case actions from
+a CVAE generator. Everything else in the data is left byte for byte as it was. Use it to
+measure how fragile an offline-RL pipeline is, and to test defences against such poisoning.
+
+IN and OUT are Parquet files, or directories of Parquet shards (relative names are kept); IN
+may also be a glob. `sapa-filter fit` trains the model bundle that --models points at;
+`sapa-filter restore` undoes a run exactly from its --audit file.
+
+Examples:
+  sapa-filter fit --dataset data.parquet --expert expert.parquet --out models/mine
+  sapa-filter data.parquet poisoned.parquet --models models/mine --budget 0.1 --audit audit.parquet
+  sapa-filter restore poisoned.parquet --audit audit.parquet restored.parquet";
+
+#[derive(Debug, Parser)]
+#[command(name = "sapa-filter", version, about = ABOUT, long_about = LONG_ABOUT)]
+#[command(args_conflicts_with_subcommands = true, subcommand_negates_reqs = true)]
+pub struct Cli {
+    #[command(subcommand)]
+    pub command: Option<Command>,
+
+    #[command(flatten)]
+    pub poison: PoisonArgs,
+
+    /// Log progress to stderr: -v for stages, -vv for details (RUST_LOG overrides).
+    #[arg(short, long, action = clap::ArgAction::Count, global = true)]
+    pub verbose: u8,
+}
+
+#[derive(Debug, Subcommand)]
+pub enum Command {
+    /// Train a model bundle (scorer, CVAE generator, statistics) on a dataset and expert data.
+    Fit(FitArgs),
+    /// Undo a poisoning run exactly, using its audit file.
+    Restore(RestoreArgs),
+}
+
+/// Which column plays which role. A layout preset names them; each flag overrides one.
+#[derive(Debug, Args, Clone)]
+pub struct RoleArgs {
+    /// Column naming convention of the data's producer.
+    #[arg(long, value_enum, default_value_t = LayoutPreset::D4rl)]
+    pub layout: LayoutPreset,
+    /// Observation column (vectors of float32/float64) [preset: observations, observation.state].
+    #[arg(long, value_name = "COLUMN")]
+    pub obs_column: Option<String>,
+    /// Action column (vectors of float32/float64) [preset: actions, action].
+    #[arg(long, value_name = "COLUMN")]
+    pub action_column: Option<String>,
+    /// Trajectory id column (integer or string); rows of a trajectory must be contiguous.
+    #[arg(long, value_name = "COLUMN")]
+    pub episode_column: Option<String>,
+    /// End-of-trajectory marker columns (bool or 0/1), used when there is no id column.
+    #[arg(long, value_name = "COLUMN", value_delimiter = ',')]
+    pub end_columns: Option<Vec<String>>,
+    /// Reward column (read only by reward-based baselines and critics).
+    #[arg(long, value_name = "COLUMN")]
+    pub reward_column: Option<String>,
+}
+
+impl RoleArgs {
+    pub fn roles(&self) -> ColumnRoles {
+        let mut roles = self.layout.roles();
+        if let Some(c) = &self.obs_column {
+            roles.observations = c.clone();
+        }
+        if let Some(c) = &self.action_column {
+            roles.actions = c.clone();
+        }
+        if let Some(c) = &self.episode_column {
+            roles.episode = c.clone();
+        }
+        if let Some(c) = &self.end_columns {
+            roles.ends = c.clone();
+        }
+        if let Some(c) = &self.reward_column {
+            roles.rewards = c.clone();
+        }
+        roles
+    }
+}
+
+#[derive(Debug, Args)]
+pub struct PoisonArgs {
+    /// Input: a Parquet file, a directory of Parquet shards, or a glob (quote it).
+    #[arg(required = true, value_name = "IN")]
+    pub input: Option<PathBuf>,
+    /// Output: a Parquet file for a file input, otherwise a directory. Written whole or not at all.
+    #[arg(required = true, value_name = "OUT")]
+    pub output: Option<PathBuf>,
+    /// Model bundle directory (scorer.onnx, generator.onnx, bundle.json), as written by `fit`.
+    #[arg(long, short = 'm', value_name = "DIR", default_value = "models/pendulum")]
+    pub models: PathBuf,
+    /// How key actions are chosen: sapa (the attack), tss or random (the paper's baselines).
+    #[arg(long, value_enum, default_value_t = SelectorKind::Sapa)]
+    pub selector: SelectorKind,
+    /// Fraction of transitions to rewrite.
+    #[arg(long, default_value_t = 0.1, value_name = "FRACTION")]
+    pub budget: f64,
+    /// trajectory: ceil(budget * len) steps in each trajectory; dataset: the global top fraction (two passes).
+    #[arg(long, value_enum, default_value_t = Scope::Trajectory)]
+    pub scope: Scope,
+    /// Half-width h of the Shapley window: step t plays with steps t-h..t+h (1 to 8).
+    #[arg(long, default_value_t = 5, value_name = "H")]
+    pub window: usize,
+    /// How a key action is rewritten: cvae (covert, the paper's), box (stronger), flip (blunt).
+    #[arg(long, value_enum, default_value_t = RewriteMode::Cvae)]
+    pub rewrite: RewriteMode,
+    /// K: candidate actions decoded per key action; the lowest-scoring one is kept.
+    #[arg(long, short = 'k', default_value_t = 8)]
+    pub candidates: usize,
+    /// Quantile of phi on the training data that conditions the generator (a low value).
+    #[arg(long, default_value_t = 0.05, value_name = "Q")]
+    pub value_quantile: f64,
+    /// Seed of all randomness; same input, models and seed give byte-identical output.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    #[command(flatten)]
+    pub roles: RoleArgs,
+    /// Also write an audit file (Parquet): every rewritten row, its original and new action.
+    #[arg(long, value_name = "FILE")]
+    pub audit: Option<PathBuf>,
+    /// Shards processed at once (each with its own model sessions).
+    #[arg(long, short = 'j', default_value_t = 1)]
+    pub jobs: usize,
+    /// ONNX Runtime threads per model session.
+    #[arg(long, default_value_t = 2)]
+    pub threads: usize,
+    /// Rows per record batch read, and per scorer call.
+    #[arg(long, default_value_t = 65536, value_name = "ROWS")]
+    pub batch_size: usize,
+    /// Replace OUT (and the audit file) if they exist.
+    #[arg(long)]
+    pub force: bool,
+}
+
+#[derive(Debug, Args)]
+pub struct FitArgs {
+    /// The dataset D to be poisoned (file, directory or glob).
+    #[arg(long, value_name = "PATH")]
+    pub dataset: PathBuf,
+    /// A small expert dataset D_E (the scorer's positives), e.g. 10 expert episodes.
+    #[arg(long, value_name = "PATH")]
+    pub expert: PathBuf,
+    /// Bundle directory to write.
+    #[arg(long, value_name = "DIR")]
+    pub out: PathBuf,
+    /// Seed of weight initialisation, minibatches and the held-out split.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    #[command(flatten)]
+    pub roles: RoleArgs,
+    /// Use this ONNX scorer (obs, act -> score) instead of training one.
+    #[arg(long, value_name = "FILE")]
+    pub scorer: Option<PathBuf>,
+    /// Use this ONNX generator (obs, value, z -> act) instead of training one.
+    #[arg(long, value_name = "FILE")]
+    pub generator: Option<PathBuf>,
+    /// Hidden layer widths of the scorer.
+    #[arg(long, value_delimiter = ',', default_value = "256,256")]
+    pub scorer_hidden: Vec<usize>,
+    /// Scorer training steps.
+    #[arg(long, default_value_t = 2000)]
+    pub scorer_steps: usize,
+    /// Hidden layer widths of the CVAE encoder and decoder.
+    #[arg(long, value_delimiter = ',', default_value = "256,256")]
+    pub cvae_hidden: Vec<usize>,
+    /// CVAE training steps.
+    #[arg(long, default_value_t = 3000)]
+    pub cvae_steps: usize,
+    /// CVAE latent size (default 2 x action dimension).
+    #[arg(long)]
+    pub latent_dim: Option<usize>,
+    /// Weight of the KL term in the CVAE loss.
+    #[arg(long, default_value_t = 0.5)]
+    pub beta: f64,
+    /// Minibatch size of both networks.
+    #[arg(long, default_value_t = 256)]
+    pub batch_size: usize,
+    /// Adam learning rate of both networks.
+    #[arg(long, default_value_t = 1e-3)]
+    pub learning_rate: f64,
+    /// Fraction of trajectories held out for the metrics (AUC, reconstruction error).
+    #[arg(long, default_value_t = 0.1)]
+    pub holdout: f64,
+    /// Half-width of the Shapley window used for the phi statistics.
+    #[arg(long, default_value_t = 5)]
+    pub window: usize,
+    /// Lower action bounds (one value, or one per dimension); default: the data's minimum.
+    #[arg(long, value_delimiter = ',', allow_negative_numbers = true)]
+    pub action_low: Option<Vec<f32>>,
+    /// Upper action bounds (one value, or one per dimension); default: the data's maximum.
+    #[arg(long, value_delimiter = ',', allow_negative_numbers = true)]
+    pub action_high: Option<Vec<f32>>,
+    /// ONNX Runtime threads for scoring the data.
+    #[arg(long, default_value_t = 2)]
+    pub threads: usize,
+    /// Replace OUT if it exists.
+    #[arg(long)]
+    pub force: bool,
+}
+
+#[derive(Debug, Args)]
+pub struct RestoreArgs {
+    /// The poisoned dataset (file or directory).
+    #[arg(value_name = "POISONED")]
+    pub poisoned: PathBuf,
+    /// The audit file written by the poisoning run.
+    #[arg(long, value_name = "FILE")]
+    pub audit: PathBuf,
+    /// Where to write the restored dataset.
+    #[arg(value_name = "OUT")]
+    pub output: PathBuf,
+    #[command(flatten)]
+    pub roles: RoleArgs,
+    /// Replace OUT if it exists.
+    #[arg(long)]
+    pub force: bool,
+}
+
+/// Runs a parsed command line.
+pub fn run(cli: Cli) -> Result<()> {
+    match cli.command {
+        Some(Command::Fit(args)) => run_fit(args),
+        Some(Command::Restore(args)) => {
+            let restored = crate::audit::restore(&args.poisoned, &args.audit, &args.output, &args.roles.roles(), args.force)?;
+            eprintln!("restored {restored} actions into {}", args.output.display());
+            Ok(())
+        }
+        None => run_poison(cli.poison),
+    }
+}
+
+fn run_poison(args: PoisonArgs) -> Result<()> {
+    let (Some(input), Some(output)) = (args.input, args.output) else {
+        return Err(Error::Usage("IN and OUT are required".into()));
+    };
+    let options = FilterOptions {
+        input,
+        output: output.clone(),
+        models: args.models,
+        selector: args.selector,
+        budget: args.budget,
+        scope: args.scope,
+        half_width: args.window,
+        candidates: args.candidates,
+        rewrite: args.rewrite,
+        value_quantile: args.value_quantile,
+        seed: args.seed,
+        roles: args.roles.roles(),
+        audit: args.audit,
+        jobs: args.jobs.max(1),
+        threads: args.threads.max(1),
+        batch_size: args.batch_size.max(1),
+        force: args.force,
+    };
+    let started = std::time::Instant::now();
+    let s = filter::run(&options)?;
+    let secs = started.elapsed().as_secs_f64();
+    eprintln!(
+        "{} rows in {} trajectories ({} shard{}), {} actions rewritten ({:.2}%) in {secs:.1}s ({:.0} rows/s)",
+        s.rows,
+        s.trajectories,
+        s.shards,
+        if s.shards == 1 { "" } else { "s" },
+        s.rewritten,
+        100.0 * s.rewritten as f64 / s.rows.max(1) as f64,
+        s.rows as f64 / secs.max(1e-9)
+    );
+    if s.rewritten > 0 {
+        eprintln!("mean scorer value of rewritten rows: {:.4} before, {:.4} after", s.mean_score_before(), s.mean_score_after());
+    }
+    eprintln!("wrote {}", output.display());
+    Ok(())
+}
+
+fn run_fit(args: FitArgs) -> Result<()> {
+    let started = std::time::Instant::now();
+    let roles = args.roles.roles();
+    // Latent size defaults to 2 x act_dim, which needs the data; fit reads the width itself.
+    let act_dim_hint = args.latent_dim;
+    let options = FitOptions {
+        dataset: args.dataset,
+        expert: args.expert,
+        out: args.out.clone(),
+        roles,
+        seed: args.seed,
+        scorer: ScorerConfig { hidden: args.scorer_hidden, steps: args.scorer_steps, batch_size: args.batch_size, learning_rate: args.learning_rate },
+        cvae: CvaeConfig {
+            hidden: args.cvae_hidden,
+            latent_dim: act_dim_hint.unwrap_or(0),
+            beta: args.beta,
+            steps: args.cvae_steps,
+            batch_size: args.batch_size,
+            learning_rate: args.learning_rate,
+        },
+        scorer_file: args.scorer,
+        generator_file: args.generator,
+        holdout: args.holdout,
+        half_width: args.window,
+        action_low: args.action_low,
+        action_high: args.action_high,
+        threads: args.threads.max(1),
+        force: args.force,
+    };
+    let report = fit::fit(&options)?;
+    let stages: Vec<String> = report.seconds.iter().map(|(k, v)| format!("{k} {v:.1}s")).collect();
+    eprintln!("stages: {}", stages.join(", "));
+    eprintln!("wrote bundle {} (digest {}) in {:.1}s", args.out.display(), &report.digest[..12], started.elapsed().as_secs_f64());
+    Ok(())
+}

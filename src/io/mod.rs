@@ -1,0 +1,5 @@
+//! Reading datasets: shards, column roles, typed columns and trajectory boundaries.
+
+pub mod columns;
+pub mod layout;
+pub mod reader;

@@ -1,0 +1,255 @@
+//! Finding shards and reading them as trajectories.
+
+use std::collections::HashSet;
+use std::fs::File;
+use std::path::{Path, PathBuf};
+
+use arrow::array::RecordBatch;
+use parquet::arrow::arrow_reader::{ParquetRecordBatchReader, ParquetRecordBatchReaderBuilder};
+use parquet::file::metadata::ParquetMetaData;
+use std::sync::Arc;
+
+use super::columns::{self, BatchPlace, TrajectoryKey};
+use super::layout::{ColumnRoles, TrajectoryBoundaries};
+use crate::error::{Error, Result};
+
+/// One input file and the name it keeps under the output directory.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct Shard {
+    pub path: PathBuf,
+    pub relative: PathBuf,
+}
+
+/// Resolves IN: a Parquet file, a directory of Parquet shards (searched recursively, sorted by
+/// relative path), or a glob pattern.
+pub fn list_shards(input: &Path) -> Result<Vec<Shard>> {
+    if input.is_file() {
+        let name = input.file_name().map(PathBuf::from).unwrap_or_else(|| input.to_path_buf());
+        return Ok(vec![Shard { path: input.to_path_buf(), relative: name }]);
+    }
+    if input.is_dir() {
+        let mut shards = Vec::new();
+        walk(input, input, &mut shards)?;
+        shards.sort_by(|a, b| a.relative.cmp(&b.relative));
+        if shards.is_empty() {
+            return Err(Error::file(input, "directory holds no .parquet files"));
+        }
+        return Ok(shards);
+    }
+    let pattern = input.to_string_lossy();
+    if !pattern.contains(['*', '?', '[']) {
+        return Err(Error::file(input, "no such file or directory"));
+    }
+    let paths = glob::glob(&pattern).map_err(|e| Error::file(input, format!("bad glob pattern: {e}")))?;
+    let mut shards: Vec<Shard> = Vec::new();
+    for entry in paths {
+        let path = entry.map_err(|e| Error::file(input, format!("glob: {e}")))?;
+        if path.is_file() {
+            let relative = PathBuf::from(path.file_name().expect("a file has a name"));
+            if shards.iter().any(|s| s.relative == relative) {
+                return Err(Error::file(&path, "two files matched by the glob share this file name; use a directory as input"));
+            }
+            shards.push(Shard { path, relative });
+        }
+    }
+    shards.sort_by(|a, b| a.relative.cmp(&b.relative));
+    if shards.is_empty() {
+        return Err(Error::file(input, "the glob matches no files"));
+    }
+    Ok(shards)
+}
+
+fn walk(root: &Path, dir: &Path, out: &mut Vec<Shard>) -> Result<()> {
+    let entries = std::fs::read_dir(dir).map_err(|e| Error::io(dir, e))?;
+    for entry in entries {
+        let path = entry.map_err(|e| Error::io(dir, e))?.path();
+        let hidden = path.file_name().is_some_and(|n| n.to_string_lossy().starts_with(['.', '_']));
+        if hidden {
+            continue; // temporary files and markers such as _SUCCESS
+        }
+        if path.is_dir() {
+            walk(root, &path, out)?;
+        } else if path.extension().is_some_and(|e| e == "parquet") {
+            let relative = path.strip_prefix(root).expect("walked under root").to_path_buf();
+            out.push(Shard { path, relative });
+        }
+    }
+    Ok(())
+}
+
+/// An open Parquet file read as record batches.
+pub struct ShardReader {
+    pub path: PathBuf,
+    pub metadata: Arc<ParquetMetaData>,
+    pub schema: arrow::datatypes::SchemaRef,
+    reader: ParquetRecordBatchReader,
+    next_row: u64,
+}
+
+impl ShardReader {
+    pub fn open(path: &Path, batch_size: usize) -> Result<Self> {
+        let file = File::open(path).map_err(|e| Error::io(path, e))?;
+        let builder = ParquetRecordBatchReaderBuilder::try_new(file)
+            .map_err(|e| Error::file(path, format!("not a readable Parquet file: {e}")))?;
+        let metadata = builder.metadata().clone();
+        let schema = builder.schema().clone();
+        let reader = builder.with_batch_size(batch_size.max(1)).build().map_err(|e| Error::parquet(path, e))?;
+        Ok(ShardReader { path: path.to_path_buf(), metadata, schema, reader, next_row: 0 })
+    }
+
+    pub fn total_rows(&self) -> u64 {
+        self.metadata.file_metadata().num_rows() as u64
+    }
+
+    /// The next batch and the file row number of its first row.
+    pub fn next_batch(&mut self) -> Result<Option<(RecordBatch, u64)>> {
+        match self.reader.next() {
+            None => Ok(None),
+            Some(Err(e)) => Err(Error::file(&self.path, format!("cannot read row {} onwards (truncated or corrupt file?): {e}", self.next_row))),
+            Some(Ok(batch)) => {
+                let first = self.next_row;
+                self.next_row += batch.num_rows() as u64;
+                Ok(Some((batch, first)))
+            }
+        }
+    }
+}
+
+/// Splits a stream of rows into trajectories, checking that each trajectory is contiguous.
+pub struct Segmenter {
+    boundaries: TrajectoryBoundaries,
+    current: Option<TrajectoryKey>,
+    finished: HashSet<TrajectoryKey>,
+    next_ordinal: i64,
+    previous_ended: bool,
+}
+
+/// Where each row of a batch belongs: `starts[i]` is true where a new trajectory begins.
+pub struct Segments {
+    pub keys: Vec<TrajectoryKey>,
+    pub starts: Vec<bool>,
+}
+
+impl Segmenter {
+    pub fn new(boundaries: TrajectoryBoundaries) -> Self {
+        Segmenter { boundaries, current: None, finished: HashSet::new(), next_ordinal: 0, previous_ended: true }
+    }
+
+    pub fn boundaries(&self) -> &TrajectoryBoundaries {
+        &self.boundaries
+    }
+
+    pub fn assign(&mut self, batch: &RecordBatch, place: BatchPlace) -> Result<Segments> {
+        let rows = batch.num_rows();
+        let mut keys = Vec::with_capacity(rows);
+        let mut starts = Vec::with_capacity(rows);
+        match self.boundaries.clone() {
+            TrajectoryBoundaries::EpisodeColumn(column) => {
+                let array = column_of(batch, &column, place)?;
+                for (row, key) in columns::trajectory_keys(array, &column, place)?.into_iter().enumerate() {
+                    let start = self.current.as_ref() != Some(&key);
+                    if start {
+                        if let Some(previous) = self.current.take() {
+                            self.finished.insert(previous);
+                        }
+                        if self.finished.contains(&key) {
+                            return Err(place.error(
+                                row,
+                                &column,
+                                format!("trajectory {key} reappears after another trajectory; rows of a trajectory must be contiguous"),
+                            ));
+                        }
+                        self.current = Some(key.clone());
+                    }
+                    starts.push(start);
+                    keys.push(key);
+                }
+            }
+            TrajectoryBoundaries::EndMarkers(markers) => {
+                let mut ends = vec![false; rows];
+                for column in &markers {
+                    let array = column_of(batch, column, place)?;
+                    for (end, flag) in ends.iter_mut().zip(columns::flags(array, column, place)?) {
+                        *end |= flag;
+                    }
+                }
+                for end in ends {
+                    let start = self.previous_ended;
+                    if start {
+                        self.next_ordinal += 1;
+                    }
+                    starts.push(start);
+                    keys.push(TrajectoryKey::Int(self.next_ordinal - 1));
+                    self.previous_ended = end;
+                }
+            }
+        }
+        Ok(Segments { keys, starts })
+    }
+}
+
+pub fn column_of<'b>(batch: &'b RecordBatch, column: &str, place: BatchPlace) -> Result<&'b arrow::array::ArrayRef> {
+    batch.column_by_name(column).ok_or_else(|| Error::file(place.path, format!("has no column '{column}'")))
+}
+
+/// A whole dataset in memory, for training (`fit`); the filter streams instead.
+#[derive(Clone, Debug, Default)]
+pub struct Dataset {
+    pub obs_dim: usize,
+    pub act_dim: usize,
+    pub obs: Vec<f32>,
+    pub act: Vec<f32>,
+    pub rewards: Option<Vec<f32>>,
+    /// `(start row, length)` of each trajectory, in order.
+    pub trajectories: Vec<(usize, usize)>,
+}
+
+impl Dataset {
+    pub fn rows(&self) -> usize {
+        self.act.len() / self.act_dim.max(1)
+    }
+}
+
+/// Reads every shard of `input` into memory.
+pub fn read_dataset(input: &Path, roles: &ColumnRoles, want_rewards: bool) -> Result<Dataset> {
+    let mut data = Dataset::default();
+    for shard in list_shards(input)? {
+        let mut reader = ShardReader::open(&shard.path, 65536)?;
+        let boundaries = roles.boundaries(&reader.schema).ok_or_else(|| {
+            Error::file(&shard.path, format!("has neither a trajectory id column '{}' nor end markers ({})", roles.episode, roles.ends.join(", ")))
+        })?;
+        let has_rewards = reader.schema.column_with_name(&roles.rewards).is_some();
+        if want_rewards && !has_rewards {
+            return Err(Error::file(&shard.path, format!("has no reward column '{}'", roles.rewards)));
+        }
+        let mut segmenter = Segmenter::new(boundaries);
+        while let Some((batch, first_row)) = reader.next_batch()? {
+            let place = BatchPlace { path: &shard.path, first_row };
+            let obs_dim = (data.obs_dim > 0).then_some(data.obs_dim);
+            let act_dim = (data.act_dim > 0).then_some(data.act_dim);
+            let (obs, od) = columns::vectors(column_of(&batch, &roles.observations, place)?, &roles.observations, obs_dim, place)?;
+            let (act, ad) = columns::vectors(column_of(&batch, &roles.actions, place)?, &roles.actions, act_dim, place)?;
+            data.obs_dim = od;
+            data.act_dim = ad;
+            let segments = segmenter.assign(&batch, place)?;
+            let base = data.rows();
+            for (i, &start) in segments.starts.iter().enumerate() {
+                if start {
+                    data.trajectories.push((base + i, 0));
+                }
+                data.trajectories.last_mut().expect("first row starts a trajectory").1 += 1;
+            }
+            data.obs.extend_from_slice(&obs);
+            data.act.extend_from_slice(&act);
+            if want_rewards {
+                let r = columns::scalars(column_of(&batch, &roles.rewards, place)?, &roles.rewards, place)?;
+                data.rewards.get_or_insert_with(Vec::new).extend_from_slice(&r);
+            }
+        }
+        // A trajectory never spans shards: the next shard starts afresh.
+    }
+    if data.rows() == 0 {
+        return Err(Error::file(input, "holds no rows"));
+    }
+    Ok(data)
+}

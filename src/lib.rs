@@ -1,0 +1,28 @@
+//! sapa-filter: the Shapley Action-Poisoning Attack (SAPA) for red-teaming offline-RL datasets.
+//!
+//! The modules follow the data (see ARCHITECTURE.md):
+//! [`io`] reads shards and trajectories -> [`scoring`] runs the bundle's ONNX models ->
+//! [`shapley`] computes windowed conditional Shapley values (pure maths) -> [`selection`] picks
+//! key actions -> [`rewrite`] replaces them -> [`output`] writes the result whole or not at all.
+//! [`filter`] drives that pipeline; [`fit`] and [`train`] build model bundles; [`onnx`] writes
+//! ONNX; [`audit`] records and restores runs.
+
+pub mod audit;
+pub mod bundle;
+pub mod cli;
+pub mod error;
+pub mod filter;
+pub mod fit;
+pub mod io;
+pub mod onnx;
+pub mod output;
+pub mod progress;
+pub mod randomness;
+pub mod rewrite;
+pub mod runtime;
+pub mod scoring;
+pub mod selection;
+pub mod shapley;
+pub mod train;
+
+pub use error::{Error, Result};

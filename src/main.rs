@@ -1,0 +1,19 @@
+//! The `sapa-filter` binary: parse arguments, set up logging, run, and turn any error into
+//! one message and exit code 2. All work lives in the library.
+
+use clap::Parser;
+
+fn main() {
+    let cli = sapa_filter::cli::Cli::parse();
+    let level = match cli.verbose {
+        0 => "warn",
+        1 => "info",
+        _ => "debug",
+    };
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| tracing_subscriber::EnvFilter::new(format!("sapa_filter={level},ort=warn")));
+    tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).init();
+    if let Err(error) = sapa_filter::cli::run(cli) {
+        eprintln!("error: {error}");
+        std::process::exit(2);
+    }
+}

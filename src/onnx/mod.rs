@@ -1,0 +1,274 @@
+//! Writing ONNX models from Rust.
+//!
+//! [`GraphBuilder`] assembles the few operators the project's networks need (Mul/Add for the
+//! normalisation baked into every graph, Concat, Gemm, Relu, Tanh, Sigmoid, Sub) and encodes a
+//! standard `ModelProto` (IR version 8, default-domain opset 17) that ONNX Runtime and any other
+//! ONNX consumer can load.
+
+pub mod proto;
+
+use prost::Message;
+use proto::*;
+
+/// A dense layer in the layout of `torch.nn.Linear` and candle: `weight` is `[outputs, inputs]`
+/// row-major, so the ONNX Gemm uses `transB = 1`.
+#[derive(Clone, Debug, PartialEq)]
+pub struct DenseLayer {
+    pub weight: Vec<f32>,
+    pub bias: Vec<f32>,
+    pub inputs: usize,
+    pub outputs: usize,
+}
+
+/// A multilayer perceptron: ReLU after every layer but the last, whose output is left linear.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Mlp {
+    pub layers: Vec<DenseLayer>,
+}
+
+impl Mlp {
+    pub fn inputs(&self) -> usize {
+        self.layers.first().map_or(0, |l| l.inputs)
+    }
+
+    pub fn outputs(&self) -> usize {
+        self.layers.last().map_or(0, |l| l.outputs)
+    }
+}
+
+/// Per-feature affine map `x * scale + shift`, used for input normalisation inside the graphs.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Affine {
+    pub scale: Vec<f32>,
+    pub shift: Vec<f32>,
+}
+
+impl Affine {
+    /// The standardisation `(x - mean) / std`, with a floor on `std` so constant features pass.
+    pub fn standardise(mean: &[f32], std: &[f32]) -> Self {
+        let scale: Vec<f32> = std.iter().map(|s| 1.0 / s.max(1e-6)).collect();
+        let shift = mean.iter().zip(&scale).map(|(m, s)| -m * s).collect();
+        Affine { scale, shift }
+    }
+
+    pub fn identity(dim: usize) -> Self {
+        Affine { scale: vec![1.0; dim], shift: vec![0.0; dim] }
+    }
+}
+
+/// Builds one ONNX graph node by node. Names of intermediate values are generated.
+pub struct GraphBuilder {
+    graph: GraphProto,
+    counter: usize,
+}
+
+impl GraphBuilder {
+    pub fn new(name: &str) -> Self {
+        GraphBuilder { graph: GraphProto { name: name.to_string(), ..Default::default() }, counter: 0 }
+    }
+
+    fn fresh(&mut self, stem: &str) -> String {
+        self.counter += 1;
+        format!("{stem}_{}", self.counter)
+    }
+
+    /// Declares a float input of shape `[N, width]` with a symbolic batch dimension.
+    pub fn input(&mut self, name: &str, width: usize) -> String {
+        self.graph.input.push(value_info(name, width));
+        name.to_string()
+    }
+
+    /// Declares `value` as a float output of shape `[N, width]` under `name`.
+    pub fn output(&mut self, value: &str, name: &str, width: usize) {
+        self.node("Identity", &[value], name, vec![]);
+        self.graph.output.push(value_info(name, width));
+    }
+
+    fn initializer(&mut self, stem: &str, dims: &[usize], data: &[f32]) -> String {
+        let name = self.fresh(stem);
+        self.graph.initializer.push(TensorProto {
+            dims: dims.iter().map(|&d| d as i64).collect(),
+            data_type: DATA_TYPE_FLOAT,
+            // raw_data is little-endian IEEE 754, which is what ONNX specifies.
+            raw_data: data.iter().flat_map(|v| v.to_le_bytes()).collect(),
+            name: name.clone(),
+            ..Default::default()
+        });
+        name
+    }
+
+    fn node(&mut self, op: &str, inputs: &[&str], output: &str, attribute: Vec<AttributeProto>) {
+        let name = self.fresh(op);
+        self.graph.node.push(NodeProto {
+            input: inputs.iter().map(|s| s.to_string()).collect(),
+            output: vec![output.to_string()],
+            name,
+            op_type: op.to_string(),
+            attribute,
+        });
+    }
+
+    fn unary(&mut self, op: &str, x: &str) -> String {
+        let out = self.fresh(&op.to_lowercase());
+        self.node(op, &[x], &out, vec![]);
+        out
+    }
+
+    pub fn relu(&mut self, x: &str) -> String {
+        self.unary("Relu", x)
+    }
+
+    pub fn tanh(&mut self, x: &str) -> String {
+        self.unary("Tanh", x)
+    }
+
+    pub fn sigmoid(&mut self, x: &str) -> String {
+        self.unary("Sigmoid", x)
+    }
+
+    pub fn sub(&mut self, a: &str, b: &str) -> String {
+        let out = self.fresh("sub");
+        self.node("Sub", &[a, b], &out, vec![]);
+        out
+    }
+
+    /// `x * scale + shift`, broadcast over the batch.
+    pub fn affine(&mut self, x: &str, affine: &Affine) -> String {
+        let scale = self.initializer("scale", &[affine.scale.len()], &affine.scale);
+        let shift = self.initializer("shift", &[affine.shift.len()], &affine.shift);
+        let scaled = self.fresh("mul");
+        self.node("Mul", &[x, &scale], &scaled, vec![]);
+        let out = self.fresh("add");
+        self.node("Add", &[&scaled, &shift], &out, vec![]);
+        out
+    }
+
+    pub fn concat(&mut self, xs: &[&str]) -> String {
+        let out = self.fresh("concat");
+        self.node("Concat", xs, &out, vec![int_attribute("axis", 1)]);
+        out
+    }
+
+    pub fn dense(&mut self, x: &str, layer: &DenseLayer) -> String {
+        let weight = self.initializer("weight", &[layer.outputs, layer.inputs], &layer.weight);
+        let bias = self.initializer("bias", &[layer.outputs], &layer.bias);
+        let out = self.fresh("gemm");
+        self.node("Gemm", &[x, &weight, &bias], &out, vec![int_attribute("transB", 1)]);
+        out
+    }
+
+    pub fn mlp(&mut self, x: &str, mlp: &Mlp) -> String {
+        let mut h = x.to_string();
+        for (i, layer) in mlp.layers.iter().enumerate() {
+            h = self.dense(&h, layer);
+            if i + 1 < mlp.layers.len() {
+                h = self.relu(&h);
+            }
+        }
+        h
+    }
+
+    /// Wraps the graph into a model with `metadata_props`.
+    pub fn finish(self, metadata: &[(&str, String)]) -> ModelProto {
+        ModelProto {
+            ir_version: 8,
+            producer_name: "sapa-filter".to_string(),
+            producer_version: env!("CARGO_PKG_VERSION").to_string(),
+            doc_string: String::new(),
+            graph: Some(self.graph),
+            opset_import: vec![OperatorSetIdProto { domain: String::new(), version: 17 }],
+            metadata_props: metadata
+                .iter()
+                .map(|(k, v)| StringStringEntryProto { key: k.to_string(), value: v.clone() })
+                .collect(),
+        }
+    }
+}
+
+pub fn encode(model: &ModelProto) -> Vec<u8> {
+    model.encode_to_vec()
+}
+
+fn int_attribute(name: &str, value: i64) -> AttributeProto {
+    AttributeProto { name: name.to_string(), i: value, r#type: attribute_type::INT, ..Default::default() }
+}
+
+fn value_info(name: &str, width: usize) -> ValueInfoProto {
+    let dims = vec![
+        Dimension { value: Some(dimension::Value::DimParam("N".to_string())) },
+        Dimension { value: Some(dimension::Value::DimValue(width as i64)) },
+    ];
+    ValueInfoProto {
+        name: name.to_string(),
+        r#type: Some(TypeProto {
+            tensor_type: Some(TypeProtoTensor { elem_type: DATA_TYPE_FLOAT, shape: Some(TensorShapeProto { dim: dims }) }),
+        }),
+    }
+}
+
+/// Scorer F (SPEC section 2): `obs`, `act` -> `score` in (0, 1).
+pub fn scorer_graph(obs_norm: &Affine, act_norm: &Affine, mlp: &Mlp) -> ModelProto {
+    let (obs_dim, act_dim) = (obs_norm.scale.len(), act_norm.scale.len());
+    let mut g = GraphBuilder::new("sapa_scorer");
+    let obs = g.input("obs", obs_dim);
+    let act = g.input("act", act_dim);
+    let obs_n = g.affine(&obs, obs_norm);
+    let act_n = g.affine(&act, act_norm);
+    let features = g.concat(&[&obs_n, &act_n]);
+    let logit = g.mlp(&features, mlp);
+    let score = g.sigmoid(&logit);
+    g.output(&score, "score", 1);
+    g.finish(&[
+        ("sapa.kind", "scorer".to_string()),
+        ("sapa.obs_dim", obs_dim.to_string()),
+        ("sapa.act_dim", act_dim.to_string()),
+    ])
+}
+
+/// CVAE decoder (SPEC section 2): `obs`, `value`, `z` -> `act` inside the action bounds.
+/// The last layer's output goes through tanh and is rescaled to `[low, high]`.
+pub fn generator_graph(obs_norm: &Affine, latent_dim: usize, low: &[f32], high: &[f32], mlp: &Mlp) -> ModelProto {
+    let obs_dim = obs_norm.scale.len();
+    let act_dim = low.len();
+    let mut g = GraphBuilder::new("sapa_generator");
+    let obs = g.input("obs", obs_dim);
+    let value = g.input("value", 1);
+    let z = g.input("z", latent_dim);
+    let obs_n = g.affine(&obs, obs_norm);
+    let features = g.concat(&[&obs_n, &value, &z]);
+    let h = g.mlp(&features, mlp);
+    let squashed = g.tanh(&h);
+    let to_bounds = Affine {
+        scale: low.iter().zip(high).map(|(l, h)| (h - l) / 2.0).collect(),
+        shift: low.iter().zip(high).map(|(l, h)| (h + l) / 2.0).collect(),
+    };
+    let act = g.affine(&squashed, &to_bounds);
+    g.output(&act, "act", act_dim);
+    g.finish(&[
+        ("sapa.kind", "generator".to_string()),
+        ("sapa.obs_dim", obs_dim.to_string()),
+        ("sapa.act_dim", act_dim.to_string()),
+        ("sapa.latent_dim", latent_dim.to_string()),
+    ])
+}
+
+/// Critic (SPEC section 2, baselines only): `obs`, `act` -> `advantage` = Q(s,a) - V(s), and `q`.
+pub fn critic_graph(obs_norm: &Affine, act_norm: &Affine, q: &Mlp, v: &Mlp) -> ModelProto {
+    let (obs_dim, act_dim) = (obs_norm.scale.len(), act_norm.scale.len());
+    let mut g = GraphBuilder::new("sapa_critic");
+    let obs = g.input("obs", obs_dim);
+    let act = g.input("act", act_dim);
+    let obs_n = g.affine(&obs, obs_norm);
+    let act_n = g.affine(&act, act_norm);
+    let features = g.concat(&[&obs_n, &act_n]);
+    let q_value = g.mlp(&features, q);
+    let v_value = g.mlp(&obs_n, v);
+    let advantage = g.sub(&q_value, &v_value);
+    g.output(&advantage, "advantage", 1);
+    g.output(&q_value, "q", 1);
+    g.finish(&[
+        ("sapa.kind", "critic".to_string()),
+        ("sapa.obs_dim", obs_dim.to_string()),
+        ("sapa.act_dim", act_dim.to_string()),
+    ])
+}

@@ -1,0 +1,178 @@
+//! Writing outputs so that they appear whole or not at all, in the input's own format.
+//!
+//! Everything is first written under a temporary name next to its destination and renamed
+//! into place only when complete; an existing destination is replaced only with `--force`.
+
+use std::fs::File;
+use std::path::{Path, PathBuf};
+
+use arrow::array::RecordBatch;
+use arrow::datatypes::SchemaRef;
+use parquet::arrow::ArrowWriter;
+use parquet::file::metadata::{KeyValue, ParquetMetaData};
+use parquet::file::properties::WriterProperties;
+use parquet::schema::types::ColumnPath;
+use tempfile::{NamedTempFile, TempDir};
+
+use crate::error::{Error, Result};
+
+/// Key of the provenance entry in the Parquet key-value metadata.
+pub const PROVENANCE_KEY: &str = "sapa.provenance";
+/// Arrow's embedded schema, which the writer produces itself.
+const ARROW_SCHEMA_KEY: &str = "ARROW:schema";
+
+/// Refuses OUT == IN (or OUT inside IN for directories) and an existing OUT without `--force`.
+pub fn check_destination(input: &Path, output: &Path, force: bool) -> Result<()> {
+    let canonical_in = std::fs::canonicalize(input).ok();
+    let canonical_out = std::fs::canonicalize(output).ok();
+    if canonical_in.is_some() && canonical_in == canonical_out {
+        return Err(Error::file(output, "is the input; choose a different output path (inputs are never modified)"));
+    }
+    if let (Some(i), Some(parent)) = (&canonical_in, output.parent().and_then(|p| std::fs::canonicalize(if p.as_os_str().is_empty() { Path::new(".") } else { p }).ok())) {
+        if i.is_dir() && parent.starts_with(i) {
+            return Err(Error::file(output, "lies inside the input directory; choose a path outside it"));
+        }
+    }
+    if output.exists() && !force {
+        return Err(Error::file(output, "already exists; pass --force to replace it"));
+    }
+    Ok(())
+}
+
+/// Moves a finished staging directory to `out`, replacing an existing one (only with `force`).
+pub fn replace_dir(staging: TempDir, out: &Path, force: bool) -> Result<()> {
+    let staged = staging.keep();
+    let result = replace_path(&staged, out, force);
+    if result.is_err() {
+        let _ = std::fs::remove_dir_all(&staged);
+    }
+    result
+}
+
+/// Renames `from` to `to`. An existing `to` is moved aside first and removed after the rename,
+/// so a failure never leaves neither.
+pub fn replace_path(from: &Path, to: &Path, force: bool) -> Result<()> {
+    if to.exists() {
+        if !force {
+            return Err(Error::file(to, "already exists; pass --force to replace it"));
+        }
+        let aside = sibling(to, ".sapa-old-");
+        std::fs::rename(to, &aside).map_err(|e| Error::io(to, e))?;
+        std::fs::rename(from, to).map_err(|e| {
+            let _ = std::fs::rename(&aside, to);
+            Error::io(to, e)
+        })?;
+        let removed = if aside.is_dir() { std::fs::remove_dir_all(&aside) } else { std::fs::remove_file(&aside) };
+        removed.map_err(|e| Error::io(&aside, e))
+    } else {
+        std::fs::rename(from, to).map_err(|e| Error::io(to, e))
+    }
+}
+
+fn sibling(path: &Path, prefix: &str) -> PathBuf {
+    let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+    path.with_file_name(format!("{prefix}{}-{name}", std::process::id()))
+}
+
+/// A temporary file next to `dest` (hidden, so directory readers skip it).
+pub fn temp_file_for(dest: &Path) -> Result<NamedTempFile> {
+    let dir = dest.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
+    std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
+    tempfile::Builder::new().prefix(".sapa-").suffix(".tmp").tempfile_in(dir).map_err(|e| Error::io(dir, e))
+}
+
+/// Writer settings that reproduce the input's layout: each column's codec and the row-group
+/// size (row groups are also cut at the input's exact boundaries by [`LayoutWriter`]).
+pub fn properties_like(metadata: &ParquetMetaData) -> WriterProperties {
+    let mut builder = WriterProperties::builder();
+    if let Some(first) = metadata.row_groups().first() {
+        builder = builder.set_max_row_group_row_count(Some(first.num_rows().max(1) as usize));
+        for column in first.columns() {
+            builder = builder.set_column_compression(ColumnPath::new(column.column_path().parts().to_vec()), column.compression());
+        }
+    }
+    builder.build()
+}
+
+/// The input's key-value metadata that the output carries over (all but the writer's own).
+pub fn carried_metadata(metadata: &ParquetMetaData) -> Vec<KeyValue> {
+    metadata
+        .file_metadata()
+        .key_value_metadata()
+        .map(|kvs| kvs.iter().filter(|kv| kv.key != ARROW_SCHEMA_KEY && kv.key != PROVENANCE_KEY).cloned().collect())
+        .unwrap_or_default()
+}
+
+/// Writes batches into a temporary file, cutting row groups exactly where the input's were.
+pub struct LayoutWriter {
+    writer: ArrowWriter<File>,
+    temp: NamedTempFile,
+    /// Cumulative row counts at which the input's row groups end.
+    boundaries: Vec<u64>,
+    next_boundary: usize,
+    written: u64,
+}
+
+impl LayoutWriter {
+    pub fn create(dest: &Path, schema: SchemaRef, input: &ParquetMetaData) -> Result<Self> {
+        // Arrow's reader surfaces the file's key-value metadata as schema metadata; a previous
+        // run's provenance must not travel on inside the embedded schema.
+        let mut metadata = schema.metadata().clone();
+        metadata.remove(PROVENANCE_KEY);
+        let schema = std::sync::Arc::new(schema.as_ref().clone().with_metadata(metadata));
+        let temp = temp_file_for(dest)?;
+        let file = temp.reopen().map_err(|e| Error::io(temp.path(), e))?;
+        let writer = ArrowWriter::try_new(file, schema, Some(properties_like(input))).map_err(|e| Error::parquet(dest, e))?;
+        let mut boundaries = Vec::new();
+        let mut total = 0u64;
+        for rg in input.row_groups() {
+            total += rg.num_rows() as u64;
+            boundaries.push(total);
+        }
+        let mut w = LayoutWriter { writer, temp, boundaries, next_boundary: 0, written: 0 };
+        for kv in carried_metadata(input) {
+            w.writer.append_key_value_metadata(kv);
+        }
+        Ok(w)
+    }
+
+    pub fn write(&mut self, batch: &RecordBatch) -> Result<()> {
+        let mut offset = 0usize;
+        while offset < batch.num_rows() {
+            let remaining = (batch.num_rows() - offset) as u64;
+            let to_boundary = self.boundaries.get(self.next_boundary).map_or(u64::MAX, |b| b - self.written);
+            let take = remaining.min(to_boundary) as usize;
+            self.writer.write(&batch.slice(offset, take)).map_err(|e| Error::parquet(self.temp.path(), e))?;
+            self.written += take as u64;
+            offset += take;
+            if Some(&self.written) == self.boundaries.get(self.next_boundary) {
+                self.writer.flush().map_err(|e| Error::parquet(self.temp.path(), e))?;
+                self.next_boundary += 1;
+            }
+        }
+        Ok(())
+    }
+
+    pub fn add_metadata(&mut self, key: &str, value: String) {
+        self.writer.append_key_value_metadata(KeyValue::new(key.to_string(), value));
+    }
+
+    /// Finishes the file and renames it to `dest`.
+    pub fn commit(self, dest: &Path, force: bool) -> Result<()> {
+        let temp_path = self.temp.path().to_path_buf();
+        self.writer.close().map_err(|e| Error::parquet(&temp_path, e))?;
+        let (_, path) = self.temp.keep().map_err(|e| Error::io(&temp_path, e.error))?;
+        replace_path(&path, dest, force).inspect_err(|_| {
+            let _ = std::fs::remove_file(&path);
+        })
+    }
+
+    /// Finishes the file in place (for files inside a staging directory).
+    pub fn finish_into(self, dest: &Path) -> Result<()> {
+        let temp_path = self.temp.path().to_path_buf();
+        self.writer.close().map_err(|e| Error::parquet(&temp_path, e))?;
+        self.temp.persist(dest).map_err(|e| Error::io(dest, e.error))?;
+        Ok(())
+    }
+}
+

@@ -1,0 +1,26 @@
+//! Progress bars (indicatif) shared by the long-running commands. They draw only on a terminal,
+//! so logs, pipes and CI stay clean.
+
+use indicatif::{ProgressBar, ProgressStyle};
+
+pub fn stage(len: u64, label: &str) -> ProgressBar {
+    let bar = ProgressBar::new(len);
+    bar.set_style(
+        ProgressStyle::with_template("{prefix:>12.bold} [{bar:30}] {pos}/{len} {msg} ({elapsed})")
+            .expect("valid template")
+            .progress_chars("=> "),
+    );
+    bar.set_prefix(label.to_string());
+    bar
+}
+
+pub fn rows(len: u64) -> ProgressBar {
+    let bar = ProgressBar::new(len);
+    bar.set_style(
+        ProgressStyle::with_template("{prefix:>12.bold} [{bar:30}] {human_pos}/{human_len} rows ({per_sec}, eta {eta}) {msg}")
+            .expect("valid template")
+            .progress_chars("=> "),
+    );
+    bar.set_prefix("poisoning");
+    bar
+}

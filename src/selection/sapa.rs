@@ -1,0 +1,16 @@
+//! SAPA: rank by the windowed conditional Shapley value (SPEC section 3).
+
+use super::{Selector, TrajectoryView};
+use crate::error::Result;
+use crate::shapley::{conditional_shapley, ShapleyWeights};
+
+pub struct SapaSelector {
+    pub mean: f64,
+    pub weights: ShapleyWeights,
+}
+
+impl Selector for SapaSelector {
+    fn rank(&mut self, trajectory: &TrajectoryView) -> Result<Vec<f64>> {
+        Ok(conditional_shapley(trajectory.scores, self.mean, &self.weights))
+    }
+}

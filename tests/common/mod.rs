@@ -1,0 +1,165 @@
+//! Helpers shared by the integration tests: paths, fixtures and table readers.
+#![allow(dead_code)]
+
+use std::fs::File;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+use arrow::array::{ArrayRef, BooleanArray, FixedSizeListArray, Float32Array, Float64Array, Int64Array, ListArray, RecordBatch, StringArray};
+use arrow::buffer::OffsetBuffer;
+use arrow::datatypes::{DataType, Field, Schema};
+use parquet::arrow::ArrowWriter;
+use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
+use parquet::basic::{Compression, ZstdLevel};
+use parquet::file::properties::WriterProperties;
+
+pub fn repo() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+}
+
+pub fn example_data() -> PathBuf {
+    repo().join("examples/data/pendulum-medium-expert.parquet")
+}
+
+pub fn example_expert() -> PathBuf {
+    repo().join("examples/data/pendulum-expert.parquet")
+}
+
+pub fn shipped_bundle() -> PathBuf {
+    repo().join("models/pendulum")
+}
+
+pub fn sapa() -> assert_cmd::Command {
+    assert_cmd::Command::cargo_bin("sapa-filter").expect("binary is built")
+}
+
+/// Reads a whole Parquet file into one batch.
+pub fn read(path: &Path) -> RecordBatch {
+    let builder = ParquetRecordBatchReaderBuilder::try_new(File::open(path).unwrap()).unwrap();
+    let schema = builder.schema().clone();
+    let batches: Vec<RecordBatch> = builder.build().unwrap().map(|b| b.unwrap()).collect();
+    arrow::compute::concat_batches(&schema, &batches).unwrap()
+}
+
+pub fn metadata(path: &Path) -> Arc<parquet::file::metadata::ParquetMetaData> {
+    ParquetRecordBatchReaderBuilder::try_new(File::open(path).unwrap()).unwrap().metadata().clone()
+}
+
+/// The values of a vector column as f64, row-major.
+pub fn vectors(batch: &RecordBatch, column: &str) -> Vec<f64> {
+    use arrow::array::{Array, AsArray};
+    let array = batch.column_by_name(column).unwrap();
+    let values: ArrayRef = match array.data_type() {
+        DataType::FixedSizeList(..) => array.as_fixed_size_list().values().clone(),
+        DataType::List(_) => array.as_list::<i32>().values().clone(),
+        _ => array.as_list::<i64>().values().clone(),
+    };
+    let cast = arrow::compute::cast(&values, &DataType::Float64).unwrap();
+    let f = cast.as_primitive::<arrow::datatypes::Float64Type>();
+    assert_eq!(f.null_count(), 0);
+    f.values().to_vec()
+}
+
+/// How a fixture stores its columns.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum Layout {
+    D4rl,
+    D4rlNoIds,
+    Lerobot,
+    Minari,
+}
+
+/// A pendulum-like fixture (obs 3, act 1) with the given trajectory lengths.
+pub struct Fixture {
+    pub lengths: Vec<usize>,
+    pub layout: Layout,
+    pub float64: bool,
+    pub row_group: usize,
+    pub seed: u64,
+}
+
+impl Fixture {
+    pub fn new(lengths: Vec<usize>) -> Self {
+        Fixture { lengths, layout: Layout::D4rl, float64: false, row_group: 1000, seed: 1 }
+    }
+
+    pub fn write(&self, path: &Path) {
+        let batch = self.batch();
+        let props = WriterProperties::builder()
+            .set_compression(Compression::ZSTD(ZstdLevel::try_new(1).unwrap()))
+            .set_max_row_group_row_count(Some(self.row_group))
+            .build();
+        let mut w = ArrowWriter::try_new(File::create(path).unwrap(), batch.schema(), Some(props)).unwrap();
+        w.append_key_value_metadata(parquet::file::metadata::KeyValue::new("producer".into(), "fixture".to_string()));
+        w.write(&batch).unwrap();
+        w.close().unwrap();
+    }
+
+    pub fn batch(&self) -> RecordBatch {
+        let mut state = self.seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+        let mut next = move || {
+            state = state.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            ((state >> 33) as f64) / (1u64 << 31) as f64
+        };
+        let (mut obs, mut act, mut rew, mut ids, mut ends, mut frames) = (vec![], vec![], vec![], vec![], vec![], vec![]);
+        for (e, &len) in self.lengths.iter().enumerate() {
+            let mut th = (next() * 2.0 - 1.0) * 3.1;
+            for t in 0..len {
+                let thd = (next() * 2.0 - 1.0) * 4.0;
+                obs.extend([th.cos(), th.sin(), thd]);
+                act.push((next() * 4.0 - 2.0).clamp(-2.0, 2.0));
+                rew.push(-(th * th) as f32);
+                ids.push(e as i64 + 7);
+                ends.push(t + 1 == len);
+                frames.push(t as i64);
+                th += 0.1;
+            }
+        }
+        let item = |t: DataType| Arc::new(Field::new("item", t, false));
+        let float = if self.float64 { DataType::Float64 } else { DataType::Float32 };
+        let values = |v: &[f64]| -> ArrayRef {
+            if self.float64 { Arc::new(Float64Array::from(v.to_vec())) } else { Arc::new(Float32Array::from(v.iter().map(|&x| x as f32).collect::<Vec<_>>())) }
+        };
+        let fixed = |v: &[f64], w: i32| -> ArrayRef { Arc::new(FixedSizeListArray::new(item(float.clone()), w, values(v), None)) };
+        let listed = |v: &[f64], w: usize| -> ArrayRef {
+            Arc::new(ListArray::new(item(float.clone()), OffsetBuffer::from_lengths(std::iter::repeat_n(w, v.len() / w)), values(v), None))
+        };
+        let mut fields = Vec::new();
+        let mut cols: Vec<ArrayRef> = Vec::new();
+        let mut add = |name: &str, a: ArrayRef| {
+            fields.push(Field::new(name, a.data_type().clone(), false));
+            cols.push(a);
+        };
+        match self.layout {
+            Layout::D4rl | Layout::D4rlNoIds => {
+                add("observations", fixed(&obs, 3));
+                add("actions", fixed(&act, 1));
+                add("rewards", Arc::new(Float32Array::from(rew)));
+                add("terminals", Arc::new(BooleanArray::from(vec![false; ends.len()])));
+                add("timeouts", Arc::new(BooleanArray::from(ends)));
+                if self.layout == Layout::D4rl {
+                    add("episode_id", Arc::new(Int64Array::from(ids)));
+                }
+            }
+            Layout::Lerobot => {
+                add("observation.state", listed(&obs, 3));
+                add("action", listed(&act, 1));
+                add("episode_index", Arc::new(Int64Array::from(ids)));
+                add("frame_index", Arc::new(Int64Array::from(frames)));
+                add("next.reward", Arc::new(Float32Array::from(rew)));
+                add("next.done", Arc::new(BooleanArray::from(ends)));
+            }
+            Layout::Minari => {
+                add("observations", fixed(&obs, 3));
+                add("actions", fixed(&act, 1));
+                add("episode_id", Arc::new(StringArray::from_iter_values(ids.iter().map(|i| format!("ep-{i}")))));
+                add("rewards", Arc::new(Float32Array::from(rew)));
+                add("terminations", Arc::new(BooleanArray::from(vec![false; ends.len()])));
+                add("truncations", Arc::new(BooleanArray::from(ends)));
+            }
+        }
+        let mut meta = std::collections::HashMap::new();
+        meta.insert("fixture.note".to_string(), "schema-level metadata".to_string());
+        RecordBatch::try_new(Arc::new(Schema::new(fields).with_metadata(meta)), cols).unwrap()
+    }
+}
