@@ -216,6 +216,10 @@ pub struct FitArgs {
     /// ONNX Runtime threads for scoring the data.
     #[arg(long, default_value_t = 2)]
     pub threads: usize,
+    /// candle threads for training. The networks are small: on 2 cores one thread was ~3x faster
+    /// per step than two (RAYON_NUM_THREADS, if set, wins).
+    #[arg(long, default_value_t = 1)]
+    pub train_threads: usize,
     /// Replace OUT if it exists.
     #[arg(long)]
     pub force: bool,
@@ -296,6 +300,11 @@ fn run_poison(args: PoisonArgs) -> Result<()> {
 }
 
 fn run_fit(args: FitArgs) -> Result<()> {
+    if std::env::var_os("RAYON_NUM_THREADS").is_none() {
+        // SAFETY: called before any other thread exists (ONNX Runtime and candle start later);
+        // candle reads its thread count only from this variable.
+        unsafe { std::env::set_var("RAYON_NUM_THREADS", args.train_threads.max(1).to_string()) };
+    }
     let started = std::time::Instant::now();
     let roles = args.roles.roles();
     // Latent size defaults to 2 x act_dim, which needs the data; fit reads the width itself.

@@ -1,0 +1,20 @@
+#!/usr/bin/env bash
+# Filter benchmark: throughput per stage and selector, model-time ratio, and peak RSS at 2M and
+# 8M rows. Prints figures; asserts nothing. Usage: bench/run.sh [--threads N]
+# Needs a release build (about 20 minutes from scratch on 2 cores) and ~1.5 GB in bench/out.
+set -euo pipefail
+root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
+cd "$root"
+export CARGO_TARGET_DIR="${CARGO_TARGET_DIR:-$HOME/.cache/sapa-filter/target}"
+scripts/install-onnxruntime.sh >/dev/null
+cargo build --release --locked --bin sapa-filter --example bench
+bench="$CARGO_TARGET_DIR/release/examples/bench"
+cli="$CARGO_TARGET_DIR/release/sapa-filter"
+"$bench" --rows 2000000 "$@"
+"$bench" --rows 8000000 --generate-only "$@"
+for rows in 2000000 8000000; do
+  out="bench/out/rss-$rows.parquet"
+  rss=$( { /usr/bin/time -f "%M" "$cli" "bench/out/hopper-like-$rows.parquet" "$out" --models bench/out/bundle-256x2 --force "$@" 2>&1 >/dev/null; } | tail -n 1)
+  echo "peak RSS     $rows rows: $((rss / 1024)) MiB"
+  rm -f "$out"
+done

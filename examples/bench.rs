@@ -1,0 +1,236 @@
+//! Throughput and memory benchmark of the filter (run by `bench/run.sh`; not a test).
+//!
+//! Generates a Hopper-sized dataset (11-dim observations, 3-dim actions, 1000-step
+//! trajectories, zstd) and a bundle of the default size (256 x 2 hidden units; a few training
+//! steps only, as speed does not depend on the weights), then prints rows/s for: copy (read and
+//! write, no models), score only, and the full filter per selector; the time of the same model
+//! calls the full `sapa` run makes, on in-memory inputs; and the ratio of the full time to
+//! (copy + model time). Peak RSS is measured by `bench/run.sh` around the CLI.
+
+use std::fs::File;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::time::Instant;
+
+use arrow::array::{ArrayRef, BooleanArray, FixedSizeListArray, Float32Array, Int64Array, RecordBatch};
+use arrow::datatypes::{DataType, Field, Schema};
+use parquet::arrow::ArrowWriter;
+use parquet::basic::{Compression, ZstdLevel};
+use parquet::file::properties::WriterProperties;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use sapa_filter::filter::{self, FilterOptions, Scope};
+use sapa_filter::fit::{self, FitOptions};
+use sapa_filter::io::layout::LayoutPreset;
+use sapa_filter::io::reader::ShardReader;
+use sapa_filter::output::LayoutWriter;
+use sapa_filter::rewrite::RewriteMode;
+use sapa_filter::scoring::{Models, RuntimeOptions};
+use sapa_filter::selection::SelectorKind;
+use sapa_filter::train::cvae::CvaeConfig;
+use sapa_filter::train::scorer::ScorerConfig;
+
+const OBS: usize = 11;
+const ACT: usize = 3;
+const EPISODE: usize = 1000;
+
+/// Writes `rows` Hopper-like transitions: smooth random-walk observations, actions in [-1, 1].
+fn generate(path: &Path, rows: usize, seed: u64) {
+    let item = || Arc::new(Field::new("item", DataType::Float32, false));
+    let schema = Arc::new(Schema::new(vec![
+        Field::new("observations", DataType::FixedSizeList(item(), OBS as i32), false),
+        Field::new("actions", DataType::FixedSizeList(item(), ACT as i32), false),
+        Field::new("rewards", DataType::Float32, false),
+        Field::new("terminals", DataType::Boolean, false),
+        Field::new("timeouts", DataType::Boolean, false),
+        Field::new("episode_id", DataType::Int64, false),
+    ]));
+    let props = WriterProperties::builder().set_compression(Compression::ZSTD(ZstdLevel::try_new(1).unwrap())).build();
+    let mut writer = ArrowWriter::try_new(File::create(path).unwrap(), schema.clone(), Some(props)).unwrap();
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let mut state = [0f32; OBS];
+    let chunk = 100_000;
+    for start in (0..rows).step_by(chunk) {
+        let n = chunk.min(rows - start);
+        let (mut obs, mut act, mut rew, mut ids, mut ends) = (Vec::with_capacity(n * OBS), Vec::with_capacity(n * ACT), vec![], vec![], vec![]);
+        for i in start..start + n {
+            for s in state.iter_mut() {
+                *s = 0.98 * *s + 0.1 * rng.random_range(-1.0f32..1.0);
+            }
+            obs.extend_from_slice(&state);
+            act.extend((0..ACT).map(|_| rng.random_range(-1.0f32..1.0)));
+            rew.push(rng.random_range(0.0f32..3.0));
+            ids.push((i / EPISODE) as i64);
+            ends.push((i + 1) % EPISODE == 0);
+        }
+        let list = |v: Vec<f32>, w: usize| -> ArrayRef { Arc::new(FixedSizeListArray::new(item(), w as i32, Arc::new(Float32Array::from(v)), None)) };
+        let batch = RecordBatch::try_new(
+            schema.clone(),
+            vec![
+                list(obs, OBS),
+                list(act, ACT),
+                Arc::new(Float32Array::from(rew)),
+                Arc::new(BooleanArray::from(vec![false; n])),
+                Arc::new(BooleanArray::from(ends)),
+                Arc::new(Int64Array::from(ids)),
+            ],
+        )
+        .unwrap();
+        writer.write(&batch).unwrap();
+    }
+    writer.close().unwrap();
+}
+
+fn copy(input: &Path, output: &Path) {
+    let mut reader = ShardReader::open(input, 65536).unwrap();
+    let mut writer = LayoutWriter::create(output, reader.schema.clone(), &reader.metadata).unwrap();
+    while let Some((batch, _)) = reader.next_batch().unwrap() {
+        writer.write(&batch).unwrap();
+    }
+    writer.commit(output, true).unwrap();
+}
+
+fn score_only(input: &Path, models: &mut Models) -> usize {
+    let mut reader = ShardReader::open(input, 65536).unwrap();
+    let roles = LayoutPreset::D4rl.roles();
+    let mut rows = 0;
+    while let Some((batch, first_row)) = reader.next_batch().unwrap() {
+        let place = sapa_filter::io::columns::BatchPlace { path: input, first_row };
+        let (obs, _) = sapa_filter::io::columns::vectors(batch.column_by_name(&roles.observations).unwrap(), "observations", Some(OBS), place).unwrap();
+        let (act, _) = sapa_filter::io::columns::vectors(batch.column_by_name(&roles.actions).unwrap(), "actions", Some(ACT), place).unwrap();
+        rows += models.scorer.score(&obs, &act).unwrap().len();
+    }
+    rows
+}
+
+fn options(input: &Path, output: &Path, models: &Path, selector: SelectorKind, threads: usize) -> FilterOptions {
+    FilterOptions {
+        input: input.to_path_buf(),
+        output: output.to_path_buf(),
+        models: models.to_path_buf(),
+        selector,
+        budget: 0.1,
+        scope: Scope::Trajectory,
+        half_width: 5,
+        candidates: 8,
+        rewrite: RewriteMode::Cvae,
+        value_quantile: 0.05,
+        seed: 0,
+        roles: LayoutPreset::D4rl.roles(),
+        audit: None,
+        jobs: 1,
+        threads,
+        batch_size: 65536,
+        force: true,
+    }
+}
+
+fn main() {
+    let args: Vec<String> = std::env::args().skip(1).collect();
+    let flag = |name: &str, default: &str| args.iter().position(|a| a == name).and_then(|i| args.get(i + 1)).cloned().unwrap_or_else(|| default.to_string());
+    let dir = PathBuf::from(flag("--dir", "bench/out"));
+    let rows: usize = flag("--rows", "2000000").parse().unwrap();
+    let threads: usize = flag("--threads", "2").parse().unwrap();
+    let generate_only = args.iter().any(|a| a == "--generate-only");
+    std::fs::create_dir_all(&dir).unwrap();
+    let input = dir.join(format!("hopper-like-{rows}.parquet"));
+    if !input.exists() {
+        let t = Instant::now();
+        generate(&input, rows, 7);
+        eprintln!("generated {} ({rows} rows) in {:.1}s", input.display(), t.elapsed().as_secs_f64());
+    }
+    let models = dir.join("bundle-256x2");
+    if !models.exists() {
+        let small = dir.join("hopper-like-fit.parquet");
+        generate(&small, 50_000, 8);
+        let expert = dir.join("hopper-like-expert.parquet");
+        generate(&expert, 5_000, 9);
+        let t = Instant::now();
+        fit::fit(&FitOptions {
+            dataset: small,
+            expert,
+            out: models.clone(),
+            roles: LayoutPreset::D4rl.roles(),
+            seed: 0,
+            scorer: ScorerConfig { steps: 20, ..Default::default() },
+            cvae: CvaeConfig { hidden: vec![256, 256], latent_dim: 2 * ACT, beta: 0.5, steps: 20, batch_size: 256, learning_rate: 1e-3 },
+            scorer_file: None,
+            generator_file: None,
+            holdout: 0.1,
+            half_width: 5,
+            action_low: Some(vec![-1.0]),
+            action_high: Some(vec![1.0]),
+            threads,
+            force: true,
+        })
+        .unwrap();
+        eprintln!("built the default-size bundle in {:.1}s", t.elapsed().as_secs_f64());
+    }
+    if generate_only {
+        return;
+    }
+    let bundle = sapa_filter::bundle::load(&models).unwrap();
+    let out = dir.join("out.parquet");
+    let rate = |secs: f64| rows as f64 / secs;
+
+    let t = Instant::now();
+    copy(&input, &out);
+    let copy_s = t.elapsed().as_secs_f64();
+    println!("copy         {:>10.0} rows/s  ({copy_s:.2}s)", rate(copy_s));
+
+    let mut models_open = Models::open(&bundle, RuntimeOptions { intra_threads: threads }).unwrap();
+    let t = Instant::now();
+    score_only(&input, &mut models_open);
+    let score_s = t.elapsed().as_secs_f64();
+    println!("score only   {:>10.0} rows/s  ({score_s:.2}s)", rate(score_s));
+
+    let mut full = Vec::new();
+    for selector in [SelectorKind::Sapa, SelectorKind::Tss, SelectorKind::Random] {
+        let t = Instant::now();
+        let summary = filter::run(&options(&input, &out, &models, selector, threads)).unwrap();
+        let s = t.elapsed().as_secs_f64();
+        assert_eq!(summary.rows as usize, rows);
+        println!("full {:<8}{:>10.0} rows/s  ({s:.2}s, {} rewritten)", selector.name(), rate(s), summary.rewritten);
+        full.push(s);
+    }
+
+    // The model calls full `sapa` makes, on in-memory inputs: the scorer over every row, the
+    // generator over selected x K rows, the scorer again over those candidates.
+    let mut rng = ChaCha8Rng::seed_from_u64(1);
+    let chunk = 65536;
+    let obs: Vec<f32> = (0..chunk * OBS).map(|_| rng.random_range(-1.0..1.0)).collect();
+    let act: Vec<f32> = (0..chunk * ACT).map(|_| rng.random_range(-1.0..1.0)).collect();
+    let selected = rows / 10;
+    let candidates = selected * 8;
+    let t = Instant::now();
+    let mut done = 0;
+    while done < rows {
+        let n = chunk.min(rows - done);
+        models_open.scorer.score(&obs[..n * OBS], &act[..n * ACT]).unwrap();
+        done += n;
+    }
+    let scorer_s = t.elapsed().as_secs_f64();
+    let gen_chunk = 4096 * 8;
+    let value = vec![-1.5f32; gen_chunk];
+    let z: Vec<f32> = (0..gen_chunk * 2 * ACT).map(|_| rng.random_range(-2.0..2.0)).collect();
+    let t = Instant::now();
+    let mut done = 0;
+    while done < candidates {
+        let n = gen_chunk.min(candidates - done);
+        models_open.generator.generate(&obs[..n * OBS], &value[..n], &z[..n * 2 * ACT]).unwrap();
+        done += n;
+    }
+    let generator_s = t.elapsed().as_secs_f64();
+    let t = Instant::now();
+    let mut done = 0;
+    while done < candidates {
+        let n = gen_chunk.min(candidates - done);
+        models_open.scorer.score(&obs[..n * OBS], &act[..n * ACT]).unwrap();
+        done += n;
+    }
+    let candidate_s = t.elapsed().as_secs_f64();
+    let model_s = scorer_s + generator_s + candidate_s;
+    println!("model calls  scorer {rows} rows {scorer_s:.2}s, generator {candidates} rows {generator_s:.2}s, candidate scoring {candidates} rows {candidate_s:.2}s");
+    println!("ratio        full sapa / (copy + model calls) = {:.2} / ({copy_s:.2} + {model_s:.2}) = {:.3}", full[0], full[0] / (copy_s + model_s));
+    let _ = std::fs::remove_file(&out);
+}
