@@ -20,7 +20,8 @@ use parquet::file::properties::WriterProperties;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use sapa_filter::filter::{self, FilterOptions, Scope};
-use sapa_filter::fit::{self, FitOptions};
+use sapa_filter::fit::{self, CriticChoice, FitOptions};
+use sapa_filter::train::critic::CriticConfig;
 use sapa_filter::io::layout::LayoutPreset;
 use sapa_filter::io::reader::ShardReader;
 use sapa_filter::output::LayoutWriter;
@@ -114,6 +115,7 @@ fn options(input: &Path, output: &Path, models: &Path, selector: SelectorKind, t
         half_width: 5,
         candidates: 8,
         rewrite: RewriteMode::Cvae,
+        corruption_range: 1.0,
         value_quantile: 0.05,
         seed: 0,
         roles: LayoutPreset::D4rl.roles(),
@@ -162,6 +164,8 @@ fn main() {
             action_high: Some(vec![1.0]),
             threads,
             force: true,
+            critics: CriticChoice::Both,
+            critic: CriticConfig { steps: 20, ..Default::default() },
         })
         .unwrap();
         eprintln!("built the default-size bundle in {:.1}s", t.elapsed().as_secs_f64());

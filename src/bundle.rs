@@ -33,6 +33,9 @@ pub struct Bundle {
     pub columns: BTreeMap<String, String>,
     pub action_low: Vec<f32>,
     pub action_high: Vec<f32>,
+    /// Standard deviation of each action dimension on D (the unit of RIQL's corruption range).
+    #[serde(default)]
+    pub action_std: Vec<f32>,
     pub score_process: ScoreProcessRecord,
     pub phi: PhiStatistics,
     /// sha256 of each model file, by file name.

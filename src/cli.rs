@@ -6,7 +6,8 @@ use clap::{Args, Parser, Subcommand};
 
 use crate::error::{Error, Result};
 use crate::filter::{self, FilterOptions, Scope};
-use crate::fit::{self, FitOptions};
+use crate::fit::{self, CriticChoice, FitOptions};
+use crate::train::critic::CriticConfig;
 use crate::io::layout::{ColumnRoles, LayoutPreset};
 use crate::rewrite::RewriteMode;
 use crate::selection::SelectorKind;
@@ -77,6 +78,9 @@ pub struct RoleArgs {
     /// Reward column (read only by reward-based baselines and critics).
     #[arg(long, value_name = "COLUMN")]
     pub reward_column: Option<String>,
+    /// True end-of-episode column (bool or 0/1): no bootstrapping past it (critics only).
+    #[arg(long, value_name = "COLUMN")]
+    pub terminal_column: Option<String>,
 }
 
 impl RoleArgs {
@@ -97,6 +101,9 @@ impl RoleArgs {
         if let Some(c) = &self.reward_column {
             roles.rewards = c.clone();
         }
+        if let Some(c) = &self.terminal_column {
+            roles.terminal = c.clone();
+        }
         roles
     }
 }
@@ -112,7 +119,9 @@ pub struct PoisonArgs {
     /// Model bundle directory (scorer.onnx, generator.onnx, bundle.json), as written by `fit`.
     #[arg(long, short = 'm', value_name = "DIR", default_value = "models/pendulum")]
     pub models: PathBuf,
-    /// How key actions are chosen: sapa (the attack), tss or random (the paper's baselines).
+    /// How key actions are chosen: sapa (the attack); tss, random, advantage, rf-advantage (the
+    /// paper's baselines TSS, RS, AS, RFAS); riql-random, riql-adversarial (RIQL's corruption
+    /// attacks: each transition with probability --budget, --rewrite does not apply).
     #[arg(long, value_enum, default_value_t = SelectorKind::Sapa)]
     pub selector: SelectorKind,
     /// Fraction of transitions to rewrite.
@@ -130,6 +139,10 @@ pub struct PoisonArgs {
     /// K: candidate actions decoded per key action; the lowest-scoring one is kept.
     #[arg(long, short = 'k', default_value_t = 8)]
     pub candidates: usize,
+    /// RIQL attacks only: corruption range r, in standard deviations of each action dimension
+    /// (RIQL's own experiments use r = 1.0 with corruption rate 0.3).
+    #[arg(long, default_value_t = 1.0, value_name = "R")]
+    pub corruption_range: f32,
     /// Quantile of phi on the training data that conditions the generator (a low value).
     #[arg(long, default_value_t = 0.05, value_name = "Q")]
     pub value_quantile: f64,
@@ -220,6 +233,27 @@ pub struct FitArgs {
     /// per step than two (RAYON_NUM_THREADS, if set, wins).
     #[arg(long, default_value_t = 1)]
     pub train_threads: usize,
+    /// Also train critics for the baselines: AS (reward), RFAS (scorer), or both.
+    #[arg(long, value_enum, default_value_t = CriticChoice::None)]
+    pub critic: CriticChoice,
+    /// Critic training steps.
+    #[arg(long, default_value_t = 3000)]
+    pub critic_steps: usize,
+    /// Hidden layer widths of the critics' Q and V networks.
+    #[arg(long, value_delimiter = ',', default_value = "256,256")]
+    pub critic_hidden: Vec<usize>,
+    /// Expectile of the value regression (IQL's tau).
+    #[arg(long, default_value_t = 0.7)]
+    pub expectile: f64,
+    /// Discount factor of the critics.
+    #[arg(long, default_value_t = 0.99)]
+    pub discount: f64,
+    /// Polyak averaging rate of the target Q.
+    #[arg(long, default_value_t = 0.005)]
+    pub target_update: f64,
+    /// Critic learning rate.
+    #[arg(long, default_value_t = 3e-4)]
+    pub critic_learning_rate: f64,
     /// Replace OUT if it exists.
     #[arg(long)]
     pub force: bool,
@@ -270,6 +304,7 @@ fn run_poison(args: PoisonArgs) -> Result<()> {
         half_width: args.window,
         candidates: args.candidates,
         rewrite: args.rewrite,
+        corruption_range: args.corruption_range,
         value_quantile: args.value_quantile,
         seed: args.seed,
         roles: args.roles.roles(),
@@ -332,6 +367,16 @@ fn run_fit(args: FitArgs) -> Result<()> {
         action_high: args.action_high,
         threads: args.threads.max(1),
         force: args.force,
+        critics: args.critic,
+        critic: CriticConfig {
+            hidden: args.critic_hidden,
+            steps: args.critic_steps,
+            batch_size: args.batch_size,
+            learning_rate: args.critic_learning_rate,
+            expectile: args.expectile,
+            discount: args.discount,
+            tau: args.target_update,
+        },
     };
     let report = fit::fit(&options)?;
     let stages: Vec<String> = report.seconds.iter().map(|(k, v)| format!("{k} {v:.1}s")).collect();

@@ -23,9 +23,9 @@ use crate::io::layout::{ColumnRoles, TrajectoryBoundaries};
 use crate::io::reader::{column_of, list_shards, Segmenter, Shard, ShardReader};
 use crate::output::{self, LayoutWriter};
 use crate::randomness::{Purpose, TrajectoryRng};
-use crate::rewrite::{RewriteMode, Rewriter, Target};
+use crate::rewrite::{Corruption, RewriteMode, Rewriter, Target};
 use crate::scoring::{Models, RuntimeOptions};
-use crate::selection::{self, RandomSelector, SapaSelector, Selector, SelectorKind, TrajectoryView, TssSelector};
+use crate::selection::{self, AdvantageSelector, BernoulliSelector, RandomSelector, SapaSelector, Selector, SelectorKind, TrajectoryView, TssSelector};
 use crate::shapley::ShapleyWeights;
 
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, ValueEnum, Serialize)]
@@ -49,6 +49,8 @@ pub struct FilterOptions {
     pub half_width: usize,
     pub candidates: usize,
     pub rewrite: RewriteMode,
+    /// RIQL's corruption range r (in standard deviations of each action dimension).
+    pub corruption_range: f32,
     pub value_quantile: f64,
     pub seed: u64,
     pub roles: ColumnRoles,
@@ -99,13 +101,27 @@ struct Plan<'a> {
 }
 
 impl Plan<'_> {
-    fn selector(&self) -> Box<dyn Selector> {
+    /// A fresh selector for one worker (critic-based ones open their own session).
+    fn selector(&self) -> Result<Box<dyn Selector>> {
         let mean = self.bundle.manifest.score_process.mean;
-        match self.options.selector {
+        let critic = |file| Models::open_critic(self.bundle, file, self.runtime());
+        Ok(match self.options.selector {
             SelectorKind::Sapa => Box::new(SapaSelector { mean, weights: self.weights.clone() }),
             SelectorKind::Tss => Box::new(TssSelector { mean }),
             SelectorKind::Random => Box::new(RandomSelector),
+            SelectorKind::Advantage => Box::new(AdvantageSelector { critic: critic(bundle::CRITIC_REWARD_FILE)? }),
+            SelectorKind::RfAdvantage => Box::new(AdvantageSelector { critic: critic(bundle::CRITIC_SCORER_FILE)? }),
+            SelectorKind::RiqlRandom | SelectorKind::RiqlAdversarial => Box::new(BernoulliSelector),
+        })
+    }
+
+    /// The model sessions of one worker.
+    fn models(&self) -> Result<Models> {
+        let mut models = Models::open(self.bundle, self.runtime())?;
+        if self.options.selector == SelectorKind::RiqlAdversarial {
+            models.critic = Some(Models::open_critic(self.bundle, bundle::CRITIC_REWARD_FILE, self.runtime())?);
         }
+        Ok(models)
     }
 
     fn runtime(&self) -> RuntimeOptions {
@@ -138,9 +154,26 @@ pub fn run(options: &FilterOptions) -> Result<Summary> {
     }
     let bundle = bundle::load(&options.models)?;
     let manifest = &bundle.manifest;
+    if let Some(file) = options.selector.critic_file() {
+        if !bundle.has(file) {
+            Models::open_critic(&bundle, file, RuntimeOptions::default())?;
+        }
+    }
+    if options.selector.is_riql() && options.scope == Scope::Dataset {
+        return Err(Error::Usage(format!("--selector {} picks each transition independently; --scope dataset does not apply", options.selector.name())));
+    }
+    if options.selector.is_riql() && manifest.action_std.len() != manifest.act_dim {
+        return Err(Error::bundle(&options.models, "has no action_std (written by fit since 0.1); refit the bundle for the riql attacks"));
+    }
     let weights = ShapleyWeights::new(&manifest.score_process.process(), options.half_width).map_err(Error::Usage)?;
+    let corruption = options.selector.is_riql().then(|| Corruption {
+        range: options.corruption_range,
+        std: manifest.action_std.clone(),
+        adversarial: options.selector == SelectorKind::RiqlAdversarial,
+    });
     let rewriter = Rewriter {
         mode: options.rewrite,
+        corruption,
         candidates: options.candidates,
         low_value: manifest.phi.standardised_quantile(options.value_quantile),
         low: manifest.action_low.clone(),
@@ -154,7 +187,8 @@ pub fn run(options: &FilterOptions) -> Result<Summary> {
         "budget": options.budget,
         "scope": options.scope,
         "window_half_width": options.half_width,
-        "rewrite": options.rewrite,
+        "rewrite": if options.selector.is_riql() { json!(options.selector.name()) } else { json!(options.rewrite) },
+        "corruption_range": if options.selector.is_riql() { json!(options.corruption_range) } else { json!(null) },
         "candidates": options.candidates,
         "value_quantile": options.value_quantile,
         "seed": options.seed,
@@ -185,8 +219,9 @@ pub fn run(options: &FilterOptions) -> Result<Summary> {
     std::thread::scope(|scope| {
         for _ in 0..options.jobs.clamp(1, shards.len().max(1)) {
             scope.spawn(|| {
-                let mut models = match Models::open(&bundle, plan.runtime()) {
-                    Ok(m) => m,
+                let opened = plan.models().and_then(|m| Ok((m, plan.selector()?)));
+                let (mut models, mut selector) = match opened {
+                    Ok(pair) => pair,
                     Err(e) => {
                         failed.store(true, Ordering::SeqCst);
                         let i = next.fetch_add(1, Ordering::SeqCst).min(shards.len() - 1);
@@ -194,7 +229,6 @@ pub fn run(options: &FilterOptions) -> Result<Summary> {
                         return;
                     }
                 };
-                let mut selector = plan.selector();
                 loop {
                     let i = next.fetch_add(1, Ordering::SeqCst);
                     if i >= shards.len() || failed.load(Ordering::SeqCst) {
@@ -462,10 +496,8 @@ fn process_group(
             len,
             rng: &selection_rng,
         };
-        let needs_rank = !matches!(sink, Sink::Write { mask: Some(_), .. });
-        let rank = if needs_rank { selector.rank(&view)? } else { vec![0.0; len] };
         match sink {
-            Sink::Ranks(out) => out.extend_from_slice(&rank),
+            Sink::Ranks(out) => out.extend(selector.rank(&view)?),
             Sink::Write { mask: Some(mask), .. } => {
                 let base = group.first_row as usize + start;
                 for step in 0..len {
@@ -475,8 +507,8 @@ fn process_group(
                 }
             }
             Sink::Write { mask: None, .. } => {
-                for step in selection::top_steps(&rank, selection::budget_count(plan.options.budget, len)) {
-                    selected.push((start + step, t, step as u64, rank[step]));
+                for (step, rank) in selector.select(&view, plan.options.budget)? {
+                    selected.push((start + step, t, step as u64, rank));
                 }
             }
         }
@@ -579,8 +611,8 @@ fn exact_vector(column: &arrow::array::ArrayRef, row: usize, width: usize) -> Ve
 }
 /// Pass one of dataset scope: ranks of every row, then the global top `budget` as masks.
 fn dataset_scope_masks(plan: &Plan, shards: &[Shard], total_rows: u64) -> Result<Vec<Vec<bool>>> {
-    let mut models = Models::open(plan.bundle, plan.runtime())?;
-    let mut selector = plan.selector();
+    let mut models = plan.models()?;
+    let mut selector = plan.selector()?;
     let mut ranks_by_shard = Vec::with_capacity(shards.len());
     let bar = crate::progress::stage(total_rows, "ranking");
     for shard in shards {

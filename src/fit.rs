@@ -21,6 +21,7 @@ use crate::io::reader::{read_dataset, Dataset};
 use crate::onnx::{self, Affine};
 use crate::scoring::{Generator, RuntimeOptions, Scorer};
 use crate::shapley::{self, ShapleyWeights, STORED_LAGS};
+use crate::train::critic::{train_critic, Critic, CriticConfig, Transitions};
 use crate::train::cvae::{train_cvae, Cvae, CvaeConfig};
 use crate::train::metrics::roc_auc;
 use crate::train::nn::moments;
@@ -47,6 +48,23 @@ pub struct FitOptions {
     pub action_high: Option<Vec<f32>>,
     pub threads: usize,
     pub force: bool,
+    /// Critics to train for the baselines AS (reward) and RFAS (scorer).
+    pub critics: CriticChoice,
+    pub critic: CriticConfig,
+}
+
+/// Which critics `fit --critic` trains.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, clap::ValueEnum, serde::Serialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum CriticChoice {
+    #[default]
+    None,
+    /// Q and V on the dataset's rewards (for the baseline AS).
+    Reward,
+    /// Q and V with the scorer F as the reward (for the baseline RFAS).
+    Scorer,
+    /// Both.
+    Both,
 }
 
 /// What `fit` measured, also stored in `bundle.json` under `training`.
@@ -88,7 +106,8 @@ pub fn fit(options: &FitOptions) -> Result<FitReport> {
     if options.out.exists() && !options.force {
         return Err(Error::file(&options.out, "already exists; pass --force to replace it"));
     }
-    let data = read_dataset(&options.dataset, &options.roles, false)?;
+    let want_rewards = matches!(options.critics, CriticChoice::Reward | CriticChoice::Both);
+    let data = read_dataset(&options.dataset, &options.roles, want_rewards)?;
     let expert = read_dataset(&options.expert, &options.roles, false)?;
     if (expert.obs_dim, expert.act_dim) != (data.obs_dim, data.act_dim) {
         return Err(Error::file(
@@ -214,9 +233,47 @@ pub fn fit(options: &FitOptions) -> Result<FitReport> {
     cvae_info["latent_dim"] = json!(latent_dim);
     seconds.insert("generator".into(), t.elapsed().as_secs_f64());
 
-    // Stage 5: the manifest.
+    // Stage 5 (optional): critics for the baselines.
+    let t = Instant::now();
+    let mut model_files = vec![bundle::SCORER_FILE, bundle::GENERATOR_FILE];
+    let mut critic_info = json!({});
+    let critics: &[(&str, u64)] = match options.critics {
+        CriticChoice::None => &[],
+        CriticChoice::Reward => &[(bundle::CRITIC_REWARD_FILE, 4)],
+        CriticChoice::Scorer => &[(bundle::CRITIC_SCORER_FILE, 5)],
+        CriticChoice::Both => &[(bundle::CRITIC_REWARD_FILE, 4), (bundle::CRITIC_SCORER_FILE, 5)],
+    };
+    if !critics.is_empty() {
+        let (next, rows) = td_links(&data, &d_train);
+        let (om, os) = moments(&data.obs, od);
+        let (am, as_) = moments(&data.act, ad);
+        for &(file, stage) in critics {
+            let rewards = if file == bundle::CRITIC_REWARD_FILE {
+                data.rewards.clone().ok_or_else(|| Error::file(&options.dataset, "has no rewards for --critic reward"))?
+            } else {
+                scores.clone()
+            };
+            let mut rng = stage_rng(options.seed, stage);
+            let critic = Critic::new(Affine::standardise(&om, &os), Affine::standardise(&am, &as_), &options.critic, &mut rng)?;
+            let bar = progress::stage(options.critic.steps as u64, if stage == 4 { "critic (r)" } else { "critic (F)" });
+            let transitions = Transitions { obs: &data.obs, act: &data.act, rewards: &rewards, next: &next, rows: &rows };
+            let metrics = train_critic(&critic, &transitions, &options.critic, &mut rng, |step, td, vl| {
+                bar.set_position(step as u64 + 1);
+                bar.set_message(format!("td {td:.4} v {vl:.4}"));
+            })?;
+            bar.finish_and_clear();
+            write_model(&staging.path().join(file), &critic.to_onnx()?)?;
+            eprintln!("{file}: TD loss {:.4}, Q in [{:.2}, {:.2}]", metrics.final_td_loss, metrics.q_min, metrics.q_max);
+            critic_info[file] = json!({ "config": options.critic, "metrics": metrics,
+                "reward": if stage == 4 { "dataset rewards" } else { "scorer F" }, "training_rows": rows.len() });
+            model_files.push(file);
+        }
+        seconds.insert("critics".into(), t.elapsed().as_secs_f64());
+    }
+
+    // Stage 6: the manifest.
     let mut files = BTreeMap::new();
-    for name in [bundle::SCORER_FILE, bundle::GENERATOR_FILE] {
+    for name in model_files {
         files.insert(name.to_string(), bundle::sha256_file(&staging.path().join(name))?);
     }
     let digest = bundle::bundle_digest(&files);
@@ -233,6 +290,7 @@ pub fn fit(options: &FitOptions) -> Result<FitReport> {
         columns,
         action_low: low,
         action_high: high,
+        action_std: moments(&data.act, ad).1,
         score_process: record,
         phi: phi_stats,
         files,
@@ -247,6 +305,7 @@ pub fn fit(options: &FitOptions) -> Result<FitReport> {
             "holdout_fraction": options.holdout,
             "scorer": scorer_info,
             "generator": cvae_info,
+            "critics": critic_info,
             "seconds": seconds,
         }),
     };
@@ -254,6 +313,25 @@ pub fn fit(options: &FitOptions) -> Result<FitReport> {
     manifest.write(staging.path())?;
     output::replace_dir(staging, &options.out, options.force)?;
     Ok(FitReport { heldout_auc, cvae_reconstruction_mse: cvae_mse, seconds, digest })
+}
+
+/// Successor of each row for TD learning (None: a true terminal), and the rows that can be
+/// trained on: a trajectory's last step counts only when it is terminal, since a truncated
+/// step has no next state in the data.
+fn td_links(data: &Dataset, train_rows: &[usize]) -> (Vec<Option<usize>>, Vec<usize>) {
+    let mut next = vec![None; data.rows()];
+    let mut usable = vec![false; data.rows()];
+    for &(start, len) in &data.trajectories {
+        for i in start..start + len {
+            if i + 1 < start + len {
+                next[i] = Some(i + 1);
+                usable[i] = true;
+            } else {
+                usable[i] = data.terminals.as_ref().is_some_and(|t| t[i]);
+            }
+        }
+    }
+    (next, train_rows.iter().copied().filter(|&i| usable[i]).collect())
 }
 
 fn write_model(path: &Path, model: &onnx::proto::ModelProto) -> Result<()> {

@@ -26,9 +26,26 @@ pub enum RewriteMode {
     Flip,
 }
 
+/// RIQL's action corruption, which replaces the rewrite for the `riql-*` attacks.
+#[derive(Clone, Debug)]
+pub struct Corruption {
+    /// r: the half-width of the corruption box, in standard deviations of each action dimension.
+    pub range: f32,
+    pub std: Vec<f32>,
+    /// Minimise the reward critic's Q inside the box (otherwise a uniform draw in the box).
+    pub adversarial: bool,
+}
+
+/// Cross-entropy method settings for `riql-adversarial` (RIQL takes gradient steps on Q; the
+/// ONNX critic offers no gradients, and CEM optimises the same objective without them).
+const CEM_POPULATION: usize = 32;
+const CEM_ELITES: usize = 4;
+const CEM_ITERATIONS: usize = 4;
+
 #[derive(Clone, Debug)]
 pub struct Rewriter {
     pub mode: RewriteMode,
+    pub corruption: Option<Corruption>,
     pub candidates: usize,
     /// Standardised phi that conditions the decoder.
     pub low_value: f32,
@@ -50,6 +67,12 @@ impl Rewriter {
         let act_dim = self.low.len();
         if targets.is_empty() {
             return Ok((vec![], vec![]));
+        }
+        if let Some(corruption) = &self.corruption {
+            let actions = if corruption.adversarial { self.adversarial(models, targets, corruption)? } else { self.perturb(targets, corruption) };
+            let obs: Vec<f32> = targets.iter().flat_map(|t| t.obs.iter().copied()).collect();
+            let scores = models.scorer.score(&obs, &actions)?;
+            return Ok((actions, scores));
         }
         if self.mode == RewriteMode::Flip {
             let mut actions = Vec::with_capacity(targets.len() * act_dim);
@@ -112,5 +135,71 @@ impl Rewriter {
             chosen_scores.push(row_scores[best]);
         }
         Ok((actions, chosen_scores))
+    }
+
+    /// The corruption box of one action: `[a - r std, a + r std]` within the action bounds.
+    fn corruption_box(&self, act: &[f32], c: &Corruption) -> (Vec<f32>, Vec<f32>) {
+        let lo = act.iter().enumerate().map(|(j, a)| (a - c.range * c.std[j]).max(self.low[j])).collect();
+        let hi = act.iter().enumerate().map(|(j, a)| (a + c.range * c.std[j]).min(self.high[j])).collect();
+        (lo, hi)
+    }
+
+    /// `riql-random`: a + U(-r, r) * std(a) per dimension, clipped to the bounds.
+    fn perturb(&self, targets: &[Target], c: &Corruption) -> Vec<f32> {
+        let mut out = Vec::with_capacity(targets.len() * self.low.len());
+        for t in targets {
+            let mut rng = t.rng.step(t.step);
+            for (j, a) in t.act.iter().enumerate() {
+                let noise = rng.random_range(-1.0f32..=1.0) * c.range * c.std[j];
+                out.push((a + noise).clamp(self.low[j], self.high[j]));
+            }
+        }
+        out
+    }
+
+    /// `riql-adversarial`: the cross-entropy method over the corruption box, minimising Q.
+    fn adversarial(&self, models: &mut Models, targets: &[Target], c: &Corruption) -> Result<Vec<f32>> {
+        let ad = self.low.len();
+        let od = targets[0].obs.len();
+        let critic = models.critic.as_mut().expect("riql-adversarial opens the reward critic");
+        let boxes: Vec<(Vec<f32>, Vec<f32>)> = targets.iter().map(|t| self.corruption_box(t.act, c)).collect();
+        let mut mean: Vec<f32> = targets.iter().flat_map(|t| t.act.iter().copied()).collect();
+        let mut spread: Vec<f32> = boxes.iter().flat_map(|(lo, hi)| lo.iter().zip(hi).map(|(l, h)| (h - l) / 2.0)).collect();
+        let mut best = mean.clone();
+        let mut best_q = vec![f32::INFINITY; targets.len()];
+        let mut rngs: Vec<_> = targets.iter().map(|t| t.rng.step(t.step)).collect();
+        let obs: Vec<f32> = targets.iter().flat_map(|t| std::iter::repeat_n(t.obs, CEM_POPULATION).flatten().copied()).collect();
+        for _ in 0..CEM_ITERATIONS {
+            let mut candidates = Vec::with_capacity(targets.len() * CEM_POPULATION * ad);
+            for (i, rng) in rngs.iter_mut().enumerate() {
+                let (lo, hi) = &boxes[i];
+                for _ in 0..CEM_POPULATION {
+                    for j in 0..ad {
+                        let draw = mean[i * ad + j] + spread[i * ad + j] * rng.sample::<f32, _>(StandardNormal);
+                        candidates.push(draw.clamp(lo[j], hi[j]));
+                    }
+                }
+            }
+            debug_assert_eq!(obs.len(), candidates.len() / ad * od);
+            let q = critic.evaluate(&obs, &candidates)?.q;
+            for i in 0..targets.len() {
+                let rows = &q[i * CEM_POPULATION..(i + 1) * CEM_POPULATION];
+                let mut order: Vec<usize> = (0..CEM_POPULATION).collect();
+                order.sort_by(|&a, &b| rows[a].total_cmp(&rows[b]).then(a.cmp(&b)));
+                let cand = |k: usize| &candidates[(i * CEM_POPULATION + k) * ad..(i * CEM_POPULATION + k + 1) * ad];
+                if rows[order[0]] < best_q[i] {
+                    best_q[i] = rows[order[0]];
+                    best[i * ad..(i + 1) * ad].copy_from_slice(cand(order[0]));
+                }
+                for j in 0..ad {
+                    let elites: Vec<f32> = order[..CEM_ELITES].iter().map(|&k| cand(k)[j]).collect();
+                    let m = elites.iter().sum::<f32>() / CEM_ELITES as f32;
+                    let var = elites.iter().map(|e| (e - m).powi(2)).sum::<f32>() / CEM_ELITES as f32;
+                    mean[i * ad + j] = m;
+                    spread[i * ad + j] = var.sqrt().max(1e-4);
+                }
+            }
+        }
+        Ok(best)
     }
 }

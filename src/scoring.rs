@@ -170,6 +170,8 @@ impl Critic {
 pub struct Models {
     pub scorer: Scorer,
     pub generator: Generator,
+    /// The reward critic, opened only for attacks that optimise against it.
+    pub critic: Option<Critic>,
 }
 
 impl Models {
@@ -178,6 +180,20 @@ impl Models {
         Ok(Models {
             scorer: Scorer::open(&bundle.path_of(bundle::SCORER_FILE), m.obs_dim, m.act_dim, options)?,
             generator: Generator::open(&bundle.path_of(bundle::GENERATOR_FILE), m.obs_dim, m.act_dim, m.latent_dim, options)?,
+            critic: None,
         })
+    }
+
+    /// Opens a critic of the bundle, with a clear error when the bundle lacks it.
+    pub fn open_critic(bundle: &LoadedBundle, file: &str, options: RuntimeOptions) -> Result<Critic> {
+        if !bundle.has(file) {
+            let flag = if file == bundle::CRITIC_REWARD_FILE { "reward" } else { "scorer" };
+            return Err(crate::error::Error::bundle(
+                &bundle.dir,
+                format!("has no {file}; train it with `sapa-filter fit ... --critic {flag}` (or `--critic both`)"),
+            ));
+        }
+        let m = &bundle.manifest;
+        Critic::open(&bundle.path_of(file), m.obs_dim, m.act_dim, options)
     }
 }

@@ -25,6 +25,8 @@ pub struct ColumnRoles {
     /// End-of-trajectory markers used when the episode column is absent.
     pub ends: Vec<String>,
     pub rewards: String,
+    /// Marks a true end of episode (no bootstrapping), for the critics of the baselines.
+    pub terminal: String,
 }
 
 impl LayoutPreset {
@@ -37,6 +39,7 @@ impl LayoutPreset {
                 episode: s("episode_id"),
                 ends: vec![s("terminals"), s("timeouts")],
                 rewards: s("rewards"),
+                terminal: s("terminals"),
             },
             LayoutPreset::Lerobot => ColumnRoles {
                 observations: s("observation.state"),
@@ -44,6 +47,7 @@ impl LayoutPreset {
                 episode: s("episode_index"),
                 ends: vec![s("next.done")],
                 rewards: s("next.reward"),
+                terminal: s("next.done"),
             },
             LayoutPreset::Minari => ColumnRoles {
                 observations: s("observations"),
@@ -51,6 +55,7 @@ impl LayoutPreset {
                 episode: s("episode_id"),
                 ends: vec![s("terminations"), s("truncations")],
                 rewards: s("rewards"),
+                terminal: s("terminations"),
             },
         }
     }

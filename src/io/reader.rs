@@ -200,6 +200,8 @@ pub struct Dataset {
     pub obs: Vec<f32>,
     pub act: Vec<f32>,
     pub rewards: Option<Vec<f32>>,
+    /// True end-of-episode flags, when the data has the terminal column.
+    pub terminals: Option<Vec<bool>>,
     /// `(start row, length)` of each trajectory, in order.
     pub trajectories: Vec<(usize, usize)>,
 }
@@ -220,7 +222,7 @@ pub fn read_dataset(input: &Path, roles: &ColumnRoles, want_rewards: bool) -> Re
         })?;
         let has_rewards = reader.schema.column_with_name(&roles.rewards).is_some();
         if want_rewards && !has_rewards {
-            return Err(Error::file(&shard.path, format!("has no reward column '{}'", roles.rewards)));
+            return Err(Error::file(&shard.path, format!("has no reward column '{}' (needed by --critic reward, the baseline AS)", roles.rewards)));
         }
         let mut segmenter = Segmenter::new(boundaries);
         while let Some((batch, first_row)) = reader.next_batch()? {
@@ -244,6 +246,10 @@ pub fn read_dataset(input: &Path, roles: &ColumnRoles, want_rewards: bool) -> Re
             if want_rewards {
                 let r = columns::scalars(column_of(&batch, &roles.rewards, place)?, &roles.rewards, place)?;
                 data.rewards.get_or_insert_with(Vec::new).extend_from_slice(&r);
+            }
+            if let Some(column) = batch.column_by_name(&roles.terminal) {
+                let flags = columns::flags(column, &roles.terminal, place)?;
+                data.terminals.get_or_insert_with(Vec::new).extend(flags);
             }
         }
         // A trajectory never spans shards: the next shard starts afresh.

@@ -5,7 +5,9 @@
 //! ties broken by step index. Selectors differ only in what they rank, so adding one is a new
 //! file implementing [`Selector`] plus a line in [`SelectorKind::build`].
 
+mod advantage;
 mod random;
+mod riql;
 mod sapa;
 mod tss;
 
@@ -16,7 +18,9 @@ use crate::error::Result;
 use crate::io::columns::TrajectoryKey;
 use crate::randomness::TrajectoryRng;
 
+pub use advantage::AdvantageSelector;
 pub use random::RandomSelector;
+pub use riql::BernoulliSelector;
 pub use sapa::SapaSelector;
 pub use tss::TssSelector;
 
@@ -40,6 +44,18 @@ pub trait Selector: Send {
     fn needs_scores(&self) -> bool {
         true
     }
+
+    /// The steps to rewrite in trajectory scope, ascending, with their ranking values.
+    /// Default: the `ceil(budget * len)` highest ranks.
+    fn select(&mut self, trajectory: &TrajectoryView, budget: f64) -> Result<Vec<(usize, f64)>> {
+        let rank = self.rank(trajectory)?;
+        Ok(top_steps(&rank, budget_count(budget, trajectory.len)).into_iter().map(|s| (s, rank[s])).collect())
+    }
+
+    /// Whether the global top fraction (`--scope dataset`) is meaningful for this selector.
+    fn supports_dataset_scope(&self) -> bool {
+        true
+    }
 }
 
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, ValueEnum, Serialize)]
@@ -52,6 +68,16 @@ pub enum SelectorKind {
     Tss,
     /// Uniformly random steps (baseline RS).
     Random,
+    /// Highest advantage Q - V under the reward critic (baseline AS; needs critic-reward.onnx).
+    Advantage,
+    /// Highest advantage under the critic trained on the scorer's output (baseline RFAS;
+    /// needs critic-scorer.onnx).
+    RfAdvantage,
+    /// RIQL's random corruption: each transition with probability budget, plus U(-r, r) * std(a).
+    RiqlRandom,
+    /// RIQL's adversarial corruption: each transition with probability budget, moved within
+    /// +-r * std(a) to minimise the reward critic's Q (cross-entropy method; needs critic-reward.onnx).
+    RiqlAdversarial,
 }
 
 impl SelectorKind {
@@ -60,7 +86,25 @@ impl SelectorKind {
             SelectorKind::Sapa => "sapa",
             SelectorKind::Tss => "tss",
             SelectorKind::Random => "random",
+            SelectorKind::Advantage => "advantage",
+            SelectorKind::RfAdvantage => "rf-advantage",
+            SelectorKind::RiqlRandom => "riql-random",
+            SelectorKind::RiqlAdversarial => "riql-adversarial",
         }
+    }
+
+    /// The critic file this selector (or attack) needs, if any.
+    pub fn critic_file(self) -> Option<&'static str> {
+        match self {
+            SelectorKind::Advantage | SelectorKind::RiqlAdversarial => Some(crate::bundle::CRITIC_REWARD_FILE),
+            SelectorKind::RfAdvantage => Some(crate::bundle::CRITIC_SCORER_FILE),
+            _ => None,
+        }
+    }
+
+    /// Whether this is one of RIQL's whole attacks (own selection and corruption).
+    pub fn is_riql(self) -> bool {
+        matches!(self, SelectorKind::RiqlRandom | SelectorKind::RiqlAdversarial)
     }
 }
 

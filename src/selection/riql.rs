@@ -1,0 +1,30 @@
+//! RIQL's selection (Yang et al., ICLR 2024): every transition is corrupted independently with
+//! probability `budget`, so the count per trajectory is random (binomial), unlike the ranked
+//! selectors, which rewrite exactly `ceil(budget * len)`.
+
+use rand::Rng;
+
+use super::{Selector, TrajectoryView};
+use crate::error::Result;
+
+pub struct BernoulliSelector;
+
+impl Selector for BernoulliSelector {
+    /// The keyed uniform draw of each step; a step is picked when its draw is below the budget.
+    fn rank(&mut self, trajectory: &TrajectoryView) -> Result<Vec<f64>> {
+        Ok((0..trajectory.len).map(|t| trajectory.rng.step(t as u64).random::<f64>()).collect())
+    }
+
+    fn needs_scores(&self) -> bool {
+        false
+    }
+
+    fn select(&mut self, trajectory: &TrajectoryView, budget: f64) -> Result<Vec<(usize, f64)>> {
+        let draws = self.rank(trajectory)?;
+        Ok(draws.into_iter().enumerate().filter(|(_, u)| *u < budget).collect())
+    }
+
+    fn supports_dataset_scope(&self) -> bool {
+        false
+    }
+}
