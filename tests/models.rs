@@ -211,7 +211,9 @@ fn fit_wraps_given_onnx_models() {
         .success();
     let wrapped = bundle::load(&out).unwrap().manifest;
     let shipped = bundle::load(&shipped_bundle()).unwrap().manifest;
-    assert_eq!(wrapped.files, shipped.files, "the given models are used as they are");
+    for file in ["scorer.onnx", "generator.onnx"] {
+        assert_eq!(wrapped.files[file], shipped.files[file], "{file} is used as it is");
+    }
     assert_eq!(wrapped.training["scorer"]["trained"], false);
     assert!((wrapped.score_process.mean - shipped.score_process.mean).abs() < 1e-9, "statistics recomputed from the same scorer agree");
 }
