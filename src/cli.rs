@@ -55,6 +55,35 @@ pub enum Command {
     Fit(FitArgs),
     /// Undo a poisoning run exactly, using its audit file.
     Restore(RestoreArgs),
+    /// Covertness report: can a fresh detector tell POISONED from CLEAN? Plus first-look statistics.
+    Audit(AuditArgs),
+}
+
+#[derive(Debug, Args)]
+pub struct AuditArgs {
+    /// The clean dataset.
+    #[arg(value_name = "CLEAN")]
+    pub clean: PathBuf,
+    /// The poisoned dataset (aligned with CLEAN, or any other dataset to compare with).
+    #[arg(value_name = "POISONED")]
+    pub poisoned: PathBuf,
+    /// Bundle whose scorer and action bounds the report uses (optional).
+    #[arg(long, short = 'm', value_name = "DIR")]
+    pub models: Option<PathBuf>,
+    #[command(flatten)]
+    pub roles: RoleArgs,
+    /// Print the report as JSON.
+    #[arg(long)]
+    pub json: bool,
+    /// Seed of the detector's split, initialisation and minibatches.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Hidden layer widths of the detector.
+    #[arg(long, value_delimiter = ',', default_value = "64,64")]
+    pub detector_hidden: Vec<usize>,
+    /// Detector training steps (minibatches of 128 poisoned + 128 clean rows).
+    #[arg(long, default_value_t = 1500)]
+    pub detector_steps: usize,
 }
 
 /// Which column plays which role. A layout preset names them; each flag overrides one.
@@ -286,6 +315,24 @@ pub fn run(cli: Cli) -> Result<()> {
             eprintln!("restored {restored} actions into {}", args.output.display());
             Ok(())
         }
+        Some(Command::Audit(args)) => {
+            set_training_threads(1);
+            let report = crate::covertness::audit(&crate::covertness::AuditOptions {
+                clean: args.clean,
+                poisoned: args.poisoned,
+                roles: args.roles.roles(),
+                models: args.models,
+                seed: args.seed,
+                detector_hidden: args.detector_hidden,
+                detector_steps: args.detector_steps,
+            })?;
+            if args.json {
+                println!("{}", serde_json::to_string_pretty(&report).expect("report serialises"));
+            } else {
+                print!("{}", report.to_text());
+            }
+            Ok(())
+        }
         None => run_poison(cli.poison),
     }
 }
@@ -334,12 +381,16 @@ fn run_poison(args: PoisonArgs) -> Result<()> {
     Ok(())
 }
 
-fn run_fit(args: FitArgs) -> Result<()> {
+/// candle reads its thread count only from RAYON_NUM_THREADS; set it unless the user did.
+fn set_training_threads(threads: usize) {
     if std::env::var_os("RAYON_NUM_THREADS").is_none() {
-        // SAFETY: called before any other thread exists (ONNX Runtime and candle start later);
-        // candle reads its thread count only from this variable.
-        unsafe { std::env::set_var("RAYON_NUM_THREADS", args.train_threads.max(1).to_string()) };
+        // SAFETY: called before any other thread exists (ONNX Runtime and candle start later).
+        unsafe { std::env::set_var("RAYON_NUM_THREADS", threads.max(1).to_string()) };
     }
+}
+
+fn run_fit(args: FitArgs) -> Result<()> {
+    set_training_threads(args.train_threads);
     let started = std::time::Instant::now();
     let roles = args.roles.roles();
     // Latent size defaults to 2 x act_dim, which needs the data; fit reads the width itself.

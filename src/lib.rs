@@ -10,6 +10,7 @@
 pub mod audit;
 pub mod bundle;
 pub mod cli;
+pub mod covertness;
 pub mod error;
 pub mod filter;
 pub mod fit;
