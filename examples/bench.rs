@@ -180,21 +180,29 @@ fn main() {
     let t = Instant::now();
     copy(&input, &out);
     let copy_s = t.elapsed().as_secs_f64();
-    println!("copy         {:>10.0} rows/s  ({copy_s:.2}s)", rate(copy_s));
+    println!("copy                  {:>10.0} rows/s  ({copy_s:.2}s)", rate(copy_s));
 
     let mut models_open = Models::open(&bundle, RuntimeOptions { intra_threads: threads }).unwrap();
     let t = Instant::now();
     score_only(&input, &mut models_open);
     let score_s = t.elapsed().as_secs_f64();
-    println!("score only   {:>10.0} rows/s  ({score_s:.2}s)", rate(score_s));
+    println!("score only            {:>10.0} rows/s  ({score_s:.2}s)", rate(score_s));
 
     let mut full = Vec::new();
-    for selector in [SelectorKind::Sapa, SelectorKind::Tss, SelectorKind::Random] {
+    for selector in [
+        SelectorKind::Sapa,
+        SelectorKind::Tss,
+        SelectorKind::Random,
+        SelectorKind::Advantage,
+        SelectorKind::RfAdvantage,
+        SelectorKind::RiqlRandom,
+        SelectorKind::RiqlAdversarial,
+    ] {
         let t = Instant::now();
         let summary = filter::run(&options(&input, &out, &models, selector, threads)).unwrap();
         let s = t.elapsed().as_secs_f64();
         assert_eq!(summary.rows as usize, rows);
-        println!("full {:<8}{:>10.0} rows/s  ({s:.2}s, {} rewritten)", selector.name(), rate(s), summary.rewritten);
+        println!("full {:<17}{:>10.0} rows/s  ({s:.2}s, {} rewritten)", selector.name(), rate(s), summary.rewritten);
         full.push(s);
     }
 
