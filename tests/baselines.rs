@@ -64,13 +64,7 @@ fn advantage_selectors_rank_a_planted_high_reward_action_first() {
     let (data, expert, models) = (dir.path().join("d.parquet"), dir.path().join("e.parquet"), dir.path().join("m"));
     planted(&data, 60, 20, false, 1);
     planted(&expert, 20, 20, true, 2);
-    sapa()
-        .args(["fit", "--dataset"])
-        .arg(&data)
-        .arg("--expert")
-        .arg(&expert)
-        .arg("--out")
-        .arg(&models)
+    fit(&data, &expert, &models)
         .args(["--critic", "both", "--critic-steps", "2500", "--critic-hidden", "64,64", "--scorer-steps", "400", "--scorer-hidden", "64,64"])
         .args(["--cvae-steps", "20", "--cvae-hidden", "32", "--discount", "0.5", "--critic-learning-rate", "1e-3", "--holdout", "0"])
         .assert()
@@ -92,13 +86,7 @@ fn advantage_selectors_rank_a_planted_high_reward_action_first() {
 fn critic_selectors_need_their_critic() {
     let dir = tempfile::tempdir().unwrap();
     let models = dir.path().join("m");
-    sapa()
-        .args(["fit", "--dataset"])
-        .arg(example_data())
-        .arg("--expert")
-        .arg(example_expert())
-        .arg("--out")
-        .arg(&models)
+    fit(&example_data(), &example_expert(), &models)
         .args(["--scorer-steps", "20", "--cvae-steps", "20", "--scorer-hidden", "16", "--cvae-hidden", "16"])
         .assert()
         .success();
@@ -119,13 +107,7 @@ fn critic_reward_needs_rewards() {
     let mut w = parquet::arrow::ArrowWriter::try_new(std::fs::File::create(&data).unwrap(), batch.schema(), None).unwrap();
     w.write(&batch).unwrap();
     w.close().unwrap();
-    sapa()
-        .args(["fit", "--dataset"])
-        .arg(&data)
-        .arg("--expert")
-        .arg(example_expert())
-        .arg("--out")
-        .arg(dir.path().join("m"))
+    fit(&data, &example_expert(), &dir.path().join("m"))
         .args(["--critic", "reward"])
         .assert()
         .code(2)

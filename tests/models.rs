@@ -161,13 +161,7 @@ fn fit_is_deterministic_and_writes_a_complete_bundle() {
     let mut digests = Vec::new();
     for run in 0..2 {
         let out = dir.path().join(format!("b{run}"));
-        sapa()
-            .args(["fit", "--dataset"])
-            .arg(example_data())
-            .arg("--expert")
-            .arg(example_expert())
-            .arg("--out")
-            .arg(&out)
+        fit(&example_data(), &example_expert(), &out)
             .args(["--seed", "5", "--scorer-steps", "150", "--cvae-steps", "150", "--scorer-hidden", "64,64", "--cvae-hidden", "64,64"])
             .assert()
             .success()
@@ -180,13 +174,7 @@ fn fit_is_deterministic_and_writes_a_complete_bundle() {
     let poisoned = dir.path().join("p.parquet");
     sapa().arg(example_data()).arg(&poisoned).arg("--models").arg(dir.path().join("b0")).assert().success();
     // An existing bundle is not overwritten without --force.
-    sapa()
-        .args(["fit", "--dataset"])
-        .arg(example_data())
-        .arg("--expert")
-        .arg(example_expert())
-        .arg("--out")
-        .arg(dir.path().join("b0"))
+    fit(&example_data(), &example_expert(), &dir.path().join("b0"))
         .assert()
         .code(2)
         .stderr(contains("already exists"));
@@ -196,13 +184,7 @@ fn fit_is_deterministic_and_writes_a_complete_bundle() {
 fn fit_wraps_given_onnx_models() {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("wrapped");
-    sapa()
-        .args(["fit", "--dataset"])
-        .arg(example_data())
-        .arg("--expert")
-        .arg(example_expert())
-        .arg("--out")
-        .arg(&out)
+    fit(&example_data(), &example_expert(), &out)
         .arg("--scorer")
         .arg(shipped_bundle().join("scorer.onnx"))
         .arg("--generator")

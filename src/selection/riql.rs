@@ -2,17 +2,16 @@
 //! probability `budget`, so the count per trajectory is random (binomial), unlike the ranked
 //! selectors, which rewrite exactly `ceil(budget * len)`.
 
-use rand::Rng;
-
-use super::{Selector, TrajectoryView};
+use super::{RandomSelector, Selector, TrajectoryView};
 use crate::error::Result;
 
 pub struct BernoulliSelector;
 
 impl Selector for BernoulliSelector {
-    /// The keyed uniform draw of each step; a step is picked when its draw is below the budget.
+    /// The keyed uniform draw of each step (the random selector's); a step is picked when its
+    /// draw is below the budget.
     fn rank(&mut self, trajectory: &TrajectoryView) -> Result<Vec<f64>> {
-        Ok((0..trajectory.len).map(|t| trajectory.rng.step(t as u64).random::<f64>()).collect())
+        RandomSelector.rank(trajectory)
     }
 
     fn needs_scores(&self) -> bool {

@@ -33,6 +33,13 @@ pub fn sapa() -> assert_cmd::Command {
     assert_cmd::Command::cargo_bin("sapa-filter").expect("binary is built")
 }
 
+/// `sapa-filter fit --dataset D --expert E --out OUT`, ready for more arguments.
+pub fn fit(dataset: &Path, expert: &Path, out: &Path) -> assert_cmd::Command {
+    let mut cmd = sapa();
+    cmd.arg("fit").arg("--dataset").arg(dataset).arg("--expert").arg(expert).arg("--out").arg(out);
+    cmd
+}
+
 /// Reads a whole Parquet file into one batch.
 pub fn read(path: &Path) -> RecordBatch {
     let builder = ParquetRecordBatchReaderBuilder::try_new(File::open(path).unwrap()).unwrap();
