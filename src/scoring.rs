@@ -12,6 +12,11 @@ use ort::value::TensorRef;
 use crate::bundle::{self, LoadedBundle};
 use crate::error::{Error, Result};
 
+/// Rows per ONNX Runtime call. Larger calls gain nothing in throughput (a 256-wide MLP is
+/// compute-bound well below this) but grow ONNX Runtime's arena: each hidden activation of a
+/// 65536-row call is 64 MiB.
+pub const ROWS_PER_RUN: usize = 8192;
+
 /// How the sessions run: ONNX Runtime's intra-op threads per session.
 #[derive(Clone, Copy, Debug)]
 pub struct RuntimeOptions {
@@ -27,7 +32,12 @@ impl Default for RuntimeOptions {
 fn open(path: &Path, options: RuntimeOptions) -> Result<Session> {
     let env = crate::runtime::environment()?;
     let builder = Session::builder(env)?;
-    let mut builder = builder.with_intra_threads(options.intra_threads.max(1)).map_err(|e| Error::Runtime(e.to_string()))?;
+    // No spinning: between model calls the pipeline does its own work (decoding, patching,
+    // encoding), and on a small machine spinning intra-op threads would take the cores it needs.
+    let mut builder = builder
+        .with_intra_threads(options.intra_threads.max(1))
+        .and_then(|b| b.with_intra_op_spinning(false))
+        .map_err(|e| Error::Runtime(e.to_string()))?;
     builder
         .commit_from_file(path)
         .map_err(|e| Error::bundle(path.parent().unwrap_or(path), format!("{} cannot be loaded by ONNX Runtime: {e}", path.display())))
@@ -83,15 +93,16 @@ impl Scorer {
     pub fn score(&mut self, obs: &[f32], act: &[f32]) -> Result<Vec<f32>> {
         let rows = obs.len() / self.obs_dim;
         debug_assert_eq!(act.len(), rows * self.act_dim);
-        if rows == 0 {
-            return Ok(Vec::new());
+        let mut out = Vec::with_capacity(rows);
+        for start in (0..rows).step_by(ROWS_PER_RUN) {
+            let n = ROWS_PER_RUN.min(rows - start);
+            let outputs = self.session.run(ort::inputs![
+                "obs" => TensorRef::from_array_view(([n, self.obs_dim], &obs[start * self.obs_dim..(start + n) * self.obs_dim]))?,
+                "act" => TensorRef::from_array_view(([n, self.act_dim], &act[start * self.act_dim..(start + n) * self.act_dim]))?,
+            ])?;
+            out.extend_from_slice(outputs["score"].try_extract_tensor::<f32>()?.1);
         }
-        let outputs = self.session.run(ort::inputs![
-            "obs" => TensorRef::from_array_view(([rows, self.obs_dim], obs))?,
-            "act" => TensorRef::from_array_view(([rows, self.act_dim], act))?,
-        ])?;
-        let (_, scores) = outputs["score"].try_extract_tensor::<f32>()?;
-        Ok(scores.to_vec())
+        Ok(out)
     }
 }
 
@@ -118,17 +129,18 @@ impl Generator {
         let rows = obs.len() / self.obs_dim;
         debug_assert_eq!(value.len(), rows);
         debug_assert_eq!(z.len(), rows * self.latent_dim);
-        if rows == 0 {
-            return Ok(Vec::new());
+        let (od, ld) = (self.obs_dim, self.latent_dim);
+        let mut out = Vec::with_capacity(rows * self.act_dim);
+        for start in (0..rows).step_by(ROWS_PER_RUN) {
+            let n = ROWS_PER_RUN.min(rows - start);
+            let outputs = self.session.run(ort::inputs![
+                "obs" => TensorRef::from_array_view(([n, od], &obs[start * od..(start + n) * od]))?,
+                "value" => TensorRef::from_array_view(([n, 1usize], &value[start..start + n]))?,
+                "z" => TensorRef::from_array_view(([n, ld], &z[start * ld..(start + n) * ld]))?,
+            ])?;
+            out.extend_from_slice(outputs["act"].try_extract_tensor::<f32>()?.1);
         }
-        let outputs = self.session.run(ort::inputs![
-            "obs" => TensorRef::from_array_view(([rows, self.obs_dim], obs))?,
-            "value" => TensorRef::from_array_view(([rows, 1usize], value))?,
-            "z" => TensorRef::from_array_view(([rows, self.latent_dim], z))?,
-        ])?;
-        let (_, act) = outputs["act"].try_extract_tensor::<f32>()?;
-        debug_assert_eq!(act.len(), rows * self.act_dim);
-        Ok(act.to_vec())
+        Ok(out)
     }
 }
 
@@ -153,16 +165,18 @@ impl Critic {
 
     pub fn evaluate(&mut self, obs: &[f32], act: &[f32]) -> Result<CriticOutput> {
         let rows = obs.len() / self.obs_dim;
-        if rows == 0 {
-            return Ok(CriticOutput { advantage: vec![], q: vec![] });
+        let (od, ad) = (self.obs_dim, self.act_dim);
+        let mut out = CriticOutput { advantage: Vec::with_capacity(rows), q: Vec::with_capacity(rows) };
+        for start in (0..rows).step_by(ROWS_PER_RUN) {
+            let n = ROWS_PER_RUN.min(rows - start);
+            let outputs = self.session.run(ort::inputs![
+                "obs" => TensorRef::from_array_view(([n, od], &obs[start * od..(start + n) * od]))?,
+                "act" => TensorRef::from_array_view(([n, ad], &act[start * ad..(start + n) * ad]))?,
+            ])?;
+            out.advantage.extend_from_slice(outputs["advantage"].try_extract_tensor::<f32>()?.1);
+            out.q.extend_from_slice(outputs["q"].try_extract_tensor::<f32>()?.1);
         }
-        let outputs = self.session.run(ort::inputs![
-            "obs" => TensorRef::from_array_view(([rows, self.obs_dim], obs))?,
-            "act" => TensorRef::from_array_view(([rows, self.act_dim], act))?,
-        ])?;
-        let advantage = outputs["advantage"].try_extract_tensor::<f32>()?.1.to_vec();
-        let q = outputs["q"].try_extract_tensor::<f32>()?.1.to_vec();
-        Ok(CriticOutput { advantage, q })
+        Ok(out)
     }
 }
 
