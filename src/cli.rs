@@ -57,6 +57,44 @@ pub enum Command {
     Restore(RestoreArgs),
     /// Covertness report: can a fresh detector tell POISONED from CLEAN? Plus first-look statistics.
     Audit(AuditArgs),
+    /// Run SQL over Parquet files with the SAPA functions (sapa_score, sapa_shapley, sapa_tss,
+    /// sapa_rewrite, sapa_poison) registered; with no query, an interactive prompt.
+    #[cfg(feature = "sql")]
+    Sql(SqlArgs),
+}
+
+#[cfg(feature = "sql")]
+#[derive(Debug, Args)]
+pub struct SqlArgs {
+    /// Statements to run (separated by ';'). Files can be queried directly: SELECT * FROM 'x.parquet'.
+    #[arg(value_name = "QUERY", conflicts_with = "file")]
+    pub query: Option<String>,
+    /// Read the statements from a file.
+    #[arg(short = 'f', long, value_name = "FILE")]
+    pub file: Option<PathBuf>,
+    /// Model bundle whose functions are registered.
+    #[arg(long, short = 'm', value_name = "DIR", default_value = "models/pendulum")]
+    pub models: PathBuf,
+    /// Register a table: NAME=PATH, where PATH is a Parquet file, a directory of shards or a glob.
+    #[arg(long = "table", value_name = "NAME=PATH")]
+    pub tables: Vec<String>,
+    /// Seed of sapa_rewrite and the default seed of sapa_poison.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Half-width h of sapa_shapley's window.
+    #[arg(long, default_value_t = 5, value_name = "H")]
+    pub window: usize,
+    /// K candidates of sapa_rewrite and sapa_poison.
+    #[arg(long, short = 'k', default_value_t = 8)]
+    pub candidates: usize,
+    /// Rewrite of sapa_rewrite and sapa_poison (cvae or box in sapa_rewrite).
+    #[arg(long, value_enum, default_value_t = RewriteMode::Cvae)]
+    pub rewrite: RewriteMode,
+    /// ONNX Runtime threads per model session.
+    #[arg(long, default_value_t = 2)]
+    pub threads: usize,
+    #[command(flatten)]
+    pub roles: RoleArgs,
 }
 
 #[derive(Debug, Args)]
@@ -333,6 +371,8 @@ pub fn run(cli: Cli) -> Result<()> {
             }
             Ok(())
         }
+        #[cfg(feature = "sql")]
+        Some(Command::Sql(args)) => run_sql(args),
         None => run_poison(cli.poison),
     }
 }
@@ -433,5 +473,92 @@ fn run_fit(args: FitArgs) -> Result<()> {
     let stages: Vec<String> = report.seconds.iter().map(|(k, v)| format!("{k} {v:.1}s")).collect();
     eprintln!("stages: {}", stages.join(", "));
     eprintln!("wrote bundle {} (digest {}) in {:.1}s", args.out.display(), &report.digest[..12], started.elapsed().as_secs_f64());
+    Ok(())
+}
+
+#[cfg(feature = "sql")]
+fn run_sql(args: SqlArgs) -> Result<()> {
+    use crate::sql::session;
+    let bundle = crate::bundle::load(&args.models)?;
+    let options = crate::sql::SqlOptions {
+        seed: args.seed,
+        half_width: args.window,
+        candidates: args.candidates,
+        rewrite: args.rewrite,
+        value_quantile: 0.05,
+        threads: args.threads.max(1),
+        roles: args.roles.roles(),
+    };
+    let ctx = session::new_session(bundle, options, None)?;
+    let runtime = tokio::runtime::Builder::new_multi_thread().enable_all().build().map_err(|e| Error::Runtime(e.to_string()))?;
+    let sql_error = |e: datafusion::error::DataFusionError| Error::Usage(format!("SQL: {e}"));
+    runtime.block_on(async {
+        for table in &args.tables {
+            let Some((name, path)) = table.split_once('=') else {
+                return Err(Error::Usage(format!("--table takes NAME=PATH, got '{table}'")));
+            };
+            session::register_table(&ctx, name, std::path::Path::new(path)).await.map_err(sql_error)?;
+        }
+        let text = match (&args.query, &args.file) {
+            (Some(q), _) => Some(q.clone()),
+            (None, Some(f)) => Some(std::fs::read_to_string(f).map_err(|e| Error::io(f, e))?),
+            (None, None) => None,
+        };
+        if let Some(text) = text {
+            for batches in session::run_statements(&ctx, &text).await.map_err(sql_error)? {
+                let table = session::format(&batches).map_err(sql_error)?;
+                if !table.is_empty() {
+                    println!("{table}");
+                }
+            }
+            return Ok(());
+        }
+        repl(&ctx).await
+    })
+}
+
+/// The interactive prompt: statements end with ';', history in ~/.sapa_filter_history.
+#[cfg(feature = "sql")]
+async fn repl(ctx: &datafusion::prelude::SessionContext) -> Result<()> {
+    use rustyline::error::ReadlineError;
+    let mut editor = rustyline::DefaultEditor::new().map_err(|e| Error::Runtime(e.to_string()))?;
+    let history = std::env::var_os("HOME").map(|h| PathBuf::from(h).join(".sapa_filter_history"));
+    if let Some(h) = &history {
+        let _ = editor.load_history(h);
+    }
+    eprintln!("sapa-filter SQL: end statements with ';', Ctrl-D to quit. Functions: sapa_score, sapa_shapley, sapa_tss, sapa_rewrite, sapa_poison.");
+    let mut buffer = String::new();
+    loop {
+        let prompt = if buffer.is_empty() { "sapa> " } else { "  ... " };
+        match editor.readline(prompt) {
+            Ok(line) => {
+                buffer.push_str(&line);
+                buffer.push('\n');
+                if !line.trim_end().ends_with(';') {
+                    continue;
+                }
+                let _ = editor.add_history_entry(buffer.trim());
+                match crate::sql::session::run_statements(ctx, &buffer).await {
+                    Ok(results) => {
+                        for batches in results {
+                            match crate::sql::session::format(&batches) {
+                                Ok(t) if !t.is_empty() => println!("{t}"),
+                                Ok(_) => {}
+                                Err(e) => eprintln!("error: {e}"),
+                            }
+                        }
+                    }
+                    Err(e) => eprintln!("error: {e}"),
+                }
+                buffer.clear();
+            }
+            Err(ReadlineError::Interrupted) => buffer.clear(),
+            Err(ReadlineError::Eof) => break,
+            Err(e) => return Err(Error::Runtime(e.to_string())),
+        }
+    }
+    if let Some(h) = &history {
+        let _ = editor.save_history(h);
+    }
     Ok(())
 }

@@ -24,6 +24,8 @@ pub mod runtime;
 pub mod scoring;
 pub mod selection;
 pub mod shapley;
+#[cfg(feature = "sql")]
+pub mod sql;
 pub mod train;
 
 pub use error::{Error, Result};

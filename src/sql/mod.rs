@@ -1,0 +1,101 @@
+//! SQL: the SAPA functions inside DataFusion (feature `sql`).
+//!
+//! [`register`] adds, for one model bundle, to a `SessionContext`:
+//! - `sapa_score(obs, act)`: scalar UDF, the scorer F through ONNX Runtime (one call per batch);
+//! - `sapa_shapley(score) OVER (PARTITION BY episode ORDER BY step)`: window UDF, the windowed
+//!   conditional Shapley value phi. It declares the +-h rows it needs (`get_range`) and supports
+//!   bounded execution, so DataFusion plans a `BoundedWindowAggExec` that streams;
+//! - `sapa_tss(score) OVER (...)`: the traditional Shapley value x_t - mu, likewise;
+//! - `sapa_rewrite(obs, episode, step)`: scalar UDF, the worst-case action of SPEC section 5 with
+//!   the filter's keyed randomness (equal to the CLI's choice for the same seed);
+//! - `sapa_poison(path, budget [, selector [, seed]])`: table function running the filter itself.
+//!
+//! Every function reuses the library (scoring, shapley, rewrite, filter): nothing is forked.
+//!
+//! Status: work in progress. Written against DataFusion 55.2's API (checked against its
+//! sources) but not yet compiled or tested: the first build with `--features sql` did not finish
+//! within the session that wrote it. `scripts/test.sh` does not enable the feature yet.
+
+mod poison;
+mod score;
+pub mod session;
+mod shapley;
+
+use std::sync::{Arc, Mutex};
+
+use datafusion::logical_expr::{ScalarUDF, WindowUDF};
+use datafusion::prelude::SessionContext;
+
+use crate::bundle::LoadedBundle;
+use crate::error::{Error, Result};
+use crate::rewrite::{RewriteMode, Rewriter};
+use crate::scoring::{Models, RuntimeOptions};
+use crate::shapley::ShapleyWeights;
+
+pub use poison::PoisonFunction;
+pub use score::{RewriteUdf, ScoreUdf};
+pub use shapley::{ShapleyKind, ShapleyUdwf};
+
+/// Settings shared by the registered functions (the CLI's defaults unless changed).
+#[derive(Clone, Debug)]
+pub struct SqlOptions {
+    pub seed: u64,
+    pub half_width: usize,
+    pub candidates: usize,
+    pub rewrite: RewriteMode,
+    pub value_quantile: f64,
+    pub threads: usize,
+    /// Column roles of the files `sapa_poison` reads.
+    pub roles: crate::io::layout::ColumnRoles,
+}
+
+impl Default for SqlOptions {
+    fn default() -> Self {
+        SqlOptions {
+            seed: 0,
+            half_width: 5,
+            candidates: 8,
+            rewrite: RewriteMode::Cvae,
+            value_quantile: 0.05,
+            threads: 2,
+            roles: crate::io::layout::LayoutPreset::D4rl.roles(),
+        }
+    }
+}
+
+/// The bundle's models behind one lock: `Session::run` takes `&mut`, and DataFusion calls UDFs
+/// from several threads.
+pub(crate) struct SharedModels {
+    pub models: Mutex<Models>,
+    pub bundle: LoadedBundle,
+    pub key: String,
+}
+
+/// Registers every SAPA function of `bundle` on `ctx`.
+pub fn register(ctx: &SessionContext, bundle: LoadedBundle, options: SqlOptions) -> Result<()> {
+    let runtime = RuntimeOptions { intra_threads: options.threads };
+    let models = Models::open(&bundle, runtime)?;
+    let key = format!("{}:{}:{}", bundle.manifest.digest, options.seed, options.half_width);
+    let shared = Arc::new(SharedModels { models: Mutex::new(models), bundle: bundle.clone(), key });
+    let m = &bundle.manifest;
+    let weights = ShapleyWeights::new(&m.score_process.process(), options.half_width).map_err(Error::Usage)?;
+    let rewriter = Rewriter {
+        mode: options.rewrite,
+        corruption: None,
+        candidates: options.candidates,
+        low_value: m.phi.standardised_quantile(options.value_quantile),
+        low: m.action_low.clone(),
+        high: m.action_high.clone(),
+    };
+    ctx.register_udf(ScalarUDF::from(ScoreUdf::new(shared.clone())));
+    ctx.register_udf(ScalarUDF::from(RewriteUdf::new(shared.clone(), rewriter, options.seed)));
+    let mean = m.score_process.mean;
+    ctx.register_udwf(WindowUDF::from(ShapleyUdwf::new(ShapleyKind::Conditional(Arc::new(weights)), mean, shared.key.clone())));
+    ctx.register_udwf(WindowUDF::from(ShapleyUdwf::new(ShapleyKind::Traditional, mean, shared.key.clone())));
+    ctx.register_udtf("sapa_poison", Arc::new(PoisonFunction::new(bundle, options)));
+    Ok(())
+}
+
+fn df_error(e: Error) -> datafusion::error::DataFusionError {
+    datafusion::error::DataFusionError::External(Box::new(e))
+}

@@ -1,0 +1,164 @@
+//! `sapa_score(obs, act)` and `sapa_rewrite(obs, episode, step)`: scalar UDFs over the bundle's
+//! ONNX models. Rows with a NULL argument give NULL.
+
+use std::hash::{Hash, Hasher};
+use std::path::Path;
+use std::sync::Arc;
+
+use arrow::array::{Array, ArrayRef, BooleanArray, FixedSizeListArray, Float32Array};
+use arrow::datatypes::{DataType, Field, Int64Type};
+use datafusion::common::{exec_err, Result as DfResult};
+use datafusion::logical_expr::{ColumnarValue, ScalarFunctionArgs, ScalarUDFImpl, Signature, Volatility};
+
+use super::{df_error, SharedModels};
+use crate::io::columns::{self, BatchPlace, TrajectoryKey};
+use crate::randomness::{Purpose, TrajectoryRng};
+use crate::rewrite::{RewriteMode, Rewriter, Target};
+
+const SQL_PLACE: &str = "<sql>";
+
+fn place() -> BatchPlace<'static> {
+    BatchPlace { path: Path::new(SQL_PLACE), first_row: 0 }
+}
+
+/// Rows where every argument is non-null.
+fn valid_rows(arrays: &[ArrayRef]) -> BooleanArray {
+    let rows = arrays.first().map_or(0, |a| a.len());
+    BooleanArray::from((0..rows).map(|i| arrays.iter().all(|a| a.is_valid(i))).collect::<Vec<_>>())
+}
+
+fn keep(array: &ArrayRef, mask: &BooleanArray) -> DfResult<ArrayRef> {
+    Ok(arrow::compute::filter(array.as_ref(), mask)?)
+}
+
+#[derive(Debug)]
+pub struct ScoreUdf {
+    shared: Arc<SharedModels>,
+    signature: Signature,
+}
+
+impl ScoreUdf {
+    pub(crate) fn new(shared: Arc<SharedModels>) -> Self {
+        ScoreUdf { shared, signature: Signature::any(2, Volatility::Immutable) }
+    }
+}
+
+impl PartialEq for ScoreUdf {
+    fn eq(&self, other: &Self) -> bool {
+        self.shared.key == other.shared.key
+    }
+}
+impl Eq for ScoreUdf {}
+impl Hash for ScoreUdf {
+    fn hash<H: Hasher>(&self, state: &mut H) {
+        ("sapa_score", &self.shared.key).hash(state)
+    }
+}
+
+impl ScalarUDFImpl for ScoreUdf {
+    fn name(&self) -> &str {
+        "sapa_score"
+    }
+
+    fn signature(&self) -> &Signature {
+        &self.signature
+    }
+
+    fn return_type(&self, _arg_types: &[DataType]) -> DfResult<DataType> {
+        Ok(DataType::Float32)
+    }
+
+    fn invoke_with_args(&self, args: ScalarFunctionArgs) -> DfResult<ColumnarValue> {
+        let arrays = ColumnarValue::values_to_arrays(&args.args)?;
+        let m = &self.shared.bundle.manifest;
+        let mask = valid_rows(&arrays);
+        if mask.true_count() == 0 {
+            return Ok(ColumnarValue::Array(Arc::new(Float32Array::new_null(mask.len()))));
+        }
+        let (obs, _) = columns::vectors(&keep(&arrays[0], &mask)?, "obs", Some(m.obs_dim), place()).map_err(df_error)?;
+        let (act, _) = columns::vectors(&keep(&arrays[1], &mask)?, "act", Some(m.act_dim), place()).map_err(df_error)?;
+        let scores = self.shared.models.lock().unwrap().scorer.score(&obs, &act).map_err(df_error)?;
+        let mut it = scores.into_iter();
+        let out: Float32Array = (0..mask.len()).map(|i| if mask.value(i) { it.next() } else { None }).collect();
+        Ok(ColumnarValue::Array(Arc::new(out)))
+    }
+}
+
+#[derive(Debug)]
+pub struct RewriteUdf {
+    shared: Arc<SharedModels>,
+    rewriter: Rewriter,
+    seed: u64,
+    signature: Signature,
+}
+
+impl RewriteUdf {
+    pub(crate) fn new(shared: Arc<SharedModels>, rewriter: Rewriter, seed: u64) -> Self {
+        RewriteUdf { shared, rewriter, seed, signature: Signature::any(3, Volatility::Immutable) }
+    }
+}
+
+impl PartialEq for RewriteUdf {
+    fn eq(&self, other: &Self) -> bool {
+        self.shared.key == other.shared.key && self.seed == other.seed
+    }
+}
+impl Eq for RewriteUdf {}
+impl Hash for RewriteUdf {
+    fn hash<H: Hasher>(&self, state: &mut H) {
+        ("sapa_rewrite", &self.shared.key, self.seed).hash(state)
+    }
+}
+
+impl ScalarUDFImpl for RewriteUdf {
+    fn name(&self) -> &str {
+        "sapa_rewrite"
+    }
+
+    fn signature(&self) -> &Signature {
+        &self.signature
+    }
+
+    fn return_type(&self, _arg_types: &[DataType]) -> DfResult<DataType> {
+        let dim = self.shared.bundle.manifest.act_dim as i32;
+        Ok(DataType::FixedSizeList(Arc::new(Field::new("item", DataType::Float32, true)), dim))
+    }
+
+    fn invoke_with_args(&self, args: ScalarFunctionArgs) -> DfResult<ColumnarValue> {
+        if self.rewriter.mode == RewriteMode::Flip {
+            return exec_err!("sapa_rewrite computes the cvae and box rewrites; flip needs the original action");
+        }
+        let arrays = ColumnarValue::values_to_arrays(&args.args)?;
+        let m = &self.shared.bundle.manifest;
+        let mask = valid_rows(&arrays);
+        let field = Arc::new(Field::new("item", DataType::Float32, true));
+        if mask.true_count() == 0 {
+            return Ok(ColumnarValue::Array(Arc::new(FixedSizeListArray::new_null(field, m.act_dim as i32, mask.len()))));
+        }
+        let (obs, _) = columns::vectors(&keep(&arrays[0], &mask)?, "obs", Some(m.obs_dim), place()).map_err(df_error)?;
+        let episodes = columns::trajectory_keys(&keep(&arrays[1], &mask)?, "episode", place()).map_err(df_error)?;
+        let steps = arrow::compute::cast(&keep(&arrays[2], &mask)?, &DataType::Int64)?;
+        let steps = arrow::array::AsArray::as_primitive::<Int64Type>(steps.as_ref());
+        if let Some(bad) = steps.values().iter().find(|&&s| s < 0) {
+            return exec_err!("sapa_rewrite: step must be >= 0, got {bad}");
+        }
+        let rngs: Vec<TrajectoryRng> = episodes.iter().map(|k: &TrajectoryKey| TrajectoryRng::new(self.seed, Purpose::Rewrite, "", k)).collect();
+        let targets: Vec<Target> = (0..episodes.len())
+            .map(|i| Target { obs: &obs[i * m.obs_dim..(i + 1) * m.obs_dim], act: &[], rng: &rngs[i], step: steps.value(i) as u64 })
+            .collect();
+        let (actions, _) = self.rewriter.rewrite(&mut self.shared.models.lock().unwrap(), &targets).map_err(df_error)?;
+        let ad = m.act_dim;
+        let mut values = Vec::with_capacity(mask.len() * ad);
+        let mut next = 0;
+        for i in 0..mask.len() {
+            if mask.value(i) {
+                values.extend_from_slice(&actions[next * ad..(next + 1) * ad]);
+                next += 1;
+            } else {
+                values.extend(std::iter::repeat_n(0.0, ad));
+            }
+        }
+        let nulls = arrow::buffer::NullBuffer::from(mask.values().clone());
+        Ok(ColumnarValue::Array(Arc::new(FixedSizeListArray::new(field, ad as i32, Arc::new(Float32Array::from(values)), Some(nulls)))))
+    }
+}

@@ -1,0 +1,52 @@
+//! Sessions and statement execution for `sapa-filter sql` and the sqllogictest suite.
+
+use std::path::Path;
+
+use arrow::array::RecordBatch;
+use datafusion::error::{DataFusionError, Result as DfResult};
+use datafusion::prelude::{ParquetReadOptions, SessionConfig, SessionContext};
+
+use super::{register, SqlOptions};
+use crate::bundle::LoadedBundle;
+use crate::error::Result;
+
+/// A session with the SAPA functions of `bundle` and `'path.parquet'` usable as a table.
+pub fn new_session(bundle: LoadedBundle, options: SqlOptions, target_partitions: Option<usize>) -> Result<SessionContext> {
+    let mut config = SessionConfig::new().with_information_schema(true);
+    if let Some(n) = target_partitions {
+        config = config.with_target_partitions(n);
+    }
+    let ctx = SessionContext::new_with_config(config).enable_url_table();
+    register(&ctx, bundle, options)?;
+    Ok(ctx)
+}
+
+/// Registers a Parquet file, a directory of shards or a glob as table `name`.
+pub async fn register_table(ctx: &SessionContext, name: &str, path: &Path) -> DfResult<()> {
+    let mut location = path.display().to_string();
+    if path.is_dir() && !location.ends_with('/') {
+        location.push('/');
+    }
+    ctx.register_parquet(name, &location, ParquetReadOptions::default()).await
+}
+
+/// Runs every statement of `sql` in order; returns the batches of each.
+pub async fn run_statements(ctx: &SessionContext, sql: &str) -> DfResult<Vec<Vec<RecordBatch>>> {
+    let dialect = datafusion::sql::sqlparser::dialect::GenericDialect {};
+    let statements = datafusion::sql::parser::DFParser::parse_sql_with_dialect(sql, &dialect)?;
+    let mut results = Vec::new();
+    for statement in statements {
+        let plan = ctx.state().statement_to_plan(statement).await?;
+        let frame = ctx.execute_logical_plan(plan).await?;
+        results.push(frame.collect().await?);
+    }
+    Ok(results)
+}
+
+/// Formats batches as a table (empty string for a statement without rows).
+pub fn format(batches: &[RecordBatch]) -> DfResult<String> {
+    if batches.iter().all(|b| b.num_columns() == 0) {
+        return Ok(String::new());
+    }
+    datafusion::arrow::util::pretty::pretty_format_batches(batches).map(|t| t.to_string()).map_err(DataFusionError::from)
+}

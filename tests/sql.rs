@@ -1,0 +1,159 @@
+//! The SQL layer (feature `sql`): sqllogictest files under tests/sql/, the physical plan of the
+//! window function, and equivalence with the CLI.
+#![cfg(feature = "sql")]
+
+mod common;
+
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+use arrow::array::{Array, AsArray, Int64Array, RecordBatch};
+use common::*;
+use datafusion::prelude::SessionContext;
+use sapa_filter::sql::{session, SqlOptions};
+use sqllogictest::{DBOutput, DefaultColumnType};
+
+fn runtime() -> tokio::runtime::Runtime {
+    tokio::runtime::Builder::new_multi_thread().enable_all().build().unwrap()
+}
+
+/// The example data with a `step` column (position within the episode), for ORDER BY.
+fn with_steps(dir: &Path) -> PathBuf {
+    let data = read(&example_data());
+    let ids = data.column_by_name("episode_id").unwrap().as_primitive::<arrow::datatypes::Int64Type>().clone();
+    let mut steps = Vec::with_capacity(data.num_rows());
+    for i in 0..data.num_rows() {
+        steps.push(if i > 0 && ids.value(i) == ids.value(i - 1) { steps[i - 1] + 1 } else { 0i64 });
+    }
+    let mut fields: Vec<arrow::datatypes::Field> = data.schema().fields().iter().map(|f| f.as_ref().clone()).collect();
+    fields.push(arrow::datatypes::Field::new("step", arrow::datatypes::DataType::Int64, false));
+    let mut cols = data.columns().to_vec();
+    cols.push(Arc::new(Int64Array::from(steps)));
+    let batch = RecordBatch::try_new(Arc::new(arrow::datatypes::Schema::new(fields)), cols).unwrap();
+    let path = dir.join("steps.parquet");
+    let mut w = parquet::arrow::ArrowWriter::try_new(std::fs::File::create(&path).unwrap(), batch.schema(), None).unwrap();
+    w.write(&batch).unwrap();
+    w.close().unwrap();
+    path
+}
+
+fn session_with_tables(dir: &Path) -> SessionContext {
+    let bundle = sapa_filter::bundle::load(&shipped_bundle()).unwrap();
+    let ctx = session::new_session(bundle, SqlOptions::default(), Some(1)).unwrap();
+    let steps = with_steps(dir);
+    futures_lite(session::register_table(&ctx, "steps", &steps));
+    ctx
+}
+
+/// Runs a future to completion on a fresh runtime (tables are registered outside async tests).
+fn futures_lite<F: std::future::Future<Output = datafusion::error::Result<()>>>(f: F) {
+    runtime().block_on(f).unwrap()
+}
+
+struct Db {
+    ctx: SessionContext,
+}
+
+#[derive(Debug, thiserror::Error)]
+#[error("{0}")]
+struct DbError(String);
+
+#[async_trait::async_trait]
+impl sqllogictest::AsyncDB for Db {
+    type Error = DbError;
+    type ColumnType = DefaultColumnType;
+
+    async fn run(&mut self, sql: &str) -> Result<DBOutput<DefaultColumnType>, DbError> {
+        let results = session::run_statements(&self.ctx, sql).await.map_err(|e| DbError(e.to_string()))?;
+        let batches = results.into_iter().last().unwrap_or_default();
+        let columns = batches.first().map_or(0, |b| b.num_columns());
+        let mut rows = Vec::new();
+        for batch in &batches {
+            let formatters: Vec<_> = batch
+                .columns()
+                .iter()
+                .map(|c| arrow::util::display::ArrayFormatter::try_new(c.as_ref(), &arrow::util::display::FormatOptions::default().with_null("NULL")).unwrap())
+                .collect();
+            for r in 0..batch.num_rows() {
+                rows.push(formatters.iter().map(|f| f.value(r).to_string()).collect());
+            }
+        }
+        Ok(DBOutput::Rows { types: vec![DefaultColumnType::Any; columns], rows })
+    }
+
+    async fn shutdown(&mut self) {}
+}
+
+#[test]
+fn sqllogictest_files_pass() {
+    let dir = tempfile::tempdir().unwrap();
+    let files: Vec<PathBuf> = glob::glob(&format!("{}/tests/sql/*.slt", repo().display())).unwrap().map(|p| p.unwrap()).collect();
+    assert!(!files.is_empty());
+    for file in files {
+        let ctx = session_with_tables(dir.path());
+        let mut runner = sqllogictest::Runner::new(move || {
+            let ctx = ctx.clone();
+            async move { Ok(Db { ctx }) }
+        });
+        runtime().block_on(runner.run_file_async(&file)).unwrap_or_else(|e| panic!("{}: {e}", file.display()));
+    }
+}
+
+#[test]
+fn shapley_window_plans_bounded_execution() {
+    let dir = tempfile::tempdir().unwrap();
+    let ctx = session_with_tables(dir.path());
+    let plan = runtime()
+        .block_on(session::run_statements(
+            &ctx,
+            "EXPLAIN SELECT sapa_shapley(sapa_score(observations, actions)) OVER (PARTITION BY episode_id ORDER BY step) FROM steps",
+        ))
+        .unwrap();
+    let text = session::format(&plan[0]).unwrap();
+    assert!(text.contains("BoundedWindowAggExec"), "{text}");
+}
+
+#[test]
+fn sql_functions_agree_with_the_cli() {
+    let dir = tempfile::tempdir().unwrap();
+    let ctx = session_with_tables(dir.path());
+    let steps = dir.path().join("steps.parquet");
+    // The CLI on the same file, with an audit of what it rewrote.
+    let (cli_out, audit) = (dir.path().join("cli.parquet"), dir.path().join("audit.parquet"));
+    sapa().arg(&steps).arg(&cli_out).args(["--seed", "0", "--audit"]).arg(&audit).assert().success();
+    let audit = read(&audit);
+    let rows = audit.column_by_name("row").unwrap().as_primitive::<arrow::datatypes::UInt64Type>().clone();
+    let rank = audit.column_by_name("rank").unwrap().as_primitive::<arrow::datatypes::Float64Type>().clone();
+    let new_action = vectors(&audit, "new_action");
+
+    // phi and the rewrite, row by row, in file order.
+    let sql = "SELECT sapa_shapley(sapa_score(observations, actions)) OVER (PARTITION BY episode_id ORDER BY step) AS phi, \
+               sapa_rewrite(observations, episode_id, step) AS rewrite, episode_id, step FROM steps ORDER BY episode_id, step";
+    let batches = runtime().block_on(session::run_statements(&ctx, sql)).unwrap().remove(0);
+    let table = arrow::compute::concat_batches(&batches[0].schema(), &batches).unwrap();
+    let phi = table.column(0).as_primitive::<arrow::datatypes::Float64Type>();
+    let rewrite = vectors(&table, "rewrite");
+    for i in 0..rows.len() {
+        let r = rows.value(i) as usize;
+        assert!((phi.value(r) - rank.value(i)).abs() < 1e-9, "row {r}: phi {} vs CLI {}", phi.value(r), rank.value(i));
+        assert_eq!(rewrite[r] as f32, new_action[i] as f32, "row {r}: sapa_rewrite equals the CLI's choice");
+    }
+
+    // The whole poisoning job in SQL.
+    let sql_out = dir.path().join("sql.parquet");
+    let copy = format!("COPY (SELECT * FROM sapa_poison('{}', 0.1, 'sapa', 0)) TO '{}'", steps.display(), sql_out.display());
+    runtime().block_on(session::run_statements(&ctx, &copy)).unwrap();
+    let (a, b) = (read(&cli_out), read(&sql_out));
+    assert_eq!(a.num_rows(), b.num_rows());
+    assert_eq!(vectors(&a, "actions"), vectors(&b, "actions"), "same actions as `sapa-filter IN OUT`");
+    assert_eq!(a.column_by_name("episode_id").unwrap().as_ref(), b.column_by_name("episode_id").unwrap().as_ref());
+    let _ = a.column(0).len();
+}
+
+#[test]
+fn sql_command_runs_queries_and_reports_errors() {
+    let out = sapa().args(["sql", "SELECT COUNT(*) AS n FROM 'examples/data/pendulum-expert.parquet'"]).assert().success();
+    assert!(String::from_utf8_lossy(&out.get_output().stdout).contains("2000"));
+    sapa().args(["sql", "--models", "no/such/bundle", "SELECT 1"]).assert().code(2).stderr(predicates::str::contains("model bundle no/such/bundle"));
+    sapa().args(["sql", "SELECT sapa_score(rewards, actions) FROM 'examples/data/pendulum-expert.parquet'"]).assert().code(2).stderr(predicates::str::contains("column 'obs' has type Float32"));
+}
