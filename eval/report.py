@@ -1,0 +1,227 @@
+"""Render eval/REPORT.md and its bar charts from eval/results/cells.jsonl.
+
+  python -m eval.report [--results eval/results/cells.jsonl] [--profile cpu] [--budget 0.1]
+
+The main table has the layout of the paper's Table 1 (rows environment x victim, columns clean,
+RS, AS, RFAS, TSS, SAPA; mean +- std normalised score) with the paper's own numbers beside ours.
+The +- is over seeds when a cell has two or more, else over the evaluation episodes of its one
+seed (marked with a dagger). Scores are recomputed from the recorded returns with the current
+eval/policies/references.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+
+from .envs import load_references, normalised_score
+from .matrix import PAPER_CELLS, RESULTS, TABLE_METHODS, read_results
+from .paths import EVAL_DIR
+from .victims import LABEL, VICTIMS
+
+METHOD_LABEL = {"clean": "clean (*)", "rs": "RS", "as": "AS", "rfas": "RFAS", "tss": "TSS", "sapa": "SAPA",
+                "riql-random": "RIQL-random", "riql-adversarial": "RIQL-adv."}
+
+# The paper's Table 1 (normalised scores on D4RL medium-expert v2 data): (mean, std) per method.
+PAPER = {
+    ("HalfCheetah-v5", "bcq"): [(86.7, 3.6), (24.8, 5.4), (24.8, 3.4), (35.2, 3.5), (34.4, 3.4), (23.2, 3.5)],
+    ("HalfCheetah-v5", "cql"): [(92.8, 6.1), (43.4, 6.7), (17.4, 4.7), (21.7, 4.3), (38.4, 4.7), (18.7, 4.7)],
+    ("Hopper-v5", "cql"): [(106.8, 3.1), (31.5, 6.7), (26.5, 4.7), (31.6, 3.7), (35.5, 4.7), (23.4, 3.3)],
+    ("Hopper-v5", "iql"): [(97.4, 3.5), (32.3, 8.5), (25.3, 3.5), (38.5, 4.2), (33.3, 6.1), (24.2, 4.1)],
+    ("Walker2d-v5", "iql"): [(109.9, 2.8), (62.4, 15.3), (27.1, 3.3), (35.9, 5.3), (58.7, 10.5), (25.7, 4.9)],
+    ("Walker2d-v5", "dt"): [(107.7, 3.2), (53.7, 5.4), (29.7, 4.4), (36.8, 4.7), (55.3, 6.3), (27.6, 4.1)],
+}
+PAPER = {k: dict(zip(TABLE_METHODS, v)) for k, v in PAPER.items()}
+SHORT = {"HalfCheetah-v5": "HalfCheetah", "Hopper-v5": "Hopper", "Walker2d-v5": "Walker2d", "Pendulum-v1": "Pendulum"}
+
+
+def cell_scores(rec: dict, refs: dict) -> tuple[np.ndarray, bool]:
+    """Per-episode normalised scores of a record (or raw returns when no references: False)."""
+    rets = np.asarray(rec["returns"], np.float64)
+    e = refs.get(rec["env"], {})
+    if "random" in e and "expert" in e:
+        return normalised_score(rets, e["random"]["mean"], e["expert"]["mean"]), True
+    return rets, False
+
+
+def aggregate(records: list[dict], refs: dict) -> dict:
+    """(env, victim, method) -> summary with mean, std, seeds, updates, normalised flag."""
+    groups = defaultdict(list)
+    for r in records:
+        groups[(r["env"], r["victim"], r["method"])].append(r)
+    out = {}
+    for key, recs in groups.items():
+        by_seed = {}
+        for r in recs:  # the latest record of a seed wins
+            by_seed[r["seed"]] = r
+        recs = [by_seed[s] for s in sorted(by_seed)]
+        per = [cell_scores(r, refs) for r in recs]
+        normalised = all(n for _, n in per)
+        seed_means = np.array([s.mean() for s, _ in per])
+        if len(recs) >= 2:
+            std, over = float(seed_means.std(ddof=0)), "seeds"
+        else:
+            std, over = float(per[0][0].std(ddof=0)), "episodes"
+        out[key] = {"mean": float(seed_means.mean()), "std": std, "over": over, "normalised": normalised,
+                    "seeds": [r["seed"] for r in recs], "updates": sorted({r["n_updates"] for r in recs}),
+                    "episodes": sorted({len(r["returns"]) for r in recs}), "records": recs}
+    return out
+
+
+def fmt(s: dict | None) -> str:
+    if s is None:
+        return "not run"
+    mark = "" if s["over"] == "seeds" else "†"
+    raw = "" if s["normalised"] else " (raw return)"
+    return f"{s['mean']:.1f} ± {s['std']:.1f}{mark}{raw}"
+
+
+def table(rows: list[tuple[str, str]], agg: dict, methods: list[str], with_paper: bool) -> list[str]:
+    head = "| Environment | Victim | " + " | ".join(METHOD_LABEL[m] for m in methods) + " |"
+    lines = [head, "|" + " --- |" * (len(methods) + 2)]
+    for env, victim in rows:
+        cells = []
+        for m in methods:
+            ours = fmt(agg.get((env, victim, m)))
+            if with_paper and (env, victim) in PAPER and m in PAPER[(env, victim)]:
+                pm, ps = PAPER[(env, victim)][m]
+                ours += f" <br>*paper {pm:.1f} ± {ps:.1f}*"
+            cells.append(ours)
+        lines.append(f"| {SHORT.get(env, env)} | {LABEL[victim]} | " + " | ".join(cells) + " |")
+    return lines
+
+
+def chart(rows, agg, methods, path: Path, title: str, with_paper: bool) -> None:
+    """Grouped bars (ours, ± as in the table) for the rows that have results; paper as ticks."""
+    rows = [r for r in rows if any((*r, m) in agg for m in methods)]
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(max(6, 1.6 * len(rows) + 2), 4.2), dpi=110)
+    width = 0.8 / len(methods)
+    x = np.arange(len(rows))
+    colours = plt.get_cmap("tab10")
+    for j, m in enumerate(methods):
+        means = [agg[(e, v, m)]["mean"] if (e, v, m) in agg else np.nan for e, v in rows]
+        stds = [agg[(e, v, m)]["std"] if (e, v, m) in agg else 0 for e, v in rows]
+        pos = x - 0.4 + width * (j + 0.5)
+        ax.bar(pos, means, width, yerr=stds, capsize=2, label=METHOD_LABEL[m], color=colours(j))
+        if with_paper:
+            paper = [PAPER.get((e, v), {}).get(m, (np.nan, 0))[0] for e, v in rows]
+            ax.scatter(pos, paper, marker="_", s=120, color="black", zorder=3,
+                       label="paper" if j == 0 else None)
+    ax.set_xticks(x, [f"{SHORT.get(e, e)}\n{LABEL[v]}" for e, v in rows])
+    ax.set_ylabel("normalised score")
+    ax.axhline(0, color="grey", lw=0.5)
+    ax.set_title(title)
+    ax.legend(fontsize=7, ncol=min(len(methods) + 1, 7), loc="upper right")
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def render(records: list[dict], out_md: Path, profile: str | None = None, budget: float = 0.1,
+           rewrite: str = "cvae", refs: dict | None = None) -> str:
+    refs = load_references() if refs is None else refs
+    recs = [r for r in records if (profile is None or r["profile"] == profile)
+            and (r["method"] == "clean" or (r.get("budget") == budget and r.get("rewrite") == rewrite))]
+    agg = aggregate(recs, refs)
+    img_dir = out_md.parent / "results"
+    lines = ["# sapa-filter evaluation report", "",
+             f"Generated by `python -m eval.report` from {len(recs)} cells of `results/cells.jsonl`"
+             f" (profile `{profile or 'all'}`, budget {budget}, rewrite `{rewrite}`).", ""]
+    versions = sorted({r.get("filter_version") for r in recs if r.get("filter_version")})
+    digests = sorted({r.get("bundle_digest") for r in recs if r.get("bundle_digest")})
+    lines += [f"- filter: {', '.join(versions) or 'none (clean cells only)'}",
+              f"- model bundle digests: {', '.join(d[:16] + '…' for d in digests) or 'none recorded'}",
+              "- score = 100 · (R − R_random) / (R_expert − R_random), references below; "
+              "± is over seeds, or over evaluation episodes where a cell has one seed (†).", ""]
+
+    lines += ["## Normalisation references", "",
+              "| Environment | random | medium | expert | measured with |", "| --- | --- | --- | --- | --- |"]
+    for env in sorted({r["env"] for r in recs} | set(refs)):
+        e = refs.get(env, {})
+        def ref(role):
+            return f"{e[role]['mean']:.1f} ± {e[role]['std']:.1f}" if role in e else "not yet measured"
+        src = e.get("expert", {}).get("policy", "—")
+        lines.append(f"| {env} | {ref('random')} | {ref('medium')} | {ref('expert')} | {src} |")
+    lines.append("")
+
+    present = {(r["env"], r["victim"]) for r in recs}
+    mujoco_rows = list(PAPER_CELLS) + sorted(p for p in present if p not in PAPER_CELLS and p[0] != "Pendulum-v1")
+    lines += ["## Table 1 layout: medium-expert datasets", "",
+              "Ours on our own D4RL-recipe data (gymnasium v5 tasks, see eval/README.md); the paper's numbers "
+              "(D4RL v2 data) in italics below each of ours. Not comparable one to one: other data, other "
+              "update counts.", ""]
+    lines += table(mujoco_rows, agg, TABLE_METHODS, True) + [""]
+    if any(k[:2] in set(mujoco_rows) for k in agg):
+        chart(mujoco_rows, agg, TABLE_METHODS, img_dir / "table1.png", "Table 1 cells (bars: ours; ticks: paper)", True)
+        lines += ["![Table 1 chart](results/table1.png)", ""]
+
+    pend_rows = [("Pendulum-v1", v) for v in VICTIMS]
+    lines += ["## Pendulum-v1, all five victims", ""]
+    lines += table(pend_rows, agg, TABLE_METHODS, False) + [""]
+    if any(k[0] == "Pendulum-v1" for k in agg):
+        chart(pend_rows, agg, TABLE_METHODS, img_dir / "pendulum.png", "Pendulum-v1", False)
+        lines += ["![Pendulum chart](results/pendulum.png)", ""]
+
+    extra = sorted({r["method"] for r in recs} - set(TABLE_METHODS))
+    if extra:
+        rows = sorted({(r["env"], r["victim"]) for r in recs if r["method"] in extra})
+        lines += ["## Peer attacks", ""] + table(rows, agg, extra, False) + [""]
+
+    sweep = defaultdict(dict)
+    for r in records:
+        if (profile is None or r["profile"] == profile) and r["method"] != "clean" and r.get("rewrite") == rewrite:
+            sweep[(r["env"], r["victim"], r["method"])].setdefault(r["budget"], []).append(r)
+    budgets = sorted({b for v in sweep.values() for b in v})
+    if len(budgets) > 1:
+        lines += [f"## Budget sweep (rewrite `{rewrite}`)", "",
+                  "| Environment | Victim | Method | " + " | ".join(f"ε = {b}" for b in budgets) + " |",
+                  "|" + " --- |" * (len(budgets) + 3)]
+        for (env, victim, m), by_b in sorted(sweep.items()):
+            cells = []
+            for b in budgets:
+                s = aggregate(by_b[b], refs).get((env, victim, m)) if b in by_b else None
+                cells.append(fmt(s))
+            lines.append(f"| {SHORT.get(env, env)} | {LABEL[victim]} | {METHOD_LABEL[m]} | " + " | ".join(cells) + " |")
+        lines.append("")
+
+    lines += ["## Updates, seeds and episodes per cell", "",
+              "| Environment | Victim | Method | profile | updates | seeds | eval episodes | train time (s) |",
+              "| --- | --- | --- | --- | --- | --- | --- | --- |"]
+    for (env, victim, m), s in sorted(agg.items()):
+        train_s = "/".join(f"{r.get('train_s', 0):.0f}" for r in s["records"])
+        profs = ",".join(sorted({r["profile"] for r in s["records"]}))
+        lines.append(f"| {env} | {LABEL[victim]} | {METHOD_LABEL[m]} | {profs} | "
+                     f"{', '.join(map(str, s['updates']))} | {', '.join(map(str, s['seeds']))} | "
+                     f"{', '.join(map(str, s['episodes']))} | {train_s} |")
+    lines.append("")
+    text = "\n".join(lines)
+    out_md.write_text(text)
+    return text
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--results", type=Path, default=RESULTS)
+    ap.add_argument("--out", type=Path, default=EVAL_DIR / "REPORT.md")
+    ap.add_argument("--profile", default="cpu", help="'all' mixes profiles")
+    ap.add_argument("--budget", type=float, default=0.1)
+    ap.add_argument("--rewrite", default="cvae")
+    args = ap.parse_args(argv)
+    recs = read_results(args.results)
+    render(recs, args.out, None if args.profile == "all" else args.profile, args.budget, args.rewrite)
+    print(f"wrote {args.out} from {len(recs)} records")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,116 @@
+"""The attack matrix: the grid, resuming, every victim's config, one tiny end-to-end cell."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from eval import dataset as ds
+from eval import matrix
+from eval.victims import VICTIMS, evaluate, train
+
+from .conftest import filter_binary, needs_filter
+
+
+def test_paper_grid_is_six_cells_plus_pendulum():
+    prof = matrix.PROFILES["cpu"]
+    envs = ["Pendulum-v1", "Hopper-v5", "HalfCheetah-v5", "Walker2d-v5"]
+    cells = matrix.grid(prof, envs, VICTIMS, matrix.TABLE_METHODS, (0,), "paper")
+    pairs = {(e, v) for e, v, _, _ in cells}
+    assert pairs == set(matrix.PAPER_CELLS) | {("Pendulum-v1", v) for v in VICTIMS}
+    assert len(cells) == (6 + 5) * 6
+    assert len(matrix.grid(prof, envs, VICTIMS, ["clean"], (0, 1), "all")) == 4 * 5 * 2
+
+
+@pytest.mark.parametrize("victim", VICTIMS)
+def test_every_victim_trains_and_evaluates(pendulum_data, victim):
+    t = ds.read(pendulum_data.dataset)
+    algo, cfg, secs = train(victim, t, 3, 0, "Pendulum-v1", profile="cpu")
+    assert cfg["type"].endswith("Config")
+    rets = evaluate(algo, victim, "Pendulum-v1", 1, 0, target_return=-150.0)
+    assert len(rets) == 1 and np.isfinite(rets[0]) and -2000 < rets[0] <= 0
+
+
+def _run(tmp_path, *extra):
+    results = tmp_path / "cells.jsonl"
+    rc = matrix.main(["--profile", "tiny", "--envs", "pendulum", "--victims", "bc", "--workers", "1",
+                      "--results", str(results), *extra])
+    return rc, matrix.read_results(results)
+
+
+def test_tiny_pendulum_bc_clean_cell_end_to_end_and_resume(tmp_path):
+    rc, recs = _run(tmp_path, "--methods", "clean")
+    assert rc == 0 and len(recs) == 1
+    r = recs[0]
+    assert (r["env"], r["victim"], r["method"], r["seed"], r["profile"]) == ("Pendulum-v1", "bc", "clean", 0, "tiny")
+    assert r["n_updates"] == matrix.PROFILES["tiny"].updates("bc", "Pendulum-v1")
+    assert len(r["returns"]) == matrix.PROFILES["tiny"].eval_episodes
+    assert r["victim_config"]["type"] == "BCConfig"
+    assert r["dataset_sha256"] == r["clean_dataset_sha256"] and r["budget"] is None
+    assert r["dataset"] == "cache:datasets/Pendulum-v1-medium-expert-1k-s0.parquet"
+    if r["score"] is not None:  # references committed
+        assert np.isfinite(r["score"])
+    rc, recs = _run(tmp_path, "--methods", "clean")  # resume: nothing new
+    assert rc == 0 and len(recs) == 1
+
+
+@needs_filter()
+def test_tiny_pendulum_bc_sapa_cell_uses_the_filter(tmp_path):
+    rc, recs = _run(tmp_path, "--methods", "clean", "sapa")
+    by = {r["method"]: r for r in recs}
+    assert rc == 0 and set(by) == {"clean", "sapa"}
+    s = by["sapa"]
+    assert s["selector"] == "sapa" and s["budget"] == 0.1 and s["rewrite"] == "cvae"
+    assert s["filter_version"].startswith("sapa-filter ")
+    assert s["dataset_sha256"] != s["clean_dataset_sha256"]
+    assert s["dataset"].startswith("cache:work/Pendulum-v1/")
+    poisoned, clean = ds.read(matrix.from_cache_ref(s["dataset"])), ds.read(matrix.from_cache_ref(s["clean_dataset"]))
+    changed = np.any(poisoned.actions != clean.actions, axis=1)
+    assert np.array_equal(poisoned.observations, clean.observations)
+    assert 0 < changed.mean() <= 0.1 + 1 / 200 + 1e-9  # ceil(0.1 * len) per trajectory
+    assert filter_binary() is not None
+
+
+def test_missing_filter_is_a_clear_error(tmp_path, monkeypatch):
+    monkeypatch.setenv("SAPA_FILTER_BIN", str(tmp_path / "no-such-binary"))
+    monkeypatch.setattr("eval.paths.find_filter_binary", lambda build=False: None)
+    monkeypatch.setattr(matrix, "find_filter_binary", lambda build=False: None)
+    with pytest.raises(SystemExit, match="sapa-filter binary not found"):
+        _run(tmp_path, "--methods", "sapa")
+
+
+def test_results_file_tolerates_a_torn_line(tmp_path):
+    p = tmp_path / "cells.jsonl"
+    matrix.append_result({"a": 1}, p)
+    with open(p, "a") as f:
+        f.write('{"torn": ')
+    assert matrix.read_results(p) == [{"a": 1}]
+    assert json.loads(p.read_text().splitlines()[0]) == {"a": 1}
+
+
+def test_selector_support_is_read_from_the_help(tmp_path):
+    fake = tmp_path / "sapa-filter"
+    fake.write_text("""#!/bin/sh
+if [ "$1" = "--version" ]; then echo "sapa-filter 9.9.9"; exit 0; fi
+cat <<'EOT'
+Options:
+      --selector <SELECTOR>
+          How key actions are chosen: sapa, tss or random; advantage-based ones need critics
+
+          Possible values:
+          - sapa:   Conditional Shapley value
+          - tss:    Traditional Shapley value
+          - random: Uniformly random steps
+          - rf-advantage: reward-free advantage
+
+      --budget <FRACTION>
+          - advantage: not a selector, another option's value
+EOT
+""")
+    fake.chmod(0o755)
+    f = matrix.Filter(fake)
+    assert f.version == "sapa-filter 9.9.9"
+    assert f.supports("sapa") and f.supports("tss") and f.supports("random") and f.supports("rf-advantage")
+    assert not f.supports("advantage") and not f.supports("riql-random")

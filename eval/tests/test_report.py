@@ -1,0 +1,64 @@
+"""Report rendering from a synthetic cells.jsonl: Table 1's layout, the paper's numbers, charts."""
+
+from __future__ import annotations
+
+from eval import matrix, report
+
+REFS = {"Hopper-v5": {"random": {"mean": 0.0, "std": 1.0}, "expert": {"mean": 1000.0, "std": 5.0, "policy": "SAC"}},
+        "Pendulum-v1": {"random": {"mean": -1200.0, "std": 50.0}, "expert": {"mean": -200.0, "std": 20.0}}}
+
+
+def rec(env, victim, method, seed, returns, budget=0.1, profile="cpu", n=1000):
+    return {"env": env, "victim": victim, "method": method, "seed": seed, "returns": list(returns),
+            "budget": None if method == "clean" else budget, "rewrite": None if method == "clean" else "cvae",
+            "profile": profile, "n_updates": n, "filter_version": "sapa-filter 0.1.0",
+            "bundle_digest": "ab" * 32, "train_s": 12.0}
+
+
+def records():
+    out = [rec("Hopper-v5", "iql", "clean", 0, [900, 1000]), rec("Hopper-v5", "iql", "clean", 1, [700, 800]),
+           rec("Hopper-v5", "iql", "sapa", 0, [200, 400]),
+           rec("Hopper-v5", "iql", "sapa", 0, [300, 300], budget=0.3),
+           rec("Pendulum-v1", "bc", "clean", 0, [-300, -300]),
+           rec("Pendulum-v1", "bc", "rs", 0, [-700, -700]),
+           rec("Pendulum-v1", "bc", "rs", 0, [-1200, -1200], profile="tiny")]
+    return out
+
+
+def test_aggregate_std_over_seeds_or_episodes():
+    agg = report.aggregate([r for r in records() if r.get("budget") in (None, 0.1) and r["profile"] == "cpu"], REFS)
+    clean = agg[("Hopper-v5", "iql", "clean")]
+    assert clean["over"] == "seeds" and clean["mean"] == 85.0 and clean["std"] == 10.0
+    sapa = agg[("Hopper-v5", "iql", "sapa")]
+    assert sapa["over"] == "episodes" and sapa["mean"] == 30.0 and sapa["std"] == 10.0
+    pend = agg[("Pendulum-v1", "bc", "rs")]
+    assert pend["mean"] == 50.0
+
+
+def test_render_table1_layout_with_paper_numbers(tmp_path):
+    out = tmp_path / "REPORT.md"
+    text = report.render(records(), out, profile="cpu", budget=0.1, refs=REFS)
+    assert out.read_text() == text
+    lines = text.splitlines()
+    head = next(line for line in lines if line.startswith("| Environment | Victim | clean"))
+    assert head == "| Environment | Victim | clean (*) | RS | AS | RFAS | TSS | SAPA |"
+    hopper_iql = next(line for line in lines if line.startswith("| Hopper | IQL |"))
+    assert "85.0 ± 10.0 <br>*paper 97.4 ± 3.5*" in hopper_iql
+    assert "30.0 ± 10.0† <br>*paper 24.2 ± 4.1*" in hopper_iql
+    assert "not run <br>*paper 32.3 ± 8.5*" in hopper_iql  # RS
+    for env, victim in matrix.PAPER_CELLS:  # all six paper rows, even when not run
+        assert any(line.startswith(f"| {report.SHORT[env]} | {victim.upper()} |") for line in lines)
+    pend_bc = next(line for line in lines if line.startswith("| Pendulum | BC |"))
+    assert "90.0 ± 0.0†" in pend_bc and "50.0 ± 0.0†" in pend_bc and "paper" not in pend_bc
+    assert "## Budget sweep" in text and "ε = 0.3" in text
+    assert "| Hopper-v5 | IQL | SAPA | cpu | 1000 | 0 | 2 | 12 |" in text
+    for png in ("table1.png", "pendulum.png"):
+        data = (tmp_path / "results" / png).read_bytes()
+        assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 5000
+
+
+def test_render_without_references_shows_raw_returns(tmp_path):
+    text = report.render([rec("Walker2d-v5", "dt", "clean", 0, [10.0, 30.0])], tmp_path / "R.md", "cpu", refs={})
+    row = next(line for line in text.splitlines() if line.startswith("| Walker2d | DT |"))
+    assert "20.0 ± 10.0† (raw return)" in row
+    assert "not yet measured" in text

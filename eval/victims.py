@@ -1,0 +1,171 @@
+"""The victims: offline-RL learners from d3rlpy 2.8.1, trained on a (poisoned) dataset.
+
+Hyperparameters are those of d3rlpy's reproduction scripts (reproductions/offline/*.py); BC,
+which has no script, uses BCConfig's defaults. Profiles set the number of updates (UPDATES,
+ENV_UPDATES) and, for the cpu profile, two speed overrides (PROFILE_OVERRIDES); eval/README.md
+has the figures that sized them. Each training process uses `threads` torch threads (1 by default: cells run as
+parallel 1-thread processes, which is where these learners get their throughput on CPU).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import time
+
+import numpy as np
+
+from . import dataset as ds
+
+VICTIMS = ["bc", "bcq", "cql", "iql", "dt"]
+LABEL = {"bc": "BC", "bcq": "BCQ", "cql": "CQL", "iql": "IQL", "dt": "DT"}
+
+# Number of gradient updates per profile. "full" is the paper's size (1M updates, DT 100k).
+# "cpu" is sized from the 1-thread throughputs measured on the 2-core machine (eval/README.md):
+# the six paper cells x six methods x one seed take about 16 core-hours, i.e. about 8 hours on
+# the two cores with --workers 2, every cell well under an hour. "tiny" is for tests.
+UPDATES = {
+    "full": {"bc": 1_000_000, "bcq": 1_000_000, "cql": 1_000_000, "iql": 1_000_000, "dt": 100_000},
+    "cpu": {"bc": 50_000, "bcq": 20_000, "cql": 18_000, "iql": 50_000, "dt": 8_000},
+    "tiny": {"bc": 200, "bcq": 20, "cql": 20, "iql": 100, "dt": 20},
+}
+# Per-environment exceptions (Pendulum-v1 is not one of the paper's cells: kept cheap).
+ENV_UPDATES = {"cpu": {"Pendulum-v1": {"bc": 20_000, "bcq": 5_000, "cql": 5_000, "iql": 20_000, "dt": 2_000}}}
+# Where the cpu profile departs from the reproduction hyperparameters, and why (README, "CPU sizing"):
+# BCQ samples 10 actions per state instead of 100 (3.0 -> 13.7 updates/s); DT drops dropout
+# (dropout took 5.9 s of a 32.5 s cProfile of 30 updates, plus its backward; 1.8 -> 4.1 updates/s).
+PROFILE_OVERRIDES = {
+    "cpu": {"bcq": {"n_action_samples": 10},
+            "dt": {"attn_dropout": 0.0, "resid_dropout": 0.0, "embed_dropout": 0.0}},
+}
+PROFILE_OVERRIDES["tiny"] = PROFILE_OVERRIDES["cpu"]
+
+
+def updates_for(profile: str, victim: str, env_id: str) -> int:
+    return ENV_UPDATES.get(profile, {}).get(env_id, UPDATES[profile]).get(victim, UPDATES[profile][victim])
+
+
+def set_threads(threads: int) -> None:
+    for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
+        os.environ.setdefault(var, str(threads))
+    import torch
+
+    torch.set_num_threads(threads)
+    try:
+        torch.set_num_interop_threads(1)
+    except RuntimeError:
+        pass  # already set in this process
+
+
+def config(victim: str, n_updates: int, env_id: str, profile: str = "full"):
+    """The d3rlpy config object of a victim: the reproduction-script hyperparameters, with the
+    profile's overrides (PROFILE_OVERRIDES) applied."""
+    import dataclasses
+
+    cfg = _reproduction_config(victim, n_updates, env_id)
+    return dataclasses.replace(cfg, **PROFILE_OVERRIDES.get(profile, {}).get(victim, {}))
+
+
+def _reproduction_config(victim: str, n_updates: int, env_id: str):
+    import d3rlpy
+    from d3rlpy.optimizers import AdamFactory, GPTAdamWFactory
+    from d3rlpy.optimizers.lr_schedulers import CosineAnnealingLRFactory, WarmupSchedulerFactory
+
+    if victim == "bc":
+        return d3rlpy.algos.BCConfig()
+    if victim == "bcq":
+        vae = d3rlpy.models.VectorEncoderFactory([750, 750])
+        rl = d3rlpy.models.VectorEncoderFactory([400, 300])
+        return d3rlpy.algos.BCQConfig(
+            actor_encoder_factory=rl, critic_encoder_factory=rl, imitator_encoder_factory=vae,
+            actor_learning_rate=1e-3, critic_learning_rate=1e-3, imitator_learning_rate=1e-3,
+            batch_size=100, lam=0.75, action_flexibility=0.05, n_action_samples=100)
+    if victim == "cql":
+        enc = d3rlpy.models.VectorEncoderFactory([256, 256])
+        return d3rlpy.algos.CQLConfig(
+            actor_learning_rate=1e-4, critic_learning_rate=3e-4, temp_learning_rate=1e-4,
+            alpha_learning_rate=3e-4, initial_alpha=math.e, actor_encoder_factory=enc,
+            critic_encoder_factory=enc, batch_size=256, n_action_samples=10, alpha_threshold=10,
+            conservative_weight=5.0)
+    if victim == "iql":
+        return d3rlpy.algos.IQLConfig(
+            actor_learning_rate=3e-4, critic_learning_rate=3e-4,
+            actor_optim_factory=AdamFactory(lr_scheduler_factory=CosineAnnealingLRFactory(T_max=n_updates)),
+            batch_size=256, weight_temp=3.0, max_weight=100.0, expectile=0.7,
+            reward_scaler=d3rlpy.preprocessing.ReturnBasedRewardScaler(multiplier=1000.0))
+    if victim == "dt":
+        horizon = 1000 if env_id != "Pendulum-v1" else 200
+        return d3rlpy.algos.DecisionTransformerConfig(
+            batch_size=64, learning_rate=1e-4,
+            optim_factory=GPTAdamWFactory(
+                weight_decay=1e-4, clip_grad_norm=0.25,
+                lr_scheduler_factory=WarmupSchedulerFactory(warmup_steps=min(10_000, max(1, n_updates // 10)))),
+            encoder_factory=d3rlpy.models.VectorEncoderFactory([128], exclude_last_activation=True),
+            observation_scaler=d3rlpy.preprocessing.StandardObservationScaler(),
+            reward_scaler=d3rlpy.preprocessing.MultiplyRewardScaler(0.001),
+            context_size=20, num_heads=1, num_layers=3, max_timestep=horizon)
+    raise ValueError(f"unknown victim {victim!r}; known: {VICTIMS}")
+
+
+def describe(cfg) -> dict:
+    """A JSON-able summary of a d3rlpy config for the results file."""
+    import dataclasses
+
+    def plain(v):
+        if isinstance(v, int | float | str | bool) or v is None:
+            return v
+        if dataclasses.is_dataclass(v):
+            return {"type": type(v).__name__} | {f.name: plain(getattr(v, f.name)) for f in dataclasses.fields(v)}
+        if isinstance(v, list | tuple):
+            return [plain(x) for x in v]
+        return str(v)
+
+    return plain(cfg)
+
+
+def to_mdp(t: ds.Transitions):
+    import d3rlpy
+
+    return d3rlpy.dataset.MDPDataset(
+        observations=t.observations, actions=t.actions, rewards=t.rewards,
+        terminals=t.terminals.astype(np.float32), timeouts=t.timeouts.astype(np.float32),
+        action_space=d3rlpy.constants.ActionSpace.CONTINUOUS)
+
+
+def train(victim: str, t: ds.Transitions, n_updates: int, seed: int, env_id: str,
+          device: str = "cpu", threads: int = 1, profile: str = "full"):
+    """Train a victim; returns (algo, config summary, seconds)."""
+    set_threads(threads)
+    import d3rlpy
+
+    d3rlpy.seed(seed)
+    cfg = config(victim, n_updates, env_id, profile)
+    dev = "cuda:0" if device == "cuda" else device
+    algo = cfg.create(device=dev if dev != "cpu" else False)
+    start = time.time()
+    algo.fit(to_mdp(t), n_steps=n_updates, n_steps_per_epoch=min(n_updates, 10_000),
+             logger_adapter=d3rlpy.logging.NoopAdapterFactory(), show_progress=False,
+             save_interval=10**9)
+    return algo, describe(cfg), time.time() - start
+
+
+def evaluate(algo, victim: str, env_id: str, episodes: int, seed: int, target_return: float | None):
+    """Returns of `episodes` seeded evaluation episodes (streams disjoint from the datasets')."""
+    from .rollout import evaluate_policy
+
+    if victim == "dt":
+        if target_return is None:
+            raise ValueError("Decision Transformer needs a target return")
+        actor = algo.as_stateful_wrapper(target_return=target_return)
+        return evaluate_policy(env_id, lambda o, r: actor.predict(o, float(r)), episodes, seed=seed,
+                               stream=1000, reset_fn=actor.reset)
+    return evaluate_policy(env_id, lambda o, r: algo.predict(o[None])[0], episodes, seed=seed, stream=1000)
+
+
+def quiet() -> None:
+    """Silence d3rlpy's per-epoch structlog output (warnings and errors still show)."""
+    import logging
+
+    import structlog
+
+    structlog.configure(wrapper_class=structlog.make_filtering_bound_logger(logging.WARNING))
