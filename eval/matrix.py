@@ -62,7 +62,8 @@ PROFILES = {
     # Small models, few steps: the filter's defaults are sized for real data, not for tests.
     "tiny": Profile("tiny", {e: 1_000 for e in ENVS}, (0,), 2,
                     ("--scorer-steps", "200", "--cvae-steps", "200", "--scorer-hidden", "32,32",
-                     "--cvae-hidden", "32,32", "--threads", "1")),
+                     "--cvae-hidden", "32,32", "--critic-steps", "200", "--critic-hidden", "32,32",
+                     "--threads", "1")),
 }
 
 
@@ -148,15 +149,18 @@ class Filter:
             raise RuntimeError(f"sapa-filter failed ({r.returncode}): {' '.join(cmd)}\n" + "\n".join(tail))
 
     def fit(self, data: Path, expert: Path, out: Path, seed: int, env_id: str, extra: list[str] = ()) -> Path:
-        """`sapa-filter fit`, with the environment's action bounds (not the data's extremes)."""
-        if not (out / "bundle.json").exists():
+        """`sapa-filter fit`, with the environment's action bounds (not the data's extremes), and
+        the critics of the baselines AS, RFAS and riql-adversarial (`--critic both`). A cached
+        bundle without critics is refitted."""
+        if not (out / "bundle.json").exists() or not (out / "critic-reward.onnx").exists():
             from .envs import make_env
 
             space = make_env(env_id).action_space
             bounds = ["--action-low", ",".join(f"{x:g}" for x in space.low),
                       "--action-high", ",".join(f"{x:g}" for x in space.high)]
             self.run(["fit", "--dataset", str(data), "--expert", str(expert), "--out", str(out),
-                      "--seed", str(seed), *bounds, *extra], out.parent / f"{out.name}.log")
+                      "--seed", str(seed), *bounds, "--critic", "both", "--force", *extra],
+                     out.parent / f"{out.name}.log")
         return out
 
     def poison(self, data: Path, out: Path, bundle: Path, selector: str, budget: float, seed: int,
