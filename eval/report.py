@@ -103,7 +103,7 @@ def chart(rows, agg, methods, path: Path, title: str, with_paper: bool) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(max(6, 1.6 * len(rows) + 2), 4.2), dpi=110)
+    fig, ax = plt.subplots(figsize=(max(6, 1.6 * len(rows) + 2), 4.6), dpi=110)
     width = 0.8 / len(methods)
     x = np.arange(len(rows))
     colours = plt.get_cmap("tab10")
@@ -120,7 +120,8 @@ def chart(rows, agg, methods, path: Path, title: str, with_paper: bool) -> None:
     ax.set_ylabel("normalised score")
     ax.axhline(0, color="grey", lw=0.5)
     ax.set_title(title)
-    ax.legend(fontsize=7, ncol=min(len(methods) + 1, 7), loc="upper right")
+    ax.legend(fontsize=7, ncol=min(len(methods) + 1, 7), loc="upper center", bbox_to_anchor=(0.5, -0.18),
+              frameon=False)
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path)
