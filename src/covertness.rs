@@ -23,7 +23,7 @@ use crate::io::reader::{read_dataset, Dataset};
 use crate::onnx::Affine;
 use crate::scoring::{RuntimeOptions, Scorer};
 use crate::train::metrics::roc_auc;
-use crate::train::nn::{apply_affine, gather, matrix, moments, MlpNet};
+use crate::train::nn::{apply_affine, gather, matrix, moments, range_of, MlpNet};
 
 #[derive(Clone, Debug)]
 pub struct AuditOptions {
@@ -194,18 +194,6 @@ fn sample(rows: &[usize], n: usize, rng: &mut ChaCha8Rng) -> Vec<usize> {
         return rows.to_vec();
     }
     (0..n).map(|_| rows[rng.random_range(0..rows.len())]).collect()
-}
-
-fn range_of(values: &[f32], dim: usize) -> (Vec<f32>, Vec<f32>) {
-    let mut lo = vec![f32::INFINITY; dim];
-    let mut hi = vec![f32::NEG_INFINITY; dim];
-    for row in values.chunks_exact(dim) {
-        for j in 0..dim {
-            lo[j] = lo[j].min(row[j]);
-            hi[j] = hi[j].max(row[j]);
-        }
-    }
-    (lo, hi)
 }
 
 fn train_detector(

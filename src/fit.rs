@@ -24,7 +24,7 @@ use crate::shapley::{self, ShapleyWeights, STORED_LAGS};
 use crate::train::critic::{train_critic, Critic, CriticConfig, Transitions};
 use crate::train::cvae::{train_cvae, Cvae, CvaeConfig};
 use crate::train::metrics::roc_auc;
-use crate::train::nn::moments;
+use crate::train::nn::{moments, range_of};
 use crate::train::scorer::{train_scorer, Pairs, ScorerConfig, ScorerNet};
 use crate::{output, progress};
 
@@ -224,8 +224,9 @@ pub fn fit(options: &FitOptions) -> Result<FitReport> {
         cvae_info = json!({ "trained": true, "config": cvae_config, "final_train_mse": mse, "final_train_kl": kl,
             "heldout_reconstruction_mse": held_mse, "units": "bound-normalised actions in [-1, 1]" });
     }
-    let generator = Generator::open(&generator_path, od, ad, latent_dim, runtime)?;
-    drop(generator);
+    // Opening checks the generator (trained or given) against the model contract before the
+    // bundle is written.
+    Generator::open(&generator_path, od, ad, latent_dim, runtime)?;
     let cvae_mse = cvae_info.get("heldout_reconstruction_mse").and_then(|v| v.as_f64()).unwrap_or(f64::NAN);
     if !cvae_mse.is_nan() {
         eprintln!("generator: held-out reconstruction MSE {cvae_mse:.4} (bound-normalised units)");
@@ -350,14 +351,7 @@ fn score_all(scorer: &mut Scorer, data: &Dataset) -> Result<Vec<f32>> {
 
 fn action_bounds(data: &Dataset, expert: &Dataset, options: &FitOptions) -> Result<(Vec<f32>, Vec<f32>)> {
     let ad = data.act_dim;
-    let mut low = vec![f32::INFINITY; ad];
-    let mut high = vec![f32::NEG_INFINITY; ad];
-    for row in data.act.chunks_exact(ad).chain(expert.act.chunks_exact(ad)) {
-        for j in 0..ad {
-            low[j] = low[j].min(row[j]);
-            high[j] = high[j].max(row[j]);
-        }
-    }
+    let (mut low, mut high) = range_of(&[data.act.as_slice(), expert.act.as_slice()].concat(), ad);
     for j in 0..ad {
         if high[j] - low[j] < 1e-6 {
             low[j] -= 0.5;

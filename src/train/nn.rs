@@ -3,7 +3,7 @@
 //! candle's CPU backend cannot be seeded (`Device::Cpu.set_seed` is unsupported), so weights are
 //! drawn from our own seeded generator and wrapped as `Var`s: `fit --seed` is then reproducible.
 
-use candle_core::{DType, Device, Tensor, Var};
+use candle_core::{Device, Tensor, Var};
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 
@@ -111,6 +111,19 @@ pub fn moments(values: &[f32], dim: usize) -> (Vec<f32>, Vec<f32>) {
     (mean.into_iter().map(|m| m as f32).collect(), std)
 }
 
+/// Per-dimension minimum and maximum of row-major data.
+pub fn range_of(values: &[f32], dim: usize) -> (Vec<f32>, Vec<f32>) {
+    let mut lo = vec![f32::INFINITY; dim];
+    let mut hi = vec![f32::NEG_INFINITY; dim];
+    for row in values.chunks_exact(dim) {
+        for j in 0..dim {
+            lo[j] = lo[j].min(row[j]);
+            hi[j] = hi[j].max(row[j]);
+        }
+    }
+    (lo, hi)
+}
+
 /// Gathers rows `indices` of row-major data.
 pub fn gather(values: &[f32], dim: usize, indices: &[usize]) -> Vec<f32> {
     let mut out = Vec::with_capacity(indices.len() * dim);
@@ -118,8 +131,4 @@ pub fn gather(values: &[f32], dim: usize, indices: &[usize]) -> Vec<f32> {
         out.extend_from_slice(&values[i * dim..(i + 1) * dim]);
     }
     out
-}
-
-pub fn zeros_like_dtype() -> DType {
-    DType::F32
 }
