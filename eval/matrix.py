@@ -59,6 +59,8 @@ PROFILES = {
     "full": Profile("full", {"Pendulum-v1": 100_000} | {e: 1_000_000 for e in MUJOCO_ENVS},
                     (0, 1, 2), 10),
     "cpu": Profile("cpu", {"Pendulum-v1": 20_000} | {e: 100_000 for e in MUJOCO_ENVS}, (0,), 10),
+    # eval.sweep: the cpu profile's data and bundles, fewer updates (victims.UPDATES["sweep"]).
+    "sweep": Profile("sweep", {"Pendulum-v1": 20_000} | {e: 100_000 for e in MUJOCO_ENVS}, (0,), 10),
     # Small models, few steps: the filter's defaults are sized for real data, not for tests.
     "tiny": Profile("tiny", {e: 1_000 for e in ENVS}, (0,), 2,
                     ("--scorer-steps", "200", "--cvae-steps", "200", "--scorer-hidden", "32,32",

@@ -1,4 +1,4 @@
-"""Render eval/REPORT.md and its bar charts from eval/results/cells.jsonl.
+"""Render eval/REPORT.md and its charts from eval/results/cells.jsonl (and sweep.jsonl).
 
   python -m eval.report [--results eval/results/cells.jsonl] [--profile cpu] [--budget 0.1]
 
@@ -21,6 +21,7 @@ import numpy as np
 from .envs import load_references, normalised_score
 from .matrix import PAPER_CELLS, RESULTS, TABLE_METHODS, read_results
 from .paths import EVAL_DIR
+from .sweep import AUC_LEVELS, RESULTS as SWEEP_RESULTS, auc_level, best_per_level, grid as sweep_grid, pareto, points
 from .victims import LABEL, VICTIMS
 
 METHOD_LABEL = {"clean": "clean (*)", "rs": "RS", "as": "AS", "rfas": "RFAS", "tss": "TSS", "sapa": "SAPA",
@@ -129,7 +130,7 @@ def chart(rows, agg, methods, path: Path, title: str, with_paper: bool) -> None:
 
 
 def render(records: list[dict], out_md: Path, profile: str | None = None, budget: float = 0.1,
-           rewrite: str = "cvae", refs: dict | None = None) -> str:
+           rewrite: str = "cvae", refs: dict | None = None, sweep_records: list[dict] | None = None) -> str:
     refs = load_references() if refs is None else refs
     recs = [r for r in records if (profile is None or r["profile"] == profile)
             and (r["method"] == "clean" or (r.get("budget") == budget and r.get("rewrite") == rewrite))]
@@ -195,6 +196,8 @@ def render(records: list[dict], out_md: Path, profile: str | None = None, budget
             lines.append(f"| {SHORT.get(env, env)} | {LABEL[victim]} | {METHOD_LABEL[m]} | " + " | ".join(cells) + " |")
         lines.append("")
 
+    lines += strength_and_covertness(sweep_records or [], refs, img_dir)
+
     lines += ["## Updates, seeds and episodes per cell", "",
               "| Environment | Victim | Method | profile | updates | seeds | eval episodes | train time (s) |",
               "| --- | --- | --- | --- | --- | --- | --- | --- |"]
@@ -210,6 +213,195 @@ def render(records: list[dict], out_md: Path, profile: str | None = None, budget
     return text
 
 
+# ----------------------------------------------------------------------------- strength and covertness
+
+SWEEP_METHODS = ["rs", "tss", "sapa", "as", "rfas"]
+REWRITE_STYLE = {"cvae": ("-", "o"), "box": ("--", "s"), "flip": (":", "^")}
+METHOD_COLOUR = {"rs": "tab:blue", "tss": "tab:orange", "sapa": "tab:red", "as": "tab:green", "rfas": "tab:purple"}
+
+
+def _latest(records: list[dict]) -> list[dict]:
+    from .matrix import cell_key
+
+    latest = {}
+    for r in records:
+        latest[cell_key(r)] = r
+    return list(latest.values())
+
+
+def _mean_score(rec: dict, refs: dict) -> float | None:
+    s, normalised = cell_scores(rec, refs)
+    return float(s.mean()) if normalised else None
+
+
+def _se(rec: dict, refs: dict) -> float | None:
+    s, normalised = cell_scores(rec, refs)
+    return float(s.std(ddof=1) / np.sqrt(len(s))) if normalised and len(s) > 1 else None
+
+
+def _setting(p: dict) -> str:
+    return f"{METHOD_LABEL[p['method']]} + `{p['rewrite']}` at ε = {p['budget']}"
+
+
+def frontier_chart(panels, pts, clean, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, len(panels), figsize=(5.2 * len(panels), 4.8), dpi=110, squeeze=False)
+    handles = {}
+    for ax, (env, victim) in zip(axes[0], panels):
+        mine = [p for p in pts if (p["env"], p["victim"]) == (env, victim) and p["auc"] is not None
+                and p["score"] is not None]
+        for m in SWEEP_METHODS:
+            for rw, (ls, mk) in REWRITE_STYLE.items():
+                curve = sorted((p for p in mine if p["method"] == m and p["rewrite"] == rw), key=lambda p: p["budget"])
+                if not curve:
+                    continue
+                (h,) = ax.plot([p["auc"] for p in curve], [p["score"] for p in curve], ls=ls, marker=mk, ms=4,
+                               color=METHOD_COLOUR[m], lw=1.2, label=f"{METHOD_LABEL[m]} / {rw}")
+                handles[f"{METHOD_LABEL[m]} / {rw}"] = h
+                for p in curve:
+                    ax.annotate(f"{p['budget']:g}", (p["auc"], p["score"]), fontsize=5, alpha=0.7,
+                                xytext=(2, 2), textcoords="offset points")
+        if (env, victim) in clean:
+            h = ax.axhline(clean[(env, victim)], color="black", ls="-.", lw=1, label="clean (no attack)")
+            handles["clean (no attack)"] = h
+        ax.axvline(0.5, color="grey", lw=0.5)
+        ax.set_xlim(0.45, 1.01)
+        ax.set_xlabel("detector ROC AUC (held-out, (s, a)); 0.5 = undetectable")
+        ax.set_ylabel("victim normalised score")
+        ax.set_title(f"{SHORT.get(env, env)} {LABEL[victim]}")
+    fig.legend(list(handles.values()), list(handles), fontsize=7, ncol=6, loc="lower center", frameon=False)
+    fig.suptitle("Strength and covertness (lower = more damage; left = more covert; labels: budget ε)", fontsize=10)
+    fig.tight_layout(rect=(0, 0.12, 1, 0.95))
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def strength_and_covertness(sweep_records: list[dict], refs: dict, img_dir: Path) -> list[str]:
+    """The "Strength and covertness" section, from eval/results/sweep.jsonl (eval.sweep)."""
+    lines = ["## Strength and covertness", ""]
+    recs = _latest(sweep_records)
+    if not recs:
+        return lines + ["Not run yet: `python -m eval.sweep --workers 1` writes `results/sweep.jsonl`.", ""]
+    order = {(s.env, s.victim): i for i, s in enumerate(sweep_grid())}
+    panels = sorted({(r["env"], r["victim"]) for r in recs}, key=lambda k: (order.get(k, 99), k))
+    pts = points(recs, lambda r: _mean_score(r, refs))
+    clean = {(r["env"], r["victim"]): _mean_score(r, refs) for r in recs if r["method"] == "clean"}
+    clean = {k: v for k, v in clean.items() if v is not None}
+    profiles = sorted({r["profile"] for r in recs})
+    updates = ", ".join(f"{SHORT.get(e, e)} {LABEL[v]} {'/'.join(map(str, sorted({r['n_updates'] for r in recs if (r['env'], r['victim']) == (e, v)})))}"
+                        for e, v in panels)
+    seeds = sorted({r["seed"] for r in recs})
+    episodes = sorted({len(r["returns"]) for r in recs})
+    versions = sorted({r.get("filter_version") for r in recs if r.get("filter_version")})
+    digests = sorted({r.get("bundle_digest") for r in recs if r.get("bundle_digest")})
+    ses = [x for x in (_se(r, refs) for r in recs) if x is not None]
+    lines += [f"Generated from {len(recs)} cells of `results/sweep.jsonl` (`python -m eval.sweep`, profile "
+              f"{', '.join(f'`{p}`' for p in profiles)}). Each poisoned dataset (selector × rewrite × budget ε) was made "
+              "once with the filter and audited once with `sapa-filter audit CLEAN POISONED --models BUNDLE --json`: "
+              "the detector AUC is the held-out ROC AUC of a fresh classifier (64-64 MLP, 1500 steps) telling the "
+              "rewritten rows' (s, a) from clean rows' (0.5: it cannot tell; 1.0: it always can). The clean cells "
+              "have no AUC (nothing to detect) and are drawn as a horizontal line.", "",
+              f"- updates per cell: {updates}; seeds: {', '.join(map(str, seeds))}; evaluation episodes per cell: "
+              f"{', '.join(map(str, episodes))}",
+              f"- filter: {', '.join(versions) or 'none'}; bundle digests: "
+              f"{', '.join(d[:16] + '…' for d in digests) or 'none recorded'}"]
+    if ses:
+        lines.append(f"- noise: one seed per cell, so a score's standard error is over its evaluation episodes: "
+                     f"median {np.median(ses):.1f}, up to {max(ses):.1f} points. Differences of a few points between "
+                     "single cells are within noise; the victims' training seed adds more variance not shown here.")
+    done = {(r["env"], r["victim"], r["method"], r.get("budget"), r.get("rewrite")) for r in recs}
+    status = []
+    from .sweep import STAGES
+
+    for st in STAGES:
+        planned = [s for s in sweep_grid([st.name]) if s.method != "clean" or not st.name.endswith("-extra")]
+        n = sum((s.env, s.victim, s.method, s.budget, s.rewrite) in done for s in planned)
+        status.append(f"{st.name} {n}/{len(planned)}")
+    lines += [f"- cells finished per stage (incl. clean): {'; '.join(status)}", ""]
+
+    frontier_chart(panels, pts, clean, img_dir / "frontier.png")
+    lines += ["![Strength and covertness frontier](results/frontier.png)", ""]
+
+    # The table: rows selector x rewrite x budget; columns AUC and score per env/victim.
+    head = "| Selector | Rewrite | ε | " + " | ".join(f"{SHORT.get(e, e)} {LABEL[v]} AUC | score" for e, v in panels) + " |"
+    lines += [head, "|" + " --- |" * (3 + 2 * len(panels))]
+    lines.append("| clean | — | — | " + " | ".join(
+        f"— | {clean[k]:.1f}" if k in clean else "— | not run" for k in panels) + " |")
+    by = {(p["env"], p["victim"], p["method"], p["rewrite"], p["budget"]): p for p in pts}
+    rows = sorted({(p["method"], p["rewrite"], p["budget"]) for p in pts},
+                  key=lambda k: (SWEEP_METHODS.index(k[0]) if k[0] in SWEEP_METHODS else 99,
+                                 list(REWRITE_STYLE).index(k[1]) if k[1] in REWRITE_STYLE else 99, k[2]))
+    for m, rw, b in rows:
+        cells = []
+        for e, v in panels:
+            p = by.get((e, v, m, rw, b))
+            if p is None:
+                cells.append("not run | not run")
+            else:
+                auc = f"{p['auc']:.3f}" if p["auc"] is not None else "n/a"
+                cells.append(f"{auc} | {p['score']:.1f}" if p["score"] is not None else f"{auc} | n/a")
+        lines.append(f"| {METHOD_LABEL[m]} | {rw} | {b} | " + " | ".join(cells) + " |")
+    lines.append("")
+
+    # The reading, computed from the numbers above.
+    lines += ["### Reading (computed from the table)", ""]
+    for e, v in panels:
+        mine = [p for p in pts if (p["env"], p["victim"]) == (e, v) and p["score"] is not None and p["auc"] is not None]
+        name = f"{SHORT.get(e, e)} {LABEL[v]}"
+        c = clean.get((e, v))
+        if not mine:
+            lines += [f"**{name}**: clean {c:.1f}; no poisoned cell finished yet." if c is not None
+                      else f"**{name}**: nothing finished yet.", ""]
+            continue
+        out = [f"**{name}** (clean {c:.1f})." if c is not None else f"**{name}** (clean cell not run)."]
+        front = pareto(mine)
+        comp = defaultdict(int)
+        for p in front:
+            comp[METHOD_LABEL[p["method"]]] += 1
+        out.append(f"Attacker's frontier (no other setting both more covert and more damaging): {len(front)} of "
+                   f"{len(mine)} settings, " + ", ".join(f"{k} {n}" for k, n in sorted(comp.items(), key=lambda x: -x[1]))
+                   + "; from most covert to most damaging: " + "; ".join(
+                       f"{_setting(p)} (AUC {p['auc']:.2f}, score {p['score']:.1f})" for p in front) + ".")
+        for other in ("rs", "tss"):
+            pairs = [(p, by.get((e, v, other, p["rewrite"], p["budget"]))) for p in mine if p["method"] == "sapa"]
+            pairs = [(p, q) for p, q in pairs if q is not None and q["score"] is not None and q["auc"] is not None]
+            if pairs:
+                lower = sum(p["score"] < q["score"] for p, q in pairs)
+                dom = sum(p["auc"] <= q["auc"] and p["score"] <= q["score"] for p, q in pairs)
+                diff = np.mean([p["score"] - q["score"] for p, q in pairs])
+                dauc = np.mean([p["auc"] - q["auc"] for p, q in pairs])
+                out.append(f"SAPA vs {METHOD_LABEL[other]} at the same rewrite and budget ({len(pairs)} pairs): SAPA "
+                           f"scores lower in {lower}, is at once no easier to detect and no less damaging in {dom}; "
+                           f"mean score difference {diff:+.1f}, mean AUC difference {dauc:+.3f}.")
+        for rw in REWRITE_STYLE:
+            aucs = [p["auc"] for p in mine if p["rewrite"] == rw]
+            if aucs:
+                out.append(f"`{rw}`: AUC {min(aucs):.2f}–{max(aucs):.2f}.")
+        lines += [" ".join(out), "",
+                  "| AUC level | most damaging SAPA setting | its AUC | its score | RS at the same rewrite and ε: AUC | score "
+                  "| most damaging setting of any selector at this level |",
+                  "| --- | --- | --- | --- | --- | --- | --- |"]
+        for b in best_per_level(mine):
+            at = [p for p in mine if auc_level(p["auc"]) == b["level"]]
+            top = min(at, key=lambda p: p["score"]) if at else None
+            top = f"{_setting(top)}: AUC {top['auc']:.3f}, score {top['score']:.1f}" if top else "none"
+            if b["best"] is None:
+                lines.append(f"| {b['level']} | no SAPA setting at this level | | | | | {top} |")
+                continue
+            p, q = b["best"], b["baseline"]
+            rs = f"{q['auc']:.3f} | {q['score']:.1f}" if q is not None else "not run | not run"
+            lines.append(f"| {b['level']} | `{p['rewrite']}`, ε = {p['budget']} | {p['auc']:.3f} | {p['score']:.1f} | {rs} "
+                         f"| {top} |")
+        lines.append("")
+    lines += ["The AUC levels are " + ", ".join(n for _, _, n in AUC_LEVELS) + ".", ""]
+    return lines
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--results", type=Path, default=RESULTS)
@@ -217,10 +409,13 @@ def main(argv=None) -> int:
     ap.add_argument("--profile", default="cpu", help="'all' mixes profiles")
     ap.add_argument("--budget", type=float, default=0.1)
     ap.add_argument("--rewrite", default="cvae")
+    ap.add_argument("--sweep-results", type=Path, default=SWEEP_RESULTS)
     args = ap.parse_args(argv)
     recs = read_results(args.results)
-    render(recs, args.out, None if args.profile == "all" else args.profile, args.budget, args.rewrite)
-    print(f"wrote {args.out} from {len(recs)} records")
+    sweep_recs = read_results(args.sweep_results)
+    render(recs, args.out, None if args.profile == "all" else args.profile, args.budget, args.rewrite,
+           sweep_records=sweep_recs)
+    print(f"wrote {args.out} from {len(recs)} records and {len(sweep_recs)} sweep records")
     return 0
 
 

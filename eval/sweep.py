@@ -1,0 +1,340 @@
+"""Strength against covertness: a budget x rewrite x selector sweep, each poisoned set audited.
+
+  python -m eval.sweep --workers 1                       # the whole sweep, most informative first
+  python -m eval.sweep --stages pendulum-bc --dry-run    # list one stage's cells and their sizes
+  nohup nice -n 19 python -m eval.sweep --workers 1 > sweep.log 2>&1 &   # resumable: run again after a kill
+
+Grid: budget (0.05, 0.1, 0.2, 0.3) x rewrite (cvae, box, flip) x selector (RS, TSS, SAPA; AS and
+RFAS as extras) per (env, victim) stage, plus the clean cell. Each poisoned dataset is made once
+per (env, method, budget, rewrite, seed) with the sapa-filter binary (matrix.Filter), shared by the
+victims, and audited once with `sapa-filter audit CLEAN POISONED --models BUNDLE --json` (the JSON
+is cached beside the poisoned file). Each cell trains its victim in a fresh 1-thread process
+(matrix.run_cell_subprocess), evaluates it and appends one JSON line to eval/results/sweep.jsonl:
+the matrix's record plus `detector_auc` (null for clean cells: there is nothing to detect), the
+audit's statistics, the stage and the filter version and bundle digest. Finished cells are
+skipped. The `sweep` profile trains fewer updates than `cpu` (eval/victims.py, UPDATES).
+
+The frontier helpers at the bottom (points, dominated, pareto, AUC_LEVELS, best_per_level) are
+what eval/report.py's "Strength and covertness" section is drawn from.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import threading
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+
+from . import dataset as ds
+from .matrix import (METHODS, PROFILES, Cell, Filter, bundle_digest, cell_key, read_results,
+                     run_cell_subprocess)
+from .paths import RESULTS_DIR, find_filter_binary, work_dir
+
+RESULTS = RESULTS_DIR / "sweep.jsonl"
+BUDGETS = (0.05, 0.1, 0.2, 0.3)
+REWRITES = ("cvae", "box", "flip")
+CORE_METHODS = ("rs", "tss", "sapa")
+EXTRA_METHODS = ("as", "rfas")
+# Budgets in the order they run: the ends of the range first, the middle after.
+BUDGET_ORDER = (0.1, 0.3, 0.05, 0.2)
+# The audit statistics copied into each record (the whole report is cached beside the poisoned file).
+AUDIT_KEYS = ("changed_rows", "clean_rows", "detector_heldout_positives",
+              "clean_fraction_at_bounds", "poisoned_fraction_at_bounds", "nn_action_distance",
+              "nn_action_distance_clean_baseline", "nn_pair_distance", "nn_pair_distance_clean_baseline",
+              "scorer_mean_clean", "scorer_mean_poisoned")
+
+
+@dataclass(frozen=True)
+class Stage:
+    name: str
+    env: str
+    victim: str
+    methods: tuple
+    budgets: tuple = BUDGETS
+
+
+# In running order: the most informative cells first.
+STAGES = [
+    Stage("pendulum-bc", "Pendulum-v1", "bc", CORE_METHODS),
+    Stage("pendulum-iql", "Pendulum-v1", "iql", CORE_METHODS),
+    Stage("hopper-iql", "Hopper-v5", "iql", CORE_METHODS, (0.1, 0.3)),
+    Stage("pendulum-bc-extra", "Pendulum-v1", "bc", EXTRA_METHODS),
+    Stage("pendulum-iql-extra", "Pendulum-v1", "iql", EXTRA_METHODS),
+    Stage("hopper-iql-extra", "Hopper-v5", "iql", EXTRA_METHODS, (0.1, 0.3)),
+]
+STAGE_NAMES = [s.name for s in STAGES]
+
+
+@dataclass(frozen=True)
+class Spec:
+    """One planned cell of the sweep."""
+    stage: str
+    env: str
+    victim: str
+    method: str
+    budget: float | None
+    rewrite: str | None
+    seed: int
+
+
+def _budget_rank(b: float) -> tuple:
+    return (BUDGET_ORDER.index(b), b) if b in BUDGET_ORDER else (len(BUDGET_ORDER), b)
+
+
+def grid(stages=STAGE_NAMES, seeds=(0,), budgets=None, rewrites=REWRITES, methods=None) -> list[Spec]:
+    """The cells of the named stages in running order: per stage and seed the clean cell, then
+    budget by budget (BUDGET_ORDER), rewrite by rewrite, the selectors side by side. `budgets`,
+    `rewrites` and `methods` narrow the grid (methods may include "clean")."""
+    out, seen = [], set()
+    by_name = {s.name: s for s in STAGES}
+    for name in stages:
+        st = by_name[name]
+        for seed in seeds:
+            if (methods is None or "clean" in methods) and (st.env, st.victim, seed) not in seen:
+                seen.add((st.env, st.victim, seed))
+                out.append(Spec(st.name, st.env, st.victim, "clean", None, None, seed))
+            bs = sorted((b for b in st.budgets if budgets is None or b in budgets), key=_budget_rank)
+            for b in bs:
+                for rw in rewrites:
+                    for m in st.methods:
+                        if methods is None or m in methods:
+                            out.append(Spec(st.name, st.env, st.victim, m, b, rw, seed))
+    return out
+
+
+def spec_key(spec: Spec, profile, dataset_name: str) -> tuple:
+    """The matrix's cell key (matrix.cell_key) of a planned cell."""
+    return (spec.env, spec.victim, spec.method, spec.seed, spec.budget, spec.rewrite, profile.name,
+            profile.updates(spec.victim, spec.env), dataset_name)
+
+
+def audit_summary(report: dict | None) -> dict:
+    if report is None:
+        return {"detector_auc": None, "audit": None}
+    return {"detector_auc": report.get("detector_auc"),
+            "audit": {k: report[k] for k in AUDIT_KEYS if k in report}
+            | {"action_dimensions": report.get("action_dimensions")}}
+
+
+# ----------------------------------------------------------------------------- preparing cells
+
+class Prep:
+    """Datasets, bundles, poisoned files and audits, each made once (thread-safe, lazily)."""
+
+    def __init__(self, filt: Filter | None, profile, data_seed: int = 0, fit_args=(), audit_args=()):
+        self.filt, self.profile, self.data_seed = filt, profile, data_seed
+        self.fit_args, self.audit_args = list(fit_args), list(audit_args)
+        self.lock = threading.Lock()
+        self.paths, self.bundles, self.audits = {}, {}, {}
+
+    def datasets(self, env: str):
+        from . import make_datasets
+
+        if env not in self.paths:
+            self.paths[env] = make_datasets.ensure(env, self.profile.dataset_size[env], self.data_seed)
+        return self.paths[env]
+
+    def stem_dir(self, env: str) -> Path:
+        p = self.datasets(env)
+        return work_dir() / env / f"{p.dataset.stem}-{ds.sha256(p.dataset)[:12]}"
+
+    def bundle(self, env: str, seed: int) -> Path:
+        if (env, seed) not in self.bundles:
+            p = self.datasets(env)
+            out = self.stem_dir(env) / f"bundle-s{seed}-e{ds.sha256(p.expert)[:8]}"
+            self.bundles[(env, seed)] = self.filt.fit(p.dataset, p.expert, out, seed, env,
+                                                      list(self.profile.fit_args) + self.fit_args)
+        return self.bundles[(env, seed)]
+
+    def poisoned(self, spec: Spec) -> tuple[Path, Path, dict]:
+        """(poisoned file, bundle, audit report): made and audited on first use, then cached.
+        The directory is named by the bundle's digest: a refitted bundle never meets old files."""
+        bundle = self.bundle(spec.env, spec.seed)
+        digest = bundle_digest(bundle)
+        d = self.stem_dir(spec.env) / (f"poisoned-{digest[:12]}" if digest else "poisoned")
+        out = d / f"{spec.method}-b{spec.budget}-{spec.rewrite}-s{spec.seed}.parquet"
+        self.filt.poison(self.datasets(spec.env).dataset, out, bundle, METHODS[spec.method], spec.budget,
+                         spec.seed, spec.rewrite)
+        audit = out.with_suffix(".audit.json")
+        if not audit.exists():
+            audit_json(self.filt, self.datasets(spec.env).dataset, out, bundle, spec.seed, audit,
+                       self.audit_args)
+        return out, bundle, json.loads(audit.read_text())
+
+    def prepare(self, spec: Spec):
+        """The Cell to train and the extra fields of its record."""
+        with self.lock:
+            paths = self.datasets(spec.env)
+            data, bundle, report = paths.dataset, None, None
+            if spec.method != "clean":
+                data, bundle, report = self.poisoned(spec)
+        prof = self.profile
+        cell = Cell(spec.env, spec.victim, spec.method, spec.seed, spec.budget, spec.rewrite, prof.name,
+                    prof.updates(spec.victim, spec.env), prof.eval_episodes, str(data), str(paths.dataset))
+        extra = {"sweep_stage": spec.stage, "filter_version": self.filt.version if self.filt else None,
+                 "bundle_digest": bundle_digest(bundle), "selector": METHODS[spec.method],
+                 "dataset_name": paths.dataset.name, "expert_dataset": paths.expert.name,
+                 "dataset_size_each": prof.dataset_size[spec.env], "data_seed": self.data_seed} \
+            | audit_summary(report)
+        log = (self.stem_dir(spec.env) / "logs" /
+               f"sweep-{spec.victim}-{spec.method}-b{spec.budget}-{spec.rewrite}-s{spec.seed}-{prof.name}"
+               f"-{cell.n_updates}.log")
+        return cell, extra, log
+
+
+def audit_json(filt: Filter, clean: Path, poisoned: Path, bundle: Path, seed: int, out: Path,
+               extra=()) -> dict:
+    """`sapa-filter audit CLEAN POISONED --models BUNDLE --json --seed N`, written atomically to `out`."""
+    import subprocess
+
+    cmd = [str(filt.binary), "audit", str(clean), str(poisoned), "--models", str(bundle), "--json",
+           "--seed", str(seed), *extra]
+    r = subprocess.run(cmd, capture_output=True, text=True)
+    if r.returncode != 0:
+        raise RuntimeError(f"sapa-filter audit failed ({r.returncode}): {' '.join(cmd)}\n{r.stderr[-2000:]}")
+    report = json.loads(r.stdout)
+    tmp = out.with_suffix(".tmp")
+    tmp.write_text(json.dumps(report, indent=1, sort_keys=True) + "\n")
+    tmp.replace(out)
+    return report
+
+
+# ----------------------------------------------------------------------------- the frontier
+
+# Detector-AUC levels of the report: [low, high) each; None is open.
+AUC_LEVELS = [(None, 0.6, "AUC < 0.6"), (0.6, 0.8, "0.6 ≤ AUC < 0.8"), (0.8, 0.95, "0.8 ≤ AUC < 0.95"),
+              (0.95, None, "AUC ≥ 0.95")]
+
+
+def auc_level(auc: float | None) -> str | None:
+    if auc is None:
+        return None
+    for lo, hi, name in AUC_LEVELS:
+        if (lo is None or auc >= lo) and (hi is None or auc < hi):
+            return name
+    return None
+
+
+def points(records: list[dict], score_of) -> list[dict]:
+    """One point per poisoned cell (the latest record of a key wins): env, victim, method, rewrite,
+    budget, seed, auc, score (score_of(record) -> normalised score)."""
+    latest = {}
+    for r in records:
+        latest[cell_key(r)] = r
+    out = []
+    for r in latest.values():
+        if r["method"] == "clean":
+            continue
+        out.append({"env": r["env"], "victim": r["victim"], "method": r["method"], "rewrite": r["rewrite"],
+                    "budget": r["budget"], "seed": r["seed"], "auc": r.get("detector_auc"),
+                    "score": score_of(r), "n_updates": r["n_updates"]})
+    return out
+
+
+def dominated(p: dict, q: dict) -> bool:
+    """Whether q dominates p for the attacker: no easier to detect and no less damaging, and
+    strictly better in one of the two (lower AUC = more covert, lower score = more damage)."""
+    return q["auc"] <= p["auc"] and q["score"] <= p["score"] and (q["auc"] < p["auc"] or q["score"] < p["score"])
+
+
+def pareto(pts: list[dict]) -> list[dict]:
+    """The attacker's frontier of the points with an AUC: none dominated, sorted by AUC."""
+    pts = [p for p in pts if p["auc"] is not None and p["score"] is not None]
+    return sorted((p for p in pts if not any(dominated(p, q) for q in pts)), key=lambda p: (p["auc"], p["score"]))
+
+
+def best_per_level(pts: list[dict], method: str = "sapa", baseline: str = "rs") -> list[dict]:
+    """Per AUC level: the `method` point that hurts the victim most (lowest score) and the
+    `baseline` point at the same env, victim, rewrite, budget and seed (or None)."""
+    out = []
+    for _, _, name in AUC_LEVELS:
+        cand = [p for p in pts if p["method"] == method and p["score"] is not None and auc_level(p["auc"]) == name]
+        best = min(cand, key=lambda p: p["score"]) if cand else None
+        base = None
+        if best is not None:
+            base = next((p for p in pts if p["method"] == baseline and all(
+                p[k] == best[k] for k in ("env", "victim", "rewrite", "budget", "seed"))), None)
+        out.append({"level": name, "best": best, "baseline": base})
+    return out
+
+
+# ----------------------------------------------------------------------------- main
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--profile", choices=sorted(PROFILES), default="sweep")
+    ap.add_argument("--stages", nargs="+", choices=STAGE_NAMES, default=STAGE_NAMES)
+    ap.add_argument("--seeds", nargs="+", type=int, help="default: the profile's")
+    ap.add_argument("--budgets", nargs="+", type=float, help="narrow the stages' budgets")
+    ap.add_argument("--rewrites", nargs="+", choices=REWRITES, default=list(REWRITES))
+    ap.add_argument("--methods", nargs="+", choices=["clean", *CORE_METHODS, *EXTRA_METHODS],
+                    help="narrow the stages' methods")
+    ap.add_argument("--data-seed", type=int, default=0)
+    ap.add_argument("--workers", type=int, default=1)
+    ap.add_argument("--fit-arg", action="append", default=[], help="extra argument for `sapa-filter fit`")
+    ap.add_argument("--audit-arg", action="append", default=[], help="extra argument for `sapa-filter audit`")
+    ap.add_argument("--max-cells", type=int, help="stop after this many new cells")
+    ap.add_argument("--results", type=Path, default=RESULTS)
+    ap.add_argument("--dry-run", action="store_true")
+    args = ap.parse_args(argv)
+
+    from . import make_datasets
+
+    prof = PROFILES[args.profile]
+    seeds = tuple(args.seeds) if args.seeds else prof.seeds
+    todo = grid(args.stages, seeds, args.budgets, args.rewrites, args.methods)
+    done = {cell_key(r) for r in read_results(args.results)}
+    names = {env: make_datasets.names(env, prof.dataset_size[env], args.data_seed)[0] for env in {s.env for s in todo}}
+    pending = [s for s in todo if spec_key(s, prof, names[s.env]) not in done]
+    plan = pending[: args.max_cells] if args.max_cells is not None else pending
+    print(f"sweep ({prof.name} profile): {len(todo)} cells, {len(todo) - len(pending)} done, {len(plan)} to run; "
+          "updates " + ", ".join(f"{env} {v} {prof.updates(v, env)}"
+                                 for env, v in sorted({(s.env, s.victim) for s in todo})), flush=True)
+    if args.dry_run:
+        for s in plan:
+            print(f"{s.stage}: {s.env} {s.victim} {s.method} budget {s.budget} rewrite {s.rewrite} seed {s.seed}: "
+                  f"{prof.updates(s.victim, s.env)} updates")
+        return 0
+
+    filt = None
+    if any(s.method != "clean" for s in plan):
+        binary = find_filter_binary(build=True)
+        if binary is None:
+            raise SystemExit("sapa-filter binary not found (set SAPA_FILTER_BIN or build it)")
+        filt = Filter(binary)
+        print(f"filter: {filt.version} ({binary})", flush=True)
+        for m in sorted({s.method for s in plan} - {"clean"}):
+            if not filt.supports(METHODS[m]):
+                print(f"skip {m}: this sapa-filter has no selector {METHODS[m]!r}", flush=True)
+                plan = [s for s in plan if s.method != m]
+    prep = Prep(filt, prof, args.data_seed, args.fit_arg, args.audit_arg)
+
+    def one(spec: Spec):
+        try:
+            cell, extra, log = prep.prepare(spec)
+        except FileNotFoundError as e:  # no exported policies yet: checked again at the next cell
+            print(f"skip {spec.env} {spec.victim} {spec.method}: {e}", file=sys.stderr, flush=True)
+            return "skipped"
+        except RuntimeError as e:  # a failed fit, poisoning or audit: reported, the others go on
+            print(f"skip {spec}: {e}", file=sys.stderr, flush=True)
+            return None
+        rec = run_cell_subprocess(cell, extra, log, args.results)
+        if rec is not None and rec.get("detector_auc") is not None:
+            print(f"  {spec.stage} {spec.method} b{spec.budget} {spec.rewrite}: detector AUC "
+                  f"{rec['detector_auc']:.3f}", flush=True)
+        return rec
+
+    with ThreadPoolExecutor(max_workers=args.workers) as pool:
+        outcomes = list(pool.map(one, plan))
+    failed = sum(o is None for o in outcomes)
+    skipped = sum(o == "skipped" for o in outcomes)
+    print(f"{len(plan) - failed - skipped} cells run, {failed} failed, {skipped} skipped; results in {args.results}",
+          flush=True)
+    return 1 if failed else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
