@@ -158,8 +158,9 @@ class Filter:
             from .envs import make_env
 
             space = make_env(env_id).action_space
-            bounds = ["--action-low", ",".join(f"{x:g}" for x in space.low),
-                      "--action-high", ",".join(f"{x:g}" for x in space.high)]
+            # `--flag=VALUE`: a list starting with a minus ("-1,-1,-1") would read as a flag.
+            bounds = ["--action-low=" + ",".join(f"{x:g}" for x in space.low),
+                      "--action-high=" + ",".join(f"{x:g}" for x in space.high)]
             self.run(["fit", "--dataset", str(data), "--expert", str(expert), "--out", str(out),
                       "--seed", str(seed), *bounds, "--critic", "both", "--force", *extra],
                      out.parent / f"{out.name}.log")
