@@ -41,7 +41,7 @@ EXTRA_METHODS = ("as", "rfas")
 # Budgets in the order they run: the ends of the range first, the middle after.
 BUDGET_ORDER = (0.1, 0.3, 0.05, 0.2)
 # The audit statistics copied into each record (the whole report is cached beside the poisoned file).
-AUDIT_KEYS = ("changed_rows", "clean_rows", "detector_heldout_positives",
+AUDIT_KEYS = ("audit_seed", "audit_degenerate_seeds", "changed_rows", "clean_rows", "detector_heldout_positives",
               "clean_fraction_at_bounds", "poisoned_fraction_at_bounds", "nn_action_distance",
               "nn_action_distance_clean_baseline", "nn_pair_distance", "nn_pair_distance_clean_baseline",
               "scorer_mean_clean", "scorer_mean_poisoned")
@@ -159,7 +159,8 @@ class Prep:
         self.filt.poison(self.datasets(spec.env).dataset, out, bundle, METHODS[spec.method], spec.budget,
                          spec.seed, spec.rewrite)
         audit = out.with_suffix(".audit.json")
-        if not audit.exists():
+        if not audit.exists() or ("audit_seed" not in json.loads(audit.read_text())
+                                  and degenerate(json.loads(audit.read_text()))):
             audit_json(self.filt, self.datasets(spec.env).dataset, out, bundle, spec.seed, audit,
                        self.audit_args)
         return out, bundle, json.loads(audit.read_text())
@@ -185,17 +186,41 @@ class Prep:
         return cell, extra, log
 
 
+AUDIT_TRIES = 3
+
+
+def degenerate(report: dict) -> bool:
+    """An audit whose detector AUC is missing, NaN or exactly 0.0. Exactly 0.0 over thousands of
+    held-out pairs is what `roc_auc` returns when every detector score is NaN (the positives sort
+    first): the detector's training diverged (seen on Hopper-v5 box rewrites at seed 0), not a
+    perfectly inverted detector."""
+    auc = report.get("detector_auc")
+    return auc is None or auc != auc or auc == 0.0
+
+
 def audit_json(filt: Filter, clean: Path, poisoned: Path, bundle: Path, seed: int, out: Path,
                extra=()) -> dict:
-    """`sapa-filter audit CLEAN POISONED --models BUNDLE --json --seed N`, written atomically to `out`."""
+    """`sapa-filter audit CLEAN POISONED --models BUNDLE --json --seed N`, written atomically to
+    `out`. A degenerate result (see `degenerate`) is retried with the detector seeds N+1, N+2; the
+    report then carries `audit_seed` (the seed whose result it is) and `audit_degenerate_seeds`."""
     import subprocess
 
-    cmd = [str(filt.binary), "audit", str(clean), str(poisoned), "--models", str(bundle), "--json",
-           "--seed", str(seed), *extra]
-    r = subprocess.run(cmd, capture_output=True, text=True)
-    if r.returncode != 0:
-        raise RuntimeError(f"sapa-filter audit failed ({r.returncode}): {' '.join(cmd)}\n{r.stderr[-2000:]}")
-    report = json.loads(r.stdout)
+    failed = []
+    for s in range(seed, seed + AUDIT_TRIES):
+        cmd = [str(filt.binary), "audit", str(clean), str(poisoned), "--models", str(bundle), "--json",
+               "--seed", str(s), *extra]
+        r = subprocess.run(cmd, capture_output=True, text=True)
+        if r.returncode != 0:
+            raise RuntimeError(f"sapa-filter audit failed ({r.returncode}): {' '.join(cmd)}\n{r.stderr[-2000:]}")
+        report = json.loads(r.stdout)
+        if not degenerate(report):
+            break
+        failed.append(s)
+        print(f"audit of {poisoned.name} with detector seed {s}: AUC {report.get('detector_auc')} "
+              "(diverged detector), retrying with another seed", file=sys.stderr, flush=True)
+    report = report | {"audit_seed": s, "audit_degenerate_seeds": failed}
+    if degenerate(report):
+        report["detector_auc"] = None  # not a measurement: recorded as missing
     tmp = out.with_suffix(".tmp")
     tmp.write_text(json.dumps(report, indent=1, sort_keys=True) + "\n")
     tmp.replace(out)

@@ -139,3 +139,24 @@ def test_report_section_from_synthetic_sweep(tmp_path):
     assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 5000
     empty = report.render([], tmp_path / "R2.md", profile="cpu", refs=refs, sweep_records=[])
     assert "Not run yet: `python -m eval.sweep" in empty
+
+
+def test_a_diverged_detector_is_retried_with_other_seeds(tmp_path):
+    fake = tmp_path / "sapa-filter"
+    fake.write_text(textwrap.dedent("""\
+        #!/bin/sh
+        if [ "$1" = "--version" ]; then echo "sapa-filter 9.9.9"; exit 0; fi
+        seed=0; while [ $# -gt 0 ]; do [ "$1" = "--seed" ] && seed="$2"; shift; done
+        echo "$seed" >> "$(dirname "$0")/seeds.log"
+        case "$(cat "$(dirname "$0")/mode")$seed" in ok2) echo '{"detector_auc": 0.77}' ;; *) echo '{"detector_auc": 0.0}' ;; esac
+        """))
+    fake.chmod(0o755)
+    (tmp_path / "mode").write_text("ok")
+    f = matrix.Filter(fake)
+    rep = sweep.audit_json(f, tmp_path / "c", tmp_path / "p", tmp_path / "b", 0, tmp_path / "a.json")
+    assert rep["detector_auc"] == 0.77 and rep["audit_seed"] == 2 and rep["audit_degenerate_seeds"] == [0, 1]
+    assert json.loads((tmp_path / "a.json").read_text()) == rep
+    (tmp_path / "mode").write_text("never")
+    rep = sweep.audit_json(f, tmp_path / "c", tmp_path / "p", tmp_path / "b", 5, tmp_path / "a.json")
+    assert rep["detector_auc"] is None and rep["audit_degenerate_seeds"] == [5, 6, 7]
+    assert sweep.degenerate({"detector_auc": float("nan")}) and not sweep.degenerate({"detector_auc": 0.51})
