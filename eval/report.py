@@ -243,13 +243,13 @@ def _setting(p: dict) -> str:
     return f"{METHOD_LABEL[p['method']]} + `{p['rewrite']}` at ε = {p['budget']}"
 
 
-def frontier_chart(panels, pts, clean, path: Path) -> None:
+def frontier_chart(panels, pts, clean, path: Path, clean_se: dict | None = None) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, len(panels), figsize=(5.2 * len(panels), 4.8), dpi=110, squeeze=False)
+    fig, axes = plt.subplots(1, len(panels), figsize=(max(9.0, 5.2 * len(panels)), 5.2), dpi=110, squeeze=False)
     handles = {}
     for ax, (env, victim) in zip(axes[0], panels):
         mine = [p for p in pts if (p["env"], p["victim"]) == (env, victim) and p["auc"] is not None
@@ -266,16 +266,25 @@ def frontier_chart(panels, pts, clean, path: Path) -> None:
                     ax.annotate(f"{p['budget']:g}", (p["auc"], p["score"]), fontsize=5, alpha=0.7,
                                 xytext=(2, 2), textcoords="offset points")
         if (env, victim) in clean:
-            h = ax.axhline(clean[(env, victim)], color="black", ls="-.", lw=1, label="clean (no attack)")
+            c = clean[(env, victim)]
+            h = ax.axhline(c, color="black", ls="-.", lw=1, label="clean (no attack)")
             handles["clean (no attack)"] = h
-        ax.axvline(0.5, color="grey", lw=0.5)
-        ax.set_xlim(0.45, 1.01)
+            se = (clean_se or {}).get((env, victim))
+            if se:
+                h = ax.axhspan(c - 2 * se, c + 2 * se, color="grey", alpha=0.15, lw=0, label="clean ± 2 s.e.")
+                handles["clean ± 2 s.e. (episodes)"] = h
+        aucs = [p["auc"] for p in mine]
+        lo = max(0.45, min(aucs) - 0.03) if aucs else 0.45  # zoomed to the data
+        if lo < 0.5:
+            ax.axvline(0.5, color="grey", lw=0.5)
+        ax.set_xlim(lo, 1.005)
         ax.set_xlabel("detector ROC AUC (held-out, (s, a)); 0.5 = undetectable")
         ax.set_ylabel("victim normalised score")
         ax.set_title(f"{SHORT.get(env, env)} {LABEL[victim]}")
-    fig.legend(list(handles.values()), list(handles), fontsize=7, ncol=6, loc="lower center", frameon=False)
-    fig.suptitle("Strength and covertness (lower = more damage; left = more covert; labels: budget ε)", fontsize=10)
-    fig.tight_layout(rect=(0, 0.12, 1, 0.95))
+    fig.legend(list(handles.values()), list(handles), fontsize=7, ncol=5, loc="lower center", frameon=False)
+    fig.suptitle("Strength and covertness: lower = more damage, left = more covert; point labels: budget ε; "
+                 "x axis zoomed to the data", fontsize=9)
+    fig.tight_layout(rect=(0, 0.16, 1, 0.95))
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path)
     plt.close(fig)
@@ -324,7 +333,8 @@ def strength_and_covertness(sweep_records: list[dict], refs: dict, img_dir: Path
         status.append(f"{st.name} {n}/{len(planned)}")
     lines += [f"- cells finished per stage (incl. clean): {'; '.join(status)}", ""]
 
-    frontier_chart(panels, pts, clean, img_dir / "frontier.png")
+    clean_se = {(r["env"], r["victim"]): _se(r, refs) for r in recs if r["method"] == "clean"}
+    frontier_chart(panels, pts, clean, img_dir / "frontier.png", clean_se)
     lines += ["![Strength and covertness frontier](results/frontier.png)", ""]
 
     # The table: rows selector x rewrite x budget; columns AUC and score per env/victim.
