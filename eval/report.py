@@ -391,7 +391,16 @@ def strength_and_covertness(sweep_records: list[dict], refs: dict, img_dir: Path
         for rw in REWRITE_STYLE:
             aucs = [p["auc"] for p in mine if p["rewrite"] == rw]
             if aucs:
-                out.append(f"`{rw}`: AUC {min(aucs):.2f}–{max(aucs):.2f}.")
+                sc = [p["score"] for p in mine if p["rewrite"] == rw]
+                out.append(f"`{rw}` ({len(aucs)} settings): AUC {min(aucs):.2f}–{max(aucs):.2f}, "
+                           f"score {min(sc):.1f}–{max(sc):.1f}.")
+        sel = []
+        for m in SWEEP_METHODS:
+            sc = [p["score"] for p in mine if p["method"] == m]
+            if sc:
+                sel.append(f"{METHOD_LABEL[m]} {np.mean(sc):.1f} (AUC {np.mean([p['auc'] for p in mine if p['method'] == m]):.3f}, "
+                           f"{len(sc)} settings)")
+        out.append("Mean score over each selector's finished settings: " + ", ".join(sel) + ".")
         lines += [" ".join(out), "",
                   "| AUC level | most damaging SAPA setting | its AUC | its score | RS at the same rewrite and ε: AUC | score "
                   "| most damaging setting of any selector at this level |",
