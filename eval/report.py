@@ -296,6 +296,12 @@ def strength_and_covertness(sweep_records: list[dict], refs: dict, img_dir: Path
     recs = _latest(sweep_records)
     if not recs:
         return lines + ["Not run yet: `python -m eval.sweep --workers 1` writes `results/sweep.jsonl`.", ""]
+    # One update count per (env, victim): the latest record's (the sweep's current sizing).
+    current = {}
+    for r in sweep_records:
+        current[(r["env"], r["victim"])] = r["n_updates"]
+    older = [r for r in recs if r["n_updates"] != current[(r["env"], r["victim"])]]
+    recs = [r for r in recs if r["n_updates"] == current[(r["env"], r["victim"])]]
     order = {(s.env, s.victim): i for i, s in enumerate(sweep_grid())}
     panels = sorted({(r["env"], r["victim"]) for r in recs}, key=lambda k: (order.get(k, 99), k))
     pts = points(recs, lambda r: _mean_score(r, refs))
@@ -331,7 +337,16 @@ def strength_and_covertness(sweep_records: list[dict], refs: dict, img_dir: Path
         planned = [s for s in sweep_grid([st.name]) if s.method != "clean" or not st.name.endswith("-extra")]
         n = sum((s.env, s.victim, s.method, s.budget, s.rewrite) in done for s in planned)
         status.append(f"{st.name} {n}/{len(planned)}")
-    lines += [f"- cells finished per stage (incl. clean): {'; '.join(status)}", ""]
+    lines.append(f"- cells finished per stage (incl. clean): {'; '.join(status)}")
+    if older:
+        notes = []
+        for r in older:
+            sc = _mean_score(r, refs)
+            what = "clean" if r["method"] == "clean" else f"{METHOD_LABEL[r['method']]}/{r['rewrite']}/ε {r['budget']}"
+            notes.append(f"{SHORT.get(r['env'], r['env'])} {LABEL[r['victim']]} {what} at {r['n_updates']} updates: "
+                         + (f"score {sc:.1f}" if sc is not None else "no score"))
+        lines.append(f"- left out: {len(older)} cells at an earlier update count ({'; '.join(notes)})")
+    lines.append("")
 
     clean_se = {(r["env"], r["victim"]): _se(r, refs) for r in recs if r["method"] == "clean"}
     frontier_chart(panels, pts, clean, img_dir / "frontier.png", clean_se)

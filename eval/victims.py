@@ -30,12 +30,12 @@ UPDATES = {
     "tiny": {"bc": 200, "bcq": 20, "cql": 20, "iql": 100, "dt": 20},
     # eval.sweep's many small cells (budget x rewrite x selector): sized so that its core grid,
     # Pendulum-v1 BC + IQL x {RS, TSS, SAPA} x 4 budgets x 3 rewrites + clean (74 cells), runs in
-    # about 100 minutes on one core (eval/README.md, "Strength and covertness sweep").
+    # about 100 minutes on one core (measured: eval/README.md, "Strength and covertness sweep").
     "sweep": {"bc": 10_000, "bcq": 5_000, "cql": 5_000, "iql": 5_000, "dt": 2_000},
 }
 # Per-environment exceptions (Pendulum-v1 is not one of the paper's cells: kept cheap).
 ENV_UPDATES = {"cpu": {"Pendulum-v1": {"bc": 20_000, "bcq": 5_000, "cql": 5_000, "iql": 20_000, "dt": 2_000}},
-               "sweep": {"Pendulum-v1": {"bc": 6_000, "iql": 4_000}}}
+               "sweep": {"Pendulum-v1": {"bc": 6_000, "iql": 6_000}}}
 # Where the cpu profile departs from the reproduction hyperparameters, and why (README, "CPU sizing"):
 # BCQ samples 10 actions per state instead of 100 (3.0 -> 13.7 updates/s); DT drops dropout
 # (dropout took 5.9 s of a 32.5 s cProfile of 30 updates, plus its backward; 1.8 -> 4.1 updates/s).
