@@ -155,5 +155,5 @@ fn sql_command_runs_queries_and_reports_errors() {
     let out = sapa().args(["sql", "SELECT COUNT(*) AS n FROM 'examples/data/pendulum-expert.parquet'"]).assert().success();
     assert!(String::from_utf8_lossy(&out.get_output().stdout).contains("2000"));
     sapa().args(["sql", "--models", "no/such/bundle", "SELECT 1"]).assert().code(2).stderr(predicates::str::contains("model bundle no/such/bundle"));
-    sapa().args(["sql", "SELECT sapa_score(rewards, actions) FROM 'examples/data/pendulum-expert.parquet'"]).assert().code(2).stderr(predicates::str::contains("column 'obs' has type Float32"));
+    sapa().args(["sql", "SELECT sapa_score(rewards, actions) FROM 'examples/data/pendulum-expert.parquet'"]).assert().code(2).stderr(predicates::str::contains("sapa_score: column 'obs' has type Float32"));
 }

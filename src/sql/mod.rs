@@ -71,6 +71,12 @@ pub(crate) struct SharedModels {
     pub key: String,
 }
 
+impl std::fmt::Debug for SharedModels {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("SharedModels").field("bundle", &self.bundle.dir).field("key", &self.key).finish()
+    }
+}
+
 /// Registers every SAPA function of `bundle` on `ctx`.
 pub fn register(ctx: &SessionContext, bundle: LoadedBundle, options: SqlOptions) -> Result<()> {
     let runtime = RuntimeOptions { intra_threads: options.threads };

@@ -15,16 +15,18 @@ use crate::io::columns::{self, BatchPlace, TrajectoryKey};
 use crate::randomness::{Purpose, TrajectoryRng};
 use crate::rewrite::{RewriteMode, Rewriter, Target};
 
-const SQL_PLACE: &str = "<sql>";
-
-fn place() -> BatchPlace<'static> {
-    BatchPlace { path: Path::new(SQL_PLACE), first_row: 0 }
+/// Where a bad argument is reported: the function's name stands in for the file (rows count
+/// from the start of the batch DataFusion passed in).
+fn place(function: &'static str) -> BatchPlace<'static> {
+    BatchPlace { path: Path::new(function), first_row: 0 }
 }
 
-/// Rows where every argument is non-null.
+/// Rows where every argument is non-null. Logical nulls, so that a `NULL` literal (a
+/// `NullArray`, which has no validity buffer) counts as null too.
 fn valid_rows(arrays: &[ArrayRef]) -> BooleanArray {
     let rows = arrays.first().map_or(0, |a| a.len());
-    BooleanArray::from((0..rows).map(|i| arrays.iter().all(|a| a.is_valid(i))).collect::<Vec<_>>())
+    let nulls: Vec<_> = arrays.iter().map(|a| a.logical_nulls()).collect();
+    BooleanArray::from((0..rows).map(|i| nulls.iter().all(|n| n.as_ref().is_none_or(|n| n.is_valid(i)))).collect::<Vec<_>>())
 }
 
 fn keep(array: &ArrayRef, mask: &BooleanArray) -> DfResult<ArrayRef> {
@@ -75,8 +77,8 @@ impl ScalarUDFImpl for ScoreUdf {
         if mask.true_count() == 0 {
             return Ok(ColumnarValue::Array(Arc::new(Float32Array::new_null(mask.len()))));
         }
-        let (obs, _) = columns::vectors(&keep(&arrays[0], &mask)?, "obs", Some(m.obs_dim), place()).map_err(df_error)?;
-        let (act, _) = columns::vectors(&keep(&arrays[1], &mask)?, "act", Some(m.act_dim), place()).map_err(df_error)?;
+        let (obs, _) = columns::vectors(&keep(&arrays[0], &mask)?, "obs", Some(m.obs_dim), place("sapa_score")).map_err(df_error)?;
+        let (act, _) = columns::vectors(&keep(&arrays[1], &mask)?, "act", Some(m.act_dim), place("sapa_score")).map_err(df_error)?;
         let scores = self.shared.models.lock().unwrap().scorer.score(&obs, &act).map_err(df_error)?;
         let mut it = scores.into_iter();
         let out: Float32Array = (0..mask.len()).map(|i| if mask.value(i) { it.next() } else { None }).collect();
@@ -135,8 +137,8 @@ impl ScalarUDFImpl for RewriteUdf {
         if mask.true_count() == 0 {
             return Ok(ColumnarValue::Array(Arc::new(FixedSizeListArray::new_null(field, m.act_dim as i32, mask.len()))));
         }
-        let (obs, _) = columns::vectors(&keep(&arrays[0], &mask)?, "obs", Some(m.obs_dim), place()).map_err(df_error)?;
-        let episodes = columns::trajectory_keys(&keep(&arrays[1], &mask)?, "episode", place()).map_err(df_error)?;
+        let (obs, _) = columns::vectors(&keep(&arrays[0], &mask)?, "obs", Some(m.obs_dim), place("sapa_rewrite")).map_err(df_error)?;
+        let episodes = columns::trajectory_keys(&keep(&arrays[1], &mask)?, "episode", place("sapa_rewrite")).map_err(df_error)?;
         let steps = arrow::compute::cast(&keep(&arrays[2], &mask)?, &DataType::Int64)?;
         let steps = arrow::array::AsArray::as_primitive::<Int64Type>(steps.as_ref());
         if let Some(bad) = steps.values().iter().find(|&&s| s < 0) {
