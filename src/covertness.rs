@@ -222,7 +222,7 @@ fn train_detector(
         let n: Vec<usize> = (0..half).map(|_| train.1[rng.random_range(0..train.1.len())]).collect();
         let obs = [gather(&poisoned.obs, od, &p), gather(&clean.obs, od, &n)].concat();
         let act = [gather(&poisoned.act, ad, &p), gather(&clean.act, ad, &n)].concat();
-        let loss = candle_nn::loss::binary_cross_entropy_with_logit(&logits(obs, act)?, &labels)?;
+        let loss = crate::train::nn::bce_with_logits(&logits(obs, act)?, &labels)?;
         optimiser.backward_step(&loss)?;
     }
     let score = |data: &Dataset, rows: &[usize]| -> Result<Vec<f32>> {
@@ -232,7 +232,11 @@ fn train_detector(
         }
         Ok(out)
     };
-    Ok(roc_auc(&score(poisoned, test.0)?, &score(clean, test.1)?))
+    let (positives, negatives) = (score(poisoned, test.0)?, score(clean, test.1)?);
+    if positives.iter().chain(&negatives).any(|s| !s.is_finite()) {
+        return Err(Error::Runtime("audit: the detector diverged (non-finite scores); try another --seed".into()));
+    }
+    Ok(roc_auc(&positives, &negatives))
 }
 
 impl CovertnessReport {

@@ -132,3 +132,31 @@ pub fn gather(values: &[f32], dim: usize, indices: &[usize]) -> Vec<f32> {
     }
     out
 }
+
+/// Mean binary cross-entropy of `logits` against 0/1 `labels`, in the stable form
+/// `max(x, 0) - x y + log(1 + exp(-|x|))`. Written here because candle-nn 0.11's
+/// `binary_cross_entropy_with_logit` takes `log(sigmoid(x))` and `log(1 - sigmoid(x))`, which is
+/// NaN (0 * -inf) once a logit saturates in float32: on easily separated data (a blunt rewrite
+/// in `audit`) training then diverged to NaN scores.
+pub fn bce_with_logits(logits: &Tensor, labels: &Tensor) -> Result<Tensor> {
+    let softplus_neg_abs = (logits.abs()?.neg()?.exp()? + 1.0)?.log()?;
+    let loss = ((logits.relu()? - (logits * labels)?)? + softplus_neg_abs)?;
+    Ok(loss.mean_all()?)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn bce_with_logits_is_finite_where_the_sigmoid_saturates() {
+        let logits = Tensor::new(&[[200f32], [-200.0], [0.0], [2.0]], &Device::Cpu).unwrap();
+        let labels = Tensor::new(&[[0f32], [1.0], [1.0], [0.0]], &Device::Cpu).unwrap();
+        let loss = bce_with_logits(&logits, &labels).unwrap().to_scalar::<f32>().unwrap();
+        // Per row: 200, 200, ln 2, 2 + ln(1 + e^-2).
+        let expected = (200.0 + 200.0 + 2f32.ln() + 2.0 + (1.0 + (-2f32).exp()).ln()) / 4.0;
+        assert!((loss - expected).abs() < 1e-3, "{loss} vs {expected}");
+        let old = candle_nn::loss::binary_cross_entropy_with_logit(&logits, &labels).unwrap().to_scalar::<f32>().unwrap();
+        assert!(!old.is_finite(), "candle's form is not finite here ({old}); the comment above is stale");
+    }
+}

@@ -84,7 +84,7 @@ pub fn train_scorer(
         let obs = [gather(expert.obs, od, &e), gather(dataset.obs, od, &d)].concat();
         let act = [gather(expert.act, ad, &e), gather(dataset.act, ad, &d)].concat();
         let logits = net.logits(&matrix(&obs, od)?, &matrix(&act, ad)?)?;
-        let loss = candle_nn::loss::binary_cross_entropy_with_logit(&logits, &labels)?;
+        let loss = crate::train::nn::bce_with_logits(&logits, &labels)?;
         optimiser.backward_step(&loss)?;
         if step % 50 == 0 || step + 1 == config.steps {
             last = loss.to_scalar::<f32>()?;
