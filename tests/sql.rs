@@ -139,6 +139,15 @@ fn sql_functions_agree_with_the_cli() {
         assert_eq!(rewrite[r] as f32, new_action[i] as f32, "row {r}: sapa_rewrite equals the CLI's choice");
     }
 
+    // The whole attack in plain SQL (docs/sql.md): score, phi, top ceil(0.1 len) per episode, rewrite.
+    let plain = "WITH scored AS (SELECT *, sapa_shapley(sapa_score(observations, actions)) OVER (PARTITION BY episode_id ORDER BY step) AS phi FROM steps), \
+                 ranked AS (SELECT *, ROW_NUMBER() OVER (PARTITION BY episode_id ORDER BY phi DESC, step) AS r, COUNT(*) OVER (PARTITION BY episode_id) AS len FROM scored) \
+                 SELECT CASE WHEN r <= CEIL(0.1 * len) THEN sapa_rewrite(observations, episode_id, step) ELSE actions END AS actions FROM ranked ORDER BY episode_id, step";
+    let batches = runtime().block_on(session::run_statements(&ctx, plain)).unwrap().remove(0);
+    let plain = arrow::compute::concat_batches(&batches[0].schema(), &batches).unwrap();
+    let cli_table = read(&cli_out);
+    assert_eq!(vectors(&plain, "actions"), vectors(&cli_table, "actions"), "plain SQL gives the CLI's actions");
+
     // The whole poisoning job in SQL.
     let sql_out = dir.path().join("sql.parquet");
     let copy = format!("COPY (SELECT * FROM sapa_poison('{}', 0.1, 'sapa', 0)) TO '{}'", steps.display(), sql_out.display());
