@@ -7,7 +7,9 @@ root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 cd "$root"
 export CARGO_TARGET_DIR="${CARGO_TARGET_DIR:-$HOME/.cache/sapa-filter/target}"
 scripts/install-onnxruntime.sh >/dev/null
-cargo build --release --locked --bin sapa-filter --example bench
+# Without the SQL layer: the filter does not use it, and a release build of DataFusion would
+# add about 25 minutes on 2 cores (bench/sql.sh measures the SQL layer).
+cargo build --release --locked --no-default-features --bin sapa-filter --example bench
 bench="$CARGO_TARGET_DIR/release/examples/bench"
 cli="$CARGO_TARGET_DIR/release/sapa-filter"
 "$bench" --rows 2000000 "$@"

@@ -1,13 +1,18 @@
 #!/usr/bin/env bash
 # SQL benchmark: rows/s of the SQL poisoning job (`sapa_poison` + COPY) beside the CLI on the
 # same file, plus DataFusion's own copy and a scoring query for scale. Prints figures; asserts
-# nothing. Usage: bench/sql.sh [BINARY]   (default: the release build; run bench/run.sh first,
-# which builds it and generates bench/out/hopper-like-2000000.parquet and its bundle)
+# nothing. Usage: bench/sql.sh [BINARY]. Needs bench/out/ from bench/run.sh (the 2M-row file
+# and its bundle). The default BINARY is the dev-profile build that scripts/test.sh makes
+# (dependencies, DataFusion and ONNX Runtime's bindings included, at opt-level 3; this crate at
+# 1): CLI and SQL are timed in the same binary, so their ratio is the figure to read.
 set -euo pipefail
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 cd "$root"
 export CARGO_TARGET_DIR="${CARGO_TARGET_DIR:-$HOME/.cache/sapa-filter/target}"
-cli="${1:-$CARGO_TARGET_DIR/release/sapa-filter}"
+if [[ $# -gt 0 ]]; then cli="$1"; else
+  cargo build --locked --bin sapa-filter
+  cli="$CARGO_TARGET_DIR/debug/sapa-filter"
+fi
 input=bench/out/hopper-like-2000000.parquet
 models=bench/out/bundle-256x2
 rows=2000000

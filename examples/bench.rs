@@ -6,6 +6,10 @@
 //! write, no models), score only, and the full filter per selector; the time of the same model
 //! calls the full `sapa` run makes, on in-memory inputs; and the ratio of the full time to
 //! (copy + model time). Peak RSS is measured by `bench/run.sh` around the CLI.
+//!
+//! Flags: `--rows N` (2000000), `--threads N` (2), `--selectors sapa,tss` (all; put `sapa` in for
+//! the ratio), `--default-heap` (skip `runtime::bound_heap_growth`, to measure what it costs),
+//! `--generate-only`, `--dir DIR` (bench/out).
 
 use std::fs::File;
 use std::path::{Path, PathBuf};
@@ -129,6 +133,10 @@ fn options(input: &Path, output: &Path, models: &Path, selector: SelectorKind, t
 
 fn main() {
     let args: Vec<String> = std::env::args().skip(1).collect();
+    // As the CLI does, so the in-process figures are the CLI's; `--default-heap` measures without.
+    if !args.iter().any(|a| a == "--default-heap") {
+        sapa_filter::runtime::bound_heap_growth();
+    }
     let flag = |name: &str, default: &str| args.iter().position(|a| a == name).and_then(|i| args.get(i + 1)).cloned().unwrap_or_else(|| default.to_string());
     let dir = PathBuf::from(flag("--dir", "bench/out"));
     let rows: usize = flag("--rows", "2000000").parse().unwrap();
@@ -198,6 +206,11 @@ fn main() {
         SelectorKind::RiqlRandom,
         SelectorKind::RiqlAdversarial,
     ] {
+        // `--selectors sapa,tss` times only those (default: all).
+        let wanted = flag("--selectors", "all");
+        if wanted != "all" && !wanted.split(',').any(|w| w == selector.name()) {
+            continue;
+        }
         let t = Instant::now();
         let summary = filter::run(&options(&input, &out, &models, selector, threads)).unwrap();
         let s = t.elapsed().as_secs_f64();

@@ -4,6 +4,7 @@
 use clap::Parser;
 
 fn main() {
+    sapa_filter::runtime::bound_heap_growth();
     let cli = sapa_filter::cli::Cli::parse();
     let level = match cli.verbose {
         0 => "warn",
