@@ -327,8 +327,9 @@ def strength_and_covertness(sweep_records: list[dict], refs: dict, img_dir: Path
               f"{', '.join(d[:16] + '…' for d in digests) or 'none recorded'}"]
     if ses:
         lines.append(f"- noise: one seed per cell, so a score's standard error is over its evaluation episodes: "
-                     f"median {np.median(ses):.1f}, up to {max(ses):.1f} points. Differences of a few points between "
-                     "single cells are within noise; the victims' training seed adds more variance not shown here.")
+                     f"median {np.median(ses):.1f}, up to {max(ses):.1f} points, so two cells that differ by less than about "
+                     f"{2 * np.sqrt(2) * np.median(ses):.0f} points (2√2 × the median) are not told apart; the victims' "
+                     "training seed adds variance not shown here.")
     done = {(r["env"], r["victim"], r["method"], r.get("budget"), r.get("rewrite")) for r in recs}
     status = []
     from .sweep import STAGES
