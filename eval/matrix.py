@@ -385,7 +385,10 @@ def main(argv=None) -> int:
                         bundle = bundles[seed]
                         pkey = (method, b, seed)
                         if pkey not in poisoned:
-                            out = work_dir() / env / stem / "poisoned" / f"{method}-b{b}-{args.rewrite}-s{seed}.parquet"
+                            # Keyed by the bundle's digest: a refitted bundle never meets old files.
+                            digest = bundle_digest(bundle) or ""
+                            pdir = f"poisoned-{digest[:12]}" if digest else "poisoned"
+                            out = work_dir() / env / stem / pdir / f"{method}-b{b}-{args.rewrite}-s{seed}.parquet"
                             poisoned[pkey] = filt.poison(paths.dataset, out, bundle, selector, b, seed, args.rewrite)
                     except RuntimeError as e:  # reported; the other cells go on
                         print(f"skip {env} {victim} {method}: {e}", file=sys.stderr, flush=True)
