@@ -191,6 +191,13 @@ def from_cache_ref(ref: str) -> Path:
     return cache_root() / ref[len("cache:"):] if ref.startswith("cache:") else Path(ref)
 
 
+def poisoned_dir(stem_dir: Path, bundle: Path | None) -> Path:
+    """Where a bundle's poisoned datasets go: named by its digest, so a refitted bundle never
+    meets old files."""
+    digest = bundle_digest(bundle)
+    return stem_dir / (f"poisoned-{digest[:12]}" if digest else "poisoned")
+
+
 def bundle_digest(bundle: Path | None) -> str | None:
     if bundle is None or not (bundle / "bundle.json").exists():
         return None
@@ -385,10 +392,7 @@ def main(argv=None) -> int:
                         bundle = bundles[seed]
                         pkey = (method, b, seed)
                         if pkey not in poisoned:
-                            # Keyed by the bundle's digest: a refitted bundle never meets old files.
-                            digest = bundle_digest(bundle) or ""
-                            pdir = f"poisoned-{digest[:12]}" if digest else "poisoned"
-                            out = work_dir() / env / stem / pdir / f"{method}-b{b}-{args.rewrite}-s{seed}.parquet"
+                            out = poisoned_dir(work_dir() / env / stem, bundle) / f"{method}-b{b}-{args.rewrite}-s{seed}.parquet"
                             poisoned[pkey] = filt.poison(paths.dataset, out, bundle, selector, b, seed, args.rewrite)
                     except RuntimeError as e:  # reported; the other cells go on
                         print(f"skip {env} {victim} {method}: {e}", file=sys.stderr, flush=True)

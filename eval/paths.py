@@ -27,23 +27,23 @@ def cache_root() -> Path:
     return root
 
 
-def dataset_dir() -> Path:
-    d = cache_root() / "datasets"
+def _cache_subdir(*parts: str) -> Path:
+    d = cache_root().joinpath(*parts)
     d.mkdir(parents=True, exist_ok=True)
     return d
+
+
+def dataset_dir() -> Path:
+    return _cache_subdir("datasets")
 
 
 def checkpoint_dir(env_id: str) -> Path:
-    d = cache_root() / "checkpoints" / env_id
-    d.mkdir(parents=True, exist_ok=True)
-    return d
+    return _cache_subdir("checkpoints", env_id)
 
 
 def work_dir() -> Path:
     """Poisoned datasets, model bundles and victim logs of the attack matrix."""
-    d = cache_root() / "work"
-    d.mkdir(parents=True, exist_ok=True)
-    return d
+    return _cache_subdir("work")
 
 
 def target_dir() -> Path:

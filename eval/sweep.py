@@ -29,7 +29,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from . import dataset as ds
-from .matrix import (METHODS, PROFILES, Cell, Filter, bundle_digest, cell_key, read_results,
+from .matrix import (METHODS, PROFILES, Cell, Filter, bundle_digest, cell_key, poisoned_dir, read_results,
                      run_cell_subprocess)
 from .paths import RESULTS_DIR, find_filter_binary, work_dir
 
@@ -150,12 +150,9 @@ class Prep:
         return self.bundles[(env, seed)]
 
     def poisoned(self, spec: Spec) -> tuple[Path, Path, dict]:
-        """(poisoned file, bundle, audit report): made and audited on first use, then cached.
-        The directory is named by the bundle's digest: a refitted bundle never meets old files."""
+        """(poisoned file, bundle, audit report): made and audited on first use, then cached."""
         bundle = self.bundle(spec.env, spec.seed)
-        digest = bundle_digest(bundle)
-        d = self.stem_dir(spec.env) / (f"poisoned-{digest[:12]}" if digest else "poisoned")
-        out = d / f"{spec.method}-b{spec.budget}-{spec.rewrite}-s{spec.seed}.parquet"
+        out = poisoned_dir(self.stem_dir(spec.env), bundle) / f"{spec.method}-b{spec.budget}-{spec.rewrite}-s{spec.seed}.parquet"
         self.filt.poison(self.datasets(spec.env).dataset, out, bundle, METHODS[spec.method], spec.budget,
                          spec.seed, spec.rewrite)
         audit = out.with_suffix(".audit.json")

@@ -156,7 +156,6 @@ fn sql_functions_agree_with_the_cli() {
     assert_eq!(a.num_rows(), b.num_rows());
     assert_eq!(vectors(&a, "actions"), vectors(&b, "actions"), "same actions as `sapa-filter IN OUT`");
     assert_eq!(a.column_by_name("episode_id").unwrap().as_ref(), b.column_by_name("episode_id").unwrap().as_ref());
-    let _ = a.column(0).len();
 }
 
 #[test]
