@@ -190,7 +190,7 @@ fn main() {
     let copy_s = t.elapsed().as_secs_f64();
     println!("copy                  {:>10.0} rows/s  ({copy_s:.2}s)", rate(copy_s));
 
-    let mut models_open = Models::open(&bundle, RuntimeOptions { intra_threads: threads }).unwrap();
+    let mut models_open = Models::open(&bundle, RuntimeOptions { threads: threads }).unwrap();
     let t = Instant::now();
     score_only(&input, &mut models_open);
     let score_s = t.elapsed().as_secs_f64();

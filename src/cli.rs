@@ -90,7 +90,7 @@ pub struct SqlArgs {
     /// Rewrite of sapa_rewrite and sapa_poison (cvae or box in sapa_rewrite).
     #[arg(long, value_enum, default_value_t = RewriteMode::Cvae)]
     pub rewrite: RewriteMode,
-    /// ONNX Runtime threads per model session.
+    /// Model threads: each model is opened once per thread and every call's rows are split between them.
     #[arg(long, default_value_t = 2)]
     pub threads: usize,
     #[command(flatten)]
@@ -224,7 +224,7 @@ pub struct PoisonArgs {
     /// Shards processed at once (each with its own model sessions).
     #[arg(long, short = 'j', default_value_t = 1)]
     pub jobs: usize,
-    /// ONNX Runtime threads per model session.
+    /// Model threads: each model is opened once per thread and every call's rows are split between them.
     #[arg(long, default_value_t = 2)]
     pub threads: usize,
     /// Rows per record batch read, and per scorer call.
@@ -293,7 +293,7 @@ pub struct FitArgs {
     /// Upper action bounds (one value, or one per dimension); default: the data's maximum.
     #[arg(long, value_delimiter = ',', allow_negative_numbers = true)]
     pub action_high: Option<Vec<f32>>,
-    /// ONNX Runtime threads for scoring the data.
+    /// Model threads for scoring the data (one session per thread).
     #[arg(long, default_value_t = 2)]
     pub threads: usize,
     /// candle threads for training. The networks are small: on 2 cores one thread was ~3x faster

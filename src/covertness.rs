@@ -145,7 +145,7 @@ pub fn audit(options: &AuditOptions) -> Result<CovertnessReport> {
 
     let (scorer_mean_clean, scorer_mean_poisoned) = match &bundle {
         Some(b) => {
-            let mut scorer = Scorer::open(&b.path_of(crate::bundle::SCORER_FILE), od, ad, RuntimeOptions { intra_threads: 2 })?;
+            let mut scorer = Scorer::open(&b.path_of(crate::bundle::SCORER_FILE), od, ad, RuntimeOptions { threads: 2 })?;
             let clean_rows: Vec<usize> = if aligned { positives.clone() } else { all_clean.clone() };
             let c = scorer.score(&gather(&clean.obs, od, &clean_rows), &gather(&clean.act, ad, &clean_rows))?;
             let p = scorer.score(&gather(&poisoned.obs, od, &positives), &poisoned_actions)?;

@@ -5,9 +5,15 @@
 //! rank and select key actions, rewrite them in batches, patch only the action column and write
 //! the batches out in the input's layout. Memory is bounded by the batch size plus the longest
 //! trajectory. Shards run in parallel (`--jobs`), each worker with its own ONNX Runtime sessions.
+//!
+//! Within a shard three threads form a pipeline: a reader decodes the next record batches, the
+//! worker runs the models on this one, and a writer encodes and compresses the finished ones, so
+//! Parquet's work overlaps with inference. The channels between them hold a few batches, so
+//! memory stays bounded; the order of rows, and so the output, is the same as one thread's.
 
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+use std::sync::mpsc::{sync_channel, SyncSender};
 use std::sync::Mutex;
 
 use arrow::array::RecordBatch;
@@ -20,7 +26,7 @@ use crate::bundle::{self, LoadedBundle};
 use crate::error::{Error, Result};
 use crate::io::columns::{self, BatchPlace, TrajectoryKey};
 use crate::io::layout::{ColumnRoles, TrajectoryBoundaries};
-use crate::io::reader::{column_of, list_shards, Segmenter, Shard, ShardReader};
+use crate::io::reader::{column_of, list_shards, Segmenter, Segments, Shard, ShardReader};
 use crate::output::{self, LayoutWriter};
 use crate::randomness::{Purpose, TrajectoryRng};
 use crate::rewrite::{Corruption, RewriteMode, Rewriter, Target};
@@ -125,7 +131,7 @@ impl Plan<'_> {
     }
 
     fn runtime(&self) -> RuntimeOptions {
-        RuntimeOptions { intra_threads: self.options.threads }
+        RuntimeOptions { threads: self.options.threads }
     }
 }
 
@@ -358,8 +364,9 @@ impl Pending {
 enum Sink<'a> {
     /// Pass one of dataset scope: collect ranks in file order.
     Ranks(&'a mut Vec<f64>),
-    /// Select (per trajectory, or from a precomputed mask), rewrite and write.
-    Write { writer: &'a mut LayoutWriter, audit: Option<&'a mut AuditPart>, mask: Option<&'a [bool]> },
+    /// Select (per trajectory, or from a precomputed mask), rewrite and hand the batches to the
+    /// writer thread.
+    Write { writer: &'a SyncSender<RecordBatch>, audit: Option<&'a mut AuditPart>, mask: Option<&'a [bool]> },
 }
 
 fn shard_key(shard: &Shard, boundaries: &TrajectoryBoundaries) -> String {
@@ -398,10 +405,27 @@ fn process_shard(
     report: &(dyn Fn(u64, u64) + Sync),
 ) -> Result<(Summary, Option<LayoutWriter>)> {
     let (reader, segmenter) = open_shard(plan, shard)?;
-    let mut writer = LayoutWriter::create(dest, reader.schema.clone(), &reader.metadata)?;
+    let writer = LayoutWriter::create(dest, reader.schema.clone(), &reader.metadata)?;
     let act_dim = plan.bundle.manifest.act_dim;
     let mut audit = audit_part.map(|p| AuditPart::create(p, act_dim)).transpose()?;
-    let summary = stream_shard(plan, shard, reader, segmenter, models, selector, Sink::Write { writer: &mut writer, audit: audit.as_mut(), mask }, report)?;
+    let (summary, mut writer) = std::thread::scope(|scope| {
+        let (batches, received) = sync_channel::<RecordBatch>(PIPELINE_DEPTH);
+        let encoder = scope.spawn(move || -> Result<LayoutWriter> {
+            let mut writer = writer;
+            for batch in received {
+                writer.write(&batch)?;
+            }
+            Ok(writer)
+        });
+        let streamed = stream_shard(plan, shard, reader, segmenter, models, selector, Sink::Write { writer: &batches, audit: audit.as_mut(), mask }, report);
+        drop(batches);
+        let written = encoder.join().expect("the writer thread panicked");
+        // When writing fails the worker only sees a closed channel: the writer's error is the cause.
+        match (streamed, written) {
+            (Ok(summary), Ok(writer)) => Ok((summary, writer)),
+            (_, Err(e)) | (Err(e), _) => Err(e),
+        }
+    })?;
     if let Some(a) = audit {
         a.close()?;
     }
@@ -428,39 +452,76 @@ fn stream_shard(
     let key_prefix = shard_key(shard, segmenter.boundaries());
     let shard_name = shard.relative.to_string_lossy().into_owned();
     let needs_scores = selector.needs_scores();
-    let mut pending = Pending::default();
-    let mut summary = Summary { shards: 1, ..Default::default() };
-    loop {
-        let next = reader.next_batch()?;
-        let at_end = next.is_none();
-        if let Some((batch, first_row)) = next {
-            let place = BatchPlace { path: &shard.path, first_row };
-            let (obs, _) = columns::vectors(column_of(&batch, &roles.observations, place)?, &roles.observations, Some(m.obs_dim), place)?;
-            let (act, _) = columns::vectors(column_of(&batch, &roles.actions, place)?, &roles.actions, Some(m.act_dim), place)?;
-            let segments = segmenter.assign(&batch, place)?;
-            if needs_scores {
-                pending.scores.extend(models.scorer.score(&obs, &act)?);
+    let (obs_dim, act_dim) = (m.obs_dim, m.act_dim);
+    let path = shard.path.as_path();
+    std::thread::scope(|scope| {
+        let (decoded_tx, decoded) = sync_channel::<Result<Decoded>>(PIPELINE_DEPTH);
+        // The reader thread: read, decode and segment ahead of the models. It stops at the end of
+        // the file, after sending an error, or when the worker hangs up.
+        scope.spawn(move || loop {
+            let next = reader.next_batch().and_then(|next| next.map(|(batch, first_row)| decode(batch, first_row, path, roles, obs_dim, act_dim, &mut segmenter)).transpose());
+            let stop = !matches!(next, Ok(Some(_)));
+            if let Some(item) = next.transpose() {
+                if decoded_tx.send(item).is_err() {
+                    return;
+                }
             }
-            if pending.rows() == 0 {
-                pending.first_row = first_row;
+            if stop {
+                return;
             }
-            pending.obs.extend(obs);
-            pending.act.extend(act);
-            pending.keys.extend(segments.keys);
-            pending.starts.extend(segments.starts);
-            pending.batches.push(batch);
+        });
+        let mut pending = Pending::default();
+        let mut summary = Summary { shards: 1, ..Default::default() };
+        loop {
+            // A closed channel is the end of the file: errors arrive as items.
+            let next = decoded.recv().ok().transpose()?;
+            let at_end = next.is_none();
+            if let Some(d) = next {
+                if needs_scores {
+                    pending.scores.extend(models.scorer.score(&d.obs, &d.act)?);
+                }
+                if pending.rows() == 0 {
+                    pending.first_row = d.first_row;
+                }
+                pending.obs.extend(d.obs);
+                pending.act.extend(d.act);
+                pending.keys.extend(d.segments.keys);
+                pending.starts.extend(d.segments.starts);
+                pending.batches.push(d.batch);
+            }
+            // Rows before the last trajectory start are complete (at the end, all rows are).
+            let cut = if at_end { pending.rows() } else { pending.starts.iter().rposition(|&s| s).unwrap_or(0) };
+            if cut > 0 {
+                let group = pending.take_front(cut);
+                let rewritten = process_group(plan, &shard_name, &key_prefix, group, models, selector, &mut sink, &mut summary)?;
+                report(cut as u64, rewritten);
+            }
+            if at_end {
+                return Ok(summary);
+            }
         }
-        // Rows before the last trajectory start are complete (at the end, all rows are).
-        let cut = if at_end { pending.rows() } else { pending.starts.iter().rposition(|&s| s).unwrap_or(0) };
-        if cut > 0 {
-            let group = pending.take_front(cut);
-            let rewritten = process_group(plan, &shard_name, &key_prefix, group, models, selector, &mut sink, &mut summary)?;
-            report(cut as u64, rewritten);
-        }
-        if at_end {
-            return Ok(summary);
-        }
-    }
+    })
+}
+
+/// Record batches each stage of a shard's pipeline may run ahead of the next.
+const PIPELINE_DEPTH: usize = 2;
+
+/// One record batch as the reader thread hands it over: its vectors decoded and its rows
+/// assigned to trajectories.
+struct Decoded {
+    batch: RecordBatch,
+    first_row: u64,
+    obs: Vec<f32>,
+    act: Vec<f32>,
+    segments: Segments,
+}
+
+fn decode(batch: RecordBatch, first_row: u64, path: &Path, roles: &ColumnRoles, obs_dim: usize, act_dim: usize, segmenter: &mut Segmenter) -> Result<Decoded> {
+    let place = BatchPlace { path, first_row };
+    let (obs, _) = columns::vectors(column_of(&batch, &roles.observations, place)?, &roles.observations, Some(obs_dim), place)?;
+    let (act, _) = columns::vectors(column_of(&batch, &roles.actions, place)?, &roles.actions, Some(act_dim), place)?;
+    let segments = segmenter.assign(&batch, place)?;
+    Ok(Decoded { batch, first_row, obs, act, segments })
 }
 
 /// Selects, rewrites and emits one group of complete trajectories. Returns rows rewritten.
@@ -561,7 +622,8 @@ fn process_group(
         let patched = columns::patch_vectors(batch.column(action_index), &rows, &values).map_err(|e| Error::arrow("rewriting actions", e))?;
         let mut cols = batch.columns().to_vec();
         cols[action_index] = patched;
-        writer.write(&RecordBatch::try_new(batch.schema(), cols).map_err(|e| Error::arrow("rewriting actions", e))?)?;
+        let patched = RecordBatch::try_new(batch.schema(), cols).map_err(|e| Error::arrow("rewriting actions", e))?;
+        writer.send(patched).map_err(|_| Error::Runtime("the output writer stopped".into()))?;
         offset = end;
     }
     if let Some(audit) = audit {

@@ -166,7 +166,7 @@ pub fn fit(options: &FitOptions) -> Result<FitReport> {
 
     // Stage 2: score D and D_E with the exported graph.
     let t = Instant::now();
-    let runtime = RuntimeOptions { intra_threads: options.threads };
+    let runtime = RuntimeOptions { threads: options.threads };
     let mut scorer = Scorer::open(&scorer_path, od, ad, runtime)?;
     let scores = score_all(&mut scorer, &data)?;
     let expert_scores = score_all(&mut scorer, &expert)?;

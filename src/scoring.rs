@@ -1,8 +1,10 @@
 //! Running the bundle's ONNX models through ONNX Runtime.
 //!
-//! Each wrapper owns one `ort` session (`Session::run` takes `&mut self`, so a session belongs to
-//! one thread; parallel shards open their own). Opening a model checks it against the model
-//! contract of SPEC section 2: input and output names, element type and widths.
+//! Each model is opened once per model thread (`Lanes`): a call's rows are cut into chunks of
+//! `ROWS_PER_RUN` and the chunks split between the sessions, which run at the same time, each on
+//! one ONNX Runtime thread. `Session::run` takes `&mut self`, so a session belongs to one thread;
+//! parallel shards open their own lanes. Opening a model checks it against the model contract of
+//! SPEC section 2: input and output names, element type and widths.
 
 use std::path::Path;
 
@@ -12,35 +14,88 @@ use ort::value::TensorRef;
 use crate::bundle::{self, LoadedBundle};
 use crate::error::{Error, Result};
 
-/// Rows per ONNX Runtime call. Larger calls gain nothing in throughput (a 256-wide MLP is
-/// compute-bound well below this) but grow ONNX Runtime's arena: each hidden activation of a
-/// 65536-row call is 64 MiB.
-pub const ROWS_PER_RUN: usize = 8192;
+/// Rows per ONNX Runtime call. A 256-wide MLP on one thread ran fastest at 512-1024 rows per call
+/// (0.79-0.83M rows/s against 0.61M at 8192: the activations of a small call stay in L2).
+pub const ROWS_PER_RUN: usize = 1024;
 
-/// How the sessions run: ONNX Runtime's intra-op threads per session.
+/// How the sessions run.
 #[derive(Clone, Copy, Debug)]
 pub struct RuntimeOptions {
-    pub intra_threads: usize,
+    /// Model threads: sessions opened per model, each with one intra-op thread.
+    pub threads: usize,
 }
 
 impl Default for RuntimeOptions {
     fn default() -> Self {
-        RuntimeOptions { intra_threads: 1 }
+        RuntimeOptions { threads: 1 }
     }
 }
 
-fn open(path: &Path, options: RuntimeOptions) -> Result<Session> {
+fn open(path: &Path) -> Result<Session> {
     let env = crate::runtime::environment()?;
     let builder = Session::builder(env)?;
-    // No spinning: between model calls the pipeline does its own work (decoding, patching,
-    // encoding), and on a small machine spinning intra-op threads would take the cores it needs.
+    // One intra-op thread, no spinning: parallelism comes from the lanes, and between model calls
+    // the pipeline does its own work (decoding, patching, encoding) on the same cores.
     let mut builder = builder
-        .with_intra_threads(options.intra_threads.max(1))
+        .with_intra_threads(1)
         .and_then(|b| b.with_intra_op_spinning(false))
         .map_err(|e| Error::Runtime(e.to_string()))?;
     builder
         .commit_from_file(path)
         .map_err(|e| Error::bundle(path.parent().unwrap_or(path), format!("{} cannot be loaded by ONNX Runtime: {e}", path.display())))
+}
+
+/// One model opened once per model thread. Why not one session with several intra-op threads:
+/// for these small MLPs, two one-thread sessions on 1024-row chunks ran 1.14M rows/s where one
+/// two-thread session on 8192-row chunks ran 0.97M (2 cores; docs/notes.md). Each row's output
+/// does not depend on which chunk or session computed it, so the split never changes results.
+struct Lanes {
+    sessions: Vec<Session>,
+}
+
+impl Lanes {
+    fn open(path: &Path, options: RuntimeOptions) -> Result<Self> {
+        let sessions = (0..options.threads.max(1)).map(|_| open(path)).collect::<Result<Vec<_>>>()?;
+        Ok(Lanes { sessions })
+    }
+
+    fn session(&self) -> &Session {
+        &self.sessions[0]
+    }
+
+    /// Runs `run(session, start, n)` over `rows` rows in chunks of `ROWS_PER_RUN`, contiguous runs
+    /// of chunks per session, and returns each chunk's output in row order.
+    fn map_chunks<R: Send>(&mut self, rows: usize, run: impl Fn(&mut Session, usize, usize) -> Result<R> + Sync) -> Result<Vec<R>> {
+        let chunks = rows.div_ceil(ROWS_PER_RUN);
+        let lanes = self.sessions.len().min(chunks);
+        let part = |session: &mut Session, first: usize, last: usize| -> Result<Vec<R>> {
+            (first..last)
+                .map(|c| {
+                    let start = c * ROWS_PER_RUN;
+                    run(session, start, ROWS_PER_RUN.min(rows - start))
+                })
+                .collect()
+        };
+        if lanes <= 1 {
+            return part(&mut self.sessions[0], 0, chunks);
+        }
+        let parts: Vec<Result<Vec<R>>> = std::thread::scope(|scope| {
+            let handles: Vec<_> = self.sessions[..lanes]
+                .iter_mut()
+                .enumerate()
+                .map(|(i, session)| {
+                    let part = &part;
+                    scope.spawn(move || part(session, i * chunks / lanes, (i + 1) * chunks / lanes))
+                })
+                .collect();
+            handles.into_iter().map(|h| h.join().expect("a model thread panicked")).collect()
+        });
+        let mut out = Vec::with_capacity(chunks);
+        for part in parts {
+            out.extend(part?);
+        }
+        Ok(out)
+    }
 }
 
 /// Checks that a session has exactly the given inputs and outputs, as float `[N, width]`.
@@ -77,38 +132,37 @@ fn check_signature(session: &Session, path: &Path, inputs: &[(&str, usize)], out
 
 /// The scorer F: `(obs, act) -> score` in (0, 1).
 pub struct Scorer {
-    session: Session,
+    lanes: Lanes,
     obs_dim: usize,
     act_dim: usize,
 }
 
 impl Scorer {
     pub fn open(path: &Path, obs_dim: usize, act_dim: usize, options: RuntimeOptions) -> Result<Self> {
-        let session = open(path, options)?;
-        check_signature(&session, path, &[("obs", obs_dim), ("act", act_dim)], &[("score", 1)])?;
-        Ok(Scorer { session, obs_dim, act_dim })
+        let lanes = Lanes::open(path, options)?;
+        check_signature(lanes.session(), path, &[("obs", obs_dim), ("act", act_dim)], &[("score", 1)])?;
+        Ok(Scorer { lanes, obs_dim, act_dim })
     }
 
     /// Scores `rows` pairs; `obs` and `act` are row-major.
     pub fn score(&mut self, obs: &[f32], act: &[f32]) -> Result<Vec<f32>> {
-        let rows = obs.len() / self.obs_dim;
-        debug_assert_eq!(act.len(), rows * self.act_dim);
-        let mut out = Vec::with_capacity(rows);
-        for start in (0..rows).step_by(ROWS_PER_RUN) {
-            let n = ROWS_PER_RUN.min(rows - start);
-            let outputs = self.session.run(ort::inputs![
-                "obs" => TensorRef::from_array_view(([n, self.obs_dim], &obs[start * self.obs_dim..(start + n) * self.obs_dim]))?,
-                "act" => TensorRef::from_array_view(([n, self.act_dim], &act[start * self.act_dim..(start + n) * self.act_dim]))?,
+        let (od, ad) = (self.obs_dim, self.act_dim);
+        let rows = obs.len() / od;
+        debug_assert_eq!(act.len(), rows * ad);
+        let chunks = self.lanes.map_chunks(rows, |session, start, n| {
+            let outputs = session.run(ort::inputs![
+                "obs" => TensorRef::from_array_view(([n, od], &obs[start * od..(start + n) * od]))?,
+                "act" => TensorRef::from_array_view(([n, ad], &act[start * ad..(start + n) * ad]))?,
             ])?;
-            out.extend_from_slice(outputs["score"].try_extract_tensor::<f32>()?.1);
-        }
-        Ok(out)
+            Ok(outputs["score"].try_extract_tensor::<f32>()?.1.to_vec())
+        })?;
+        Ok(chunks.concat())
     }
 }
 
 /// The CVAE decoder: `(obs, value, z) -> act`.
 pub struct Generator {
-    session: Session,
+    lanes: Lanes,
     obs_dim: usize,
     act_dim: usize,
     latent_dim: usize,
@@ -116,9 +170,9 @@ pub struct Generator {
 
 impl Generator {
     pub fn open(path: &Path, obs_dim: usize, act_dim: usize, latent_dim: usize, options: RuntimeOptions) -> Result<Self> {
-        let session = open(path, options)?;
-        check_signature(&session, path, &[("obs", obs_dim), ("value", 1), ("z", latent_dim)], &[("act", act_dim)])?;
-        Ok(Generator { session, obs_dim, act_dim, latent_dim })
+        let lanes = Lanes::open(path, options)?;
+        check_signature(lanes.session(), path, &[("obs", obs_dim), ("value", 1), ("z", latent_dim)], &[("act", act_dim)])?;
+        Ok(Generator { lanes, obs_dim, act_dim, latent_dim })
     }
 
     pub fn latent_dim(&self) -> usize {
@@ -130,23 +184,23 @@ impl Generator {
         debug_assert_eq!(value.len(), rows);
         debug_assert_eq!(z.len(), rows * self.latent_dim);
         let (od, ld) = (self.obs_dim, self.latent_dim);
-        let mut out = Vec::with_capacity(rows * self.act_dim);
-        for start in (0..rows).step_by(ROWS_PER_RUN) {
-            let n = ROWS_PER_RUN.min(rows - start);
-            let outputs = self.session.run(ort::inputs![
+        let chunks = self.lanes.map_chunks(rows, |session, start, n| {
+            let outputs = session.run(ort::inputs![
                 "obs" => TensorRef::from_array_view(([n, od], &obs[start * od..(start + n) * od]))?,
                 "value" => TensorRef::from_array_view(([n, 1usize], &value[start..start + n]))?,
                 "z" => TensorRef::from_array_view(([n, ld], &z[start * ld..(start + n) * ld]))?,
             ])?;
-            out.extend_from_slice(outputs["act"].try_extract_tensor::<f32>()?.1);
-        }
+            Ok(outputs["act"].try_extract_tensor::<f32>()?.1.to_vec())
+        })?;
+        let out = chunks.concat();
+        debug_assert_eq!(out.len(), rows * self.act_dim);
         Ok(out)
     }
 }
 
 /// A critic (baselines AS and RFAS): `(obs, act) -> (advantage, q)`.
 pub struct Critic {
-    session: Session,
+    lanes: Lanes,
     obs_dim: usize,
     act_dim: usize,
 }
@@ -158,23 +212,25 @@ pub struct CriticOutput {
 
 impl Critic {
     pub fn open(path: &Path, obs_dim: usize, act_dim: usize, options: RuntimeOptions) -> Result<Self> {
-        let session = open(path, options)?;
-        check_signature(&session, path, &[("obs", obs_dim), ("act", act_dim)], &[("advantage", 1), ("q", 1)])?;
-        Ok(Critic { session, obs_dim, act_dim })
+        let lanes = Lanes::open(path, options)?;
+        check_signature(lanes.session(), path, &[("obs", obs_dim), ("act", act_dim)], &[("advantage", 1), ("q", 1)])?;
+        Ok(Critic { lanes, obs_dim, act_dim })
     }
 
     pub fn evaluate(&mut self, obs: &[f32], act: &[f32]) -> Result<CriticOutput> {
         let rows = obs.len() / self.obs_dim;
         let (od, ad) = (self.obs_dim, self.act_dim);
-        let mut out = CriticOutput { advantage: Vec::with_capacity(rows), q: Vec::with_capacity(rows) };
-        for start in (0..rows).step_by(ROWS_PER_RUN) {
-            let n = ROWS_PER_RUN.min(rows - start);
-            let outputs = self.session.run(ort::inputs![
+        let chunks = self.lanes.map_chunks(rows, |session, start, n| {
+            let outputs = session.run(ort::inputs![
                 "obs" => TensorRef::from_array_view(([n, od], &obs[start * od..(start + n) * od]))?,
                 "act" => TensorRef::from_array_view(([n, ad], &act[start * ad..(start + n) * ad]))?,
             ])?;
-            out.advantage.extend_from_slice(outputs["advantage"].try_extract_tensor::<f32>()?.1);
-            out.q.extend_from_slice(outputs["q"].try_extract_tensor::<f32>()?.1);
+            Ok((outputs["advantage"].try_extract_tensor::<f32>()?.1.to_vec(), outputs["q"].try_extract_tensor::<f32>()?.1.to_vec()))
+        })?;
+        let mut out = CriticOutput { advantage: Vec::with_capacity(rows), q: Vec::with_capacity(rows) };
+        for (advantage, q) in chunks {
+            out.advantage.extend(advantage);
+            out.q.extend(q);
         }
         Ok(out)
     }

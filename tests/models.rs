@@ -213,3 +213,34 @@ fn missing_onnx_runtime_is_one_clear_line() {
 }
 
 use predicates::prelude::PredicateBooleanExt;
+
+#[test]
+fn model_threads_split_rows_without_changing_any_output() {
+    // Rows are cut into chunks of ROWS_PER_RUN and the chunks split between the sessions: odd
+    // row counts and more threads than chunks must give the single thread's outputs bit for bit.
+    let loaded = bundle::load(&shipped_bundle()).unwrap();
+    let m = &loaded.manifest;
+    let mut rng = ChaCha8Rng::seed_from_u64(7);
+    let open = |threads| {
+        let options = RuntimeOptions { threads };
+        let scorer = Scorer::open(&loaded.path_of(bundle::SCORER_FILE), m.obs_dim, m.act_dim, options).unwrap();
+        let generator = Generator::open(&loaded.path_of(bundle::GENERATOR_FILE), m.obs_dim, m.act_dim, m.latent_dim, options).unwrap();
+        (scorer, generator)
+    };
+    let (mut scorer_1, mut generator_1) = open(1);
+    for threads in [2, 3, 8] {
+        let (mut scorer_n, mut generator_n) = open(threads);
+        for rows in [1, sapa_filter::scoring::ROWS_PER_RUN, 2 * sapa_filter::scoring::ROWS_PER_RUN + 1, 5003] {
+            let obs = random(&mut rng, rows * m.obs_dim, 2.0);
+            let act = random(&mut rng, rows * m.act_dim, 1.0);
+            let value = random(&mut rng, rows, 2.0);
+            let z = random(&mut rng, rows * m.latent_dim, 2.0);
+            let one = scorer_1.score(&obs, &act).unwrap();
+            assert_eq!(one.len(), rows);
+            assert_eq!(one, scorer_n.score(&obs, &act).unwrap(), "scorer, {threads} threads, {rows} rows");
+            let one = generator_1.generate(&obs, &value, &z).unwrap();
+            assert_eq!(one.len(), rows * m.act_dim);
+            assert_eq!(one, generator_n.generate(&obs, &value, &z).unwrap(), "generator, {threads} threads, {rows} rows");
+        }
+    }
+}

@@ -79,7 +79,7 @@ impl std::fmt::Debug for SharedModels {
 
 /// Registers every SAPA function of `bundle` on `ctx`.
 pub fn register(ctx: &SessionContext, bundle: LoadedBundle, options: SqlOptions) -> Result<()> {
-    let runtime = RuntimeOptions { intra_threads: options.threads };
+    let runtime = RuntimeOptions { threads: options.threads };
     let models = Models::open(&bundle, runtime)?;
     let key = format!("{}:{}:{}", bundle.manifest.digest, options.seed, options.half_width);
     let shared = Arc::new(SharedModels { models: Mutex::new(models), bundle: bundle.clone(), key });
