@@ -60,10 +60,10 @@ class Stage:
 STAGES = [
     Stage("pendulum-bc", "Pendulum-v1", "bc", CORE_METHODS),
     Stage("pendulum-iql", "Pendulum-v1", "iql", CORE_METHODS),
-    Stage("hopper-iql", "Hopper-v5", "iql", CORE_METHODS, (0.1, 0.3)),
+    Stage("hopper-iql", "Hopper-v5", "iql", CORE_METHODS),
     Stage("pendulum-bc-extra", "Pendulum-v1", "bc", EXTRA_METHODS),
     Stage("pendulum-iql-extra", "Pendulum-v1", "iql", EXTRA_METHODS),
-    Stage("hopper-iql-extra", "Hopper-v5", "iql", EXTRA_METHODS, (0.1, 0.3)),
+    Stage("hopper-iql-extra", "Hopper-v5", "iql", EXTRA_METHODS),
 ]
 STAGE_NAMES = [s.name for s in STAGES]
 
@@ -181,6 +181,38 @@ class Prep:
                f"sweep-{spec.victim}-{spec.method}-b{spec.budget}-{spec.rewrite}-s{spec.seed}-{prof.name}"
                f"-{cell.n_updates}.log")
         return cell, extra, log
+
+
+def refresh_audits(prep: Prep, results: Path, stages) -> int:
+    """Re-audit the finished cells whose cached audit report is gone (deleted because it was made by
+    a binary with a known detector bug) and write the fresh AUC and statistics into their records.
+    The victim's score is kept: the poisoned file is the same file (it is cached and not remade).
+    results is rewritten atomically; returns how many records changed."""
+    records = read_results(results)
+    by_name = {s.name: s for s in STAGES}
+    wanted = {(by_name[n].env, by_name[n].victim) for n in stages}
+    changed = 0
+    for rec in records:
+        if rec["method"] == "clean" or (rec["env"], rec["victim"]) not in wanted:
+            continue
+        spec = Spec(rec.get("sweep_stage", ""), rec["env"], rec["victim"], rec["method"], rec["budget"],
+                    rec["rewrite"], rec["seed"])
+        bundle = prep.bundle(spec.env, spec.seed)
+        out = poisoned_dir(prep.stem_dir(spec.env), bundle) / f"{spec.method}-b{spec.budget}-{spec.rewrite}-s{spec.seed}.parquet"
+        if not out.exists() or out.with_suffix(".audit.json").exists():
+            continue
+        _, _, report = prep.poisoned(spec)
+        old = rec.get("detector_auc")
+        rec.update(audit_summary(report))
+        rec["audit_refreshed_with"] = prep.filt.version
+        changed += 1
+        print(f"re-audited {spec.env} {spec.victim} {spec.method} b{spec.budget} {spec.rewrite}: "
+              f"detector AUC {old} -> {rec['detector_auc']}", flush=True)
+    if changed:
+        tmp = results.with_suffix(".tmp")
+        tmp.write_text("".join(json.dumps(r, sort_keys=True) + "\n" for r in records))
+        tmp.replace(results)
+    return changed
 
 
 AUDIT_TRIES = 3
@@ -301,6 +333,8 @@ def main(argv=None) -> int:
     ap.add_argument("--max-cells", type=int, help="stop after this many new cells")
     ap.add_argument("--results", type=Path, default=RESULTS)
     ap.add_argument("--dry-run", action="store_true")
+    ap.add_argument("--refresh-audits", action="store_true",
+                    help="first re-audit finished cells whose cached audit report was deleted")
     args = ap.parse_args(argv)
 
     from . import make_datasets
@@ -322,7 +356,7 @@ def main(argv=None) -> int:
         return 0
 
     filt = None
-    if any(s.method != "clean" for s in plan):
+    if args.refresh_audits or any(s.method != "clean" for s in plan):
         binary = find_filter_binary(build=True)
         if binary is None:
             raise SystemExit("sapa-filter binary not found (set SAPA_FILTER_BIN or build it)")
@@ -333,6 +367,8 @@ def main(argv=None) -> int:
                 print(f"skip {m}: this sapa-filter has no selector {METHODS[m]!r}", flush=True)
                 plan = [s for s in plan if s.method != m]
     prep = Prep(filt, prof, args.data_seed, args.fit_arg, args.audit_arg)
+    if args.refresh_audits:
+        print(f"{refresh_audits(prep, args.results, args.stages)} records re-audited", flush=True)
 
     def one(spec: Spec):
         try:
