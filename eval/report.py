@@ -339,6 +339,11 @@ def strength_and_covertness(sweep_records: list[dict], refs: dict, img_dir: Path
         n = sum((s.env, s.victim, s.method, s.budget, s.rewrite) in done for s in planned)
         status.append(f"{st.name} {n}/{len(planned)}")
     lines.append(f"- cells finished per stage (incl. clean): {'; '.join(status)}")
+    refreshed = [r for r in recs if r.get("audit_refreshed_with")]
+    if refreshed:
+        lines.append(f"- re-audited: {len(refreshed)} cells whose first audit ran with a detector that could diverge "
+                     "(candle's BCE, fixed since); their AUCs are from `eval.sweep --refresh-audits`, their scores "
+                     "from the unchanged poisoned files")
     if older:
         notes = []
         for r in older:
@@ -393,7 +398,7 @@ def strength_and_covertness(sweep_records: list[dict], refs: dict, img_dir: Path
                    f"{len(mine)} settings, " + ", ".join(f"{k} {n}" for k, n in sorted(comp.items(), key=lambda x: -x[1]))
                    + "; from most covert to most damaging: " + "; ".join(
                        f"{_setting(p)} (AUC {p['auc']:.2f}, score {p['score']:.1f})" for p in front) + ".")
-        for other in ("rs", "tss"):
+        for other in ("rs", "tss", "as", "rfas"):
             pairs = [(p, by.get((e, v, other, p["rewrite"], p["budget"]))) for p in mine if p["method"] == "sapa"]
             pairs = [(p, q) for p, q in pairs if q is not None and q["score"] is not None and q["auc"] is not None]
             if pairs:

@@ -191,7 +191,8 @@ def refresh_audits(prep: Prep, results: Path, stages) -> int:
     records = read_results(results)
     by_name = {s.name: s for s in STAGES}
     wanted = {(by_name[n].env, by_name[n].victim) for n in stages}
-    changed = 0
+    # Which records lack their audit, decided before re-auditing: victims share poisoned files.
+    stale = []
     for rec in records:
         if rec["method"] == "clean" or (rec["env"], rec["victim"]) not in wanted:
             continue
@@ -199,8 +200,10 @@ def refresh_audits(prep: Prep, results: Path, stages) -> int:
                     rec["rewrite"], rec["seed"])
         bundle = prep.bundle(spec.env, spec.seed)
         out = poisoned_dir(prep.stem_dir(spec.env), bundle) / f"{spec.method}-b{spec.budget}-{spec.rewrite}-s{spec.seed}.parquet"
-        if not out.exists() or out.with_suffix(".audit.json").exists():
-            continue
+        if out.exists() and not out.with_suffix(".audit.json").exists():
+            stale.append((rec, spec))
+    changed = 0
+    for rec, spec in stale:
         _, _, report = prep.poisoned(spec)
         old = rec.get("detector_auc")
         rec.update(audit_summary(report))

@@ -27,7 +27,7 @@ FAKE = textwrap.dedent("""\
 def test_grid_sizes_and_running_order():
     core = sweep.grid(["pendulum-bc", "pendulum-iql"])
     assert len(core) == 2 * (1 + 4 * 3 * 3)  # the core grid: 74 cells
-    assert len(sweep.grid()) == 74 + (1 + 2 * 3 * 3) + 2 * 4 * 3 * 2 + 2 * 3 * 2
+    assert len(sweep.grid()) == 74 + (1 + 4 * 3 * 3) + 2 * 4 * 3 * 2 + 4 * 3 * 2
     first = core[:5]
     assert first[0].method == "clean" and first[0].budget is None and first[0].victim == "bc"
     assert [(s.method, s.budget, s.rewrite) for s in first[1:4]] == [("rs", 0.1, "cvae"), ("tss", 0.1, "cvae"),
@@ -36,7 +36,7 @@ def test_grid_sizes_and_running_order():
     assert bc_budgets.index(0.3) < bc_budgets.index(0.05) < bc_budgets.index(0.2)
     assert all(s.victim == "bc" for s in core[:37]) and all(s.victim == "iql" for s in core[37:])
     hopper = sweep.grid(["hopper-iql"])
-    assert {s.budget for s in hopper} == {None, 0.1, 0.3} and hopper[0].env == "Hopper-v5"
+    assert {s.budget for s in hopper} == {None, 0.05, 0.1, 0.2, 0.3} and hopper[0].env == "Hopper-v5"
     extra = sweep.grid(["pendulum-bc", "pendulum-bc-extra"])
     assert sum(s.method == "clean" for s in extra) == 1  # one clean cell per (env, victim, seed)
     narrow = sweep.grid(["pendulum-bc"], budgets=[0.1], rewrites=["flip"], methods=["sapa"])
@@ -107,6 +107,22 @@ def test_sweep_records_share_poisoned_files_and_audits_and_resume(tmp_path, monk
     assert len(matrix.read_results(results)) == len(recs) and len(trained) == len(recs)
     assert not any(c.startswith(("fit ", "audit ")) for c in (fake.parent / "calls.log").read_text().splitlines()[len(calls):])
 
+    # --refresh-audits: a record whose cached audit was deleted gets a fresh one; nothing is trained.
+    stale = [r for r in matrix.read_results(results)]
+    for r in stale:
+        if (r["victim"], r["method"], r["budget"]) == ("iql", "sapa", 0.3):
+            r["detector_auc"] = None
+    results.write_text("".join(json.dumps(r, sort_keys=True) + "\n" for r in stale))
+    audit.unlink()
+    assert sweep.main(args + ["--refresh-audits"]) == 0
+    after = {(r["victim"], r["method"], r["budget"]): r for r in matrix.read_results(results)}
+    assert len(after) == len(recs) and len(trained) == len(recs)
+    refreshed = [k for k, r in after.items() if r.get("audit_refreshed_with")]
+    # The audit file is shared by BC and IQL: both records that use it are refreshed.
+    assert sorted(refreshed) == [("bc", "sapa", 0.3), ("iql", "sapa", 0.3)]
+    assert after[("iql", "sapa", 0.3)]["detector_auc"] == 0.9 and audit.exists()
+    assert after[("iql", "sapa", 0.3)]["score"] == 50.0
+
 
 def test_report_section_from_synthetic_sweep(tmp_path):
     from eval import report
@@ -160,3 +176,4 @@ def test_a_diverged_detector_is_retried_with_other_seeds(tmp_path):
     rep = sweep.audit_json(f, tmp_path / "c", tmp_path / "p", tmp_path / "b", 5, tmp_path / "a.json")
     assert rep["detector_auc"] is None and rep["audit_degenerate_seeds"] == [5, 6, 7]
     assert sweep.degenerate({"detector_auc": float("nan")}) and not sweep.degenerate({"detector_auc": 0.51})
+
