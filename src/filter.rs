@@ -242,12 +242,13 @@ pub fn run(options: &FilterOptions) -> Result<Summary> {
                     }
                     let mask = masks.as_ref().map(|m| m[i].as_slice());
                     let audit_part = options.audit.as_ref().map(|_| parts[i].as_path());
-                    let result = process_shard(&plan, &shards[i], &dests[i], audit_part, &mut models, selector.as_mut(), mask, &|rows, rewritten| {
+                    let result = process_shard(&plan, &shards[i], &dests[i], audit_part, &mut models, selector.as_mut(), mask, &|rows, trajectories, rewritten| {
                         bar.inc(rows);
                         let mut p = progress.lock().unwrap();
                         p.rows += rows;
+                        p.trajectories += trajectories;
                         p.rewritten += rewritten;
-                        bar.set_message(format!("{} rewritten", p.rewritten));
+                        bar.set_message(format!("{} trajectories, {} rewritten", p.trajectories, p.rewritten));
                     });
                     if result.is_err() {
                         failed.store(true, Ordering::SeqCst);
@@ -402,7 +403,7 @@ fn process_shard(
     models: &mut Models,
     selector: &mut dyn Selector,
     mask: Option<&[bool]>,
-    report: &(dyn Fn(u64, u64) + Sync),
+    report: &(dyn Fn(u64, u64, u64) + Sync),
 ) -> Result<(Summary, Option<LayoutWriter>)> {
     let (reader, segmenter) = open_shard(plan, shard)?;
     let writer = LayoutWriter::create(dest, reader.schema.clone(), &reader.metadata)?;
@@ -445,7 +446,7 @@ fn stream_shard(
     models: &mut Models,
     selector: &mut dyn Selector,
     mut sink: Sink,
-    report: &(dyn Fn(u64, u64) + Sync),
+    report: &(dyn Fn(u64, u64, u64) + Sync),
 ) -> Result<Summary> {
     let m = &plan.bundle.manifest;
     let roles = &plan.options.roles;
@@ -493,8 +494,9 @@ fn stream_shard(
             let cut = if at_end { pending.rows() } else { pending.starts.iter().rposition(|&s| s).unwrap_or(0) };
             if cut > 0 {
                 let group = pending.take_front(cut);
+                let trajectories_before = summary.trajectories;
                 let rewritten = process_group(plan, &shard_name, &key_prefix, group, models, selector, &mut sink, &mut summary)?;
-                report(cut as u64, rewritten);
+                report(cut as u64, summary.trajectories - trajectories_before, rewritten);
             }
             if at_end {
                 return Ok(summary);
@@ -680,7 +682,7 @@ fn dataset_scope_masks(plan: &Plan, shards: &[Shard], total_rows: u64) -> Result
     for shard in shards {
         let (reader, segmenter) = open_shard(plan, shard)?;
         let mut ranks = Vec::with_capacity(reader.total_rows() as usize);
-        stream_shard(plan, shard, reader, segmenter, &mut models, selector.as_mut(), Sink::Ranks(&mut ranks), &|rows, _| bar.inc(rows))?;
+        stream_shard(plan, shard, reader, segmenter, &mut models, selector.as_mut(), Sink::Ranks(&mut ranks), &|rows, _, _| bar.inc(rows))?;
         ranks_by_shard.push(ranks);
     }
     bar.finish_and_clear();
