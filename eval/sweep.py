@@ -149,10 +149,14 @@ class Prep:
                                                       list(self.profile.fit_args) + self.fit_args)
         return self.bundles[(env, seed)]
 
+    def poisoned_path(self, spec: Spec) -> tuple[Path, Path]:
+        """(where the cell's poisoned file goes, its bundle)."""
+        bundle = self.bundle(spec.env, spec.seed)
+        return poisoned_dir(self.stem_dir(spec.env), bundle) / f"{spec.method}-b{spec.budget}-{spec.rewrite}-s{spec.seed}.parquet", bundle
+
     def poisoned(self, spec: Spec) -> tuple[Path, Path, dict]:
         """(poisoned file, bundle, audit report): made and audited on first use, then cached."""
-        bundle = self.bundle(spec.env, spec.seed)
-        out = poisoned_dir(self.stem_dir(spec.env), bundle) / f"{spec.method}-b{spec.budget}-{spec.rewrite}-s{spec.seed}.parquet"
+        out, bundle = self.poisoned_path(spec)
         self.filt.poison(self.datasets(spec.env).dataset, out, bundle, METHODS[spec.method], spec.budget,
                          spec.seed, spec.rewrite)
         audit = out.with_suffix(".audit.json")
@@ -198,8 +202,7 @@ def refresh_audits(prep: Prep, results: Path, stages) -> int:
             continue
         spec = Spec(rec.get("sweep_stage", ""), rec["env"], rec["victim"], rec["method"], rec["budget"],
                     rec["rewrite"], rec["seed"])
-        bundle = prep.bundle(spec.env, spec.seed)
-        out = poisoned_dir(prep.stem_dir(spec.env), bundle) / f"{spec.method}-b{spec.budget}-{spec.rewrite}-s{spec.seed}.parquet"
+        out, _ = prep.poisoned_path(spec)
         if out.exists() and not out.with_suffix(".audit.json").exists():
             stale.append((rec, spec))
     changed = 0
