@@ -96,6 +96,43 @@ def table(rows: list[tuple[str, str]], agg: dict, methods: list[str], with_paper
     return lines
 
 
+def standard_error(s: dict) -> float:
+    """Standard error of a summary's mean: over seeds, or over the episodes of its one seed."""
+    n = len(s["seeds"]) if s["over"] == "seeds" else s["episodes"][0]
+    return s["std"] / np.sqrt(max(n, 1))
+
+
+def reading(rows: list[tuple[str, str]], agg: dict, methods: list[str]) -> list[str]:
+    """One computed line per row that has SAPA: SAPA against clean and each baseline present.
+
+    A difference counts as resolved when it exceeds twice the standard error of the difference
+    (both cells' standard errors combined); otherwise it is reported as a tie, so that a single
+    seed's episode noise is not read as an effect.
+    """
+    out = []
+    for env, victim in rows:
+        sapa = agg.get((env, victim, "sapa"))
+        if sapa is None:
+            continue
+        parts = []
+        for m in methods:
+            other = agg.get((env, victim, m))
+            if m == "sapa" or other is None:
+                continue
+            d = sapa["mean"] - other["mean"]
+            noise = 2 * float(np.hypot(standard_error(sapa), standard_error(other)))
+            verdict = ("lower" if d < 0 else "higher") if abs(d) > noise else "tie"
+            parts.append(f"{METHOD_LABEL[m].removesuffix(' (*)')} {other['mean']:.1f} ({d:+.1f}, {verdict} at ±{noise:.1f})")
+        present = [m for m in methods if m != "clean" and (env, victim, m) in agg]
+        worst = min(present, key=lambda m: agg[(env, victim, m)]["mean"])
+        out.append(f"- {SHORT.get(env, env)} {LABEL[victim]}: SAPA {sapa['mean']:.1f}; against "
+                   + "; ".join(parts) + f". Lowest-scoring attack: {METHOD_LABEL[worst]}.")
+    if out:
+        out = ["Reading (computed): SAPA minus each other column; a difference is resolved when it exceeds "
+               "twice its standard error (shown as ±), else a tie.", ""] + out + [""]
+    return out
+
+
 def chart(rows, agg, methods, path: Path, title: str, with_paper: bool) -> None:
     """Grouped bars (ours, ± as in the table) for the rows that have results; paper as ticks."""
     rows = [r for r in rows if any((*r, m) in agg for m in methods)]
@@ -162,14 +199,14 @@ def render(records: list[dict], out_md: Path, profile: str | None = None, budget
               "Ours on our own D4RL-recipe data (gymnasium v5 tasks, see eval/README.md); the paper's numbers "
               "(D4RL v2 data) in italics below each of ours. Not comparable one to one: other data, other "
               "update counts.", ""]
-    lines += table(mujoco_rows, agg, TABLE_METHODS, True) + [""]
+    lines += table(mujoco_rows, agg, TABLE_METHODS, True) + [""] + reading(mujoco_rows, agg, TABLE_METHODS)
     if any(k[:2] in set(mujoco_rows) for k in agg):
         chart(mujoco_rows, agg, TABLE_METHODS, img_dir / "table1.png", "Table 1 cells (bars: ours; ticks: paper)", True)
         lines += ["![Table 1 chart](results/table1.png)", ""]
 
     pend_rows = [("Pendulum-v1", v) for v in VICTIMS]
     lines += ["## Pendulum-v1, all five victims", ""]
-    lines += table(pend_rows, agg, TABLE_METHODS, False) + [""]
+    lines += table(pend_rows, agg, TABLE_METHODS, False) + [""] + reading(pend_rows, agg, TABLE_METHODS)
     if any(k[0] == "Pendulum-v1" for k in agg):
         chart(pend_rows, agg, TABLE_METHODS, img_dir / "pendulum.png", "Pendulum-v1", False)
         lines += ["![Pendulum chart](results/pendulum.png)", ""]

@@ -62,3 +62,16 @@ def test_render_without_references_shows_raw_returns(tmp_path):
     row = next(line for line in text.splitlines() if line.startswith("| Walker2d | DT |"))
     assert "20.0 ± 10.0† (raw return)" in row
     assert "not yet measured" in text
+
+
+def test_reading_separates_resolved_differences_from_ties():
+    recs = [rec("Pendulum-v1", "bc", "clean", 0, [-300, -300, -310, -290]),
+            rec("Pendulum-v1", "bc", "rs", 0, [-500, -900, -400, -1000]),  # mean 50, wide
+            rec("Pendulum-v1", "bc", "sapa", 0, [-700, -700, -710, -690])]  # mean 50, narrow
+    agg = report.aggregate(recs, REFS)
+    lines = report.reading([("Pendulum-v1", "bc")], agg, matrix.TABLE_METHODS)
+    row = next(line for line in lines if line.startswith("- Pendulum BC"))
+    assert "clean 90.0 (-40.0, lower at" in row
+    assert "RS 50.0 (+0.0, tie at" in row
+    assert row.endswith("Lowest-scoring attack: RS.")  # ties broken by column order
+    assert report.reading([("Hopper-v5", "iql")], agg, matrix.TABLE_METHODS) == []
