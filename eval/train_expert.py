@@ -9,9 +9,9 @@ replay buffer of the latest checkpoint beside it, and evaluates each checkpoint 
 --eval-episodes episodes) into progress.jsonl. A killed run resumes from its latest checkpoint
 (the episode in progress at the kill is dropped; everything else continues as it was).
 
---export follows D4RL's recipe: the expert is the final checkpoint, the "medium" policy the
-checkpoint whose evaluated return is nearest one third of the way from the random policy's
-return to the expert's. Both go to eval/policies/ENV-{expert,medium}.onnx, and their returns
+--export follows D4RL's recipe: the expert is the final checkpoint (or --expert-step N), the
+"medium" policy the earlier checkpoint whose evaluated return is nearest one third of the way from
+the random policy's return to the expert's. Both go to eval/policies/ENV-{expert,medium}.onnx, and their returns
 (10 episodes, deterministic ONNX policy), with the random policy's, to references.json.
 """
 
@@ -137,7 +137,7 @@ def pick_medium(recs: list[dict], r_random: float, r_expert: float) -> dict:
     return min(recs, key=lambda r: (abs(r["return_mean"] - target), r["step"]))
 
 
-def export(env_id: str, algo: str, seed: int, episodes: int = 10) -> None:
+def export(env_id: str, algo: str, seed: int, episodes: int = 10, expert_step: int | None = None) -> None:
     from .policy import OnnxPolicy, export_sb3
     from .rollout import evaluate_policy
 
@@ -149,8 +149,14 @@ def export(env_id: str, algo: str, seed: int, episodes: int = 10) -> None:
     cls = _algo_class(algo)
     rand = measure_random(env_id, episodes, seed)
     save_reference(env_id, "random", rand)
-    expert_rec = recs[-1]
-    roles = {"expert": expert_rec, "medium": pick_medium(recs[:-1] or recs, rand["mean"], expert_rec["return_mean"])}
+    if expert_step is None:
+        expert_rec = recs[-1]
+    else:  # when the final checkpoint is unstable (e.g. it falls over in some episodes)
+        expert_rec = next((r for r in recs if r["step"] == expert_step), None)
+        if expert_rec is None:
+            raise SystemExit(f"no evaluated checkpoint at step {expert_step} in {d}")
+    earlier = [r for r in recs if r["step"] < expert_rec["step"]] or [expert_rec]
+    roles = {"expert": expert_rec, "medium": pick_medium(earlier, rand["mean"], expert_rec["return_mean"])}
     for role, rec in roles.items():
         model = cls.load(cps[rec["step"]], device="cpu")
         out = POLICY_DIR / f"{env_id}-{role}.onnx"
@@ -180,10 +186,12 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--export", action="store_true", help="pick expert/medium, export ONNX, measure references")
+    ap.add_argument("--expert-step", type=int,
+                    help="with --export: this checkpoint is the expert instead of the final one")
     args = ap.parse_args(argv)
     env_id = resolve(args.env)
     if args.export:
-        export(env_id, args.algo, args.seed)
+        export(env_id, args.algo, args.seed, expert_step=args.expert_step)
     else:
         print(f"checkpoints: {run_dir(env_id, args.algo, args.seed)}", flush=True)
         train(env_id, args.algo, args.steps, args.checkpoint_every, args.seed, args.threads, args.eval_episodes)
