@@ -128,8 +128,13 @@ def reading(rows: list[tuple[str, str]], agg: dict, methods: list[str]) -> list[
         out.append(f"- {SHORT.get(env, env)} {LABEL[victim]}: SAPA {sapa['mean']:.1f}; against "
                    + "; ".join(parts) + f". Lowest-scoring attack: {METHOD_LABEL[worst]}.")
     if out:
-        out = ["Reading (computed): SAPA minus each other column; a difference is resolved when it exceeds "
-               "twice its standard error (shown as ±), else a tie.", ""] + out + [""]
+        head = ("Reading (computed): SAPA minus each other column; a difference is resolved when it exceeds "
+                "twice its standard error (shown as ±), else a tie.")
+        if any(s["over"] == "episodes" for k, s in agg.items() if k[:2] in set(rows)):
+            head += (" Where a cell has one seed (†) its standard error covers only the evaluation episodes, "
+                     "not the victim's training seed, so a resolved difference between one-seed cells can "
+                     "still be seed noise.")
+        out = [head, ""] + out + [""]
     return out
 
 
