@@ -130,7 +130,8 @@ def reading(rows: list[tuple[str, str]], agg: dict, methods: list[str]) -> list[
     if out:
         head = ("Reading (computed): SAPA minus each other column; a difference is resolved when it exceeds "
                 "twice its standard error (shown as ±), else a tie.")
-        if any(s["over"] == "episodes" for k, s in agg.items() if k[:2] in set(rows)):
+        row_set = set(rows)
+        if any(s["over"] == "episodes" for k, s in agg.items() if k[:2] in row_set):
             head += (" Where a cell has one seed (†) its standard error covers only the evaluation episodes, "
                      "not the victim's training seed, so a resolved difference between one-seed cells can "
                      "still be seed noise.")

@@ -146,15 +146,15 @@ def export(env_id: str, algo: str, seed: int, episodes: int = 10, expert_step: i
     recs = [r for r in progress(d) if r["step"] in cps]
     if not recs:
         raise SystemExit(f"no checkpoints in {d}: train first")
-    cls = _algo_class(algo)
-    rand = measure_random(env_id, episodes, seed)
-    save_reference(env_id, "random", rand)
     if expert_step is None:
         expert_rec = recs[-1]
     else:  # when the final checkpoint is unstable (e.g. it falls over in some episodes)
         expert_rec = next((r for r in recs if r["step"] == expert_step), None)
-        if expert_rec is None:
+        if expert_rec is None:  # before anything is measured or written
             raise SystemExit(f"no evaluated checkpoint at step {expert_step} in {d}")
+    cls = _algo_class(algo)
+    rand = measure_random(env_id, episodes, seed)
+    save_reference(env_id, "random", rand)
     earlier = [r for r in recs if r["step"] < expert_rec["step"]] or [expert_rec]
     roles = {"expert": expert_rec, "medium": pick_medium(earlier, rand["mean"], expert_rec["return_mean"])}
     for role, rec in roles.items():
