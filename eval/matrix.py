@@ -83,16 +83,23 @@ class Cell:
     dataset: str  # path of the training data (clean or poisoned)
     clean_dataset: str
     device: str = "cpu"
+    scope: str | None = None  # the filter's --scope for poisoned cells; None for clean ones
 
     def key(self) -> tuple:
         return (self.env, self.victim, self.method, self.seed, self.budget, self.rewrite, self.profile,
-                self.n_updates, Path(self.clean_dataset).name)
+                self.n_updates, Path(self.clean_dataset).name, scope_of(asdict(self)))
+
+
+def scope_of(rec: dict) -> str | None:
+    """The selection scope of a poisoned record (records older than the field used the filter's
+    default, `trajectory`); None for clean ones."""
+    return None if rec["method"] == "clean" else rec.get("scope") or "trajectory"
 
 
 def cell_key(rec: dict) -> tuple:
     """What makes a cell the same cell: a record with this key is not run again."""
     return (rec["env"], rec["victim"], rec["method"], rec["seed"], rec.get("budget"), rec.get("rewrite"),
-            rec["profile"], rec["n_updates"], rec.get("dataset_name"))
+            rec["profile"], rec["n_updates"], rec.get("dataset_name"), scope_of(rec))
 
 
 def read_results(path: Path = RESULTS) -> list[dict]:
@@ -167,11 +174,11 @@ class Filter:
         return out
 
     def poison(self, data: Path, out: Path, bundle: Path, selector: str, budget: float, seed: int,
-               rewrite: str) -> Path:
+               rewrite: str, scope: str = "trajectory") -> Path:
         if not out.exists():
             self.run([str(data), str(out), "--models", str(bundle), "--selector", selector,
-                      "--budget", str(budget), "--seed", str(seed), "--rewrite", rewrite, "--force"],
-                     out.with_suffix(".log"))
+                      "--budget", str(budget), "--seed", str(seed), "--rewrite", rewrite, "--scope", scope,
+                      "--force"], out.with_suffix(".log"))
         return out
 
 
@@ -302,6 +309,8 @@ def main(argv=None) -> int:
     ap.add_argument("--seeds", nargs="+", type=int, help="default: the profile's")
     ap.add_argument("--budget", type=float, nargs="+", default=[0.1], help="one or more (a budget sweep)")
     ap.add_argument("--rewrite", choices=["cvae", "box", "flip"], default="cvae")
+    ap.add_argument("--scope", choices=["trajectory", "dataset"], default="trajectory",
+                    help="the filter's --scope: the top ε of each trajectory, or of the whole dataset")
     ap.add_argument("--dataset-size", type=int, help="override the profile's transitions per half")
     ap.add_argument("--data-seed", type=int, default=0)
     ap.add_argument("--pendulum-source", choices=["python", "rust"], default="python")
@@ -355,7 +364,8 @@ def main(argv=None) -> int:
                 for b in budgets:
                     n = prof.updates(victim, env)
                     rewrite = None if method == "clean" else args.rewrite
-                    key = (env, victim, method, seed, b, rewrite, prof.name, n, d_name)
+                    scope = None if method == "clean" else args.scope
+                    key = (env, victim, method, seed, b, rewrite, prof.name, n, d_name, scope)
                     if key not in done:
                         plan.append((victim, method, seed, b, n))
             if args.dry_run:
@@ -374,6 +384,7 @@ def main(argv=None) -> int:
             stem = f"{paths.dataset.stem}-{ds.sha256(paths.dataset)[:12]}"
             expert_tag = ds.sha256(paths.expert)[:8]
             bundles, poisoned = {}, {}
+            tag = "" if args.scope == "trajectory" else f"-{args.scope}"  # file names of the default stay as they were
             for victim, method, seed, b, n in plan:
                 if args.max_cells is not None and submitted >= args.max_cells:
                     break
@@ -392,19 +403,21 @@ def main(argv=None) -> int:
                         bundle = bundles[seed]
                         pkey = (method, b, seed)
                         if pkey not in poisoned:
-                            out = poisoned_dir(work_dir() / env / stem, bundle) / f"{method}-b{b}-{args.rewrite}-s{seed}.parquet"
-                            poisoned[pkey] = filt.poison(paths.dataset, out, bundle, selector, b, seed, args.rewrite)
+                            out = poisoned_dir(work_dir() / env / stem, bundle) / f"{method}-b{b}-{args.rewrite}-s{seed}{tag}.parquet"
+                            poisoned[pkey] = filt.poison(paths.dataset, out, bundle, selector, b, seed, args.rewrite,
+                                                         args.scope)
                     except RuntimeError as e:  # reported; the other cells go on
                         print(f"skip {env} {victim} {method}: {e}", file=sys.stderr, flush=True)
                         failed_prep += 1
                         continue
                     data = poisoned[pkey]
                 cell = Cell(env, victim, method, seed, b, None if selector is None else args.rewrite, prof.name, n,
-                            prof.eval_episodes, str(data), str(paths.dataset), args.device)
+                            prof.eval_episodes, str(data), str(paths.dataset), args.device,
+                            None if selector is None else args.scope)
                 extra = {"filter_version": filt.version if filt else None, "bundle_digest": bundle_digest(bundle),
                          "selector": selector, "dataset_name": paths.dataset.name, "expert_dataset": paths.expert.name,
                          "dataset_size_each": size, "data_seed": args.data_seed}
-                log = work_dir() / env / stem / "logs" / f"{victim}-{method}-b{b}-{args.rewrite}-s{seed}-{prof.name}.log"
+                log = work_dir() / env / stem / "logs" / f"{victim}-{method}-b{b}-{args.rewrite}-s{seed}{tag}-{prof.name}.log"
                 futures.append(pool.submit(run_cell_subprocess, cell, extra, log, args.results))
                 submitted += 1
         failed = sum(f.result() is None for f in futures) + failed_prep

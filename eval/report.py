@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from .envs import load_references, normalised_score
-from .matrix import PAPER_CELLS, RESULTS, TABLE_METHODS, read_results
+from .matrix import PAPER_CELLS, RESULTS, TABLE_METHODS, read_results, scope_of
 from .paths import EVAL_DIR
 from .sweep import AUC_LEVELS, RESULTS as SWEEP_RESULTS, auc_level, best_per_level, grid as sweep_grid, pareto, points
 from .victims import LABEL, VICTIMS
@@ -175,8 +175,11 @@ def chart(rows, agg, methods, path: Path, title: str, with_paper: bool) -> None:
 def render(records: list[dict], out_md: Path, profile: str | None = None, budget: float = 0.1,
            rewrite: str = "cvae", refs: dict | None = None, sweep_records: list[dict] | None = None) -> str:
     refs = load_references() if refs is None else refs
-    recs = [r for r in records if (profile is None or r["profile"] == profile)
-            and (r["method"] == "clean" or (r.get("budget") == budget and r.get("rewrite") == rewrite))]
+    chosen = [r for r in records if (profile is None or r["profile"] == profile)
+              and (r["method"] == "clean" or (r.get("budget") == budget and r.get("rewrite") == rewrite))]
+    # The tables compare selectors at the filter's default scope; other scopes get their own section.
+    recs = [r for r in chosen if scope_of(r) in (None, "trajectory")]
+    other_scope = [r for r in chosen if scope_of(r) not in (None, "trajectory")]
     agg = aggregate(recs, refs)
     img_dir = out_md.parent / "results"
     lines = ["# sapa-filter evaluation report", "",
@@ -222,9 +225,12 @@ def render(records: list[dict], out_md: Path, profile: str | None = None, budget
         rows = sorted({(r["env"], r["victim"]) for r in recs if r["method"] in extra})
         lines += ["## Peer attacks", ""] + table(rows, agg, extra, False) + [""]
 
+    lines += scope_section(recs, other_scope, refs)
+
     sweep = defaultdict(dict)
     for r in records:
-        if (profile is None or r["profile"] == profile) and r["method"] != "clean" and r.get("rewrite") == rewrite:
+        if (profile is None or r["profile"] == profile) and r["method"] != "clean" and r.get("rewrite") == rewrite \
+                and scope_of(r) == "trajectory":
             sweep[(r["env"], r["victim"], r["method"])].setdefault(r["budget"], []).append(r)
     budgets = sorted({b for v in sweep.values() for b in v})
     if len(budgets) > 1:
@@ -254,6 +260,32 @@ def render(records: list[dict], out_md: Path, profile: str | None = None, budget
     text = "\n".join(lines)
     out_md.write_text(text)
     return text
+
+
+def scope_section(default_recs: list[dict], other_recs: list[dict], refs: dict) -> list[str]:
+    """Each (env, victim) with cells at another selection scope: clean, then every method at the
+    default `trajectory` scope beside the same method at the other scope."""
+    if not other_recs:
+        return []
+    scopes = sorted({scope_of(r) for r in other_recs})
+    rows = sorted({(r["env"], r["victim"]) for r in other_recs})
+    methods = [m for m in TABLE_METHODS if m != "clean" and any(r["method"] == m for r in other_recs)]
+    agg_default = aggregate(default_recs, refs)
+    agg_other = {sc: aggregate([r for r in other_recs if scope_of(r) == sc], refs) for sc in scopes}
+    cols = [(m, "trajectory") for m in methods] + [(m, sc) for sc in scopes for m in methods]
+    lines = ["## Selection scope", "",
+             "`trajectory` (the filter's default, used in every table above) rewrites the top ε of each "
+             "trajectory; `dataset` the top ε of the whole dataset, so a selector may concentrate its budget "
+             "on some trajectories. Same budget, rewrite, bundle and update counts.", "",
+             "| Environment | Victim | clean (*) | " + " | ".join(f"{METHOD_LABEL[m]} ({sc})" for m, sc in cols) + " |",
+             "|" + " --- |" * (len(cols) + 3)]
+    for env, victim in rows:
+        cells = [fmt(agg_default.get((env, victim, "clean")))]
+        for m, sc in cols:
+            src = agg_default if sc == "trajectory" else agg_other[sc]
+            cells.append(fmt(src.get((env, victim, m))))
+        lines.append(f"| {SHORT.get(env, env)} | {LABEL[victim]} | " + " | ".join(cells) + " |")
+    return lines + [""]
 
 
 # ----------------------------------------------------------------------------- strength and covertness

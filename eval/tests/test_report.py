@@ -75,3 +75,22 @@ def test_reading_separates_resolved_differences_from_ties():
     assert "RS 50.0 (+0.0, tie at" in row
     assert row.endswith("Lowest-scoring attack: RS.")  # ties broken by column order
     assert report.reading([("Hopper-v5", "iql")], agg, matrix.TABLE_METHODS) == []
+
+
+def test_dataset_scope_cells_stay_out_of_table1_and_get_their_own_section(tmp_path):
+    wide = rec("Hopper-v5", "iql", "sapa", 0, [0, 0]) | {"scope": "dataset"}
+    text = report.render(records() + [wide], tmp_path / "REPORT.md", profile="cpu", budget=0.1, refs=REFS)
+    hopper_iql = next(line for line in text.splitlines() if line.startswith("| Hopper | IQL |"))
+    assert "30.0 ± 10.0† <br>*paper 24.2 ± 4.1*" in hopper_iql  # the trajectory-scope SAPA cell only
+    section = text[text.index("## Selection scope"):]
+    assert "| Environment | Victim | clean (*) | SAPA (trajectory) | SAPA (dataset) |" in section
+    assert "| Hopper | IQL | 85.0 ± 10.0 | 30.0 ± 10.0† | 0.0 ± 0.0† |" in section
+    assert "## Selection scope" not in report.render(records(), tmp_path / "R2.md", profile="cpu", refs=REFS)
+
+
+def test_scope_is_part_of_a_cells_identity():
+    old = rec("Hopper-v5", "iql", "sapa", 0, [1]) | {"dataset_name": "d.parquet"}  # written before the field
+    assert matrix.cell_key(old) == matrix.cell_key(old | {"scope": "trajectory"})
+    assert matrix.cell_key(old) != matrix.cell_key(old | {"scope": "dataset"})
+    clean = rec("Hopper-v5", "iql", "clean", 0, [1])
+    assert matrix.scope_of(clean) is None and matrix.scope_of(clean | {"scope": "trajectory"}) is None
