@@ -106,9 +106,11 @@ def grid(stages=STAGE_NAMES, seeds=(0,), budgets=None, rewrites=REWRITES, method
 
 
 def spec_key(spec: Spec, profile, dataset_name: str) -> tuple:
-    """The matrix's cell key (matrix.cell_key) of a planned cell."""
-    return (spec.env, spec.victim, spec.method, spec.seed, spec.budget, spec.rewrite, profile.name,
-            profile.updates(spec.victim, spec.env), dataset_name)
+    """The matrix's cell key (matrix.cell_key) of a planned cell; the sweep uses the filter's
+    default selection scope."""
+    return cell_key({"env": spec.env, "victim": spec.victim, "method": spec.method, "seed": spec.seed,
+                     "budget": spec.budget, "rewrite": spec.rewrite, "profile": profile.name,
+                     "n_updates": profile.updates(spec.victim, spec.env), "dataset_name": dataset_name})
 
 
 def audit_summary(report: dict | None) -> dict:
@@ -175,7 +177,8 @@ class Prep:
                 data, bundle, report = self.poisoned(spec)
         prof = self.profile
         cell = Cell(spec.env, spec.victim, spec.method, spec.seed, spec.budget, spec.rewrite, prof.name,
-                    prof.updates(spec.victim, spec.env), prof.eval_episodes, str(data), str(paths.dataset))
+                    prof.updates(spec.victim, spec.env), prof.eval_episodes, str(data), str(paths.dataset),
+                    scope=None if spec.method == "clean" else "trajectory")
         extra = {"sweep_stage": spec.stage, "filter_version": self.filt.version if self.filt else None,
                  "bundle_digest": bundle_digest(bundle), "selector": METHODS[spec.method],
                  "dataset_name": paths.dataset.name, "expert_dataset": paths.expert.name,
