@@ -86,8 +86,7 @@ class Cell:
     scope: str | None = None  # the filter's --scope for poisoned cells; None for clean ones
 
     def key(self) -> tuple:
-        return (self.env, self.victim, self.method, self.seed, self.budget, self.rewrite, self.profile,
-                self.n_updates, Path(self.clean_dataset).name, scope_of(asdict(self)))
+        return cell_key(asdict(self) | {"dataset_name": Path(self.clean_dataset).name})
 
 
 def scope_of(rec: dict) -> str | None:
@@ -365,7 +364,9 @@ def main(argv=None) -> int:
                     n = prof.updates(victim, env)
                     rewrite = None if method == "clean" else args.rewrite
                     scope = None if method == "clean" else args.scope
-                    key = (env, victim, method, seed, b, rewrite, prof.name, n, d_name, scope)
+                    key = cell_key({"env": env, "victim": victim, "method": method, "seed": seed, "budget": b,
+                                    "rewrite": rewrite, "profile": prof.name, "n_updates": n,
+                                    "dataset_name": d_name, "scope": scope})
                     if key not in done:
                         plan.append((victim, method, seed, b, n))
             if args.dry_run:
