@@ -94,9 +94,10 @@ def rollout(env_id: str, policy, *, seed: int, stream: int, transitions: int | N
 
 
 def evaluate_policy(env_id: str, act_fn, episodes: int = 10, seed: int = 0, stream: int = 99,
-                    reset_fn=None) -> list[float]:
+                    reset_fn=None, log=None) -> list[float]:
     """Returns of `episodes` seeded episodes; act_fn(obs, reward) -> action (one at a time).
-    reset_fn() is called before each episode (stateful policies such as Decision Transformer)."""
+    reset_fn() is called before each episode (stateful policies such as Decision Transformer);
+    log(line), when given, gets one line per finished episode."""
     env = make_env(env_id)
     rets = []
     for i in range(episodes):
@@ -110,5 +111,7 @@ def evaluate_policy(env_id: str, act_fn, episodes: int = 10, seed: int = 0, stre
             total += float(reward)
             done = term or trunc
         rets.append(total)
+        if log is not None:
+            log(f"{env_id}: evaluation episode {i + 1}/{episodes}: return {total:.1f}")
     env.close()
     return rets

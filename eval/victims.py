@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import math
 import os
+import sys
 import time
 
 import numpy as np
@@ -150,8 +151,26 @@ def train(victim: str, t: ds.Transitions, n_updates: int, seed: int, env_id: str
     start = time.time()
     algo.fit(to_mdp(t), n_steps=n_updates, n_steps_per_epoch=min(n_updates, 10_000),
              logger_adapter=d3rlpy.logging.NoopAdapterFactory(), show_progress=False,
-             save_interval=10**9)
+             save_interval=10**9, callback=progress_lines(f"{env_id} {victim}", n_updates))
     return algo, describe(cfg), time.time() - start
+
+
+def progress_lines(label: str, n_updates: int, parts: int = 20, out=None):
+    """A d3rlpy fit callback that prints one line per 1/parts of training (rate and time left).
+    Cells run for up to an hour in a log file, where tqdm's redrawn bar would be unreadable."""
+    every = max(1, n_updates // parts)
+    start = time.time()
+
+    def callback(_algo, _epoch, step: int) -> None:
+        if step % every and step != n_updates:
+            return
+        elapsed = time.time() - start
+        rate = step / elapsed if elapsed > 0 else float("inf")
+        left = (n_updates - step) / rate / 60 if rate > 0 else float("nan")
+        print(f"{label}: {step}/{n_updates} updates, {rate:.1f}/s, {elapsed / 60:.1f} min, "
+              f"about {left:.1f} min left", file=out or sys.stdout, flush=True)
+
+    return callback
 
 
 def evaluate(algo, victim: str, env_id: str, episodes: int, seed: int, target_return: float | None):
@@ -163,8 +182,13 @@ def evaluate(algo, victim: str, env_id: str, episodes: int, seed: int, target_re
             raise ValueError("Decision Transformer needs a target return")
         actor = algo.as_stateful_wrapper(target_return=target_return)
         return evaluate_policy(env_id, lambda o, r: actor.predict(o, float(r)), episodes, seed=seed,
-                               stream=1000, reset_fn=actor.reset)
-    return evaluate_policy(env_id, lambda o, r: algo.predict(o[None])[0], episodes, seed=seed, stream=1000)
+                               stream=1000, reset_fn=actor.reset, log=print_flush)
+    return evaluate_policy(env_id, lambda o, r: algo.predict(o[None])[0], episodes, seed=seed, stream=1000,
+                           log=print_flush)
+
+
+def print_flush(line: str) -> None:
+    print(line, flush=True)
 
 
 def quiet() -> None:

@@ -9,7 +9,7 @@ import pytest
 
 from eval import dataset as ds
 from eval import matrix
-from eval.victims import VICTIMS, evaluate, train
+from eval.victims import VICTIMS, evaluate, progress_lines, train
 
 from .conftest import filter_binary, needs_filter
 
@@ -25,12 +25,26 @@ def test_paper_grid_is_six_cells_plus_pendulum():
 
 
 @pytest.mark.parametrize("victim", VICTIMS)
-def test_every_victim_trains_and_evaluates(pendulum_data, victim):
+def test_every_victim_trains_and_evaluates(pendulum_data, victim, capsys):
     t = ds.read(pendulum_data.dataset)
     algo, cfg, secs = train(victim, t, 3, 0, "Pendulum-v1", profile="cpu")
     assert cfg["type"].endswith("Config")
     rets = evaluate(algo, victim, "Pendulum-v1", 1, 0, target_return=-150.0)
     assert len(rets) == 1 and np.isfinite(rets[0]) and -2000 < rets[0] <= 0
+    # The cell's log shows training progress (3 updates: one line each) and each episode.
+    out = capsys.readouterr().out
+    assert f"Pendulum-v1 {victim}: 3/3 updates" in out
+    assert "evaluation episode 1/1: return" in out
+
+
+def test_progress_lines_print_one_line_per_part(capsys):
+    callback = progress_lines("Hopper-v5 iql", 100, parts=4)
+    for step in range(1, 101):
+        callback(None, 1, step)
+    lines = capsys.readouterr().out.splitlines()
+    assert [line.split(":")[1].split(",")[0].strip() for line in lines] == [
+        "25/100 updates", "50/100 updates", "75/100 updates", "100/100 updates"]
+    assert lines[-1].endswith("about 0.0 min left")
 
 
 def _run(tmp_path, *extra):
