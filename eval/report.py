@@ -220,6 +220,8 @@ def render(records: list[dict], out_md: Path, profile: str | None = None, budget
         chart(pend_rows, agg, TABLE_METHODS, img_dir / "pendulum.png", "Pendulum-v1", False)
         lines += ["![Pendulum chart](results/pendulum.png)", ""]
 
+    lines += still_to_run(mujoco_rows[:len(PAPER_CELLS)] + pend_rows, agg, profile)
+
     extra = sorted({r["method"] for r in recs} - set(TABLE_METHODS))
     if extra:
         rows = sorted({(r["env"], r["victim"]) for r in recs if r["method"] in extra})
@@ -260,6 +262,28 @@ def render(records: list[dict], out_md: Path, profile: str | None = None, budget
     text = "\n".join(lines)
     out_md.write_text(text)
     return text
+
+
+# The methods every paper cell must have before the comparison is complete (issue 4's "at least").
+REQUIRED_METHODS = ("clean", "rs", "tss", "sapa")
+
+
+def still_to_run(rows: list[tuple[str, str]], agg: dict, profile: str | None) -> list[str]:
+    """A list of the required cells without a record, each row with the command that runs them
+    (the matrix skips finished cells, so the command is safe to rerun)."""
+    todo = [(env, victim, [m for m in REQUIRED_METHODS if (env, victim, m) not in agg]) for env, victim in rows]
+    todo = [t for t in todo if t[2]]
+    if not todo:
+        return []
+    lines = ["## Still to run", "",
+             f"{sum(len(m) for *_, m in todo)} required cells (clean, RS, TSS, SAPA of every row above) have no "
+             "record yet:", ""]
+    for env, victim, methods in todo:
+        names = ", ".join("clean" if m == "clean" else METHOD_LABEL[m] for m in methods)
+        lines.append(f"- {SHORT.get(env, env)} {LABEL[victim]}: {names} — "
+                     f"`python -m eval.matrix --profile {profile or 'cpu'} --envs {env} --victims {victim} "
+                     f"--methods {' '.join(methods)}`")
+    return lines + [""]
 
 
 def scope_section(default_recs: list[dict], other_recs: list[dict], refs: dict) -> list[str]:
