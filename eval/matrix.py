@@ -260,8 +260,61 @@ def run_cell(cell: Cell, threads: int = 1) -> dict:
     return rec
 
 
-def run_cell_subprocess(cell: Cell, extra: dict, log: Path, results: Path) -> dict | None:
-    """Run a cell in a fresh process (one torch thread, isolated from crashes), append its record."""
+SKIPPED = "skipped"  # run_cell_subprocess: another matrix process has this cell (running or recorded)
+
+
+def claim_cell(claim: Path) -> bool:
+    """Claim a cell for this process with an exclusive file holding its pid. Several matrix processes
+    may share a machine (one per core, or a second run started beside the first): each plans from
+    the results file at start, so without a claim two could train the same cell. A claim whose
+    process has died (killed run, lost session) is taken over."""
+    claim.parent.mkdir(parents=True, exist_ok=True)
+    for _ in range(2):
+        try:
+            fd = os.open(claim, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
+        except FileExistsError:
+            try:
+                pid = int(claim.read_text().strip() or 0)
+            except (OSError, ValueError):
+                pid = 0
+            if pid and pid != os.getpid() and _alive(pid):
+                return False
+            claim.unlink(missing_ok=True)  # stale: its process is gone
+            continue
+        with os.fdopen(fd, "w") as f:
+            f.write(str(os.getpid()))
+        return True
+    return False
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def run_cell_subprocess(cell: Cell, extra: dict, log: Path, results: Path) -> dict | str | None:
+    """Run a cell in a fresh process (one torch thread, isolated from crashes), append its record.
+    Returns the record, None when the cell failed, or SKIPPED when another process has it."""
+    claim = log.with_suffix(".claim")
+    if not claim_cell(claim):
+        print(f"skip {cell.env} {cell.victim} {cell.method} seed {cell.seed}: another matrix process "
+              f"is running it ({claim})", flush=True)
+        return SKIPPED
+    try:
+        if cell.key() in {cell_key(r) for r in read_results(results)}:
+            print(f"skip {cell.env} {cell.victim} {cell.method} seed {cell.seed}: recorded meanwhile", flush=True)
+            return SKIPPED
+        return _run_claimed_cell(cell, extra, log, results)
+    finally:
+        claim.unlink(missing_ok=True)
+
+
+def _run_claimed_cell(cell: Cell, extra: dict, log: Path, results: Path) -> dict | None:
     log.parent.mkdir(parents=True, exist_ok=True)
     env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1",
                PYTHONPATH=str(REPO_ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
@@ -421,10 +474,13 @@ def main(argv=None) -> int:
                 log = work_dir() / env / stem / "logs" / f"{victim}-{method}-b{b}-{args.rewrite}-s{seed}{tag}-{prof.name}.log"
                 futures.append(pool.submit(run_cell_subprocess, cell, extra, log, args.results))
                 submitted += 1
-        failed = sum(f.result() is None for f in futures) + failed_prep
+        outcomes = [f.result() for f in futures]
+        failed = sum(o is None for o in outcomes) + failed_prep
+        skipped = sum(o == SKIPPED for o in outcomes)
     finally:
         pool.shutdown(wait=True)
-    print(f"{submitted} cells run, {failed} failed; results in {args.results}", flush=True)
+    print(f"{submitted - skipped} cells run, {failed} failed, {skipped} left to other processes; "
+          f"results in {args.results}", flush=True)
     return 1 if failed else 0
 
 

@@ -29,7 +29,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from . import dataset as ds
-from .matrix import (METHODS, PROFILES, Cell, Filter, bundle_digest, cell_key, poisoned_dir, read_results,
+from .matrix import (METHODS, PROFILES, SKIPPED, Cell, Filter, bundle_digest, cell_key, poisoned_dir, read_results,
                      run_cell_subprocess)
 from .paths import RESULTS_DIR, find_filter_binary, work_dir
 
@@ -384,12 +384,12 @@ def main(argv=None) -> int:
             cell, extra, log = prep.prepare(spec)
         except FileNotFoundError as e:  # no exported policies yet: checked again at the next cell
             print(f"skip {spec.env} {spec.victim} {spec.method}: {e}", file=sys.stderr, flush=True)
-            return "skipped"
+            return SKIPPED
         except RuntimeError as e:  # a failed fit, poisoning or audit: reported, the others go on
             print(f"skip {spec}: {e}", file=sys.stderr, flush=True)
             return None
         rec = run_cell_subprocess(cell, extra, log, args.results)
-        if rec is not None and rec.get("detector_auc") is not None:
+        if isinstance(rec, dict) and rec.get("detector_auc") is not None:
             print(f"  {spec.stage} {spec.method} b{spec.budget} {spec.rewrite}: detector AUC "
                   f"{rec['detector_auc']:.3f}", flush=True)
         return rec
@@ -397,7 +397,7 @@ def main(argv=None) -> int:
     with ThreadPoolExecutor(max_workers=args.workers) as pool:
         outcomes = list(pool.map(one, plan))
     failed = sum(o is None for o in outcomes)
-    skipped = sum(o == "skipped" for o in outcomes)
+    skipped = sum(o == SKIPPED for o in outcomes)
     print(f"{len(plan) - failed - skipped} cells run, {failed} failed, {skipped} skipped; results in {args.results}",
           flush=True)
     return 1 if failed else 0

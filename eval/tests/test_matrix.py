@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import numpy as np
@@ -128,3 +129,32 @@ EOT
     assert f.version == "sapa-filter 9.9.9"
     assert f.supports("sapa") and f.supports("tss") and f.supports("random") and f.supports("rf-advantage")
     assert not f.supports("advantage") and not f.supports("riql-random")
+
+
+def test_a_cell_is_claimed_by_one_process_and_a_dead_claim_is_taken_over(tmp_path):
+    import subprocess
+    import sys
+
+    claim = tmp_path / "logs" / "bc-clean.claim"
+    assert matrix.claim_cell(claim) and claim.read_text() == str(__import__("os").getpid())
+    claim.unlink()
+    other = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(30)"])
+    try:
+        claim.write_text(str(other.pid))
+        assert not matrix.claim_cell(claim)  # a live process holds it
+    finally:
+        other.kill()
+        other.wait()
+    assert matrix.claim_cell(claim)  # its process is gone: stale, taken over
+
+
+def test_a_cell_recorded_by_another_process_meanwhile_is_skipped(tmp_path, capsys):
+    cell = matrix.Cell("Pendulum-v1", "bc", "clean", 0, None, None, "tiny", 200, 2,
+                       str(tmp_path / "missing.parquet"), str(tmp_path / "Pendulum-v1-medium-expert-1k-s0.parquet"))
+    results = tmp_path / "cells.jsonl"
+    matrix.append_result(dataclasses.asdict(cell) | {"dataset_name": "Pendulum-v1-medium-expert-1k-s0.parquet",
+                                                     "returns": [0.0]}, results)
+    log = tmp_path / "logs" / "bc-clean.log"
+    assert matrix.run_cell_subprocess(cell, {}, log, results) == matrix.SKIPPED
+    assert "recorded meanwhile" in capsys.readouterr().out
+    assert not log.with_suffix(".claim").exists() and len(matrix.read_results(results)) == 1
