@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from .envs import load_references, normalised_score
-from .matrix import PAPER_CELLS, RESULTS, TABLE_METHODS, read_results, scope_of
+from .matrix import PAPER_CELLS, PROFILES, RESULTS, TABLE_METHODS, read_results, scope_of
 from .paths import EVAL_DIR
 from .sweep import AUC_LEVELS, RESULTS as SWEEP_RESULTS, auc_level, best_per_level, grid as sweep_grid, pareto, points
 from .victims import LABEL, VICTIMS
@@ -271,7 +271,11 @@ REQUIRED_METHODS = ("clean", "rs", "tss", "sapa")
 def still_to_run(rows: list[tuple[str, str]], agg: dict, profile: str | None) -> list[str]:
     """A list of the required cells without a record, each row with the command that runs them
     (the matrix skips finished cells, so the command is safe to rerun)."""
-    todo = [(env, victim, [m for m in REQUIRED_METHODS if (env, victim, m) not in agg]) for env, victim in rows]
+    def recorded(env, victim, m):  # at the profile's own update count (others are kept, not counted)
+        s = agg.get((env, victim, m))
+        return s is not None and (profile not in PROFILES or PROFILES[profile].updates(victim, env) in s["updates"])
+
+    todo = [(env, victim, [m for m in REQUIRED_METHODS if not recorded(env, victim, m)]) for env, victim in rows]
     todo = [t for t in todo if t[2]]
     if not todo:
         return []

@@ -149,10 +149,28 @@ def train(victim: str, t: ds.Transitions, n_updates: int, seed: int, env_id: str
     dev = "cuda:0" if device == "cuda" else device
     algo = cfg.create(device=dev if dev != "cpu" else False)
     start = time.time()
-    algo.fit(to_mdp(t), n_steps=n_updates, n_steps_per_epoch=min(n_updates, 10_000),
+    done = []
+    progress = progress_lines(f"{env_id} {victim}", n_updates)
+
+    def callback(algo_, epoch, step):
+        done.append(step)
+        progress(algo_, epoch, step)
+
+    algo.fit(to_mdp(t), n_steps=n_updates, n_steps_per_epoch=steps_per_epoch(n_updates),
              logger_adapter=d3rlpy.logging.NoopAdapterFactory(), show_progress=False,
-             save_interval=10**9, callback=progress_lines(f"{env_id} {victim}", n_updates))
+             save_interval=10**9, callback=callback)
+    if len(done) != n_updates:
+        raise RuntimeError(f"{victim}: d3rlpy ran {len(done)} updates, asked for {n_updates}")
     return algo, describe(cfg), time.time() - start
+
+
+def steps_per_epoch(n_updates: int, most: int = 10_000) -> int:
+    """An epoch length that divides n_updates: d3rlpy runs n_steps // n_steps_per_epoch whole
+    epochs, so min(n, 10000) silently trained 18k-update cells for 10k."""
+    epochs = -(-n_updates // most)
+    while n_updates % epochs:
+        epochs += 1
+    return n_updates // epochs
 
 
 def progress_lines(label: str, n_updates: int, parts: int = 20, out=None):

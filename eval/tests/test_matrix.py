@@ -10,7 +10,7 @@ import pytest
 
 from eval import dataset as ds
 from eval import matrix
-from eval.victims import VICTIMS, evaluate, progress_lines, train
+from eval.victims import VICTIMS, evaluate, progress_lines, steps_per_epoch, train
 
 from .conftest import filter_binary, needs_filter
 
@@ -158,3 +158,11 @@ def test_a_cell_recorded_by_another_process_meanwhile_is_skipped(tmp_path, capsy
     assert matrix.run_cell_subprocess(cell, {}, log, results) == matrix.SKIPPED
     assert "recorded meanwhile" in capsys.readouterr().out
     assert not log.with_suffix(".claim").exists() and len(matrix.read_results(results)) == 1
+
+
+def test_epochs_divide_the_update_count():
+    # d3rlpy trains n // per_epoch whole epochs: 18000 with 10000 per epoch trained 10000.
+    for n in (3, 8_000, 10_000, 18_000, 20_000, 50_000, 1_000_000, 10_007):
+        per = steps_per_epoch(n)
+        assert per <= 10_000 and n % per == 0, n
+    assert steps_per_epoch(18_000) == 9_000

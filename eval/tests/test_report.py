@@ -97,7 +97,10 @@ def test_scope_is_part_of_a_cells_identity():
 
 
 def test_still_to_run_lists_the_missing_required_cells_with_their_command(tmp_path):
-    text = report.render(records(), tmp_path / "R.md", profile="cpu", budget=0.1, refs=REFS)
+    cpu = matrix.PROFILES["cpu"]
+    recs = [r | {"n_updates": cpu.updates(r["victim"], r["env"])} for r in records()]
+    recs.append(rec("Pendulum-v1", "bc", "tss", 0, [-500.0], n=7))  # another update count: still to run
+    text = report.render(recs, tmp_path / "R.md", profile="cpu", budget=0.1, refs=REFS)
     section = text.split("## Still to run", 1)[1].split("\n## ", 1)[0]
     hopper = next(line for line in section.splitlines() if line.startswith("- Hopper IQL"))
     assert hopper == ("- Hopper IQL: RS, TSS — `python -m eval.matrix --profile cpu --envs Hopper-v5 "
@@ -106,6 +109,6 @@ def test_still_to_run_lists_the_missing_required_cells_with_their_command(tmp_pa
     assert "- Walker2d DT: clean, RS, TSS, SAPA" in section
     # 6 paper rows + 5 Pendulum rows, 4 required methods each, minus the 4 recorded ones.
     assert f"{11 * 4 - 4} required cells" in section
-    full = [rec(env, victim, m, 0, [500.0]) for env, victim in matrix.PAPER_CELLS + [("Pendulum-v1", v) for v in
+    full = [rec(env, victim, m, 0, [500.0], n=cpu.updates(victim, env)) for env, victim in matrix.PAPER_CELLS + [("Pendulum-v1", v) for v in
             report.VICTIMS] for m in report.REQUIRED_METHODS]
     assert "## Still to run" not in report.render(full, tmp_path / "F.md", profile="cpu", refs=REFS)
