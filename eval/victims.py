@@ -149,18 +149,19 @@ def train(victim: str, t: ds.Transitions, n_updates: int, seed: int, env_id: str
     dev = "cuda:0" if device == "cuda" else device
     algo = cfg.create(device=dev if dev != "cpu" else False)
     start = time.time()
-    done = []
+    last_step = 0
     progress = progress_lines(f"{env_id} {victim}", n_updates)
 
     def callback(algo_, epoch, step):
-        done.append(step)
+        nonlocal last_step
+        last_step = step
         progress(algo_, epoch, step)
 
     algo.fit(to_mdp(t), n_steps=n_updates, n_steps_per_epoch=steps_per_epoch(n_updates),
              logger_adapter=d3rlpy.logging.NoopAdapterFactory(), show_progress=False,
              save_interval=10**9, callback=callback)
-    if len(done) != n_updates:
-        raise RuntimeError(f"{victim}: d3rlpy ran {len(done)} updates, asked for {n_updates}")
+    if last_step != n_updates:
+        raise RuntimeError(f"{victim}: d3rlpy ran {last_step} updates, asked for {n_updates}")
     return algo, describe(cfg), time.time() - start
 
 
