@@ -73,6 +73,37 @@ def aggregate(records: list[dict], refs: dict) -> dict:
     return out
 
 
+def one_update_count(records: list[dict], profile: str | None) -> tuple[list[dict], list[dict]]:
+    """Split records so that every (env, victim) row compares cells trained for the same number of
+    updates: the profile's own count where the row has a record at it, else the latest record's.
+    A row can hold cells of two counts when a profile's count changes or a record is corrected;
+    mixing them would set an attack against a clean cell trained longer or shorter. Returns
+    (kept, left out)."""
+    counts = {}
+    for r in records:  # the latest record's count, unless the profile's own count is recorded
+        key = (r["env"], r["victim"])
+        wanted = PROFILES[profile].updates(r["victim"], r["env"]) if profile in PROFILES else None
+        if counts.get(key) != wanted:
+            counts[key] = r["n_updates"]
+    kept = [r for r in records if r["n_updates"] == counts[(r["env"], r["victim"])]]
+    left_out = [r for r in records if r["n_updates"] != counts[(r["env"], r["victim"])]]
+    return kept, left_out
+
+
+def left_out_note(left_out: list[dict], refs: dict) -> list[str]:
+    """A short list of the records kept out of the tables by one_update_count."""
+    if not left_out:
+        return []
+    lines = ["## Records at another update count", "",
+             "Kept out of the tables above, where each row compares cells of one update count:", ""]
+    for key, s in sorted(aggregate(left_out, refs).items()):
+        env, victim, method = key
+        name = "clean" if method == "clean" else METHOD_LABEL.get(method, method)
+        lines.append(f"- {SHORT.get(env, env)} {LABEL[victim]} {name} at "
+                     f"{'/'.join(map(str, s['updates']))} updates: {fmt(s)}")
+    return lines + [""]
+
+
 def fmt(s: dict | None) -> str:
     if s is None:
         return "not run"
@@ -180,6 +211,7 @@ def render(records: list[dict], out_md: Path, profile: str | None = None, budget
     # The tables compare selectors at the filter's default scope; other scopes get their own section.
     recs = [r for r in chosen if scope_of(r) in (None, "trajectory")]
     other_scope = [r for r in chosen if scope_of(r) not in (None, "trajectory")]
+    recs, other_count = one_update_count(recs, profile)
     agg = aggregate(recs, refs)
     img_dir = out_md.parent / "results"
     lines = ["# sapa-filter evaluation report", "",
@@ -221,6 +253,7 @@ def render(records: list[dict], out_md: Path, profile: str | None = None, budget
         lines += ["![Pendulum chart](results/pendulum.png)", ""]
 
     lines += still_to_run(mujoco_rows[:len(PAPER_CELLS)] + pend_rows, agg, profile)
+    lines += left_out_note(other_count, refs)
 
     extra = sorted({r["method"] for r in recs} - set(TABLE_METHODS))
     if extra:

@@ -112,3 +112,21 @@ def test_still_to_run_lists_the_missing_required_cells_with_their_command(tmp_pa
     full = [rec(env, victim, m, 0, [500.0], n=cpu.updates(victim, env)) for env, victim in matrix.PAPER_CELLS + [("Pendulum-v1", v) for v in
             report.VICTIMS] for m in report.REQUIRED_METHODS]
     assert "## Still to run" not in report.render(full, tmp_path / "F.md", profile="cpu", refs=REFS)
+
+
+def test_a_row_compares_cells_of_one_update_count(tmp_path):
+    cpu = matrix.PROFILES["cpu"]
+    n = cpu.updates("cql", "Hopper-v5")
+    recs = [rec("Hopper-v5", "cql", "clean", 0, [200.0], n=n), rec("Hopper-v5", "cql", "sapa", 0, [100.0], n=n),
+            rec("Hopper-v5", "cql", "rs", 0, [190.0], n=10_000),  # an older count: not set against the others
+            rec("Hopper-v5", "iql", "clean", 0, [900.0], n=7), rec("Hopper-v5", "iql", "rs", 0, [400.0], n=8)]
+    kept, left_out = report.one_update_count(recs, "cpu")
+    assert [r["method"] for r in left_out] == ["rs", "clean"]  # Hopper IQL: no profile count, the latest wins
+    text = report.render(recs, tmp_path / "R.md", profile="cpu", refs=REFS)
+    row = next(line for line in text.splitlines() if line.startswith("| Hopper | CQL |"))
+    assert row.split(" | ")[3].startswith("not run")  # RS
+    assert "RS 19.0" not in text.split("## Records at another update count", 1)[0]
+    note = text.split("## Records at another update count", 1)[1]
+    assert "- Hopper CQL RS at 10000 updates: 19.0 ± 0.0†" in note
+    assert "- Hopper IQL clean at 7 updates" in note
+    assert "Hopper CQL: RS, TSS" in text.split("## Still to run", 1)[1]
