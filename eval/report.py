@@ -83,7 +83,7 @@ def one_update_count(records: list[dict], profile: str | None) -> tuple[list[dic
     for r in records:  # the latest record's count, unless the profile's own count is recorded
         key = (r["env"], r["victim"])
         wanted = PROFILES[profile].updates(r["victim"], r["env"]) if profile in PROFILES else None
-        if counts.get(key) != wanted:
+        if key not in counts or counts[key] != wanted:
             counts[key] = r["n_updates"]
     kept = [r for r in records if r["n_updates"] == counts[(r["env"], r["victim"])]]
     left_out = [r for r in records if r["n_updates"] != counts[(r["env"], r["victim"])]]

@@ -130,3 +130,5 @@ def test_a_row_compares_cells_of_one_update_count(tmp_path):
     assert "- Hopper CQL RS at 10000 updates: 19.0 ± 0.0†" in note
     assert "- Hopper IQL clean at 7 updates" in note
     assert "Hopper CQL: RS, TSS" in text.split("## Still to run", 1)[1]
+    kept, left_out = report.one_update_count(recs, None)  # no profile: every row at its latest count
+    assert [r["n_updates"] for r in left_out] == [n, n, 7]
