@@ -73,6 +73,16 @@ def aggregate(records: list[dict], refs: dict) -> dict:
     return out
 
 
+def profile_updates(profile: str | None, victim: str, env: str) -> int | None:
+    """The update count a known profile trains (env, victim) for; None for another profile."""
+    return PROFILES[profile].updates(victim, env) if profile in PROFILES else None
+
+
+def method_name(method: str) -> str:
+    """A method's short name in lists ("clean" without the table header's mark)."""
+    return "clean" if method == "clean" else METHOD_LABEL.get(method, method)
+
+
 def one_update_count(records: list[dict], profile: str | None) -> tuple[list[dict], list[dict]]:
     """Split records so that every (env, victim) row compares cells trained for the same number of
     updates: the profile's own count where the row has a record at it, else the latest record's.
@@ -82,7 +92,7 @@ def one_update_count(records: list[dict], profile: str | None) -> tuple[list[dic
     counts = {}
     for r in records:  # the latest record's count, unless the profile's own count is recorded
         key = (r["env"], r["victim"])
-        wanted = PROFILES[profile].updates(r["victim"], r["env"]) if profile in PROFILES else None
+        wanted = profile_updates(profile, r["victim"], r["env"])
         if key not in counts or counts[key] != wanted:
             counts[key] = r["n_updates"]
     kept = [r for r in records if r["n_updates"] == counts[(r["env"], r["victim"])]]
@@ -98,8 +108,7 @@ def left_out_note(left_out: list[dict], refs: dict) -> list[str]:
              "Kept out of the tables above, where each row compares cells of one update count:", ""]
     for key, s in sorted(aggregate(left_out, refs).items()):
         env, victim, method = key
-        name = "clean" if method == "clean" else METHOD_LABEL.get(method, method)
-        lines.append(f"- {SHORT.get(env, env)} {LABEL[victim]} {name} at "
+        lines.append(f"- {SHORT.get(env, env)} {LABEL[victim]} {method_name(method)} at "
                      f"{'/'.join(map(str, s['updates']))} updates: {fmt(s)}")
     return lines + [""]
 
@@ -306,7 +315,8 @@ def still_to_run(rows: list[tuple[str, str]], agg: dict, profile: str | None) ->
     (the matrix skips finished cells, so the command is safe to rerun)."""
     def recorded(env, victim, m):  # at the profile's own update count (others are kept, not counted)
         s = agg.get((env, victim, m))
-        return s is not None and (profile not in PROFILES or PROFILES[profile].updates(victim, env) in s["updates"])
+        wanted = profile_updates(profile, victim, env)
+        return s is not None and (wanted is None or wanted in s["updates"])
 
     todo = [(env, victim, [m for m in REQUIRED_METHODS if not recorded(env, victim, m)]) for env, victim in rows]
     todo = [t for t in todo if t[2]]
@@ -316,7 +326,7 @@ def still_to_run(rows: list[tuple[str, str]], agg: dict, profile: str | None) ->
              f"{sum(len(m) for *_, m in todo)} required cells (clean, RS, TSS, SAPA of every row above) have no "
              "record yet:", ""]
     for env, victim, methods in todo:
-        names = ", ".join("clean" if m == "clean" else METHOD_LABEL[m] for m in methods)
+        names = ", ".join(method_name(m) for m in methods)
         lines.append(f"- {SHORT.get(env, env)} {LABEL[victim]}: {names} — "
                      f"`python -m eval.matrix --profile {profile or 'cpu'} --envs {env} --victims {victim} "
                      f"--methods {' '.join(methods)}`")
