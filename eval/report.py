@@ -308,29 +308,43 @@ def render(records: list[dict], out_md: Path, profile: str | None = None, budget
 
 # The methods every paper cell must have before the comparison is complete (issue 4's "at least").
 REQUIRED_METHODS = ("clean", "rs", "tss", "sapa")
+# The paper's other baselines: wanted for every row too, but not required.
+OPTIONAL_METHODS = ("as", "rfas")
 
 
 def still_to_run(rows: list[tuple[str, str]], agg: dict, profile: str | None) -> list[str]:
-    """A list of the required cells without a record, each row with the command that runs them
-    (the matrix skips finished cells, so the command is safe to rerun)."""
+    """The required cells without a record, then the optional ones (AS, RFAS), each row with the
+    command that runs them (the matrix skips finished cells, so the command is safe to rerun)."""
     def recorded(env, victim, m):  # at the profile's own update count (others are kept, not counted)
         s = agg.get((env, victim, m))
         wanted = profile_updates(profile, victim, env)
         return s is not None and (wanted is None or wanted in s["updates"])
 
-    todo = [(env, victim, [m for m in REQUIRED_METHODS if not recorded(env, victim, m)]) for env, victim in rows]
-    todo = [t for t in todo if t[2]]
-    if not todo:
-        return []
-    lines = ["## Still to run", "",
-             f"{sum(len(m) for *_, m in todo)} required cells (clean, RS, TSS, SAPA of every row above) have no "
-             "record yet:", ""]
-    for env, victim, methods in todo:
-        names = ", ".join(method_name(m) for m in methods)
-        lines.append(f"- {SHORT.get(env, env)} {LABEL[victim]}: {names} — "
-                     f"`python -m eval.matrix --profile {profile or 'cpu'} --envs {env} --victims {victim} "
-                     f"--methods {' '.join(methods)}`")
-    return lines + [""]
+    def missing(methods):
+        todo = [(env, victim, [m for m in methods if not recorded(env, victim, m)]) for env, victim in rows]
+        return [t for t in todo if t[2]]
+
+    def commands(todo):
+        lines = []
+        for env, victim, methods in todo:
+            names = ", ".join(method_name(m) for m in methods)
+            lines.append(f"- {SHORT.get(env, env)} {LABEL[victim]}: {names} — "
+                         f"`python -m eval.matrix --profile {profile or 'cpu'} --envs {env} --victims {victim} "
+                         f"--methods {' '.join(methods)}`")
+        return lines + [""]
+
+    required, optional = missing(REQUIRED_METHODS), missing(OPTIONAL_METHODS)
+    lines = []
+    if required:
+        lines += ["## Still to run", "",
+                  f"{sum(len(m) for *_, m in required)} required cells (clean, RS, TSS, SAPA of every row above) "
+                  "have no record yet:", ""] + commands(required)
+    if optional:
+        lines += ["## The paper's other baselines, not yet run", "",
+                  ("Beside those, " if required else "Every required cell has a record; ")
+                  + f"{sum(len(m) for *_, m in optional)} cells of AS and RFAS (wanted, not required) have none:", ""]
+        lines += commands(optional)
+    return lines
 
 
 def scope_section(default_recs: list[dict], other_recs: list[dict], refs: dict) -> list[str]:
