@@ -95,8 +95,9 @@ def one_update_count(records: list[dict], profile: str | None) -> tuple[list[dic
         wanted = profile_updates(profile, r["victim"], r["env"])
         if key not in counts or counts[key] != wanted:
             counts[key] = r["n_updates"]
-    kept = [r for r in records if r["n_updates"] == counts[(r["env"], r["victim"])]]
-    left_out = [r for r in records if r["n_updates"] != counts[(r["env"], r["victim"])]]
+    kept, left_out = [], []
+    for r in records:
+        (kept if r["n_updates"] == counts[(r["env"], r["victim"])] else left_out).append(r)
     return kept, left_out
 
 

@@ -109,16 +109,18 @@ def test_still_to_run_lists_the_missing_required_cells_with_their_command(tmp_pa
     assert "- Walker2d DT: clean, RS, TSS, SAPA" in section
     # 6 paper rows + 5 Pendulum rows, 4 required methods each, minus the 4 recorded ones.
     assert f"{11 * 4 - 4} required cells" in section
-    full = [rec(env, victim, m, 0, [500.0], n=cpu.updates(victim, env)) for env, victim in matrix.PAPER_CELLS + [("Pendulum-v1", v) for v in
-            report.VICTIMS] for m in report.REQUIRED_METHODS]
+    def every_row(methods):  # one record per paper or Pendulum row and method, at the profile's count
+        rows = matrix.PAPER_CELLS + [("Pendulum-v1", v) for v in report.VICTIMS]
+        return [rec(env, victim, m, 0, [500.0], n=cpu.updates(victim, env)) for env, victim in rows for m in methods]
+
+    full = every_row(report.REQUIRED_METHODS)
     text = report.render(full, tmp_path / "F.md", profile="cpu", refs=REFS)
     assert "## Still to run" not in text
     optional = text.split("## The paper's other baselines, not yet run", 1)[1].split("\n## ", 1)[0]
     assert f"Every required cell has a record; {11 * 2} cells of AS and RFAS" in optional
     assert ("- Hopper CQL: AS, RFAS — `python -m eval.matrix --profile cpu --envs Hopper-v5 --victims cql "
             "--methods as rfas`") in optional
-    done = full + [rec(env, victim, m, 0, [500.0], n=cpu.updates(victim, env)) for env, victim in matrix.PAPER_CELLS
-                   + [("Pendulum-v1", v) for v in report.VICTIMS] for m in report.OPTIONAL_METHODS]
+    done = full + every_row(report.OPTIONAL_METHODS)
     assert "not yet run" not in report.render(done, tmp_path / "D.md", profile="cpu", refs=REFS)
 
 
