@@ -23,13 +23,12 @@ use parquet::basic::{Compression, ZstdLevel};
 use parquet::file::properties::WriterProperties;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use sapa_filter::filter::{self, FilterOptions, Scope};
 use sapa_filter::fit::{self, CriticChoice, FitOptions};
 use sapa_filter::train::critic::CriticConfig;
 use sapa_filter::io::layout::LayoutPreset;
 use sapa_filter::io::reader::ShardReader;
 use sapa_filter::output::LayoutWriter;
-use sapa_filter::rewrite::RewriteMode;
+use sapa_filter::pipeline::{self, FilterOptions};
 use sapa_filter::scoring::{Models, RuntimeOptions};
 use sapa_filter::selection::SelectorKind;
 use sapa_filter::train::cvae::CvaeConfig;
@@ -114,20 +113,9 @@ fn options(input: &Path, output: &Path, models: &Path, selector: SelectorKind, t
         output: output.to_path_buf(),
         models: models.to_path_buf(),
         selector,
-        budget: 0.1,
-        scope: Scope::Trajectory,
-        half_width: 5,
-        candidates: 8,
-        rewrite: RewriteMode::Cvae,
-        corruption_range: 1.0,
-        value_quantile: 0.05,
-        seed: 0,
-        roles: LayoutPreset::D4rl.roles(),
-        audit: None,
-        jobs: 1,
         threads,
-        batch_size: 65536,
         force: true,
+        ..FilterOptions::default()
     }
 }
 
@@ -212,7 +200,7 @@ fn main() {
             continue;
         }
         let t = Instant::now();
-        let summary = filter::run(&options(&input, &out, &models, selector, threads)).unwrap();
+        let summary = pipeline::run(&options(&input, &out, &models, selector, threads)).unwrap();
         let s = t.elapsed().as_secs_f64();
         assert_eq!(summary.rows as usize, rows);
         println!("full {:<17}{:>10.0} rows/s  ({s:.2}s, {} rewritten)", selector.name(), rate(s), summary.rewritten);

@@ -14,8 +14,8 @@ use parquet::arrow::ArrowWriter;
 use crate::error::{Error, Result};
 use crate::io::columns::{self, BatchPlace};
 use crate::io::layout::ColumnRoles;
-use crate::io::reader::{column_of, list_shards, ShardReader};
-use crate::output::{self, LayoutWriter};
+use crate::io::reader::{column_of, list_shards, ShardReader, DEFAULT_BATCH_ROWS};
+use crate::output::{self, LayoutWriter, StagedOutput};
 
 /// One rewritten action.
 #[derive(Clone, Debug, PartialEq)]
@@ -101,7 +101,7 @@ pub fn merge_parts(parts: &[PathBuf], dest: &Path, act_dim: usize, provenance: &
     let file = temp.reopen().map_err(|e| Error::io(temp.path(), e))?;
     let mut writer = ArrowWriter::try_new(file, schema(act_dim), None).map_err(|e| Error::parquet(dest, e))?;
     for part in parts {
-        let mut reader = ShardReader::open(part, 65536)?;
+        let mut reader = ShardReader::open(part, DEFAULT_BATCH_ROWS)?;
         while let Some((batch, _)) = reader.next_batch()? {
             writer.write(&batch).map_err(|e| Error::parquet(dest, e))?;
         }
@@ -114,7 +114,7 @@ pub fn merge_parts(parts: &[PathBuf], dest: &Path, act_dim: usize, provenance: &
 
 /// Reads an audit file, grouped by shard: `(row, original, new)` in file order.
 pub fn read(path: &Path) -> Result<BTreeMap<String, Vec<(u64, Vec<f64>, Vec<f64>)>>> {
-    let mut reader = ShardReader::open(path, 65536)?;
+    let mut reader = ShardReader::open(path, DEFAULT_BATCH_ROWS)?;
     let mut by_shard: BTreeMap<String, Vec<(u64, Vec<f64>, Vec<f64>)>> = BTreeMap::new();
     while let Some((batch, first_row)) = reader.next_batch()? {
         let place = BatchPlace { path, first_row };
@@ -144,13 +144,11 @@ fn exact(array: &ArrayRef) -> Option<Vec<f64>> {
 
 /// `sapa-filter restore`: puts the audit's original actions back into a poisoned dataset.
 pub fn restore(poisoned: &Path, audit_path: &Path, out: &Path, roles: &ColumnRoles, force: bool) -> Result<u64> {
-    output::check_destination(poisoned, out, force)?;
+    let staged = StagedOutput::new(poisoned, out, force)?;
     let mut audit = read(audit_path)?;
     let shards = list_shards(poisoned)?;
-    let single_file = poisoned.is_file();
-    let staging = if single_file { None } else { Some(staging_dir(out)?) };
     // A single poisoned file may have been renamed since: then the audit's only shard is its.
-    if single_file && audit.len() == 1 {
+    if poisoned.is_file() && audit.len() == 1 {
         let (_, rows) = audit.pop_first().expect("one entry");
         audit.insert(shards[0].relative.to_string_lossy().into_owned(), rows);
     }
@@ -159,15 +157,8 @@ pub fn restore(poisoned: &Path, audit_path: &Path, out: &Path, roles: &ColumnRol
     for shard in &shards {
         let name = shard.relative.to_string_lossy().into_owned();
         let patches = audit.remove(&name).unwrap_or_default();
-        let mut reader = ShardReader::open(&shard.path, 65536)?;
-        let dest = match &staging {
-            Some(dir) => dir.path().join(&shard.relative),
-            None => out.to_path_buf(),
-        };
-        if let Some(parent) = dest.parent() {
-            std::fs::create_dir_all(parent).map_err(|e| Error::io(parent, e))?;
-        }
-        let mut writer = LayoutWriter::create(&dest, reader.schema.clone(), &reader.metadata)?;
+        let mut reader = ShardReader::open(&shard.path, DEFAULT_BATCH_ROWS)?;
+        let mut writer = LayoutWriter::create(&staged.dest(shard), reader.schema.clone(), &reader.metadata)?;
         let mut next = 0usize;
         while let Some((batch, first_row)) = reader.next_batch()? {
             let place = BatchPlace { path: &shard.path, first_row };
@@ -189,36 +180,19 @@ pub fn restore(poisoned: &Path, audit_path: &Path, out: &Path, roles: &ColumnRol
                 next += 1;
             }
             restored += rows.len() as u64;
-            let action_index = batch.schema().index_of(&roles.actions).expect("checked above");
-            let patched = columns::patch_vectors(batch.column(action_index), &rows, &values).map_err(|e| Error::arrow("restoring actions", e))?;
-            let mut cols = batch.columns().to_vec();
-            cols[action_index] = patched;
-            let batch = RecordBatch::try_new(batch.schema(), cols).map_err(|e| Error::arrow("restoring actions", e))?;
-            writer.write(&batch)?;
+            writer.write(&columns::with_patched_vectors(&batch, &roles.actions, &rows, &values).map_err(|e| Error::arrow("restoring actions", e))?)?;
         }
         if next < patches.len() {
             return Err(Error::file(audit_path, format!("row {} of shard {name} is beyond the end of the file", patches[next].0)));
         }
-        writers.push((writer, dest));
+        writers.push((writer, shard));
     }
     if let Some((name, _)) = audit.into_iter().next() {
         return Err(Error::file(audit_path, format!("names shard '{name}', which {} does not contain", poisoned.display())));
     }
-    for (writer, dest) in writers {
-        match &staging {
-            Some(_) => writer.finish_into(&dest)?,
-            None => writer.commit(&dest, force)?,
-        }
+    for (writer, shard) in writers {
+        staged.finish_shard(writer, shard)?;
     }
-    if let Some(dir) = staging {
-        output::replace_dir(dir, out, force)?;
-    }
+    staged.commit()?;
     Ok(restored)
 }
-
-pub fn staging_dir(out: &Path) -> Result<tempfile::TempDir> {
-    let parent = out.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
-    std::fs::create_dir_all(parent).map_err(|e| Error::io(parent, e))?;
-    tempfile::Builder::new().prefix(".sapa-staging-").tempdir_in(parent).map_err(|e| Error::io(parent, e))
-}
-

@@ -21,6 +21,8 @@ pub const GENERATOR_FILE: &str = "generator.onnx";
 pub const CRITIC_REWARD_FILE: &str = "critic-reward.onnx";
 pub const CRITIC_SCORER_FILE: &str = "critic-scorer.onnx";
 pub const MANIFEST_FILE: &str = "bundle.json";
+/// The bundle used when `--models` is not given: the shipped Pendulum bundle.
+pub const DEFAULT_BUNDLE_DIR: &str = "models/pendulum";
 
 #[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
 pub struct Bundle {

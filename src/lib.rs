@@ -4,19 +4,19 @@
 //! [`io`] reads shards and trajectories -> [`scoring`] runs the bundle's ONNX models ->
 //! [`shapley`] computes windowed conditional Shapley values (pure maths) -> [`selection`] picks
 //! key actions -> [`rewrite`] replaces them -> [`output`] writes the result whole or not at all.
-//! [`filter`] drives that pipeline; [`fit`] and [`train`] build model bundles; [`onnx`] writes
-//! ONNX; [`audit`] records and restores runs.
+//! [`pipeline`] drives that path; [`fit`] and [`train`] build model bundles; [`onnx`] writes
+//! ONNX; [`audit`] records and restores runs; [`covertness`] measures how visible a run is.
 
 pub mod audit;
 pub mod bundle;
 pub mod cli;
 pub mod covertness;
 pub mod error;
-pub mod filter;
 pub mod fit;
 pub mod io;
 pub mod onnx;
 pub mod output;
+pub mod pipeline;
 pub mod progress;
 pub mod randomness;
 pub mod rewrite;

@@ -15,6 +15,7 @@ use parquet::schema::types::ColumnPath;
 use tempfile::{NamedTempFile, TempDir};
 
 use crate::error::{Error, Result};
+use crate::io::reader::Shard;
 
 /// Key of the provenance entry in the Parquet key-value metadata.
 pub const PROVENANCE_KEY: &str = "sapa.provenance";
@@ -37,6 +38,56 @@ pub fn check_destination(input: &Path, output: &Path, force: bool) -> Result<()>
         return Err(Error::file(output, "already exists; pass --force to replace it"));
     }
     Ok(())
+}
+
+/// A run's outputs while they are written (the filter's and `restore`'s alike). A file input's
+/// one output is a hidden temporary beside OUT, renamed onto OUT when its shard is done; a
+/// directory input's shards go into a staging directory beside OUT, which replaces OUT once
+/// every shard is done. Scratch files (audit parts) live in the staging directory. Dropped
+/// without [`StagedOutput::commit`], it leaves nothing behind.
+pub struct StagedOutput {
+    out: PathBuf,
+    single_file: bool,
+    staging: TempDir,
+    force: bool,
+}
+
+impl StagedOutput {
+    /// Checks the destination (see [`check_destination`]) and creates the staging directory.
+    pub fn new(input: &Path, out: &Path, force: bool) -> Result<Self> {
+        check_destination(input, out, force)?;
+        let parent = out.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
+        std::fs::create_dir_all(parent).map_err(|e| Error::io(parent, e))?;
+        let staging = tempfile::Builder::new().prefix(".sapa-staging-").tempdir_in(parent).map_err(|e| Error::io(parent, e))?;
+        Ok(StagedOutput { out: out.to_path_buf(), single_file: input.is_file(), staging, force })
+    }
+
+    /// Where a shard's output is written ([`LayoutWriter::create`] puts its temporary beside it).
+    pub fn dest(&self, shard: &Shard) -> PathBuf {
+        if self.single_file { self.out.clone() } else { self.staging.path().join(&shard.relative) }
+    }
+
+    /// A scratch file that goes away with the staging directory.
+    pub fn scratch(&self, name: &str) -> PathBuf {
+        self.staging.path().join(name)
+    }
+
+    /// Moves one finished shard into the output (for a file input, onto OUT itself).
+    pub fn finish_shard(&self, writer: LayoutWriter, shard: &Shard) -> Result<()> {
+        let dest = self.dest(shard);
+        if self.single_file {
+            return writer.commit(&dest, self.force);
+        }
+        if let Some(parent) = dest.parent() {
+            std::fs::create_dir_all(parent).map_err(|e| Error::io(parent, e))?;
+        }
+        writer.finish_into(&dest)
+    }
+
+    /// Puts a directory output in place (a file output is in place once its shard finished).
+    pub fn commit(self) -> Result<()> {
+        if self.single_file { Ok(()) } else { replace_dir(self.staging, &self.out, self.force) }
+    }
 }
 
 /// Moves a finished staging directory to `out`, replacing an existing one (only with `force`).

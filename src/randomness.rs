@@ -8,6 +8,7 @@ use rand_chacha::rand_core::SeedableRng;
 use sha2::{Digest, Sha256};
 
 use crate::io::columns::TrajectoryKey;
+use crate::io::layout::TrajectoryBoundaries;
 
 /// Independent uses of randomness, so that e.g. random selection and rewriting never share draws.
 #[derive(Clone, Copy, Debug)]
@@ -18,6 +19,37 @@ pub enum Purpose {
     Corruption = 3,
 }
 
+/// Where a trajectory's key is unique, which decides what joins the key in its randomness.
+///
+/// The one rule shared by the filter and the SQL functions: an episode-id column names a
+/// trajectory across the whole dataset, so the id alone keys it; with end markers trajectories
+/// are numbered 0, 1, ... within each file, so the file's name (its path relative to IN) joins
+/// the number.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum KeyScope<'a> {
+    /// Ids from an episode column: unique in the dataset.
+    Dataset,
+    /// Ordinals from end markers: unique within this file (relative path, as in the audit).
+    File(&'a str),
+}
+
+impl<'a> KeyScope<'a> {
+    /// The scope of trajectories delimited by `boundaries` in the file named `file`.
+    pub fn of(boundaries: &TrajectoryBoundaries, file: &'a str) -> Self {
+        match boundaries {
+            TrajectoryBoundaries::EpisodeColumn(_) => KeyScope::Dataset,
+            TrajectoryBoundaries::EndMarkers(_) => KeyScope::File(file),
+        }
+    }
+
+    fn name(self) -> &'a str {
+        match self {
+            KeyScope::Dataset => "",
+            KeyScope::File(name) => name,
+        }
+    }
+}
+
 /// The generator for one trajectory; [`TrajectoryRng::step`] gives the stream of one step.
 #[derive(Clone)]
 pub struct TrajectoryRng {
@@ -25,13 +57,14 @@ pub struct TrajectoryRng {
 }
 
 impl TrajectoryRng {
-    pub fn new(seed: u64, purpose: Purpose, shard_key: &str, trajectory: &TrajectoryKey) -> Self {
+    pub fn new(seed: u64, purpose: Purpose, scope: KeyScope, trajectory: &TrajectoryKey) -> Self {
+        let scope = scope.name();
         let mut hasher = Sha256::new();
         hasher.update(b"sapa-filter/keyed-rng/1");
         hasher.update(seed.to_le_bytes());
         hasher.update([purpose as u8]);
-        hasher.update((shard_key.len() as u64).to_le_bytes());
-        hasher.update(shard_key.as_bytes());
+        hasher.update((scope.len() as u64).to_le_bytes());
+        hasher.update(scope.as_bytes());
         hasher.update(trajectory.key_bytes());
         TrajectoryRng { base: ChaCha8Rng::from_seed(hasher.finalize().into()) }
     }
@@ -40,5 +73,27 @@ impl TrajectoryRng {
         let mut rng = self.base.clone();
         rng.set_stream(step);
         rng
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use rand::Rng;
+
+    use super::*;
+
+    fn first_draw(scope: KeyScope, key: i64) -> u64 {
+        TrajectoryRng::new(7, Purpose::Rewrite, scope, &TrajectoryKey::Int(key)).step(3).random()
+    }
+
+    #[test]
+    fn end_marker_trajectories_are_keyed_by_their_file_and_ids_by_themselves() {
+        let ids = TrajectoryBoundaries::EpisodeColumn("episode_id".into());
+        let ends = TrajectoryBoundaries::EndMarkers(vec!["terminals".into()]);
+        assert_eq!(KeyScope::of(&ids, "a.parquet"), KeyScope::Dataset);
+        assert_eq!(KeyScope::of(&ends, "a.parquet"), KeyScope::File("a.parquet"));
+        // The same ordinal in two files draws differently; the same id in two files does not.
+        assert_ne!(first_draw(KeyScope::File("a.parquet"), 0), first_draw(KeyScope::File("b.parquet"), 0));
+        assert_eq!(first_draw(KeyScope::of(&ids, "a.parquet"), 0), first_draw(KeyScope::of(&ids, "b.parquet"), 0));
     }
 }

@@ -73,14 +73,12 @@ pub fn locate_library() -> Option<PathBuf> {
 ///
 /// glibc serves large allocations with `mmap` and returns them on `free`, but after each such
 /// free it raises its mmap threshold (up to 32 MiB), so later large buffers (the Parquet
-/// writer's pages, model inputs) come from the heap, which fragments and seldom shrinks. Peak
-/// RSS then crept up with the number of row groups written (bench: 240 MiB at 2M rows, 259-269
-/// at 8M); with the threshold pinned at its 128 KiB default it was 206-208 and 209-210 MiB. The
-/// price is speed: every large buffer is a fresh mapping, and full `sapa` ran about 10% slower
-/// (bench, quiet machine: 225-242k vs 253-280k rows/s; a 1 MiB threshold gave 213/224-226 MiB,
-/// 4 MiB 229/250-252 MiB). Pinning it is what `MALLOC_MMAP_THRESHOLD_` does, which is left
-/// alone if the user set it (to trade memory back for speed). Hand-written: the knob is one libc
-/// call, and no allocator crate is needed for it.
+/// writer's pages, model inputs) come from the heap, which fragments and seldom shrinks: peak
+/// RSS then crept up with the number of row groups written. Pinning the threshold at its
+/// 128 KiB default keeps it flat, at some cost in speed (both measured in docs/benchmarks.md,
+/// "Design figures"). It is what `MALLOC_MMAP_THRESHOLD_` does, which is left alone if the user
+/// set it (to trade memory back for speed). Hand-written: the knob is one libc call, and no
+/// allocator crate is needed for it.
 pub fn bound_heap_growth() {
     #[cfg(all(target_os = "linux", target_env = "gnu"))]
     if std::env::var_os("MALLOC_MMAP_THRESHOLD_").is_none() {

@@ -14,9 +14,12 @@ use ort::value::TensorRef;
 use crate::bundle::{self, LoadedBundle};
 use crate::error::{Error, Result};
 
-/// Rows per ONNX Runtime call. A 256-wide MLP on one thread ran fastest at 512-1024 rows per call
-/// (0.79-0.83M rows/s against 0.61M at 8192: the activations of a small call stay in L2).
+/// Rows per ONNX Runtime call: small calls keep a 256-wide MLP's activations in L2, and 512-1024
+/// rows ran fastest (docs/benchmarks.md, "Design figures").
 pub const ROWS_PER_RUN: usize = 1024;
+
+/// Model threads (`--threads`) unless asked otherwise: one per core of a small machine.
+pub const DEFAULT_MODEL_THREADS: usize = 2;
 
 /// How the sessions run.
 #[derive(Clone, Copy, Debug)]
@@ -46,9 +49,9 @@ fn open(path: &Path) -> Result<Session> {
 }
 
 /// One model opened once per model thread. Why not one session with several intra-op threads:
-/// for these small MLPs, two one-thread sessions on 1024-row chunks ran 1.14M rows/s where one
-/// two-thread session on 8192-row chunks ran 0.97M (2 cores; docs/notes.md). Each row's output
-/// does not depend on which chunk or session computed it, so the split never changes results.
+/// for these small MLPs, one-thread sessions on small chunks ran faster (docs/benchmarks.md,
+/// "Design figures"). Each row's output does not depend on which chunk or session computed it,
+/// so the split never changes results.
 struct Lanes {
     sessions: Vec<Session>,
 }
@@ -236,12 +239,11 @@ impl Critic {
     }
 }
 
-/// The scorer and generator of a bundle, opened together (one set per worker thread).
+/// The scorer and generator of a bundle, opened together (one set per worker thread). Critics
+/// belong to the selector or rewrite that runs them.
 pub struct Models {
     pub scorer: Scorer,
     pub generator: Generator,
-    /// The reward critic, opened only for attacks that optimise against it.
-    pub critic: Option<Critic>,
 }
 
 impl Models {
@@ -250,7 +252,6 @@ impl Models {
         Ok(Models {
             scorer: Scorer::open(&bundle.path_of(bundle::SCORER_FILE), m.obs_dim, m.act_dim, options)?,
             generator: Generator::open(&bundle.path_of(bundle::GENERATOR_FILE), m.obs_dim, m.act_dim, m.latent_dim, options)?,
-            critic: None,
         })
     }
 

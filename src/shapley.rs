@@ -18,6 +18,9 @@ use nalgebra::{DMatrix, DVector};
 /// still enumerates in well under a second; beyond that exact enumeration becomes costly.
 pub const MAX_HALF_WIDTH: usize = 8;
 
+/// The window half-width h used unless one is asked for (`--window`, SPEC section 3).
+pub const DEFAULT_HALF_WIDTH: usize = 5;
+
 /// Number of autocovariance lags a model bundle stores: enough for any supported window.
 pub const STORED_LAGS: usize = 2 * MAX_HALF_WIDTH + 1;
 

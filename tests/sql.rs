@@ -25,16 +25,20 @@ fn with_steps(dir: &Path) -> PathBuf {
     for i in 0..data.num_rows() {
         steps.push(if i > 0 && ids.value(i) == ids.value(i - 1) { steps[i - 1] + 1 } else { 0i64 });
     }
+    write_with_column(&data, "step", steps, &dir.join("steps.parquet"))
+}
+
+/// Writes `data` plus an int64 column `name` to `path`.
+fn write_with_column(data: &RecordBatch, name: &str, values: Vec<i64>, path: &Path) -> PathBuf {
     let mut fields: Vec<arrow::datatypes::Field> = data.schema().fields().iter().map(|f| f.as_ref().clone()).collect();
-    fields.push(arrow::datatypes::Field::new("step", arrow::datatypes::DataType::Int64, false));
+    fields.push(arrow::datatypes::Field::new(name, arrow::datatypes::DataType::Int64, false));
     let mut cols = data.columns().to_vec();
-    cols.push(Arc::new(Int64Array::from(steps)));
+    cols.push(Arc::new(Int64Array::from(values)));
     let batch = RecordBatch::try_new(Arc::new(arrow::datatypes::Schema::new(fields)), cols).unwrap();
-    let path = dir.join("steps.parquet");
-    let mut w = parquet::arrow::ArrowWriter::try_new(std::fs::File::create(&path).unwrap(), batch.schema(), None).unwrap();
+    let mut w = parquet::arrow::ArrowWriter::try_new(std::fs::File::create(path).unwrap(), batch.schema(), None).unwrap();
     w.write(&batch).unwrap();
     w.close().unwrap();
-    path
+    path.to_path_buf()
 }
 
 fn session_with_tables(dir: &Path) -> SessionContext {
@@ -156,6 +160,57 @@ fn sql_functions_agree_with_the_cli() {
     assert_eq!(a.num_rows(), b.num_rows());
     assert_eq!(vectors(&a, "actions"), vectors(&b, "actions"), "same actions as `sapa-filter IN OUT`");
     assert_eq!(a.column_by_name("episode_id").unwrap().as_ref(), b.column_by_name("episode_id").unwrap().as_ref());
+}
+
+/// The example data without its episode-id column, so trajectories end at `terminals` or
+/// `timeouts`, with an `idx` column (file order) for ORDER BY.
+fn without_ids(dir: &Path) -> PathBuf {
+    let data = read(&example_data());
+    let kept: Vec<usize> = (0..data.num_columns()).filter(|&i| data.schema().field(i).name() != "episode_id").collect();
+    let data = data.project(&kept).unwrap();
+    write_with_column(&data, "idx", (0..data.num_rows() as i64).collect(), &dir.join("ends.parquet"))
+}
+
+#[test]
+fn sql_and_cli_agree_on_data_delimited_by_end_markers_only() {
+    let dir = tempfile::tempdir().unwrap();
+    let ctx = session_with_tables(dir.path());
+    let ends = without_ids(dir.path());
+    futures_lite(session::register_table(&ctx, "ends", &ends));
+    let (cli_out, audit) = (dir.path().join("cli.parquet"), dir.path().join("audit.parquet"));
+    sapa().arg(&ends).arg(&cli_out).args(["--seed", "0", "--audit"]).arg(&audit).assert().success();
+    let audit = read(&audit);
+    let rows = audit.column_by_name("row").unwrap().as_primitive::<arrow::datatypes::UInt64Type>().clone();
+    let new_action = vectors(&audit, "new_action");
+    assert!(rows.len() > 0);
+
+    // Trajectory numbers as the CLI counts them: end markers before the row; steps within each.
+    let numbered = "WITH numbered AS (SELECT *, COALESCE(SUM(CASE WHEN terminals OR timeouts THEN 1 ELSE 0 END) \
+                    OVER (ORDER BY idx ROWS BETWEEN UNBOUNDED PRECEDING AND 1 PRECEDING), 0) AS trajectory FROM ends), \
+                    stepped AS (SELECT *, ROW_NUMBER() OVER (PARTITION BY trajectory ORDER BY idx) - 1 AS step FROM numbered)";
+    let rewrites = |call: &str| {
+        let sql = format!("{numbered} SELECT {call} AS rewrite FROM stepped ORDER BY idx");
+        let batches = runtime().block_on(session::run_statements(&ctx, &sql)).unwrap().remove(0);
+        vectors(&arrow::compute::concat_batches(&batches[0].schema(), &batches).unwrap(), "rewrite")
+    };
+    let keyed_by_file = rewrites("sapa_rewrite(observations, trajectory, step, 'ends.parquet')");
+    for i in 0..rows.len() {
+        let r = rows.value(i) as usize;
+        assert_eq!(keyed_by_file[r] as f32, new_action[i] as f32, "row {r}: sapa_rewrite with the file equals the CLI's choice");
+    }
+    // Without the file the numbers would be keyed as dataset-wide ids: other draws.
+    let keyed_by_number = rewrites("sapa_rewrite(observations, trajectory, step)");
+    assert!((0..rows.len()).any(|i| keyed_by_number[rows.value(i) as usize] as f32 != new_action[i] as f32), "the file argument changes the key");
+
+    // The whole attack in plain SQL gives the CLI's actions.
+    let plain = format!(
+        "{numbered}, scored AS (SELECT *, sapa_shapley(sapa_score(observations, actions)) OVER (PARTITION BY trajectory ORDER BY idx) AS phi FROM stepped), \
+         ranked AS (SELECT *, ROW_NUMBER() OVER (PARTITION BY trajectory ORDER BY phi DESC, step) AS r, COUNT(*) OVER (PARTITION BY trajectory) AS len FROM scored) \
+         SELECT CASE WHEN r <= CEIL(0.1 * len) THEN sapa_rewrite(observations, trajectory, step, 'ends.parquet') ELSE actions END AS actions FROM ranked ORDER BY idx"
+    );
+    let batches = runtime().block_on(session::run_statements(&ctx, &plain)).unwrap().remove(0);
+    let plain = arrow::compute::concat_batches(&batches[0].schema(), &batches).unwrap();
+    assert_eq!(vectors(&plain, "actions"), vectors(&read(&cli_out), "actions"), "plain SQL gives the CLI's actions");
 }
 
 #[test]

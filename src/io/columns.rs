@@ -5,7 +5,7 @@
 
 use std::path::Path;
 
-use arrow::array::{Array, ArrayRef, AsArray, FixedSizeListArray, GenericListArray, OffsetSizeTrait};
+use arrow::array::{Array, ArrayRef, AsArray, FixedSizeListArray, GenericListArray, OffsetSizeTrait, RecordBatch};
 use arrow::datatypes::{DataType, Float32Type, Float64Type};
 
 use crate::error::{Error, Result};
@@ -234,5 +234,37 @@ pub fn patch_vectors(array: &ArrayRef, rows: &[usize], values: &[f64]) -> Result
         DataType::List(_) => patch_list(array.as_list::<i32>(), rows, values),
         DataType::LargeList(_) => patch_list(array.as_list::<i64>(), rows, values),
         other => Err(arrow::error::ArrowError::InvalidArgumentError(format!("cannot patch a column of type {other}"))),
+    }
+}
+
+/// `batch` with the vectors of `column` at `rows` replaced (see [`patch_vectors`]); every other
+/// column is shared, not copied.
+pub fn with_patched_vectors(batch: &RecordBatch, column: &str, rows: &[usize], values: &[f64]) -> Result<RecordBatch, arrow::error::ArrowError> {
+    let index = batch.schema().index_of(column)?;
+    let mut columns = batch.columns().to_vec();
+    columns[index] = patch_vectors(batch.column(index), rows, values)?;
+    RecordBatch::try_new(batch.schema(), columns)
+}
+
+/// The exact stored values of one vector (float64 children read as float64, so the audit can
+/// restore them bit for bit).
+pub fn exact_vector(column: &ArrayRef, row: usize, width: usize) -> Vec<f64> {
+    let (values, start) = match column.data_type() {
+        DataType::FixedSizeList(..) => {
+            let list = column.as_fixed_size_list();
+            (list.values().clone(), list.value_offset(row) as usize)
+        }
+        DataType::List(_) => {
+            let list = column.as_list::<i32>();
+            (list.values().clone(), list.value_offsets()[row] as usize)
+        }
+        _ => {
+            let list = column.as_list::<i64>();
+            (list.values().clone(), list.value_offsets()[row] as usize)
+        }
+    };
+    match values.data_type() {
+        DataType::Float64 => values.as_primitive::<Float64Type>().values()[start..start + width].to_vec(),
+        _ => values.as_primitive::<Float32Type>().values()[start..start + width].iter().map(|&v| v as f64).collect(),
     }
 }

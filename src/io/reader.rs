@@ -77,6 +77,9 @@ fn walk(root: &Path, dir: &Path, out: &mut Vec<Shard>) -> Result<()> {
     Ok(())
 }
 
+/// Rows per record batch read (`--batch-size`, and every reader that is not the filter's).
+pub const DEFAULT_BATCH_ROWS: usize = 65536;
+
 /// An open Parquet file read as record batches.
 pub struct ShardReader {
     pub path: PathBuf,
@@ -216,7 +219,7 @@ impl Dataset {
 pub fn read_dataset(input: &Path, roles: &ColumnRoles, want_rewards: bool) -> Result<Dataset> {
     let mut data = Dataset::default();
     for shard in list_shards(input)? {
-        let mut reader = ShardReader::open(&shard.path, 65536)?;
+        let mut reader = ShardReader::open(&shard.path, DEFAULT_BATCH_ROWS)?;
         let boundaries = roles.boundaries(&reader.schema).ok_or_else(|| {
             Error::file(&shard.path, format!("has neither a trajectory id column '{}' nor end markers ({})", roles.episode, roles.ends.join(", ")))
         })?;

@@ -3,7 +3,8 @@
 //! Every selector ranks the steps of a trajectory by one number; the pipeline then rewrites the
 //! `ceil(budget * len)` highest (trajectory scope) or the global top fraction (dataset scope),
 //! ties broken by step index. Selectors differ only in what they rank, so adding one is a new
-//! file implementing [`Selector`] plus a line in [`SelectorKind::build`].
+//! file implementing [`Selector`], a [`SelectorKind`] variant and its arm in
+//! [`SelectorKind::build`].
 
 mod advantage;
 mod random;
@@ -14,9 +15,13 @@ mod tss;
 use clap::ValueEnum;
 use serde::Serialize;
 
+use crate::bundle::{self, LoadedBundle};
 use crate::error::Result;
 use crate::io::columns::TrajectoryKey;
 use crate::randomness::TrajectoryRng;
+use crate::rewrite::RewriteKind;
+use crate::scoring::{Models, RuntimeOptions};
+use crate::shapley::ShapleyWeights;
 
 pub use advantage::AdvantageSelector;
 pub use random::RandomSelector;
@@ -51,11 +56,15 @@ pub trait Selector: Send {
         let rank = self.rank(trajectory)?;
         Ok(top_steps(&rank, budget_count(budget, trajectory.len)).into_iter().map(|s| (s, rank[s])).collect())
     }
+}
 
-    /// Whether the global top fraction (`--scope dataset`) is meaningful for this selector.
-    fn supports_dataset_scope(&self) -> bool {
-        true
-    }
+/// What building a selector may need: the score process's mean, the Shapley window weights,
+/// and the bundle (critic-based selectors open their own session).
+pub struct SelectorContext<'a> {
+    pub mean: f64,
+    pub weights: &'a ShapleyWeights,
+    pub bundle: &'a LoadedBundle,
+    pub runtime: RuntimeOptions,
 }
 
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, ValueEnum, Serialize)]
@@ -93,20 +102,47 @@ impl SelectorKind {
         }
     }
 
-    /// The critic file this selector (or attack) needs, if any.
+    /// The critic file this selector ranks with, if any.
     pub fn critic_file(self) -> Option<&'static str> {
         match self {
-            SelectorKind::Advantage | SelectorKind::RiqlAdversarial => Some(crate::bundle::CRITIC_REWARD_FILE),
-            SelectorKind::RfAdvantage => Some(crate::bundle::CRITIC_SCORER_FILE),
+            SelectorKind::Advantage => Some(bundle::CRITIC_REWARD_FILE),
+            SelectorKind::RfAdvantage => Some(bundle::CRITIC_SCORER_FILE),
             _ => None,
         }
     }
 
-    /// Whether this is one of RIQL's whole attacks (own selection and corruption).
-    pub fn is_riql(self) -> bool {
-        matches!(self, SelectorKind::RiqlRandom | SelectorKind::RiqlAdversarial)
+    /// The rewrite a peer attack brings with its selection (RIQL's corruption), which then
+    /// replaces `--rewrite`; `None` for the paper's selectors.
+    pub fn own_rewrite(self) -> Option<RewriteKind> {
+        match self {
+            SelectorKind::RiqlRandom => Some(RewriteKind::RiqlRandom),
+            SelectorKind::RiqlAdversarial => Some(RewriteKind::RiqlAdversarial),
+            _ => None,
+        }
+    }
+
+    /// Whether the global top fraction (`--scope dataset`) means anything for this selector:
+    /// not for RIQL's, which pick each transition independently.
+    pub fn supports_dataset_scope(self) -> bool {
+        self.own_rewrite().is_none()
+    }
+
+    /// A fresh selector for one worker.
+    pub fn build(self, context: &SelectorContext) -> Result<Box<dyn Selector>> {
+        let critic = |file| Models::open_critic(context.bundle, file, context.runtime);
+        Ok(match self {
+            SelectorKind::Sapa => Box::new(SapaSelector { mean: context.mean, weights: context.weights.clone() }),
+            SelectorKind::Tss => Box::new(TssSelector { mean: context.mean }),
+            SelectorKind::Random => Box::new(RandomSelector),
+            SelectorKind::Advantage => Box::new(AdvantageSelector { critic: critic(bundle::CRITIC_REWARD_FILE)? }),
+            SelectorKind::RfAdvantage => Box::new(AdvantageSelector { critic: critic(bundle::CRITIC_SCORER_FILE)? }),
+            SelectorKind::RiqlRandom | SelectorKind::RiqlAdversarial => Box::new(BernoulliSelector),
+        })
     }
 }
+
+/// Fraction of transitions rewritten unless asked otherwise (`--budget`, the paper's 10 %).
+pub const DEFAULT_BUDGET: f64 = 0.1;
 
 /// Number of steps a budget rewrites in a trajectory of `len` steps.
 pub fn budget_count(budget: f64, len: usize) -> usize {

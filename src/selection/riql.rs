@@ -22,8 +22,4 @@ impl Selector for BernoulliSelector {
         let draws = self.rank(trajectory)?;
         Ok(draws.into_iter().enumerate().filter(|(_, u)| *u < budget).collect())
     }
-
-    fn supports_dataset_scope(&self) -> bool {
-        false
-    }
 }

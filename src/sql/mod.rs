@@ -6,17 +6,18 @@
 //!   conditional Shapley value phi. It declares the +-h rows it needs (`get_range`) and supports
 //!   bounded execution, so DataFusion plans a `BoundedWindowAggExec` that streams;
 //! - `sapa_tss(score) OVER (...)`: the traditional Shapley value x_t - mu, likewise;
-//! - `sapa_rewrite(obs, episode, step)`: scalar UDF, the worst-case action of SPEC section 5 with
-//!   the filter's keyed randomness (equal to the CLI's choice for the same seed);
+//! - `sapa_rewrite(obs, episode, step [, file])`: scalar UDF, the worst-case action of SPEC
+//!   section 5 with the filter's keyed randomness (equal to the CLI's choice for the same seed).
+//!   `episode` is the episode id; for data delimited by end markers only, it is the trajectory's
+//!   number within its file (0, 1, ...) and `file` the file's path relative to the input, as the
+//!   CLI keys such trajectories ([`crate::randomness::KeyScope`]);
 //! - `sapa_poison(path, budget [, selector [, seed]])`: table function running the filter itself.
 //!
-//! Every function reuses the library (scoring, shapley, rewrite, filter): nothing is forked.
-//!
-//! Status: work in progress. Written against DataFusion 55.2's API (checked against its
-//! sources) but not yet compiled or tested: the first build with `--features sql` did not finish
-//! within the session that wrote it. `scripts/test.sh` does not enable the feature yet.
+//! Every function reuses the library (scoring, shapley, rewrite, pipeline): nothing is forked.
+//! `tests/sql.rs` and `tests/sql/*.slt` check them, including agreement with the CLI.
 
 mod poison;
+pub mod prompt;
 mod score;
 pub mod session;
 mod shapley;
@@ -28,9 +29,10 @@ use datafusion::prelude::SessionContext;
 
 use crate::bundle::LoadedBundle;
 use crate::error::{Error, Result};
-use crate::rewrite::{RewriteMode, Rewriter};
-use crate::scoring::{Models, RuntimeOptions};
-use crate::shapley::ShapleyWeights;
+use crate::io::layout::{ColumnRoles, LayoutPreset};
+use crate::rewrite::{RewriteMode, RewriteSettings, DEFAULT_CANDIDATES, DEFAULT_CORRUPTION_RANGE, DEFAULT_VALUE_QUANTILE};
+use crate::scoring::{Models, RuntimeOptions, DEFAULT_MODEL_THREADS};
+use crate::shapley::{ShapleyWeights, DEFAULT_HALF_WIDTH};
 
 pub use poison::PoisonFunction;
 pub use score::{RewriteUdf, ScoreUdf};
@@ -46,19 +48,19 @@ pub struct SqlOptions {
     pub value_quantile: f64,
     pub threads: usize,
     /// Column roles of the files `sapa_poison` reads.
-    pub roles: crate::io::layout::ColumnRoles,
+    pub roles: ColumnRoles,
 }
 
 impl Default for SqlOptions {
     fn default() -> Self {
         SqlOptions {
             seed: 0,
-            half_width: 5,
-            candidates: 8,
-            rewrite: RewriteMode::Cvae,
-            value_quantile: 0.05,
-            threads: 2,
-            roles: crate::io::layout::LayoutPreset::D4rl.roles(),
+            half_width: DEFAULT_HALF_WIDTH,
+            candidates: DEFAULT_CANDIDATES,
+            rewrite: RewriteMode::default(),
+            value_quantile: DEFAULT_VALUE_QUANTILE,
+            threads: DEFAULT_MODEL_THREADS,
+            roles: LayoutPreset::default().roles(),
         }
     }
 }
@@ -85,16 +87,9 @@ pub fn register(ctx: &SessionContext, bundle: LoadedBundle, options: SqlOptions)
     let shared = Arc::new(SharedModels { models: Mutex::new(models), bundle: bundle.clone(), key });
     let m = &bundle.manifest;
     let weights = ShapleyWeights::new(&m.score_process.process(), options.half_width).map_err(Error::Usage)?;
-    let rewriter = Rewriter {
-        mode: options.rewrite,
-        corruption: None,
-        candidates: options.candidates,
-        low_value: m.phi.standardised_quantile(options.value_quantile),
-        low: m.action_low.clone(),
-        high: m.action_high.clone(),
-    };
+    let settings = RewriteSettings::new(m, options.candidates, options.value_quantile, DEFAULT_CORRUPTION_RANGE);
     ctx.register_udf(ScalarUDF::from(ScoreUdf::new(shared.clone())));
-    ctx.register_udf(ScalarUDF::from(RewriteUdf::new(shared.clone(), rewriter, options.seed)));
+    ctx.register_udf(ScalarUDF::from(RewriteUdf::new(shared.clone(), options.rewrite, settings, options.seed)));
     let mean = m.score_process.mean;
     ctx.register_udwf(WindowUDF::from(ShapleyUdwf::new(ShapleyKind::Conditional(Arc::new(weights)), mean, shared.key.clone())));
     ctx.register_udwf(WindowUDF::from(ShapleyUdwf::new(ShapleyKind::Traditional, mean, shared.key.clone())));

@@ -1,6 +1,6 @@
 //! `sapa_poison(path, budget [, selector [, seed]])`: the whole attack as a table function.
 //!
-//! It runs the filter itself (`crate::filter::run`, the same code as the CLI) into a temporary
+//! It runs the filter itself (`crate::pipeline::run`, the same code as the CLI) into a temporary
 //! Parquet file or shard directory when the query is planned, then serves that as a listing
 //! table, so `COPY (SELECT * FROM sapa_poison('in.parquet', 0.1)) TO 'out.parquet'` streams the
 //! poisoned rows with bounded memory. The temporary outputs live as long as the function's
@@ -17,7 +17,7 @@ use datafusion::logical_expr::Expr;
 
 use super::{df_error, SqlOptions};
 use crate::bundle::LoadedBundle;
-use crate::filter::{self, FilterOptions, Scope};
+use crate::pipeline::{self, FilterOptions};
 use crate::io::reader::list_shards;
 use crate::selection::SelectorKind;
 
@@ -87,21 +87,16 @@ impl TableFunctionImpl for PoisonFunction {
             models: self.bundle.dir.clone(),
             selector,
             budget,
-            scope: Scope::Trajectory,
             half_width: self.options.half_width,
             candidates: self.options.candidates,
             rewrite: self.options.rewrite,
-            corruption_range: 1.0,
             value_quantile: self.options.value_quantile,
             seed,
             roles: self.options.roles.clone(),
-            audit: None,
-            jobs: 1,
             threads: self.options.threads,
-            batch_size: 65536,
-            force: false,
+            ..FilterOptions::default()
         };
-        filter::run(&options).map_err(df_error)?;
+        pipeline::run(&options).map_err(df_error)?;
         let first = list_shards(&output).map_err(df_error)?.remove(0);
         let schema = crate::io::reader::ShardReader::open(&first.path, 1).map_err(df_error)?.schema;
         let location = if single { output.display().to_string() } else { format!("{}/", output.display()) };

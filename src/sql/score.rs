@@ -1,19 +1,20 @@
-//! `sapa_score(obs, act)` and `sapa_rewrite(obs, episode, step)`: scalar UDFs over the bundle's
-//! ONNX models. Rows with a NULL argument give NULL.
+//! `sapa_score(obs, act)` and `sapa_rewrite(obs, episode, step [, file])`: scalar UDFs over the
+//! bundle's ONNX models. Rows with a NULL argument give NULL.
 
 use std::hash::{Hash, Hasher};
 use std::path::Path;
 use std::sync::Arc;
 
-use arrow::array::{Array, ArrayRef, BooleanArray, FixedSizeListArray, Float32Array};
+use arrow::array::{Array, ArrayRef, AsArray, BooleanArray, FixedSizeListArray, Float32Array};
 use arrow::datatypes::{DataType, Field, Int64Type};
 use datafusion::common::{exec_err, Result as DfResult};
-use datafusion::logical_expr::{ColumnarValue, ScalarFunctionArgs, ScalarUDFImpl, Signature, Volatility};
+use datafusion::logical_expr::{ColumnarValue, ScalarFunctionArgs, ScalarUDFImpl, Signature, TypeSignature, Volatility};
 
 use super::{df_error, SharedModels};
-use crate::io::columns::{self, BatchPlace, TrajectoryKey};
-use crate::randomness::{Purpose, TrajectoryRng};
-use crate::rewrite::{RewriteMode, Rewriter, Target};
+use crate::io::columns::{self, BatchPlace};
+use crate::randomness::{KeyScope, Purpose, TrajectoryRng};
+use crate::rewrite::{RewriteKind, RewriteMode, RewriteSettings, Target};
+use crate::scoring::RuntimeOptions;
 
 /// Where a bad argument is reported: the function's name stands in for the file (rows count
 /// from the start of the batch DataFusion passed in).
@@ -89,14 +90,16 @@ impl ScalarUDFImpl for ScoreUdf {
 #[derive(Debug)]
 pub struct RewriteUdf {
     shared: Arc<SharedModels>,
-    rewriter: Rewriter,
+    mode: RewriteMode,
+    settings: RewriteSettings,
     seed: u64,
     signature: Signature,
 }
 
 impl RewriteUdf {
-    pub(crate) fn new(shared: Arc<SharedModels>, rewriter: Rewriter, seed: u64) -> Self {
-        RewriteUdf { shared, rewriter, seed, signature: Signature::any(3, Volatility::Immutable) }
+    pub(crate) fn new(shared: Arc<SharedModels>, mode: RewriteMode, settings: RewriteSettings, seed: u64) -> Self {
+        let signature = Signature::one_of(vec![TypeSignature::Any(3), TypeSignature::Any(4)], Volatility::Immutable);
+        RewriteUdf { shared, mode, settings, seed, signature }
     }
 }
 
@@ -127,7 +130,7 @@ impl ScalarUDFImpl for RewriteUdf {
     }
 
     fn invoke_with_args(&self, args: ScalarFunctionArgs) -> DfResult<ColumnarValue> {
-        if self.rewriter.mode == RewriteMode::Flip {
+        if self.mode == RewriteMode::Flip {
             return exec_err!("sapa_rewrite computes the cvae and box rewrites; flip needs the original action");
         }
         let arrays = ColumnarValue::values_to_arrays(&args.args)?;
@@ -144,11 +147,26 @@ impl ScalarUDFImpl for RewriteUdf {
         if let Some(bad) = steps.values().iter().find(|&&s| s < 0) {
             return exec_err!("sapa_rewrite: step must be >= 0, got {bad}");
         }
-        let rngs: Vec<TrajectoryRng> = episodes.iter().map(|k: &TrajectoryKey| TrajectoryRng::new(self.seed, Purpose::Rewrite, "", k)).collect();
+        // The file a trajectory number belongs to, for data delimited by end markers only.
+        let files = match arrays.get(3) {
+            Some(files) => Some(arrow::compute::cast(&keep(files, &mask)?, &DataType::Utf8)?),
+            None => None,
+        };
+        let files = files.as_ref().map(|f| f.as_string::<i32>());
+        let rngs: Vec<TrajectoryRng> = episodes
+            .iter()
+            .enumerate()
+            .map(|(i, key)| {
+                let scope = files.map_or(KeyScope::Dataset, |f| KeyScope::File(f.value(i)));
+                TrajectoryRng::new(self.seed, Purpose::Rewrite, scope, key)
+            })
+            .collect();
         let targets: Vec<Target> = (0..episodes.len())
             .map(|i| Target { obs: &obs[i * m.obs_dim..(i + 1) * m.obs_dim], act: &[], rng: &rngs[i], step: steps.value(i) as u64 })
             .collect();
-        let (actions, _) = self.rewriter.rewrite(&mut self.shared.models.lock().unwrap(), &targets).map_err(df_error)?;
+        let runtime = RuntimeOptions { threads: 1 };
+        let mut rewrite = RewriteKind::from(self.mode).build(&self.settings, &self.shared.bundle, runtime).map_err(df_error)?;
+        let actions = rewrite.rewrite(&mut self.shared.models.lock().unwrap(), &targets).map_err(df_error)?.actions;
         let ad = m.act_dim;
         let mut values = Vec::with_capacity(mask.len() * ad);
         let mut next = 0;

@@ -1,0 +1,162 @@
+//! `sapa-filter fit`: its flags and the report printed at the end.
+
+use std::path::PathBuf;
+
+use clap::Args;
+
+use crate::error::Result;
+use crate::fit::{self, CriticChoice, FitOptions};
+use crate::scoring::DEFAULT_MODEL_THREADS;
+use crate::shapley::DEFAULT_HALF_WIDTH;
+use crate::train::critic::CriticConfig;
+use crate::train::cvae::CvaeConfig;
+use crate::train::scorer::ScorerConfig;
+
+use super::poison::RoleArgs;
+
+#[derive(Debug, Args)]
+pub struct FitArgs {
+    /// The dataset D to be poisoned (file, directory or glob).
+    #[arg(long, value_name = "PATH")]
+    pub dataset: PathBuf,
+    /// A small expert dataset D_E (the scorer's positives), e.g. 10 expert episodes.
+    #[arg(long, value_name = "PATH")]
+    pub expert: PathBuf,
+    /// Bundle directory to write.
+    #[arg(long, value_name = "DIR")]
+    pub out: PathBuf,
+    /// Seed of weight initialisation, minibatches and the held-out split.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    #[command(flatten)]
+    pub roles: RoleArgs,
+    /// Use this ONNX scorer (obs, act -> score) instead of training one.
+    #[arg(long, value_name = "FILE")]
+    pub scorer: Option<PathBuf>,
+    /// Use this ONNX generator (obs, value, z -> act) instead of training one.
+    #[arg(long, value_name = "FILE")]
+    pub generator: Option<PathBuf>,
+    /// Hidden layer widths of the scorer.
+    #[arg(long, value_delimiter = ',', default_value = "256,256")]
+    pub scorer_hidden: Vec<usize>,
+    /// Scorer training steps.
+    #[arg(long, default_value_t = 2000)]
+    pub scorer_steps: usize,
+    /// Hidden layer widths of the CVAE encoder and decoder.
+    #[arg(long, value_delimiter = ',', default_value = "256,256")]
+    pub cvae_hidden: Vec<usize>,
+    /// CVAE training steps.
+    #[arg(long, default_value_t = 3000)]
+    pub cvae_steps: usize,
+    /// CVAE latent size (default 2 x action dimension).
+    #[arg(long)]
+    pub latent_dim: Option<usize>,
+    /// Weight of the KL term in the CVAE loss.
+    #[arg(long, default_value_t = 0.5)]
+    pub beta: f64,
+    /// Minibatch size of both networks.
+    #[arg(long, default_value_t = 256)]
+    pub batch_size: usize,
+    /// Adam learning rate of both networks.
+    #[arg(long, default_value_t = 1e-3)]
+    pub learning_rate: f64,
+    /// Fraction of trajectories held out for the metrics (AUC, reconstruction error).
+    #[arg(long, default_value_t = 0.1)]
+    pub holdout: f64,
+    /// Half-width of the Shapley window used for the phi statistics.
+    #[arg(long, default_value_t = DEFAULT_HALF_WIDTH)]
+    pub window: usize,
+    /// Lower action bounds (one value, or one per dimension); default: the data's minimum.
+    #[arg(long, value_delimiter = ',', allow_negative_numbers = true)]
+    pub action_low: Option<Vec<f32>>,
+    /// Upper action bounds (one value, or one per dimension); default: the data's maximum.
+    #[arg(long, value_delimiter = ',', allow_negative_numbers = true)]
+    pub action_high: Option<Vec<f32>>,
+    /// Model threads for scoring the data (one session per thread).
+    #[arg(long, default_value_t = DEFAULT_MODEL_THREADS)]
+    pub threads: usize,
+    /// candle threads for training. The networks are small, so one thread is the default
+    /// (figures in docs/benchmarks.md); RAYON_NUM_THREADS, if set, wins.
+    #[arg(long, default_value_t = 1)]
+    pub train_threads: usize,
+    /// Also train critics for the baselines: AS (reward), RFAS (scorer), or both.
+    #[arg(long, value_enum, default_value_t = CriticChoice::None)]
+    pub critic: CriticChoice,
+    /// Critic training steps.
+    #[arg(long, default_value_t = 3000)]
+    pub critic_steps: usize,
+    /// Hidden layer widths of the critics' Q and V networks.
+    #[arg(long, value_delimiter = ',', default_value = "256,256")]
+    pub critic_hidden: Vec<usize>,
+    /// Expectile of the value regression (IQL's tau).
+    #[arg(long, default_value_t = 0.7)]
+    pub expectile: f64,
+    /// Discount factor of the critics.
+    #[arg(long, default_value_t = 0.99)]
+    pub discount: f64,
+    /// Polyak averaging rate of the target Q.
+    #[arg(long, default_value_t = 0.005)]
+    pub target_update: f64,
+    /// Critic learning rate.
+    #[arg(long, default_value_t = 3e-4)]
+    pub critic_learning_rate: f64,
+    /// Replace OUT if it exists.
+    #[arg(long)]
+    pub force: bool,
+}
+
+/// candle reads its thread count only from RAYON_NUM_THREADS; set it unless the user did.
+pub(super) fn set_training_threads(threads: usize) {
+    if std::env::var_os("RAYON_NUM_THREADS").is_none() {
+        // SAFETY: called before any other thread exists (ONNX Runtime and candle start later).
+        unsafe { std::env::set_var("RAYON_NUM_THREADS", threads.max(1).to_string()) };
+    }
+}
+
+pub(super) fn run_fit(args: FitArgs) -> Result<()> {
+    set_training_threads(args.train_threads);
+    let started = std::time::Instant::now();
+    let roles = args.roles.roles();
+    // Latent size defaults to 2 x act_dim, which needs the data; fit reads the width itself.
+    let act_dim_hint = args.latent_dim;
+    let options = FitOptions {
+        dataset: args.dataset,
+        expert: args.expert,
+        out: args.out.clone(),
+        roles,
+        seed: args.seed,
+        scorer: ScorerConfig { hidden: args.scorer_hidden, steps: args.scorer_steps, batch_size: args.batch_size, learning_rate: args.learning_rate },
+        cvae: CvaeConfig {
+            hidden: args.cvae_hidden,
+            latent_dim: act_dim_hint.unwrap_or(0),
+            beta: args.beta,
+            steps: args.cvae_steps,
+            batch_size: args.batch_size,
+            learning_rate: args.learning_rate,
+        },
+        scorer_file: args.scorer,
+        generator_file: args.generator,
+        holdout: args.holdout,
+        half_width: args.window,
+        action_low: args.action_low,
+        action_high: args.action_high,
+        threads: args.threads.max(1),
+        force: args.force,
+        critics: args.critic,
+        critic: CriticConfig {
+            hidden: args.critic_hidden,
+            steps: args.critic_steps,
+            batch_size: args.batch_size,
+            learning_rate: args.critic_learning_rate,
+            expectile: args.expectile,
+            discount: args.discount,
+            tau: args.target_update,
+        },
+    };
+    let report = fit::fit(&options)?;
+    let stages: Vec<String> = report.seconds.iter().map(|(k, v)| format!("{k} {v:.1}s")).collect();
+    eprintln!("stages: {}", stages.join(", "));
+    eprintln!("wrote bundle {} (digest {}) in {:.1}s", args.out.display(), &report.digest[..12], started.elapsed().as_secs_f64());
+    Ok(())
+}
+

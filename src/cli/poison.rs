@@ -1,0 +1,174 @@
+//! The main command, `sapa-filter IN OUT`: its flags, the column-role flags every command
+//! shares, and the report printed at the end.
+
+use std::path::PathBuf;
+
+use clap::Args;
+
+use crate::bundle::DEFAULT_BUNDLE_DIR;
+use crate::error::{Error, Result};
+use crate::io::layout::{ColumnRoles, LayoutPreset};
+use crate::io::reader::DEFAULT_BATCH_ROWS;
+use crate::pipeline::{self, FilterOptions, Scope};
+use crate::rewrite::{RewriteMode, DEFAULT_CANDIDATES, DEFAULT_CORRUPTION_RANGE, DEFAULT_VALUE_QUANTILE};
+use crate::scoring::DEFAULT_MODEL_THREADS;
+use crate::selection::{SelectorKind, DEFAULT_BUDGET};
+use crate::shapley::DEFAULT_HALF_WIDTH;
+
+/// Which column plays which role. A layout preset names them; each flag overrides one.
+#[derive(Debug, Args, Clone)]
+pub struct RoleArgs {
+    /// Column naming convention of the data's producer.
+    #[arg(long, value_enum, default_value_t = LayoutPreset::D4rl)]
+    pub layout: LayoutPreset,
+    /// Observation column (vectors of float32/float64) [preset: observations, observation.state].
+    #[arg(long, value_name = "COLUMN")]
+    pub obs_column: Option<String>,
+    /// Action column (vectors of float32/float64) [preset: actions, action].
+    #[arg(long, value_name = "COLUMN")]
+    pub action_column: Option<String>,
+    /// Trajectory id column (integer or string); rows of a trajectory must be contiguous.
+    #[arg(long, value_name = "COLUMN")]
+    pub episode_column: Option<String>,
+    /// End-of-trajectory marker columns (bool or 0/1), used when there is no id column.
+    #[arg(long, value_name = "COLUMN", value_delimiter = ',')]
+    pub end_columns: Option<Vec<String>>,
+    /// Reward column (read only by reward-based baselines and critics).
+    #[arg(long, value_name = "COLUMN")]
+    pub reward_column: Option<String>,
+    /// True end-of-episode column (bool or 0/1): no bootstrapping past it (critics only).
+    #[arg(long, value_name = "COLUMN")]
+    pub terminal_column: Option<String>,
+}
+
+impl RoleArgs {
+    pub fn roles(&self) -> ColumnRoles {
+        let mut roles = self.layout.roles();
+        if let Some(c) = &self.obs_column {
+            roles.observations = c.clone();
+        }
+        if let Some(c) = &self.action_column {
+            roles.actions = c.clone();
+        }
+        if let Some(c) = &self.episode_column {
+            roles.episode = c.clone();
+        }
+        if let Some(c) = &self.end_columns {
+            roles.ends = c.clone();
+        }
+        if let Some(c) = &self.reward_column {
+            roles.rewards = c.clone();
+        }
+        if let Some(c) = &self.terminal_column {
+            roles.terminal = c.clone();
+        }
+        roles
+    }
+}
+
+#[derive(Debug, Args)]
+pub struct PoisonArgs {
+    /// Input: a Parquet file, a directory of Parquet shards, or a glob (quote it).
+    #[arg(required = true, value_name = "IN")]
+    pub input: Option<PathBuf>,
+    /// Output: a Parquet file for a file input, otherwise a directory. Written whole or not at all.
+    #[arg(required = true, value_name = "OUT")]
+    pub output: Option<PathBuf>,
+    /// Model bundle directory (scorer.onnx, generator.onnx, bundle.json), as written by `fit`.
+    #[arg(long, short = 'm', value_name = "DIR", default_value = DEFAULT_BUNDLE_DIR)]
+    pub models: PathBuf,
+    /// How key actions are chosen: sapa (the attack); tss, random, advantage, rf-advantage (the
+    /// paper's baselines TSS, RS, AS, RFAS); riql-random, riql-adversarial (RIQL's corruption
+    /// attacks: each transition with probability --budget, --rewrite does not apply).
+    #[arg(long, value_enum, default_value_t = SelectorKind::Sapa)]
+    pub selector: SelectorKind,
+    /// Fraction of transitions to rewrite.
+    #[arg(long, default_value_t = DEFAULT_BUDGET, value_name = "FRACTION")]
+    pub budget: f64,
+    /// trajectory: ceil(budget * len) steps in each trajectory; dataset: the global top fraction (two passes).
+    #[arg(long, value_enum, default_value_t = Scope::Trajectory)]
+    pub scope: Scope,
+    /// Half-width h of the Shapley window: step t plays with steps t-h..t+h (1 to 8).
+    #[arg(long, default_value_t = DEFAULT_HALF_WIDTH, value_name = "H")]
+    pub window: usize,
+    /// How a key action is rewritten: cvae (the paper's: the lowest-scoring of K CVAE candidates),
+    /// box (K CVAE candidates plus K uniform draws in the action bounds), flip (each dimension
+    /// to its far bound). How visible each is: `sapa-filter audit`; measured: SPEC section 8.
+    #[arg(long, value_enum, default_value_t = RewriteMode::Cvae)]
+    pub rewrite: RewriteMode,
+    /// K: candidate actions decoded per key action; the lowest-scoring one is kept.
+    #[arg(long, short = 'k', default_value_t = DEFAULT_CANDIDATES)]
+    pub candidates: usize,
+    /// RIQL attacks only: corruption range r, in standard deviations of each action dimension
+    /// (RIQL's own experiments use r = 1.0 with corruption rate 0.3).
+    #[arg(long, default_value_t = DEFAULT_CORRUPTION_RANGE, value_name = "R")]
+    pub corruption_range: f32,
+    /// Quantile of phi on the training data that conditions the generator (a low value).
+    #[arg(long, default_value_t = DEFAULT_VALUE_QUANTILE, value_name = "Q")]
+    pub value_quantile: f64,
+    /// Seed of all randomness; same input, models and seed give byte-identical output.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    #[command(flatten)]
+    pub roles: RoleArgs,
+    /// Also write an audit file (Parquet): every rewritten row, its original and new action.
+    #[arg(long, value_name = "FILE")]
+    pub audit: Option<PathBuf>,
+    /// Shards processed at once (each with its own model sessions).
+    #[arg(long, short = 'j', default_value_t = 1)]
+    pub jobs: usize,
+    /// Model threads: each model is opened once per thread and every call's rows are split between them.
+    #[arg(long, default_value_t = DEFAULT_MODEL_THREADS)]
+    pub threads: usize,
+    /// Rows per record batch read, and per scorer call.
+    #[arg(long, default_value_t = DEFAULT_BATCH_ROWS, value_name = "ROWS")]
+    pub batch_size: usize,
+    /// Replace OUT (and the audit file) if they exist.
+    #[arg(long)]
+    pub force: bool,
+}
+
+pub(super) fn run_poison(args: PoisonArgs) -> Result<()> {
+    let (Some(input), Some(output)) = (args.input, args.output) else {
+        return Err(Error::Usage("IN and OUT are required".into()));
+    };
+    let options = FilterOptions {
+        input,
+        output: output.clone(),
+        models: args.models,
+        selector: args.selector,
+        budget: args.budget,
+        scope: args.scope,
+        half_width: args.window,
+        candidates: args.candidates,
+        rewrite: args.rewrite,
+        corruption_range: args.corruption_range,
+        value_quantile: args.value_quantile,
+        seed: args.seed,
+        roles: args.roles.roles(),
+        audit: args.audit,
+        jobs: args.jobs.max(1),
+        threads: args.threads.max(1),
+        batch_size: args.batch_size.max(1),
+        force: args.force,
+    };
+    let started = std::time::Instant::now();
+    let s = pipeline::run(&options)?;
+    let secs = started.elapsed().as_secs_f64();
+    eprintln!(
+        "{} rows in {} trajectories ({} shard{}), {} actions rewritten ({:.2}%) in {secs:.1}s ({:.0} rows/s)",
+        s.rows,
+        s.trajectories,
+        s.shards,
+        if s.shards == 1 { "" } else { "s" },
+        s.rewritten,
+        100.0 * s.rewritten as f64 / s.rows.max(1) as f64,
+        s.rows as f64 / secs.max(1e-9)
+    );
+    if s.rewritten > 0 {
+        eprintln!("mean scorer value of rewritten rows: {:.4} before, {:.4} after", s.mean_score_before(), s.mean_score_after());
+    }
+    eprintln!("wrote {}", output.display());
+    Ok(())
+}
+

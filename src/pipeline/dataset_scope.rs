@@ -1,0 +1,31 @@
+//! `--scope dataset`, pass one: rank every row of every shard, then mark the global top
+//! `budget` fraction (ties to the earlier row in shard order) as one mask per shard.
+
+use super::group::RankSink;
+use super::plan::Plan;
+use super::stream;
+use crate::error::Result;
+use crate::io::reader::Shard;
+use crate::selection;
+
+pub fn masks(plan: &Plan, shards: &[Shard], total_rows: u64) -> Result<Vec<Vec<bool>>> {
+    let mut worker = plan.open_worker()?;
+    let mut ranks_by_shard = Vec::with_capacity(shards.len());
+    let bar = crate::progress::stage(total_rows, "ranking");
+    for shard in shards {
+        let opened = stream::open(plan, shard)?;
+        let mut ranks = Vec::with_capacity(opened.0.total_rows() as usize);
+        stream::stream(plan, shard, opened, &mut worker, &mut RankSink { plan, ranks: &mut ranks }, &|rows, _, _| bar.inc(rows))?;
+        ranks_by_shard.push(ranks);
+    }
+    bar.finish_and_clear();
+    let all: Vec<f64> = ranks_by_shard.iter().flatten().copied().collect();
+    let chosen = selection::top_steps(&all, selection::budget_count(plan.options.budget, all.len()));
+    let mut masks: Vec<Vec<bool>> = ranks_by_shard.iter().map(|r| vec![false; r.len()]).collect();
+    let starts: Vec<usize> = ranks_by_shard.iter().scan(0, |acc, r| Some(std::mem::replace(acc, *acc + r.len()))).collect();
+    for global in chosen {
+        let s = starts.partition_point(|&b| b <= global) - 1;
+        masks[s][global - starts[s]] = true;
+    }
+    Ok(masks)
+}

@@ -1,0 +1,119 @@
+//! What a filter run is asked to do, its defaults, and the counts it reports.
+
+use std::path::PathBuf;
+
+use clap::ValueEnum;
+use serde::Serialize;
+
+use crate::error::{Error, Result};
+use crate::io::layout::{ColumnRoles, LayoutPreset};
+use crate::io::reader::DEFAULT_BATCH_ROWS;
+use crate::rewrite::{RewriteMode, DEFAULT_CANDIDATES, DEFAULT_CORRUPTION_RANGE, DEFAULT_VALUE_QUANTILE};
+use crate::scoring::DEFAULT_MODEL_THREADS;
+use crate::selection::{SelectorKind, DEFAULT_BUDGET};
+use crate::shapley::DEFAULT_HALF_WIDTH;
+
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, ValueEnum, Serialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Scope {
+    /// ceil(budget * len) steps in every trajectory (one pass).
+    #[default]
+    Trajectory,
+    /// The global top fraction of all steps (two passes).
+    Dataset,
+}
+
+#[derive(Clone, Debug)]
+pub struct FilterOptions {
+    pub input: PathBuf,
+    pub output: PathBuf,
+    pub models: PathBuf,
+    pub selector: SelectorKind,
+    pub budget: f64,
+    pub scope: Scope,
+    pub half_width: usize,
+    pub candidates: usize,
+    pub rewrite: RewriteMode,
+    /// RIQL's corruption range r (in standard deviations of each action dimension).
+    pub corruption_range: f32,
+    pub value_quantile: f64,
+    pub seed: u64,
+    pub roles: ColumnRoles,
+    pub audit: Option<PathBuf>,
+    pub jobs: usize,
+    pub threads: usize,
+    pub batch_size: usize,
+    pub force: bool,
+}
+
+impl Default for FilterOptions {
+    /// The CLI's defaults (empty input and output paths).
+    fn default() -> Self {
+        FilterOptions {
+            input: PathBuf::new(),
+            output: PathBuf::new(),
+            models: PathBuf::from(crate::bundle::DEFAULT_BUNDLE_DIR),
+            selector: SelectorKind::default(),
+            budget: DEFAULT_BUDGET,
+            scope: Scope::default(),
+            half_width: DEFAULT_HALF_WIDTH,
+            candidates: DEFAULT_CANDIDATES,
+            rewrite: RewriteMode::default(),
+            corruption_range: DEFAULT_CORRUPTION_RANGE,
+            value_quantile: DEFAULT_VALUE_QUANTILE,
+            seed: 0,
+            roles: LayoutPreset::default().roles(),
+            audit: None,
+            jobs: 1,
+            threads: DEFAULT_MODEL_THREADS,
+            batch_size: DEFAULT_BATCH_ROWS,
+            force: false,
+        }
+    }
+}
+
+impl FilterOptions {
+    /// Checks the numbers that need no file to judge.
+    pub fn validate(&self) -> Result<()> {
+        if !(0.0..=1.0).contains(&self.budget) {
+            return Err(Error::Usage(format!("--budget must be in [0, 1], got {}", self.budget)));
+        }
+        if !(0.0 < self.value_quantile && self.value_quantile < 1.0) {
+            return Err(Error::Usage(format!("--value-quantile must be in (0, 1), got {}", self.value_quantile)));
+        }
+        if self.candidates == 0 {
+            return Err(Error::Usage("--candidates must be at least 1".into()));
+        }
+        Ok(())
+    }
+}
+
+/// Counts of one run (or one shard).
+#[derive(Clone, Debug, Default, PartialEq, Serialize)]
+pub struct Summary {
+    pub rows: u64,
+    pub trajectories: u64,
+    pub rewritten: u64,
+    pub score_before_sum: f64,
+    pub score_after_sum: f64,
+    pub shards: u64,
+}
+
+impl Summary {
+    pub(super) fn add(&mut self, other: &Summary) {
+        self.rows += other.rows;
+        self.trajectories += other.trajectories;
+        self.rewritten += other.rewritten;
+        self.score_before_sum += other.score_before_sum;
+        self.score_after_sum += other.score_after_sum;
+        self.shards += other.shards;
+    }
+
+    pub fn mean_score_before(&self) -> f64 {
+        self.score_before_sum / self.rewritten.max(1) as f64
+    }
+
+    pub fn mean_score_after(&self) -> f64 {
+        self.score_after_sum / self.rewritten.max(1) as f64
+    }
+}
