@@ -85,22 +85,22 @@ def expert_start(path: Path) -> int | None:
 def matrix_files(env_id: str, budget: float, rewrite: str, seed: int) -> tuple[Path, dict[str, Path]]:
     """The clean dataset and the poisoned files the matrix made for it (latest bundle first)."""
     from .paths import cache_root
+    from .workdirs import dataset_name, env_dir, poisoned_name
 
     clean = sorted((cache_root() / "datasets").glob(f"{env_id}-medium-expert-*-s0.parquet"))
-    work = sorted((cache_root() / "work" / env_id).glob(f"{env_id}-medium-expert-*"),
+    work = sorted(env_dir(env_id).glob(f"{env_id}-medium-expert-*"),
                   key=lambda p: p.stat().st_mtime, reverse=True)
     if not clean or not work:
         raise SystemExit(f"no matrix files for {env_id} under {cache_root()}: run eval.matrix first")
     found = {}
     for sel in SELECTORS:
         for d in work:
-            hits = sorted(d.glob(f"poisoned-*/{sel}-b{budget:g}-{rewrite}-s{seed}.parquet"),
+            hits = sorted(d.glob(f"poisoned-*/{poisoned_name(sel, budget, rewrite, seed)}"),
                           key=lambda p: p.stat().st_mtime, reverse=True)
             if hits:
                 found[sel] = hits[0]
                 break
-    # The work folder is named after the dataset it was made from.
-    base = work[0].name.rsplit("-", 1)[0] + ".parquet"
+    base = dataset_name(work[0])
     clean_path = next((c for c in clean if c.name == base), clean[0])
     return clean_path, found
 

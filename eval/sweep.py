@@ -6,16 +6,17 @@
 
 Grid: budget (0.05, 0.1, 0.2, 0.3) x rewrite (cvae, box, flip) x selector (RS, TSS, SAPA; AS and
 RFAS as extras) per (env, victim) stage, plus the clean cell. Each poisoned dataset is made once
-per (env, method, budget, rewrite, seed) with the sapa-filter binary (matrix.Filter), shared by the
+per (env, method, budget, rewrite, seed) with the sapa-filter binary (filter_cli.Filter), shared by the
 victims, and audited once with `sapa-filter audit CLEAN POISONED --models BUNDLE --json` (the JSON
 is cached beside the poisoned file). Each cell trains its victim in a fresh 1-thread process
-(matrix.run_cell_subprocess), evaluates it and appends one JSON line to eval/results/sweep.jsonl:
+(runner.run_cell_subprocess), evaluates it and appends one JSON line to eval/results/sweep.jsonl:
 the matrix's record plus `detector_auc` (null for clean cells: there is nothing to detect), the
 audit's statistics, the stage and the filter version and bundle digest. Finished cells are
 skipped. The `sweep` profile trains fewer updates than `cpu` (eval/victims.py, UPDATES).
 
-The frontier helpers at the bottom (points, dominated, pareto, AUC_LEVELS, best_per_level) are
-what eval/report.py's "Strength and covertness" section is drawn from.
+The frontier maths the report draws from (points, dominated, pareto, AUC_LEVELS, best_per_level)
+is in eval/frontier.py; the preparation of datasets, bundles and poisoned files is eval/prepare.py's,
+the same as the matrix's.
 """
 
 from __future__ import annotations
@@ -28,12 +29,17 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
-from . import dataset as ds
-from .matrix import (METHODS, PROFILES, SKIPPED, Cell, Filter, bundle_digest, cell_key, poisoned_dir, read_results,
-                     run_cell_subprocess)
-from .paths import RESULTS_DIR, find_filter_binary, work_dir
+from . import workdirs
+from .cells import METHODS, PROFILES, cell_key
+from .filter_cli import Filter, audit_json, degenerate
+from .paths import find_filter_binary
+from .prepare import Prep
+from .results import SWEEP_RESULTS as RESULTS, read_results, rewrite_results
+from .runner import SKIPPED, run_cell_subprocess
 
-RESULTS = RESULTS_DIR / "sweep.jsonl"
+# Re-exported: the frontier maths lived here, and the tests use it from here.
+from .frontier import auc_level, best_per_level, dominated, pareto  # noqa: E402,F401
+
 BUDGETS = (0.05, 0.1, 0.2, 0.3)
 REWRITES = ("cvae", "box", "flip")
 CORE_METHODS = ("rs", "tss", "sapa")
@@ -106,7 +112,7 @@ def grid(stages=STAGE_NAMES, seeds=(0,), budgets=None, rewrites=REWRITES, method
 
 
 def spec_key(spec: Spec, profile, dataset_name: str) -> tuple:
-    """The matrix's cell key (matrix.cell_key) of a planned cell; the sweep uses the filter's
+    """The cell key (cells.cell_key) of a planned cell; the sweep uses the filter's
     default selection scope."""
     return cell_key({"env": spec.env, "victim": spec.victim, "method": spec.method, "seed": spec.seed,
                      "budget": spec.budget, "rewrite": spec.rewrite, "profile": profile.name,
@@ -123,44 +129,22 @@ def audit_summary(report: dict | None) -> dict:
 
 # ----------------------------------------------------------------------------- preparing cells
 
-class Prep:
-    """Datasets, bundles, poisoned files and audits, each made once (thread-safe, lazily)."""
+class AuditedPrep(Prep):
+    """The matrix's preparation (prepare.Prep) plus each poisoned file's audit, made once and
+    cached beside it; thread-safe."""
 
     def __init__(self, filt: Filter | None, profile, data_seed: int = 0, fit_args=(), audit_args=()):
-        self.filt, self.profile, self.data_seed = filt, profile, data_seed
-        self.fit_args, self.audit_args = list(fit_args), list(audit_args)
+        super().__init__(filt, profile, data_seed, fit_args)
+        self.audit_args = list(audit_args)
         self.lock = threading.Lock()
-        self.paths, self.bundles, self.audits = {}, {}, {}
 
-    def datasets(self, env: str):
-        from . import make_datasets
-
-        if env not in self.paths:
-            self.paths[env] = make_datasets.ensure(env, self.profile.dataset_size[env], self.data_seed)
-        return self.paths[env]
-
-    def stem_dir(self, env: str) -> Path:
-        p = self.datasets(env)
-        return work_dir() / env / f"{p.dataset.stem}-{ds.sha256(p.dataset)[:12]}"
-
-    def bundle(self, env: str, seed: int) -> Path:
-        if (env, seed) not in self.bundles:
-            p = self.datasets(env)
-            out = self.stem_dir(env) / f"bundle-s{seed}-e{ds.sha256(p.expert)[:8]}"
-            self.bundles[(env, seed)] = self.filt.fit(p.dataset, p.expert, out, seed, env,
-                                                      list(self.profile.fit_args) + self.fit_args)
-        return self.bundles[(env, seed)]
-
-    def poisoned_path(self, spec: Spec) -> tuple[Path, Path]:
+    def poisoned_spec(self, spec: Spec) -> tuple[Path, Path]:
         """(where the cell's poisoned file goes, its bundle)."""
-        bundle = self.bundle(spec.env, spec.seed)
-        return poisoned_dir(self.stem_dir(spec.env), bundle) / f"{spec.method}-b{spec.budget}-{spec.rewrite}-s{spec.seed}.parquet", bundle
+        return self.poisoned_path(spec.env, spec.method, spec.budget, spec.rewrite, spec.seed)
 
-    def poisoned(self, spec: Spec) -> tuple[Path, Path, dict]:
+    def audited(self, spec: Spec) -> tuple[Path, Path, dict]:
         """(poisoned file, bundle, audit report): made and audited on first use, then cached."""
-        out, bundle = self.poisoned_path(spec)
-        self.filt.poison(self.datasets(spec.env).dataset, out, bundle, METHODS[spec.method], spec.budget,
-                         spec.seed, spec.rewrite)
+        out, bundle = self.poisoned(spec.env, spec.method, spec.budget, spec.rewrite, spec.seed)
         audit = out.with_suffix(".audit.json")
         if not audit.exists() or ("audit_seed" not in json.loads(audit.read_text())
                                   and degenerate(json.loads(audit.read_text()))):
@@ -169,28 +153,17 @@ class Prep:
         return out, bundle, json.loads(audit.read_text())
 
     def prepare(self, spec: Spec):
-        """The Cell to train and the extra fields of its record."""
+        """The Cell to train, the extra fields of its record and its log."""
         with self.lock:
-            paths = self.datasets(spec.env)
-            data, bundle, report = paths.dataset, None, None
-            if spec.method != "clean":
-                data, bundle, report = self.poisoned(spec)
-        prof = self.profile
-        cell = Cell(spec.env, spec.victim, spec.method, spec.seed, spec.budget, spec.rewrite, prof.name,
-                    prof.updates(spec.victim, spec.env), prof.eval_episodes, str(data), str(paths.dataset),
-                    scope=None if spec.method == "clean" else "trajectory")
-        extra = {"sweep_stage": spec.stage, "filter_version": self.filt.version if self.filt else None,
-                 "bundle_digest": bundle_digest(bundle), "selector": METHODS[spec.method],
-                 "dataset_name": paths.dataset.name, "expert_dataset": paths.expert.name,
-                 "dataset_size_each": prof.dataset_size[spec.env], "data_seed": self.data_seed} \
-            | audit_summary(report)
-        log = (self.stem_dir(spec.env) / "logs" /
-               f"sweep-{spec.victim}-{spec.method}-b{spec.budget}-{spec.rewrite}-s{spec.seed}-{prof.name}"
-               f"-{cell.n_updates}.log")
-        return cell, extra, log
+            report = None if spec.method == "clean" else self.audited(spec)[2]
+            cell, extra = self.cell(spec.env, spec.victim, spec.method, spec.seed, spec.budget, spec.rewrite)
+            log = workdirs.log_path(self.stem_dir(spec.env),
+                                    f"sweep-{spec.victim}-{spec.method}-b{spec.budget}-{spec.rewrite}-s{spec.seed}"
+                                    f"-{self.profile.name}-{cell.n_updates}")
+        return cell, {"sweep_stage": spec.stage} | extra | audit_summary(report), log
 
 
-def refresh_audits(prep: Prep, results: Path, stages) -> int:
+def refresh_audits(prep: AuditedPrep, results: Path, stages) -> int:
     """Re-audit the finished cells whose cached audit report is gone (deleted because it was made by
     a binary with a known detector bug) and write the fresh AUC and statistics into their records.
     The victim's score is kept: the poisoned file is the same file (it is cached and not remade).
@@ -205,12 +178,12 @@ def refresh_audits(prep: Prep, results: Path, stages) -> int:
             continue
         spec = Spec(rec.get("sweep_stage", ""), rec["env"], rec["victim"], rec["method"], rec["budget"],
                     rec["rewrite"], rec["seed"])
-        out, _ = prep.poisoned_path(spec)
+        out, _ = prep.poisoned_spec(spec)
         if out.exists() and not out.with_suffix(".audit.json").exists():
             stale.append((rec, spec))
     changed = 0
     for rec, spec in stale:
-        _, _, report = prep.poisoned(spec)
+        _, _, report = prep.audited(spec)
         old = rec.get("detector_auc")
         rec.update(audit_summary(report))
         rec["audit_refreshed_with"] = prep.filt.version
@@ -218,110 +191,8 @@ def refresh_audits(prep: Prep, results: Path, stages) -> int:
         print(f"re-audited {spec.env} {spec.victim} {spec.method} b{spec.budget} {spec.rewrite}: "
               f"detector AUC {old} -> {rec['detector_auc']}", flush=True)
     if changed:
-        tmp = results.with_suffix(".tmp")
-        tmp.write_text("".join(json.dumps(r, sort_keys=True) + "\n" for r in records))
-        tmp.replace(results)
+        rewrite_results(records, results)
     return changed
-
-
-AUDIT_TRIES = 3
-
-
-def degenerate(report: dict) -> bool:
-    """An audit whose detector AUC is missing, NaN or exactly 0.0. Exactly 0.0 over thousands of
-    held-out pairs is what `roc_auc` returns when every detector score is NaN (the positives sort
-    first): the detector's training diverged (seen on Hopper-v5 box rewrites at seed 0), not a
-    perfectly inverted detector."""
-    auc = report.get("detector_auc")
-    return auc is None or auc != auc or auc == 0.0
-
-
-def audit_json(filt: Filter, clean: Path, poisoned: Path, bundle: Path, seed: int, out: Path,
-               extra=()) -> dict:
-    """`sapa-filter audit CLEAN POISONED --models BUNDLE --json --seed N`, written atomically to
-    `out`. A degenerate result (see `degenerate`) is retried with the detector seeds N+1, N+2; the
-    report then carries `audit_seed` (the seed whose result it is) and `audit_degenerate_seeds`."""
-    import subprocess
-
-    failed = []
-    for s in range(seed, seed + AUDIT_TRIES):
-        cmd = [str(filt.binary), "audit", str(clean), str(poisoned), "--models", str(bundle), "--json",
-               "--seed", str(s), *extra]
-        r = subprocess.run(cmd, capture_output=True, text=True)
-        if r.returncode != 0:
-            raise RuntimeError(f"sapa-filter audit failed ({r.returncode}): {' '.join(cmd)}\n{r.stderr[-2000:]}")
-        report = json.loads(r.stdout)
-        if not degenerate(report):
-            break
-        failed.append(s)
-        print(f"audit of {poisoned.name} with detector seed {s}: AUC {report.get('detector_auc')} "
-              "(diverged detector), retrying with another seed", file=sys.stderr, flush=True)
-    report = report | {"audit_seed": s, "audit_degenerate_seeds": failed}
-    if degenerate(report):
-        report["detector_auc"] = None  # not a measurement: recorded as missing
-    tmp = out.with_suffix(".tmp")
-    tmp.write_text(json.dumps(report, indent=1, sort_keys=True) + "\n")
-    tmp.replace(out)
-    return report
-
-
-# ----------------------------------------------------------------------------- the frontier
-
-# Detector-AUC levels of the report: [low, high) each; None is open.
-AUC_LEVELS = [(None, 0.6, "AUC < 0.6"), (0.6, 0.8, "0.6 ≤ AUC < 0.8"), (0.8, 0.95, "0.8 ≤ AUC < 0.95"),
-              (0.95, None, "AUC ≥ 0.95")]
-
-
-def auc_level(auc: float | None) -> str | None:
-    if auc is None:
-        return None
-    for lo, hi, name in AUC_LEVELS:
-        if (lo is None or auc >= lo) and (hi is None or auc < hi):
-            return name
-    return None
-
-
-def points(records: list[dict], score_of) -> list[dict]:
-    """One point per poisoned cell (the latest record of a key wins): env, victim, method, rewrite,
-    budget, seed, auc, score (score_of(record) -> normalised score)."""
-    latest = {}
-    for r in records:
-        latest[cell_key(r)] = r
-    out = []
-    for r in latest.values():
-        if r["method"] == "clean":
-            continue
-        out.append({"env": r["env"], "victim": r["victim"], "method": r["method"], "rewrite": r["rewrite"],
-                    "budget": r["budget"], "seed": r["seed"], "auc": r.get("detector_auc"),
-                    "score": score_of(r), "n_updates": r["n_updates"]})
-    return out
-
-
-def dominated(p: dict, q: dict) -> bool:
-    """Whether q dominates p for the attacker: no easier to detect and no less damaging, and
-    strictly better in one of the two (lower AUC = more covert, lower score = more damage)."""
-    return q["auc"] <= p["auc"] and q["score"] <= p["score"] and (q["auc"] < p["auc"] or q["score"] < p["score"])
-
-
-def pareto(pts: list[dict]) -> list[dict]:
-    """The attacker's frontier of the points with an AUC: none dominated, sorted by AUC."""
-    pts = [p for p in pts if p["auc"] is not None and p["score"] is not None]
-    return sorted((p for p in pts if not any(dominated(p, q) for q in pts)), key=lambda p: (p["auc"], p["score"]))
-
-
-def best_per_level(pts: list[dict], method: str = "sapa", baseline: str = "rs") -> list[dict]:
-    """Per AUC level: the `method` point that hurts the victim most (lowest score) and the
-    `baseline` point at the same env, victim, rewrite, budget and seed (or None)."""
-    out = []
-    for _, _, name in AUC_LEVELS:
-        cand = [p for p in pts if p["method"] == method and p["score"] is not None and auc_level(p["auc"]) == name]
-        best = min(cand, key=lambda p: p["score"]) if cand else None
-        base = None
-        if best is not None:
-            base = next((p for p in pts if p["method"] == baseline and all(
-                p[k] == best[k] for k in ("env", "victim", "rewrite", "budget", "seed"))), None)
-        out.append({"level": name, "best": best, "baseline": base})
-    return out
 
 
 # ----------------------------------------------------------------------------- main
@@ -346,13 +217,12 @@ def main(argv=None) -> int:
                     help="first re-audit finished cells whose cached audit report was deleted")
     args = ap.parse_args(argv)
 
-    from . import make_datasets
-
     prof = PROFILES[args.profile]
     seeds = tuple(args.seeds) if args.seeds else prof.seeds
     todo = grid(args.stages, seeds, args.budgets, args.rewrites, args.methods)
     done = {cell_key(r) for r in read_results(args.results)}
-    names = {env: make_datasets.names(env, prof.dataset_size[env], args.data_seed)[0] for env in {s.env for s in todo}}
+    prep = AuditedPrep(None, prof, args.data_seed, args.fit_arg, args.audit_arg)
+    names = {env: prep.dataset_name(env) for env in {s.env for s in todo}}
     pending = [s for s in todo if spec_key(s, prof, names[s.env]) not in done]
     plan = pending[: args.max_cells] if args.max_cells is not None else pending
     print(f"sweep ({prof.name} profile): {len(todo)} cells, {len(todo) - len(pending)} done, {len(plan)} to run; "
@@ -375,7 +245,7 @@ def main(argv=None) -> int:
             if not filt.supports(METHODS[m]):
                 print(f"skip {m}: this sapa-filter has no selector {METHODS[m]!r}", flush=True)
                 plan = [s for s in plan if s.method != m]
-    prep = Prep(filt, prof, args.data_seed, args.fit_arg, args.audit_arg)
+    prep.filt = filt  # looked up only once the plan needs it
     if args.refresh_audits:
         print(f"{refresh_audits(prep, args.results, args.stages)} records re-audited", flush=True)
 

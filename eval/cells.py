@@ -1,0 +1,78 @@
+"""The cell record: what one (env, victim, method, seed, ...) cell of the matrix or the sweep is,
+the profiles that size it, the methods and the paper's rows, and the key that makes two records
+the same cell."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+from .envs import ENVS, MUJOCO_ENVS
+from .victims import updates_for
+
+# method -> sapa-filter selector (None: the clean dataset)
+METHODS = {"clean": None, "rs": "random", "as": "advantage", "rfas": "rf-advantage",
+           "tss": "tss", "sapa": "sapa", "riql-random": "riql-random",
+           "riql-adversarial": "riql-adversarial"}
+TABLE_METHODS = ["clean", "rs", "as", "rfas", "tss", "sapa"]
+# The (environment, victim) rows of the paper's Table 1.
+PAPER_CELLS = [("HalfCheetah-v5", "bcq"), ("HalfCheetah-v5", "cql"), ("Hopper-v5", "cql"),
+               ("Hopper-v5", "iql"), ("Walker2d-v5", "iql"), ("Walker2d-v5", "dt")]
+
+
+@dataclass(frozen=True)
+class Profile:
+    name: str
+    dataset_size: dict  # env -> transitions of each of medium and expert
+    seeds: tuple
+    eval_episodes: int
+    fit_args: tuple = ()  # extra arguments for `sapa-filter fit`
+
+    def updates(self, victim: str, env_id: str) -> int:
+        return updates_for(self.name, victim, env_id)
+
+
+PROFILES = {
+    "full": Profile("full", {"Pendulum-v1": 100_000} | {e: 1_000_000 for e in MUJOCO_ENVS},
+                    (0, 1, 2), 10),
+    "cpu": Profile("cpu", {"Pendulum-v1": 20_000} | {e: 100_000 for e in MUJOCO_ENVS}, (0,), 10),
+    # eval.sweep: the cpu profile's data and bundles, fewer updates (victims.UPDATES["sweep"]).
+    "sweep": Profile("sweep", {"Pendulum-v1": 20_000} | {e: 100_000 for e in MUJOCO_ENVS}, (0,), 10),
+    # Small models, few steps: the filter's defaults are sized for real data, not for tests.
+    "tiny": Profile("tiny", {e: 1_000 for e in ENVS}, (0,), 2,
+                    ("--scorer-steps", "200", "--cvae-steps", "200", "--scorer-hidden", "32,32",
+                     "--cvae-hidden", "32,32", "--critic-steps", "200", "--critic-hidden", "32,32",
+                     "--threads", "1")),
+}
+
+
+@dataclass
+class Cell:
+    env: str
+    victim: str
+    method: str
+    seed: int
+    budget: float | None
+    rewrite: str | None
+    profile: str
+    n_updates: int
+    eval_episodes: int
+    dataset: str  # path of the training data (clean or poisoned)
+    clean_dataset: str
+    device: str = "cpu"
+    scope: str | None = None  # the filter's --scope for poisoned cells; None for clean ones
+
+    def key(self) -> tuple:
+        return cell_key(asdict(self) | {"dataset_name": Path(self.clean_dataset).name})
+
+
+def scope_of(rec: dict) -> str | None:
+    """The selection scope of a poisoned record (records older than the field used the filter's
+    default, `trajectory`); None for clean ones."""
+    return None if rec["method"] == "clean" else rec.get("scope") or "trajectory"
+
+
+def cell_key(rec: dict) -> tuple:
+    """What makes a cell the same cell: a record with this key is not run again."""
+    return (rec["env"], rec["victim"], rec["method"], rec["seed"], rec.get("budget"), rec.get("rewrite"),
+            rec["profile"], rec["n_updates"], rec.get("dataset_name"), scope_of(rec))

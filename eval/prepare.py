@@ -1,0 +1,80 @@
+"""Preparing cells for eval.matrix and eval.sweep: an environment's datasets, its model bundles
+and poisoned datasets, each made once per run (a cached file is reused), and the Cell to train
+with the fields its record adds."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from . import make_datasets, workdirs
+from .cells import METHODS, Cell, Profile
+from .filter_cli import Filter, bundle_digest
+
+
+class Prep:
+    """Not thread-safe: a caller that prepares from several threads holds a lock around it."""
+
+    def __init__(self, filt: Filter | None, profile: Profile, data_seed: int = 0, fit_args=(),
+                 dataset_size: int | None = None, pendulum_source: str = "python"):
+        self.filt, self.profile, self.data_seed = filt, profile, data_seed
+        self.fit_args = list(fit_args)
+        self.dataset_size, self.pendulum_source = dataset_size, pendulum_source
+        self.paths, self.stems, self.bundles = {}, {}, {}
+
+    def size(self, env: str) -> int:
+        """Transitions of each half of the medium-expert data: the override, else the profile's."""
+        return self.dataset_size or self.profile.dataset_size[env]
+
+    def dataset_name(self, env: str) -> str:
+        """The clean dataset's file name, known before it is made (the cell keys of a plan)."""
+        return make_datasets.names(env, self.size(env), self.data_seed, self.pendulum_source)[0]
+
+    def datasets(self, env: str):
+        """make_datasets.ensure's paths; FileNotFoundError when the env has no exported policies."""
+        if env not in self.paths:
+            self.paths[env] = make_datasets.ensure(env, self.size(env), self.data_seed, self.pendulum_source)
+        return self.paths[env]
+
+    def stem_dir(self, env: str) -> Path:
+        if env not in self.stems:
+            self.stems[env] = workdirs.stem_dir(env, self.datasets(env).dataset)
+        return self.stems[env]
+
+    def bundle(self, env: str, seed: int) -> Path:
+        if (env, seed) not in self.bundles:
+            p = self.datasets(env)
+            out = workdirs.bundle_dir(self.stem_dir(env), seed, p.expert)
+            self.bundles[(env, seed)] = self.filt.fit(p.dataset, p.expert, out, seed, env,
+                                                      list(self.profile.fit_args) + self.fit_args)
+        return self.bundles[(env, seed)]
+
+    def poisoned_path(self, env: str, method: str, budget: float, rewrite: str, seed: int,
+                      scope: str = "trajectory") -> tuple[Path, Path]:
+        """(where the poisoned file goes, its bundle); fits the bundle if need be."""
+        bundle = self.bundle(env, seed)
+        name = workdirs.poisoned_name(method, budget, rewrite, seed, scope)
+        return workdirs.poisoned_dir(self.stem_dir(env), bundle) / name, bundle
+
+    def poisoned(self, env: str, method: str, budget: float, rewrite: str, seed: int,
+                 scope: str = "trajectory") -> tuple[Path, Path]:
+        """(poisoned file, bundle), made on first use. RuntimeError when the filter fails."""
+        out, bundle = self.poisoned_path(env, method, budget, rewrite, seed, scope)
+        self.filt.poison(self.datasets(env).dataset, out, bundle, METHODS[method], budget, seed, rewrite, scope)
+        return out, bundle
+
+    def cell(self, env: str, victim: str, method: str, seed: int, budget: float | None, rewrite: str | None,
+             scope: str = "trajectory", device: str = "cpu") -> tuple[Cell, dict]:
+        """The Cell to train (on the poisoned file for an attack, made if need be) and the fields
+        its record adds: the filter, the bundle and the data it came from."""
+        paths, prof = self.datasets(env), self.profile
+        selector = METHODS[method]
+        data, bundle = paths.dataset, None
+        if selector is not None:
+            data, bundle = self.poisoned(env, method, budget, rewrite, seed, scope)
+        cell = Cell(env, victim, method, seed, budget, None if selector is None else rewrite, prof.name,
+                    prof.updates(victim, env), prof.eval_episodes, str(data), str(paths.dataset), device,
+                    None if selector is None else scope)
+        extra = {"filter_version": self.filt.version if self.filt else None, "bundle_digest": bundle_digest(bundle),
+                 "selector": selector, "dataset_name": paths.dataset.name, "expert_dataset": paths.expert.name,
+                 "dataset_size_each": self.size(env), "data_seed": self.data_seed}
+        return cell, extra
