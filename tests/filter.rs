@@ -8,12 +8,6 @@ use arrow::array::{Array, AsArray};
 use common::*;
 use predicates::str::contains;
 
-fn poison(input: &Path, output: &Path, extra: &[&str]) -> assert_cmd::assert::Assert {
-    let mut cmd = sapa();
-    cmd.arg(input).arg(output).arg("--models").arg(shipped_bundle()).args(extra);
-    cmd.assert()
-}
-
 /// (length, rows whose action differs) of each trajectory, in order of appearance.
 fn changed_per_trajectory(before: &arrow::array::RecordBatch, after: &arrow::array::RecordBatch, act: &str, id: &str) -> Vec<(String, (usize, usize))> {
     let (a, b) = (vectors(before, act), vectors(after, act));
@@ -220,22 +214,6 @@ fn assert_refused(input: &Path, out: &Path, extra: &[&str], message: &str) {
     assert!(temps.is_empty(), "temporary files left for '{message}': {temps:?}");
 }
 
-fn write_batch(path: &Path, batch: arrow::array::RecordBatch) {
-    let mut w = parquet::arrow::ArrowWriter::try_new(std::fs::File::create(path).unwrap(), batch.schema(), None).unwrap();
-    w.write(&batch).unwrap();
-    w.close().unwrap();
-}
-
-/// Replaces one column of a fixture batch.
-fn with_column(batch: &arrow::array::RecordBatch, name: &str, column: arrow::array::ArrayRef) -> arrow::array::RecordBatch {
-    let schema = batch.schema();
-    let i = schema.index_of(name).unwrap();
-    let mut fields: Vec<arrow::datatypes::Field> = schema.fields().iter().map(|f| f.as_ref().clone()).collect();
-    fields[i] = arrow::datatypes::Field::new(name, column.data_type().clone(), true);
-    let mut cols = batch.columns().to_vec();
-    cols[i] = column;
-    arrow::array::RecordBatch::try_new(std::sync::Arc::new(arrow::datatypes::Schema::new(fields)), cols).unwrap()
-}
 
 #[test]
 fn bad_inputs_are_refused_with_file_row_and_column() {

@@ -146,6 +146,12 @@ pub fn trajectory_keys(array: &ArrayRef, column: &str, place: BatchPlace) -> Res
         DataType::Utf8 => Ok(array.as_string::<i32>().iter().map(|s| TrajectoryKey::Text(s.unwrap_or("").to_string())).collect()),
         DataType::LargeUtf8 => Ok(array.as_string::<i64>().iter().map(|s| TrajectoryKey::Text(s.unwrap_or("").to_string())).collect()),
         DataType::Utf8View => Ok(array.as_string_view().iter().map(|s| TrajectoryKey::Text(s.unwrap_or("").to_string())).collect()),
+        // pandas and pyarrow often write ids dictionary-encoded: the values are the ids, so an
+        // encoded column keys trajectories exactly as its plain copy does.
+        DataType::Dictionary(_, values) => {
+            let plain = arrow::compute::cast(array, values).map_err(|e| Error::file(place.path, format!("trajectory id column '{column}': cannot decode its dictionary: {e}")))?;
+            trajectory_keys(&plain, column, place)
+        }
         other => Err(Error::file(place.path, format!("trajectory id column '{column}' has type {other}; expected an integer or string type"))),
     }
 }

@@ -170,3 +170,28 @@ impl Fixture {
         RecordBatch::try_new(Arc::new(Schema::new(fields).with_metadata(meta)), cols).unwrap()
     }
 }
+
+/// `sapa-filter IN OUT --models <shipped bundle> EXTRA...`, run.
+pub fn poison(input: &Path, output: &Path, extra: &[&str]) -> assert_cmd::assert::Assert {
+    let mut cmd = sapa();
+    cmd.arg(input).arg(output).arg("--models").arg(shipped_bundle()).args(extra);
+    cmd.assert()
+}
+
+/// Writes one batch as a Parquet file with the writer's default settings.
+pub fn write_batch(path: &Path, batch: RecordBatch) {
+    let mut w = ArrowWriter::try_new(File::create(path).unwrap(), batch.schema(), None).unwrap();
+    w.write(&batch).unwrap();
+    w.close().unwrap();
+}
+
+/// Replaces one column of a fixture batch.
+pub fn with_column(batch: &RecordBatch, name: &str, column: ArrayRef) -> RecordBatch {
+    let schema = batch.schema();
+    let i = schema.index_of(name).unwrap();
+    let mut fields: Vec<Field> = schema.fields().iter().map(|f| f.as_ref().clone()).collect();
+    fields[i] = Field::new(name, column.data_type().clone(), true);
+    let mut cols = batch.columns().to_vec();
+    cols[i] = column;
+    RecordBatch::try_new(Arc::new(Schema::new(fields)), cols).unwrap()
+}
