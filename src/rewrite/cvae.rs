@@ -47,9 +47,10 @@ impl CvaeRewrite {
         }
         let values = vec![self.low_value; targets.len() * k];
         let mut decoded = models.generator.generate(&obs, &values, &z)?;
-        let dims = self.bounds.dims();
-        for (i, v) in decoded.iter_mut().enumerate() {
-            *v = v.clamp(self.bounds.low[i % dims], self.bounds.high[i % dims]);
+        for action in decoded.chunks_mut(self.bounds.dims()) {
+            for (j, v) in action.iter_mut().enumerate() {
+                *v = v.clamp(self.bounds.low[j], self.bounds.high[j]);
+            }
         }
         Ok((decoded, extra))
     }
@@ -59,7 +60,12 @@ impl CvaeRewrite {
 /// ties go to the earliest candidate.
 pub(super) fn keep_lowest(models: &mut Models, targets: &[Target], candidates: &[f32], per_row: usize) -> Result<Rewritten> {
     let act_dim = candidates.len() / (targets.len() * per_row);
-    let candidate_obs: Vec<f32> = targets.iter().flat_map(|t| std::iter::repeat_n(t.obs, per_row).flatten().copied()).collect();
+    let mut candidate_obs = Vec::with_capacity(targets.len() * per_row * targets[0].obs.len());
+    for t in targets {
+        for _ in 0..per_row {
+            candidate_obs.extend_from_slice(t.obs);
+        }
+    }
     let scores = models.scorer.score(&candidate_obs, candidates)?;
     let mut out = Rewritten { actions: Vec::with_capacity(targets.len() * act_dim), scores: Vec::with_capacity(targets.len()) };
     for i in 0..targets.len() {
