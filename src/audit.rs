@@ -144,6 +144,7 @@ fn exact(array: &ArrayRef) -> Option<Vec<f64>> {
 
 /// `sapa-filter restore`: puts the audit's original actions back into a poisoned dataset.
 pub fn restore(poisoned: &Path, audit_path: &Path, out: &Path, roles: &ColumnRoles, force: bool) -> Result<u64> {
+    output::prepare_destination(poisoned, out, force)?;
     let staged = StagedOutput::new(poisoned, out, force)?;
     let mut audit = read(audit_path)?;
     let shards = list_shards(poisoned)?;
@@ -161,6 +162,7 @@ pub fn restore(poisoned: &Path, audit_path: &Path, out: &Path, roles: &ColumnRol
         let mut writer = LayoutWriter::create(&staged.dest(shard), reader.schema.clone(), &reader.metadata)?;
         let mut next = 0usize;
         while let Some((batch, first_row)) = reader.next_batch()? {
+            crate::interrupt::check(out)?;
             let place = BatchPlace { path: &shard.path, first_row };
             let end_row = first_row + batch.num_rows() as u64;
             let (mut rows, mut values) = (Vec::new(), Vec::new());

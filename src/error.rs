@@ -38,6 +38,10 @@ pub enum Error {
 
     #[error("training failed: {0}")]
     Training(String),
+
+    /// A cancelling signal arrived (`crate::interrupt`); the run removed what it had written.
+    #[error("interrupted by {}: nothing written to {}", crate::interrupt::signal_name(*signal), output.display())]
+    Interrupted { signal: i32, output: PathBuf },
 }
 
 impl Error {
@@ -63,6 +67,16 @@ impl Error {
 
     pub fn arrow(context: impl Into<String>, source: arrow::error::ArrowError) -> Self {
         Error::Arrow { context: context.into(), source }
+    }
+}
+
+impl Error {
+    /// The process exit status for this error: 128 + the signal for an interrupted run, else 2.
+    pub fn exit_code(&self) -> i32 {
+        match self {
+            Error::Interrupted { signal, .. } => 128 + signal,
+            _ => 2,
+        }
     }
 }
 

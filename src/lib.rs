@@ -13,6 +13,7 @@ pub mod cli;
 pub mod covertness;
 pub mod error;
 pub mod fit;
+pub mod interrupt;
 pub mod io;
 pub mod onnx;
 pub mod output;

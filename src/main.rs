@@ -1,5 +1,6 @@
 //! The `sapa-filter` binary: parse arguments, set up logging, run, and turn any error into
-//! one message and exit code 2. All work lives in the library.
+//! one message and exit code 2 (128 + the signal for an interrupted run). All work lives in the
+//! library.
 
 use clap::Parser;
 
@@ -14,7 +15,10 @@ fn main() {
     let filter = tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| tracing_subscriber::EnvFilter::new(format!("sapa_filter={level},ort=warn")));
     tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).init();
     if let Err(error) = sapa_filter::cli::run(cli) {
-        eprintln!("error: {error}");
-        std::process::exit(2);
+        match error {
+            sapa_filter::Error::Interrupted { .. } => eprintln!("{error}"),
+            _ => eprintln!("error: {error}"),
+        }
+        std::process::exit(error.exit_code());
     }
 }

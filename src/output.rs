@@ -22,6 +22,61 @@ pub const PROVENANCE_KEY: &str = "sapa.provenance";
 /// Arrow's embedded schema, which the writer produces itself.
 const ARROW_SCHEMA_KEY: &str = "ARROW:schema";
 
+/// Readies a destination: removes what dead runs left beside it, then checks it
+/// ([`check_destination`]). Every command that writes a dataset or an audit file starts here.
+pub fn prepare_destination(input: &Path, output: &Path, force: bool) -> Result<()> {
+    remove_stale_temporaries(parent_of(output));
+    check_destination(input, output, force)
+}
+
+fn parent_of(path: &Path) -> &Path {
+    path.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."))
+}
+
+/// Our temporaries carry the process id of their run: `.sapa-PID-*.tmp` (a file being written),
+/// `.sapa-staging-PID-*` (a directory being assembled), `.sapa-old-PID-NAME` (NAME moved aside by
+/// `--force` while the new one is renamed into place).
+fn temporary_owner(name: &str) -> Option<(u32, Option<&str>)> {
+    let rest = name.strip_prefix(".sapa-")?;
+    let (rest, aside) = match rest.strip_prefix("old-") {
+        Some(rest) => (rest, true),
+        None => (rest.strip_prefix("staging-").unwrap_or(rest), false),
+    };
+    let (pid, tail) = rest.split_once('-')?;
+    let pid = pid.parse().ok()?;
+    Some((pid, aside.then_some(tail)))
+}
+
+/// Whether process `pid` is still running (where that cannot be told, it is taken to be).
+fn is_alive(pid: u32) -> bool {
+    let proc = Path::new("/proc");
+    !proc.join("self").exists() || proc.join(pid.to_string()).exists()
+}
+
+/// Removes the temporaries that runs which are no longer alive (SIGKILL, a second signal, a
+/// power cut) left in `dir`; a live run's are never touched. A `.sapa-old-PID-NAME` whose NAME is
+/// missing is the only copy of NAME (the run died between its two renames) and is put back.
+pub fn remove_stale_temporaries(dir: &Path) {
+    let Ok(entries) = std::fs::read_dir(dir) else { return };
+    for entry in entries.flatten() {
+        let name = entry.file_name().to_string_lossy().into_owned();
+        let Some((pid, aside_of)) = temporary_owner(&name) else { continue };
+        if pid == std::process::id() || is_alive(pid) {
+            continue;
+        }
+        let path = entry.path();
+        let result = match aside_of {
+            Some(original) if !dir.join(original).exists() => std::fs::rename(&path, dir.join(original)),
+            _ if path.is_dir() => std::fs::remove_dir_all(&path),
+            _ => std::fs::remove_file(&path),
+        };
+        match result {
+            Ok(()) => tracing::info!(path = %path.display(), pid, "removed what a run that is gone left behind"),
+            Err(e) => tracing::warn!(path = %path.display(), "cannot remove a dead run's temporary: {e}"),
+        }
+    }
+}
+
 /// Refuses OUT == IN (or OUT inside IN for directories) and an existing OUT without `--force`.
 pub fn check_destination(input: &Path, output: &Path, force: bool) -> Result<()> {
     let canonical_in = std::fs::canonicalize(input).ok();
@@ -56,9 +111,10 @@ impl StagedOutput {
     /// Checks the destination (see [`check_destination`]) and creates the staging directory.
     pub fn new(input: &Path, out: &Path, force: bool) -> Result<Self> {
         check_destination(input, out, force)?;
-        let parent = out.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
+        let parent = parent_of(out);
         std::fs::create_dir_all(parent).map_err(|e| Error::io(parent, e))?;
-        let staging = tempfile::Builder::new().prefix(".sapa-staging-").tempdir_in(parent).map_err(|e| Error::io(parent, e))?;
+        let prefix = format!(".sapa-staging-{}-", std::process::id());
+        let staging = tempfile::Builder::new().prefix(&prefix).tempdir_in(parent).map_err(|e| Error::io(parent, e))?;
         Ok(StagedOutput { out: out.to_path_buf(), single_file: input.is_file(), staging, force })
     }
 
@@ -127,9 +183,10 @@ fn sibling(path: &Path, prefix: &str) -> PathBuf {
 
 /// A temporary file next to `dest` (hidden, so directory readers skip it).
 pub fn temp_file_for(dest: &Path) -> Result<NamedTempFile> {
-    let dir = dest.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
+    let dir = parent_of(dest);
     std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
-    tempfile::Builder::new().prefix(".sapa-").suffix(".tmp").tempfile_in(dir).map_err(|e| Error::io(dir, e))
+    let prefix = format!(".sapa-{}-", std::process::id());
+    tempfile::Builder::new().prefix(&prefix).suffix(".tmp").tempfile_in(dir).map_err(|e| Error::io(dir, e))
 }
 
 /// Writer settings that reproduce the input's layout: each column's codec and the row-group

@@ -37,3 +37,153 @@ fn dictionary_encoded_and_large_string_ids_key_trajectories_as_their_plain_copy(
         }
     }
 }
+
+/// Entries of `dir` that are temporaries of a run (`.sapa-...`).
+fn temporaries(dir: &std::path::Path) -> Vec<String> {
+    std::fs::read_dir(dir).unwrap().map(|e| e.unwrap().file_name().to_string_lossy().into_owned()).filter(|n| n.starts_with(".sapa")).collect()
+}
+
+/// A process id that is no longer running (a child that has exited and been waited for).
+fn dead_pid() -> u32 {
+    let mut child = std::process::Command::new("true").spawn().unwrap();
+    let pid = child.id();
+    child.wait().unwrap();
+    pid
+}
+
+#[test]
+fn a_later_run_removes_what_dead_runs_left_and_puts_back_a_file_moved_aside() {
+    let dir = tempfile::tempdir().unwrap();
+    let input = dir.path().join("in.parquet");
+    Fixture::new(vec![40, 60]).write(&input);
+    let dead = dead_pid();
+    let live = std::process::id();
+    std::fs::write(dir.path().join(format!(".sapa-{dead}-abc123.tmp")), b"partial").unwrap();
+    std::fs::create_dir(dir.path().join(format!(".sapa-staging-{dead}-xyz789"))).unwrap();
+    std::fs::write(dir.path().join(format!(".sapa-staging-{dead}-xyz789/part.parquet")), b"partial").unwrap();
+    // A dead run moved old.parquet aside and died before renaming its own output into place.
+    std::fs::write(dir.path().join(format!(".sapa-old-{dead}-old.parquet")), b"the only copy").unwrap();
+    // A live run's temporaries (this test process stands in for it) are never touched.
+    let live_temp = format!(".sapa-{live}-live01.tmp");
+    std::fs::write(dir.path().join(&live_temp), b"in progress").unwrap();
+    poison(&input, &dir.path().join("out.parquet"), &[]).success();
+    assert_eq!(std::fs::read(dir.path().join("old.parquet")).unwrap(), b"the only copy", "the moved-aside file is back");
+    assert_eq!(temporaries(dir.path()), vec![live_temp], "only the live run's temporary is left");
+}
+
+#[test]
+fn interrupted_runs_never_leave_a_partial_output_and_the_next_run_cleans_up() {
+    let dir = tempfile::tempdir().unwrap();
+    let input = dir.path().join("in.parquet");
+    // Long enough that a signal within the first ~0.7 s lands mid-run on a fast machine.
+    Fixture::new(vec![1000; 400]).write(&input);
+    let rows = read(&input).num_rows();
+    let out = dir.path().join("out.parquet");
+    let binary = assert_cmd::cargo::cargo_bin("sapa-filter");
+    let mut state = 0x2545_f491_4f6c_dd1du64;
+    for (i, signal) in ["TERM", "INT", "HUP", "KILL"].iter().cycle().take(80).enumerate() {
+        state ^= state << 13;
+        state ^= state >> 7;
+        state ^= state << 17;
+        let delay = std::time::Duration::from_millis(100 + state % 600);
+        let child = std::process::Command::new(&binary)
+            .arg(&input)
+            .arg(&out)
+            .arg("--models")
+            .arg(shipped_bundle())
+            .args(["--batch-size", "8192", "--force"])
+            .stderr(std::process::Stdio::piped())
+            .spawn()
+            .unwrap();
+        std::thread::sleep(delay);
+        std::process::Command::new("kill").args(["-s", signal, &child.id().to_string()]).status().unwrap();
+        let finished = child.wait_with_output().unwrap();
+        let stderr = String::from_utf8_lossy(&finished.stderr);
+        if out.exists() {
+            assert_eq!(read(&out).num_rows(), rows, "run {i} ({signal}): OUT is whole whenever it exists");
+        }
+        if finished.status.success() {
+            continue; // the run finished before the signal
+        }
+        if *signal == "KILL" {
+            use std::os::unix::process::ExitStatusExt;
+            assert_eq!(finished.status.signal(), Some(9), "run {i}: {stderr}");
+        } else {
+            let code = match *signal { "HUP" => 129, "INT" => 130, _ => 143 };
+            assert_eq!(finished.status.code(), Some(code), "run {i} ({signal}): exit status; stderr: {stderr}");
+            assert!(stderr.contains("interrupted by SIG") && stderr.contains("nothing written to"), "run {i}: {stderr}");
+            assert!(temporaries(dir.path()).is_empty(), "run {i} ({signal}) left {:?}", temporaries(dir.path()));
+        }
+        std::fs::remove_file(&out).ok();
+    }
+    poison(&input, &out, &["--force"]).success();
+    assert_eq!(read(&out).num_rows(), rows);
+    assert!(temporaries(dir.path()).is_empty(), "after a complete run nothing is left: {:?}", temporaries(dir.path()));
+}
+
+/// Reads `path` the way the filter does (checks, batches, vectors, trajectories).
+fn read_like_the_filter(path: &std::path::Path) -> sapa_filter::Result<u64> {
+    let roles = sapa_filter::io::layout::LayoutPreset::D4rl.roles();
+    let (mut reader, segmenter) = sapa_filter::io::decode::open_checked(path, &roles, 64)?;
+    let mut decoder = sapa_filter::io::decode::BatchDecoder { path, roles: &roles, obs_dim: 3, act_dim: 1, segmenter };
+    let mut rows = 0;
+    while let Some((batch, first_row)) = reader.next_batch()? {
+        rows += decoder.decode(batch, first_row)?.batch.num_rows() as u64;
+    }
+    Ok(rows)
+}
+
+/// A bounded fuzz test: every mutation of a small valid file is either read or refused with an
+/// error that names the file; never a panic, never a hang.
+#[test]
+fn mutated_parquet_files_are_read_or_refused_naming_the_file() {
+    let dir = tempfile::tempdir().unwrap();
+    let clean = dir.path().join("clean.parquet");
+    Fixture { row_group: 16, ..Fixture::new(vec![20, 35, 9]) }.write(&clean);
+    let bytes = std::fs::read(&clean).unwrap();
+    assert_eq!(read_like_the_filter(&clean).unwrap(), 64);
+    let mut state = 0x9e37_79b9_7f4a_7c15u64;
+    let mut next = move |bound: usize| {
+        state ^= state << 13;
+        state ^= state >> 7;
+        state ^= state << 17;
+        (state % bound as u64) as usize
+    };
+    let footer = bytes.len() - 8 - u32::from_le_bytes(bytes[bytes.len() - 8..bytes.len() - 4].try_into().unwrap()) as usize;
+    let (mut read, mut refused) = (0, 0);
+    for case in 0..400 {
+        let mut data = bytes.clone();
+        match case % 4 {
+            // A few random bytes anywhere.
+            0 => (0..1 + next(8)).for_each(|_| {
+                let at = next(data.len());
+                data[at] = next(256) as u8
+            }),
+            // A byte of the footer (sizes, offsets, row counts, types).
+            1 => {
+                let at = footer + next(bytes.len() - 8 - footer);
+                data[at] = next(256) as u8;
+            }
+            // An absurd 32-bit number written over the footer.
+            2 => {
+                let at = footer + next(bytes.len() - 12 - footer);
+                data[at..at + 4].copy_from_slice(&[0xff, 0xff, 0xff, 0x7f]);
+            }
+            // Cut short.
+            _ => data.truncate(next(data.len())),
+        }
+        let path = dir.path().join(format!("case-{case}.parquet"));
+        std::fs::write(&path, &data).unwrap();
+        let outcome = std::panic::catch_unwind(|| read_like_the_filter(&path));
+        match outcome {
+            Err(_) => panic!("case {case}: reading panicked"),
+            Ok(Ok(_)) => read += 1,
+            Ok(Err(e)) => {
+                refused += 1;
+                assert!(e.to_string().contains(&format!("case-{case}.parquet")), "case {case}: the error names the file: {e}");
+            }
+        }
+        std::fs::remove_file(&path).unwrap();
+    }
+    assert!(refused > 100, "most mutations are refused ({read} read, {refused} refused)");
+}

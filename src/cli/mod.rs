@@ -147,6 +147,7 @@ pub fn run(cli: Cli) -> Result<()> {
     match cli.command {
         Some(Command::Fit(args)) => fit::run_fit(args),
         Some(Command::Restore(args)) => {
+            crate::interrupt::install()?;
             let restored = crate::audit::restore(&args.poisoned, &args.audit, &args.output, &args.roles.roles(), args.force)?;
             eprintln!("restored {restored} actions into {}", args.output.display());
             Ok(())

@@ -152,6 +152,7 @@ pub(super) fn run_poison(args: PoisonArgs) -> Result<()> {
         batch_size: args.batch_size.max(1),
         force: args.force,
     };
+    crate::interrupt::install()?;
     let started = std::time::Instant::now();
     let s = pipeline::run(&options)?;
     let secs = started.elapsed().as_secs_f64();

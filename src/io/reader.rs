@@ -89,15 +89,26 @@ pub struct ShardReader {
     next_row: u64,
 }
 
+/// Runs a call into the Parquet reader, turning a panic on damaged data into an error that names
+/// the file. The parquet crate asserts on some impossible footers (a negative column offset, found
+/// by the fuzz test in tests/reliability.rs) instead of returning an error.
+fn guarded<T>(path: &Path, what: &str, call: impl FnOnce() -> Result<T>) -> Result<T> {
+    std::panic::catch_unwind(std::panic::AssertUnwindSafe(call)).unwrap_or_else(|panic| {
+        let message = panic.downcast_ref::<&str>().map(|s| s.to_string()).or_else(|| panic.downcast_ref::<String>().cloned()).unwrap_or_default();
+        Err(Error::file(path, format!("{what} (damaged file?): the Parquet reader failed: {message}")))
+    })
+}
+
 impl ShardReader {
     pub fn open(path: &Path, batch_size: usize) -> Result<Self> {
         let file = File::open(path).map_err(|e| Error::io(path, e))?;
-        let builder = ParquetRecordBatchReaderBuilder::try_new(file)
-            .map_err(|e| Error::file(path, format!("not a readable Parquet file: {e}")))?;
-        let metadata = builder.metadata().clone();
-        let schema = builder.schema().clone();
-        let reader = builder.with_batch_size(batch_size.max(1)).build().map_err(|e| Error::parquet(path, e))?;
-        Ok(ShardReader { path: path.to_path_buf(), metadata, schema, reader, next_row: 0 })
+        guarded(path, "not a readable Parquet file", || {
+            let builder = ParquetRecordBatchReaderBuilder::try_new(file).map_err(|e| Error::file(path, format!("not a readable Parquet file: {e}")))?;
+            let metadata = builder.metadata().clone();
+            let schema = builder.schema().clone();
+            let reader = builder.with_batch_size(batch_size.max(1)).build().map_err(|e| Error::parquet(path, e))?;
+            Ok(ShardReader { path: path.to_path_buf(), metadata, schema, reader, next_row: 0 })
+        })
     }
 
     pub fn total_rows(&self) -> u64 {
@@ -106,7 +117,9 @@ impl ShardReader {
 
     /// The next batch and the file row number of its first row.
     pub fn next_batch(&mut self) -> Result<Option<(RecordBatch, u64)>> {
-        match self.reader.next() {
+        let (path, row) = (self.path.clone(), self.next_row);
+        let next = guarded(&path, &format!("cannot read row {row} onwards"), || Ok(self.reader.next()))?;
+        match next {
             None => Ok(None),
             Some(Err(e)) => Err(Error::file(&self.path, format!("cannot read row {} onwards (truncated or corrupt file?): {e}", self.next_row))),
             Some(Ok(batch)) => {

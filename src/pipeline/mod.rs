@@ -31,9 +31,9 @@ pub use plan::{Attack, Plan, Provenance, Worker};
 /// Runs the filter. On error nothing is left at the output (or audit) path.
 pub fn run(options: &FilterOptions) -> Result<Summary> {
     options.validate()?;
-    output::check_destination(&options.input, &options.output, options.force)?;
+    output::prepare_destination(&options.input, &options.output, options.force)?;
     if let Some(audit) = &options.audit {
-        output::check_destination(&options.input, audit, options.force)?;
+        output::prepare_destination(&options.input, audit, options.force)?;
         if audit == &options.output {
             return Err(Error::Usage("--audit must differ from the output path".into()));
         }

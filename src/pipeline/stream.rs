@@ -74,6 +74,7 @@ pub fn stream(plan: &Plan, shard: &Shard, (mut reader, segmenter): (ShardReader,
         loop {
             // A closed channel is the end of the file: errors arrive as items.
             let next = decoded.recv().ok().transpose()?;
+            crate::interrupt::check(&plan.options.output)?;
             let at_end = next.is_none();
             if let Some(batch) = next {
                 let scores = if needs_scores { worker.models.scorer.score(&batch.obs, &batch.act)? } else { Vec::new() };
