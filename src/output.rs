@@ -35,7 +35,7 @@ fn parent_of(path: &Path) -> &Path {
 
 /// Our temporaries carry the process id of their run: `.sapa-PID-*.tmp` (a file being written),
 /// `.sapa-staging-PID-*` (a directory being assembled), `.sapa-old-PID-NAME` (NAME moved aside by
-/// `--force` while the new one is renamed into place).
+/// `--force` while the new one is renamed into place); `.sapa-lock-NAME` holds it in its content.
 fn temporary_owner(name: &str) -> Option<(u32, Option<&str>)> {
     let rest = name.strip_prefix(".sapa-")?;
     let (rest, aside) = match rest.strip_prefix("old-") {
@@ -60,6 +60,12 @@ pub fn remove_stale_temporaries(dir: &Path) {
     let Ok(entries) = std::fs::read_dir(dir) else { return };
     for entry in entries.flatten() {
         let name = entry.file_name().to_string_lossy().into_owned();
+        if name.starts_with(LOCK_PREFIX) {
+            if lock_holder(&entry.path()).is_some_and(|pid| !is_alive(pid)) {
+                let _ = std::fs::remove_file(entry.path());
+            }
+            continue;
+        }
         let Some((pid, aside_of)) = temporary_owner(&name) else { continue };
         if pid == std::process::id() || is_alive(pid) {
             continue;
@@ -105,17 +111,21 @@ pub struct StagedOutput {
     single_file: bool,
     staging: TempDir,
     force: bool,
+    /// Held until the output is in place (or the run failed): released last.
+    _lock: DestinationLock,
 }
 
 impl StagedOutput {
-    /// Checks the destination (see [`check_destination`]) and creates the staging directory.
+    /// Checks the destination (see [`check_destination`]), takes its lock and creates the
+    /// staging directory.
     pub fn new(input: &Path, out: &Path, force: bool) -> Result<Self> {
         check_destination(input, out, force)?;
         let parent = parent_of(out);
         std::fs::create_dir_all(parent).map_err(|e| Error::io(parent, e))?;
+        let lock = DestinationLock::acquire(out)?;
         let prefix = format!(".sapa-staging-{}-", std::process::id());
         let staging = tempfile::Builder::new().prefix(&prefix).tempdir_in(parent).map_err(|e| Error::io(parent, e))?;
-        Ok(StagedOutput { out: out.to_path_buf(), single_file: input.is_file(), staging, force })
+        Ok(StagedOutput { out: out.to_path_buf(), single_file: input.is_file(), staging, force, _lock: lock })
     }
 
     /// Where a shard's output is written ([`LayoutWriter::create`] puts its temporary beside it).
@@ -144,6 +154,57 @@ impl StagedOutput {
     pub fn commit(self) -> Result<()> {
         if self.single_file { Ok(()) } else { replace_dir(self.staging, &self.out, self.force) }
     }
+}
+
+/// Keeps two runs from writing the same OUT at once: `.sapa-lock-NAME` beside OUT, created
+/// exclusively and holding the writer's process id, removed when the run ends. A lock whose
+/// process is gone is taken over; one that cannot be read (being written) counts as held.
+struct DestinationLock {
+    path: PathBuf,
+}
+
+impl DestinationLock {
+    fn path_for(out: &Path) -> PathBuf {
+        let name = out.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+        parent_of(out).join(format!("{LOCK_PREFIX}{name}"))
+    }
+
+    fn acquire(out: &Path) -> Result<Self> {
+        let path = Self::path_for(out);
+        for _ in 0..2 {
+            match std::fs::OpenOptions::new().write(true).create_new(true).open(&path) {
+                Ok(mut file) => {
+                    use std::io::Write;
+                    write!(file, "{}", std::process::id()).map_err(|e| Error::io(&path, e))?;
+                    return Ok(DestinationLock { path });
+                }
+                Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => match lock_holder(&path) {
+                    Some(pid) if !is_alive(pid) => {
+                        let _ = std::fs::remove_file(&path);
+                    }
+                    holder => {
+                        let who = holder.map_or_else(String::new, |pid| format!(" (process {pid})"));
+                        return Err(Error::file(out, format!("is being written by another run{who}; nothing written (lock {})", path.display())));
+                    }
+                },
+                Err(e) => return Err(Error::io(&path, e)),
+            }
+        }
+        Err(Error::file(out, format!("is being written by another run; nothing written (lock {})", path.display())))
+    }
+}
+
+impl Drop for DestinationLock {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_file(&self.path);
+    }
+}
+
+const LOCK_PREFIX: &str = ".sapa-lock-";
+
+/// The process id a lock file names, if it can be read.
+fn lock_holder(path: &Path) -> Option<u32> {
+    std::fs::read_to_string(path).ok()?.trim().parse().ok()
 }
 
 /// Moves a finished staging directory to `out`, replacing an existing one (only with `force`).

@@ -89,14 +89,6 @@ fn shipped_bundle_loads_and_round_trips() {
     assert!(training["generator"]["heldout_reconstruction_mse"].as_f64().is_some());
 }
 
-fn copy_bundle(to: &Path) {
-    std::fs::create_dir_all(to).unwrap();
-    for entry in std::fs::read_dir(shipped_bundle()).unwrap() {
-        let entry = entry.unwrap();
-        std::fs::copy(entry.path(), to.join(entry.file_name())).unwrap();
-    }
-}
-
 #[test]
 fn mismatched_bundles_are_refused() {
     let dir = tempfile::tempdir().unwrap();

@@ -187,3 +187,120 @@ fn mutated_parquet_files_are_read_or_refused_naming_the_file() {
     }
     assert!(refused > 100, "most mutations are refused ({read} read, {refused} refused)");
 }
+
+/// Runs the filter with `models`, expecting a refusal whose message contains `message`, exit
+/// code 2, no panic and nothing at OUT.
+fn assert_refused_with(input: &std::path::Path, out: &std::path::Path, models: &std::path::Path, message: &str) {
+    let assert = sapa().arg(input).arg(out).arg("--models").arg(models).assert().code(2);
+    let stderr = String::from_utf8_lossy(&assert.get_output().stderr).into_owned();
+    assert!(stderr.contains(message) && !stderr.contains("panicked"), "expected '{message}': {stderr}");
+    assert!(!out.exists(), "nothing at OUT for '{message}'");
+    assert!(temporaries(out.parent().unwrap()).is_empty(), "no temporaries for '{message}'");
+}
+
+/// Edits a bundle's bundle.json, then makes its digests match its files again (so that the
+/// check under test, not the digest check, is the one that speaks).
+fn edit_bundle(bundle: &std::path::Path, edit: impl Fn(&mut serde_json::Value)) {
+    let path = bundle.join("bundle.json");
+    let mut v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+    for file in ["scorer.onnx", "generator.onnx"] {
+        v["files"][file] = sapa_filter::bundle::sha256_file(&bundle.join(file)).unwrap().into();
+    }
+    let files: std::collections::BTreeMap<String, String> = serde_json::from_value(v["files"].clone()).unwrap();
+    v["digest"] = sapa_filter::bundle::bundle_digest(&files).into();
+    edit(&mut v);
+    std::fs::write(&path, serde_json::to_string_pretty(&v).unwrap()).unwrap();
+}
+
+#[test]
+fn hostile_models_bundles_and_columns_are_refused_with_a_clear_message() {
+    let dir = tempfile::tempdir().unwrap();
+    let input = dir.path().join("in.parquet");
+    Fixture::new(vec![40, 60]).write(&input);
+    let out = dir.path().join("out.parquet");
+    let bundle = |name: &str| {
+        let b = dir.path().join(name);
+        copy_bundle(&b);
+        b
+    };
+
+    // A truncated ONNX model (its digest updated, as a careless copy would not).
+    let truncated = bundle("truncated");
+    let bytes = std::fs::read(truncated.join("scorer.onnx")).unwrap();
+    std::fs::write(truncated.join("scorer.onnx"), &bytes[..bytes.len() / 3]).unwrap();
+    edit_bundle(&truncated, |_| {});
+    assert_refused_with(&input, &out, &truncated, "scorer.onnx cannot be loaded by ONNX Runtime");
+
+    // bundle.json without a field, and with statistics that are not numbers (JSON writes NaN as null).
+    let missing = bundle("missing");
+    edit_bundle(&missing, |v| {
+        v.as_object_mut().unwrap().remove("score_process");
+    });
+    assert_refused_with(&input, &out, &missing, "bundle.json");
+    let nan = bundle("nan");
+    edit_bundle(&nan, |v| v["score_process"]["mean"] = serde_json::Value::Null);
+    assert_refused_with(&input, &out, &nan, "bundle.json");
+
+    // Observations nested one level too deep, and a column of the right name and the wrong type.
+    let base = read(&input);
+    let obs = base.column_by_name("observations").unwrap().clone();
+    let nested = arrow::array::ListArray::new(
+        std::sync::Arc::new(arrow::datatypes::Field::new("item", obs.data_type().clone(), true)),
+        arrow::buffer::OffsetBuffer::from_lengths(std::iter::repeat_n(1, obs.len())),
+        obs,
+        None,
+    );
+    let p = dir.path().join("nested.parquet");
+    write_batch(&p, with_column(&base, "observations", std::sync::Arc::new(nested)));
+    assert_refused_with(&p, &out, &shipped_bundle(), "nested.parquet: column 'observations' has type List(");
+    let p = dir.path().join("strings.parquet");
+    let text = arrow::array::StringArray::from_iter_values((0..base.num_rows()).map(|i| format!("obs {i}")));
+    write_batch(&p, with_column(&base, "observations", std::sync::Arc::new(text)));
+    assert_refused_with(&p, &out, &shipped_bundle(), "strings.parquet: column 'observations' has type Utf8");
+}
+
+#[test]
+fn two_runs_into_one_output_at_once_one_wins_and_the_other_says_so() {
+    let dir = tempfile::tempdir().unwrap();
+    let input = dir.path().join("in.parquet");
+    Fixture::new(vec![1000; 300]).write(&input);
+    let out = dir.path().join("out.parquet");
+    let binary = assert_cmd::cargo::cargo_bin("sapa-filter");
+    // With --force both would replace OUT in turn, were it not for the lock.
+    let start = || {
+        let mut cmd = std::process::Command::new(&binary);
+        cmd.arg(&input).arg(&out).arg("--models").arg(shipped_bundle()).arg("--force");
+        cmd.stderr(std::process::Stdio::piped()).spawn().unwrap()
+    };
+    let (first, second) = (start(), start());
+    let results = [first.wait_with_output().unwrap(), second.wait_with_output().unwrap()];
+    let winners = results.iter().filter(|r| r.status.success()).count();
+    assert_eq!(winners, 1, "exactly one run wins");
+    let loser = results.iter().find(|r| !r.status.success()).unwrap();
+    let stderr = String::from_utf8_lossy(&loser.stderr);
+    assert_eq!(loser.status.code(), Some(2));
+    assert!(stderr.contains("is being written by another run"), "{stderr}");
+    assert_eq!(read(&out).num_rows(), 300_000, "the output is whole");
+    assert!(temporaries(dir.path()).is_empty(), "{:?}", temporaries(dir.path()));
+}
+
+#[test]
+fn a_full_disk_is_a_clear_error_and_leaves_nothing() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("out.parquet");
+    // `ulimit -f` caps the size of any file the process writes; with SIGXFSZ ignored, a write
+    // past it fails with EFBIG, as on a full disk (a tmpfs would need mount rights).
+    let script = format!(
+        "trap '' XFSZ; ulimit -f 64; exec '{}' '{}' '{}' --models '{}'",
+        assert_cmd::cargo::cargo_bin("sapa-filter").display(),
+        example_data().display(),
+        out.display(),
+        shipped_bundle().display()
+    );
+    let result = std::process::Command::new("bash").args(["-c", &script]).output().unwrap();
+    let stderr = String::from_utf8_lossy(&result.stderr);
+    assert_eq!(result.status.code(), Some(2), "{stderr}");
+    assert!(stderr.contains("File too large") && stderr.contains(dir.path().to_str().unwrap()), "the error names the place: {stderr}");
+    assert!(!out.exists());
+    assert!(temporaries(dir.path()).is_empty(), "{:?}", temporaries(dir.path()));
+}

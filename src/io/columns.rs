@@ -27,6 +27,17 @@ impl BatchPlace<'_> {
 /// Reads a vector column into a row-major `Vec<f32>` of `rows * dim` values. `dim` is the
 /// expected width (from the models); `None` takes it from the first row.
 pub fn vectors(array: &ArrayRef, column: &str, expected_dim: Option<usize>, place: BatchPlace) -> Result<(Vec<f32>, usize)> {
+    let of_floats = match array.data_type() {
+        DataType::FixedSizeList(item, _) | DataType::List(item) | DataType::LargeList(item) => matches!(item.data_type(), DataType::Float32 | DataType::Float64),
+        _ => false,
+    };
+    // The element type first: a list of lists (nested too deep) must not read as a shape error.
+    if !of_floats {
+        return Err(Error::file(
+            place.path,
+            format!("column '{column}' has type {}; expected a fixed_size_list, list or large_list of float32/float64", array.data_type()),
+        ));
+    }
     match array.data_type() {
         DataType::FixedSizeList(_, width) => {
             let list = array.as_fixed_size_list();

@@ -195,3 +195,12 @@ pub fn with_column(batch: &RecordBatch, name: &str, column: ArrayRef) -> RecordB
     cols[i] = column;
     RecordBatch::try_new(Arc::new(Schema::new(fields)), cols).unwrap()
 }
+
+/// A copy of the shipped bundle at `to`, to be edited by a test.
+pub fn copy_bundle(to: &Path) {
+    std::fs::create_dir_all(to).unwrap();
+    for entry in std::fs::read_dir(shipped_bundle()).unwrap() {
+        let entry = entry.unwrap();
+        std::fs::copy(entry.path(), to.join(entry.file_name())).unwrap();
+    }
+}
