@@ -304,3 +304,41 @@ fn a_full_disk_is_a_clear_error_and_leaves_nothing() {
     assert!(!out.exists());
     assert!(temporaries(dir.path()).is_empty(), "{:?}", temporaries(dir.path()));
 }
+
+/// Runs the filter into `OUT` inside a file system mounted just for it (`mount_options`, a
+/// private mount namespace: nothing outside sees it); returns the filter's exit code, its stderr
+/// and what the mount held afterwards, or `None` where this machine gives no mount rights.
+fn run_on_a_fresh_mount(mount_options: &str) -> Option<(i32, String, String)> {
+    let dir = tempfile::tempdir().unwrap();
+    let mnt = dir.path().join("mnt");
+    std::fs::create_dir(&mnt).unwrap();
+    let script = format!(
+        "mount -t tmpfs -o {mount_options} tmpfs '{mnt}' || exit 99; '{bin}' '{input}' '{mnt}/out.parquet' --models '{models}'; echo \"rc=$?\" >&3; ls -A '{mnt}' >&3",
+        mnt = mnt.display(),
+        bin = assert_cmd::cargo::cargo_bin("sapa-filter").display(),
+        input = example_data().display(),
+        models = shipped_bundle().display(),
+    );
+    let report = dir.path().join("report.txt");
+    let wrapped = format!("exec 3>'{}'; {script}", report.display());
+    let result = std::process::Command::new("unshare").args(["-m", "--propagation", "private", "bash", "-c", &wrapped]).output().ok()?;
+    if result.status.code() == Some(99) || !report.exists() || std::fs::read_to_string(&report).unwrap().is_empty() {
+        eprintln!("no mount rights here ({}): skipped", String::from_utf8_lossy(&result.stderr).trim());
+        return None;
+    }
+    let report = std::fs::read_to_string(&report).unwrap();
+    let (rc, left) = report.split_once('\n').unwrap_or((&report, ""));
+    let rc = rc.trim_start_matches("rc=").trim().parse().unwrap();
+    Some((rc, String::from_utf8_lossy(&result.stderr).into_owned(), left.trim().to_string()))
+}
+
+#[test]
+fn read_only_and_full_file_systems_are_clear_errors_that_leave_nothing() {
+    // A read-only file system, and one too small for the output (a full disk).
+    for (options, message) in [("ro,size=1m", "Read-only file system"), ("size=96k", "No space left on device")] {
+        let Some((rc, stderr, left)) = run_on_a_fresh_mount(options) else { return };
+        assert_eq!(rc, 2, "{options}: exit code; {stderr}");
+        assert!(stderr.contains(message) && stderr.contains("/mnt"), "{options}: the error names the place: {stderr}");
+        assert_eq!(left, "", "{options}: nothing left on the file system");
+    }
+}
