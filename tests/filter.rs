@@ -171,6 +171,29 @@ fn lerobot_and_minari_layouts_work() {
 }
 
 #[test]
+fn one_dimensional_actions_stored_as_plain_floats_are_vectors_of_one() {
+    let dir = tempfile::tempdir().unwrap();
+    let batch = Fixture { layout: Layout::Lerobot, ..Fixture::new(vec![40, 75, 23]) }.batch();
+    // LeRobot writes a feature of shape (1,) as a plain float column, not a list of one.
+    let listed = dir.path().join("listed.parquet");
+    write_batch(&listed, batch.clone());
+    let scalars: Vec<f32> = vectors(&batch, "action").iter().map(|&v| v as f32).collect();
+    let plain = dir.path().join("plain.parquet");
+    write_batch(&plain, with_column(&batch, "action", std::sync::Arc::new(arrow::array::Float32Array::from(scalars))));
+    let (listed_out, plain_out, audit) = (dir.path().join("listed-out.parquet"), dir.path().join("plain-out.parquet"), dir.path().join("audit.parquet"));
+    poison(&listed, &listed_out, &["--layout", "lerobot", "--seed", "3"]).success();
+    poison(&plain, &plain_out, &["--layout", "lerobot", "--seed", "3", "--audit", audit.to_str().unwrap()]).success();
+    let poisoned = read(&plain_out);
+    assert_eq!(poisoned.column_by_name("action").unwrap().data_type(), &arrow::datatypes::DataType::Float32, "written back as plain floats");
+    assert_eq!(vectors(&poisoned, "action"), vectors(&read(&listed_out), "action"), "the same rewrite as for the list column");
+    let counts = changed_per_trajectory(&read(&plain), &poisoned, "action", "episode_index");
+    assert_eq!(counts.iter().map(|c| c.1.1).collect::<Vec<_>>(), vec![4, 8, 3]);
+    let restored = dir.path().join("restored.parquet");
+    sapa().args(["restore", plain_out.to_str().unwrap(), "--audit", audit.to_str().unwrap(), restored.to_str().unwrap(), "--layout", "lerobot"]).assert().success();
+    assert_eq!(read(&restored).column_by_name("action").unwrap().as_ref(), read(&plain).column_by_name("action").unwrap().as_ref(), "restored exactly");
+}
+
+#[test]
 fn end_markers_delimit_trajectories_without_an_id_column() {
     let dir = tempfile::tempdir().unwrap();
     let input = dir.path().join("in.parquet");

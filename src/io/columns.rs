@@ -1,7 +1,8 @@
 //! Pulling typed values out of Arrow columns, with errors that name file, row and column.
 //!
 //! Vectors (observations, actions) may be `fixed_size_list`, `list` or `large_list` of float32
-//! or float64; every row must have the same length, no nulls and only finite values.
+//! or float64, or, for a 1-dim feature, a plain float32/float64 column (as LeRobot writes shape
+//! (1,)); every row must have the same length, no nulls and only finite values.
 
 use std::path::Path;
 
@@ -29,6 +30,13 @@ impl BatchPlace<'_> {
 pub fn vectors(array: &ArrayRef, column: &str, expected_dim: Option<usize>, place: BatchPlace) -> Result<(Vec<f32>, usize)> {
     let of_floats = match array.data_type() {
         DataType::FixedSizeList(item, _) | DataType::List(item) | DataType::LargeList(item) => matches!(item.data_type(), DataType::Float32 | DataType::Float64),
+        // A 1-dim feature stored as a plain float column (LeRobot writes shape (1,) that way).
+        DataType::Float32 | DataType::Float64 if matches!(expected_dim, None | Some(1)) => {
+            check_no_nulls(array.as_ref(), column, place, "value")?;
+            let flat = floats(array, column, place)?;
+            check_finite(&flat, 1, column, place)?;
+            return Ok((flat, 1));
+        }
         _ => false,
     };
     // The element type first: a list of lists (nested too deep) must not read as a shape error.
@@ -241,6 +249,7 @@ pub fn patch_vectors(array: &ArrayRef, rows: &[usize], values: &[f64]) -> Result
         Ok(Arc::new(GenericListArray::<O>::try_new(field, list.offsets().clone(), child, list.nulls().cloned())?))
     }
     match array.data_type() {
+        DataType::Float32 | DataType::Float64 => patch_child(array, rows, 1, values),
         DataType::FixedSizeList(field, width) => {
             let list = array.as_fixed_size_list();
             let w = *width as usize;
@@ -267,6 +276,7 @@ pub fn with_patched_vectors(batch: &RecordBatch, column: &str, rows: &[usize], v
 /// restore them bit for bit).
 pub fn exact_vector(column: &ArrayRef, row: usize, width: usize) -> Vec<f64> {
     let (values, start) = match column.data_type() {
+        DataType::Float32 | DataType::Float64 => (column.clone(), row),
         DataType::FixedSizeList(..) => {
             let list = column.as_fixed_size_list();
             (list.values().clone(), list.value_offset(row) as usize)

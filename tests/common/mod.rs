@@ -57,6 +57,7 @@ pub fn vectors(batch: &RecordBatch, column: &str) -> Vec<f64> {
     use arrow::array::{Array, AsArray};
     let array = batch.column_by_name(column).unwrap();
     let values: ArrayRef = match array.data_type() {
+        DataType::Float32 | DataType::Float64 => array.clone(),
         DataType::FixedSizeList(..) => array.as_fixed_size_list().values().clone(),
         DataType::List(_) => array.as_list::<i32>().values().clone(),
         _ => array.as_list::<i64>().values().clone(),
