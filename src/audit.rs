@@ -195,6 +195,7 @@ pub fn restore(poisoned: &Path, audit_path: &Path, out: &Path, roles: &ColumnRol
     for (writer, shard) in writers {
         staged.finish_shard(writer, shard)?;
     }
+    staged.carry_other_files(poisoned)?;
     staged.commit()?;
     Ok(restored)
 }

@@ -150,6 +150,21 @@ impl StagedOutput {
         writer.finish_into(&dest)
     }
 
+    /// Copies the files of a dataset directory that are not shards (its metadata, videos, ...)
+    /// into the staged output, unchanged. A copy, not a hard link: editing OUT's copy must never
+    /// change IN.
+    pub fn carry_other_files(&self, input: &Path) -> Result<u64> {
+        let files = crate::io::reader::list_carried_files(input)?;
+        for relative in &files {
+            let (from, to) = (input.join(relative), self.staging.path().join(relative));
+            if let Some(parent) = to.parent() {
+                std::fs::create_dir_all(parent).map_err(|e| Error::io(parent, e))?;
+            }
+            std::fs::copy(&from, &to).map_err(|e| Error::io(&from, e))?;
+        }
+        Ok(files.len() as u64)
+    }
+
     /// Puts a directory output in place (a file output is in place once its shard finished).
     pub fn commit(self) -> Result<()> {
         if self.single_file { Ok(()) } else { replace_dir(self.staging, &self.out, self.force) }

@@ -29,7 +29,11 @@ pub fn list_shards(input: &Path) -> Result<Vec<Shard>> {
     }
     if input.is_dir() {
         let mut shards = Vec::new();
-        walk(input, input, &mut shards)?;
+        walk(input, input, &mut |path, relative| {
+            if is_parquet(&path) {
+                shards.push(Shard { path, relative });
+            }
+        })?;
         shards.sort_by(|a, b| a.relative.cmp(&b.relative));
         if shards.is_empty() {
             return Err(Error::file(input, "directory holds no .parquet files"));
@@ -59,22 +63,43 @@ pub fn list_shards(input: &Path) -> Result<Vec<Shard>> {
     Ok(shards)
 }
 
-fn walk(root: &Path, dir: &Path, out: &mut Vec<Shard>) -> Result<()> {
+/// Visits every file under `dir` that belongs to the dataset, with its path relative to `root`.
+/// Names starting with '.' or '_' are skipped: temporaries, and markers such as _SUCCESS.
+fn walk(root: &Path, dir: &Path, visit: &mut impl FnMut(PathBuf, PathBuf)) -> Result<()> {
     let entries = std::fs::read_dir(dir).map_err(|e| Error::io(dir, e))?;
     for entry in entries {
         let path = entry.map_err(|e| Error::io(dir, e))?.path();
         let hidden = path.file_name().is_some_and(|n| n.to_string_lossy().starts_with(['.', '_']));
         if hidden {
-            continue; // temporary files and markers such as _SUCCESS
+            continue;
         }
         if path.is_dir() {
-            walk(root, &path, out)?;
-        } else if path.extension().is_some_and(|e| e == "parquet") {
+            walk(root, &path, visit)?;
+        } else {
             let relative = path.strip_prefix(root).expect("walked under root").to_path_buf();
-            out.push(Shard { path, relative });
+            visit(path, relative);
         }
     }
     Ok(())
+}
+
+fn is_parquet(path: &Path) -> bool {
+    path.extension().is_some_and(|e| e == "parquet")
+}
+
+/// The files of a dataset directory that are not Parquet shards (metadata, videos, ...), relative
+/// to it, sorted: the filter and `restore` carry them to OUT unchanged. Empty for a file or glob.
+pub fn list_carried_files(input: &Path) -> Result<Vec<PathBuf>> {
+    let mut files = Vec::new();
+    if input.is_dir() {
+        walk(input, input, &mut |path, relative| {
+            if !is_parquet(&path) {
+                files.push(relative);
+            }
+        })?;
+    }
+    files.sort();
+    Ok(files)
 }
 
 /// Rows per record batch read (`--batch-size`, and every reader that is not the filter's).

@@ -62,6 +62,8 @@ pub fn run(options: &FilterOptions) -> Result<Summary> {
     for part in &audit_parts {
         let _ = std::fs::remove_file(part);
     }
+    let carried = staged.carry_other_files(&options.input)?;
+    tracing::info!(carried, "files other than shards copied unchanged");
     staged.commit()?;
     Ok(summary)
 }
