@@ -173,7 +173,8 @@ impl StagedOutput {
 
 /// Keeps two runs from writing the same OUT at once: `.sapa-lock-NAME` beside OUT, created
 /// exclusively and holding the writer's process id, removed when the run ends. A lock whose
-/// process is gone is taken over; one that cannot be read (being written) counts as held.
+/// process is gone is taken over; one that cannot be read (being written) counts as held. Known
+/// gap: two runs that find the same dead holder at the same instant can both take over.
 struct DestinationLock {
     path: PathBuf,
 }
