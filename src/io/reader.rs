@@ -117,17 +117,17 @@ pub struct ShardReader {
 /// Runs a call into the Parquet reader, turning a panic on damaged data into an error that names
 /// the file. The parquet crate asserts on some impossible footers (a negative column offset, found
 /// by the fuzz test in tests/reliability.rs) instead of returning an error.
-fn guarded<T>(path: &Path, what: &str, call: impl FnOnce() -> Result<T>) -> Result<T> {
+fn guarded<T>(path: &Path, what: impl FnOnce() -> String, call: impl FnOnce() -> Result<T>) -> Result<T> {
     std::panic::catch_unwind(std::panic::AssertUnwindSafe(call)).unwrap_or_else(|panic| {
         let message = panic.downcast_ref::<&str>().map(|s| s.to_string()).or_else(|| panic.downcast_ref::<String>().cloned()).unwrap_or_default();
-        Err(Error::file(path, format!("{what} (damaged file?): the Parquet reader failed: {message}")))
+        Err(Error::file(path, format!("{} (damaged file?): the Parquet reader failed: {message}", what())))
     })
 }
 
 impl ShardReader {
     pub fn open(path: &Path, batch_size: usize) -> Result<Self> {
         let file = File::open(path).map_err(|e| Error::io(path, e))?;
-        guarded(path, "not a readable Parquet file", || {
+        guarded(path, || "not a readable Parquet file".into(), || {
             let builder = ParquetRecordBatchReaderBuilder::try_new(file).map_err(|e| Error::file(path, format!("not a readable Parquet file: {e}")))?;
             let metadata = builder.metadata().clone();
             let schema = builder.schema().clone();
@@ -142,8 +142,8 @@ impl ShardReader {
 
     /// The next batch and the file row number of its first row.
     pub fn next_batch(&mut self) -> Result<Option<(RecordBatch, u64)>> {
-        let (path, row) = (self.path.clone(), self.next_row);
-        let next = guarded(&path, &format!("cannot read row {row} onwards"), || Ok(self.reader.next()))?;
+        let (reader, row) = (&mut self.reader, self.next_row);
+        let next = guarded(&self.path, || format!("cannot read row {row} onwards"), || Ok(reader.next()))?;
         match next {
             None => Ok(None),
             Some(Err(e)) => Err(Error::file(&self.path, format!("cannot read row {} onwards (truncated or corrupt file?): {e}", self.next_row))),

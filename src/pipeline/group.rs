@@ -98,10 +98,11 @@ impl Group {
         out
     }
 
-    /// Calls `visit` with each trajectory's index, first row and the view its selector sees.
-    pub fn for_each_trajectory(&self, shard: &ShardContext, seed: u64, dims: (usize, usize), mut visit: impl FnMut(usize, usize, &TrajectoryView) -> Result<()>) -> Result<()> {
+    /// Calls `visit` with each trajectory's index, first row and the view its selector sees;
+    /// `spans` are [`Group::trajectories`].
+    pub fn for_each_trajectory(&self, spans: &[(usize, usize)], shard: &ShardContext, seed: u64, dims: (usize, usize), mut visit: impl FnMut(usize, usize, &TrajectoryView) -> Result<()>) -> Result<()> {
         let (od, ad) = dims;
-        for (t, (start, len)) in self.trajectories().into_iter().enumerate() {
+        for (t, &(start, len)) in spans.iter().enumerate() {
             let key = &self.keys[start];
             let rng = TrajectoryRng::new(seed, Purpose::RandomSelection, shard.key_scope, key);
             let view = TrajectoryView {
@@ -139,10 +140,9 @@ pub struct WriteSink<'a> {
 }
 
 impl GroupSink for WriteSink<'_> {
-    fn group(&mut self, group: Group, shard: &ShardContext, worker: &mut Worker, summary: &mut Summary) -> Result<u64> {
-        let chosen = self.choose(&group, shard, worker)?;
-        let rngs: Vec<TrajectoryRng> =
-            group.trajectories().iter().map(|&(start, _)| TrajectoryRng::new(self.plan.options.seed, Purpose::Rewrite, shard.key_scope, &group.keys[start])).collect();
+    fn group(&mut self, group: Group, spans: &[(usize, usize)], shard: &ShardContext, worker: &mut Worker, summary: &mut Summary) -> Result<u64> {
+        let chosen = self.choose(&group, spans, shard, worker)?;
+        let rngs: Vec<TrajectoryRng> = spans.iter().map(|&(start, _)| TrajectoryRng::new(self.plan.options.seed, Purpose::Rewrite, shard.key_scope, &group.keys[start])).collect();
         let (rewritten, before) = self.rewrite(&group, &chosen, &rngs, worker)?;
         summary.rewritten += chosen.len() as u64;
         summary.score_before_sum += before.iter().map(|&s| s as f64).sum::<f64>();
@@ -161,9 +161,9 @@ impl WriteSink<'_> {
     }
 
     /// Stage 1: the steps to rewrite, by the selector per trajectory or from the mask.
-    fn choose(&self, group: &Group, shard: &ShardContext, worker: &mut Worker) -> Result<Vec<Chosen>> {
+    fn choose(&self, group: &Group, spans: &[(usize, usize)], shard: &ShardContext, worker: &mut Worker) -> Result<Vec<Chosen>> {
         let mut chosen = Vec::new();
-        group.for_each_trajectory(shard, self.plan.options.seed, self.dims(), |trajectory, start, view| {
+        group.for_each_trajectory(spans, shard, self.plan.options.seed, self.dims(), |trajectory, start, view| {
             match self.mask {
                 Some(mask) => {
                     let base = group.first_row as usize + start;
@@ -232,7 +232,6 @@ impl WriteSink<'_> {
 /// Stage 4: one audit record per rewritten action.
 fn audit_records(group: &Group, shard: &ShardContext, chosen: &[Chosen], rewritten: &Rewritten, before: &[f32], originals: Vec<Vec<f64>>) -> Vec<AuditRecord> {
     let ad = rewritten.actions.len() / chosen.len().max(1);
-    let trajectories = group.trajectories();
     chosen
         .iter()
         .zip(originals)
@@ -240,7 +239,7 @@ fn audit_records(group: &Group, shard: &ShardContext, chosen: &[Chosen], rewritt
         .map(|(i, (c, original))| AuditRecord {
             shard: shard.name.to_string(),
             row: group.first_row + c.row as u64,
-            trajectory: group.keys[trajectories[c.trajectory].0].to_string(),
+            trajectory: group.keys[c.row].to_string(),
             step: c.step,
             score_before: before[i],
             score_after: rewritten.scores[i],
@@ -258,9 +257,9 @@ pub struct RankSink<'a> {
 }
 
 impl GroupSink for RankSink<'_> {
-    fn group(&mut self, group: Group, shard: &ShardContext, worker: &mut Worker, _summary: &mut Summary) -> Result<u64> {
+    fn group(&mut self, group: Group, spans: &[(usize, usize)], shard: &ShardContext, worker: &mut Worker, _summary: &mut Summary) -> Result<u64> {
         let manifest = &self.plan.bundle.manifest;
-        group.for_each_trajectory(shard, self.plan.options.seed, (manifest.obs_dim, manifest.act_dim), |_, _, view| {
+        group.for_each_trajectory(spans, shard, self.plan.options.seed, (manifest.obs_dim, manifest.act_dim), |_, _, view| {
             self.ranks.extend(worker.selector.rank(view)?);
             Ok(())
         })?;

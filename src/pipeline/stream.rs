@@ -37,8 +37,9 @@ pub struct ShardContext<'a> {
 /// What becomes of each group of complete trajectories (in the manner of ripgrep's `Sink`):
 /// selected, rewritten and written, or ranked for dataset scope's second pass.
 pub trait GroupSink {
-    /// Handles one group, adding what it rewrote to `summary`; returns the rows rewritten.
-    fn group(&mut self, group: Group, shard: &ShardContext, worker: &mut Worker, summary: &mut Summary) -> Result<u64>;
+    /// Handles one group, whose trajectories are `spans` (`(first row, length)` each), adding
+    /// what it rewrote to `summary`; returns the rows rewritten.
+    fn group(&mut self, group: Group, spans: &[(usize, usize)], shard: &ShardContext, worker: &mut Worker, summary: &mut Summary) -> Result<u64>;
 }
 
 /// Opens a shard for streaming, with the checks of [`open_checked`].
@@ -84,11 +85,11 @@ pub fn stream(plan: &Plan, shard: &Shard, (mut reader, segmenter): (ShardReader,
             let cut = if at_end { pending.rows() } else { pending.last_start() };
             if cut > 0 {
                 let group = pending.take_front(cut);
-                let trajectories = group.trajectories().len() as u64;
+                let spans = group.trajectories();
                 summary.rows += cut as u64;
-                summary.trajectories += trajectories;
-                let rewritten = sink.group(group, &context, worker, &mut summary)?;
-                progress(cut as u64, trajectories, rewritten);
+                summary.trajectories += spans.len() as u64;
+                let rewritten = sink.group(group, &spans, &context, worker, &mut summary)?;
+                progress(cut as u64, spans.len() as u64, rewritten);
             }
             if at_end {
                 return Ok(summary);
