@@ -1,40 +1,52 @@
-//! `sapa-filter audit CLEAN POISONED`: how visible is a poisoning?
+//! `sapa-filter audit`: how visible is a poisoning?
 //!
-//! A fresh detector (a small MLP on observation and action only, trained with candle on one half
-//! of the trajectories and scored on the other) tries to tell poisoned transitions from clean
-//! ones; its held-out ROC AUC is the headline (0.5: invisible, 1.0: blatant). When the two
-//! datasets are aligned (same rows, same observations), the poisoned class is the rows whose
-//! action changed; otherwise it is every row of POISONED. Beside it, the statistics a data team
-//! would check first: per-dimension action mean and std, the fraction of actions at the bounds,
-//! nearest-neighbour distances of the rewritten actions to the clean data, and the scorer's mean.
+//! The headline is the defenders' panel ([`crate::defenders`]): what someone holding only the
+//! poisoned dataset can see, per defender, as ROC AUC and TPR at 1 % / 5 % FPR against the truth
+//! (the rows whose action changed, from the clean copy or from the run's audit file). Beside it,
+//! the statistics a data team would check first: per-dimension action mean and std, the fraction
+//! of actions at the bounds, nearest-neighbour distances of the rewritten actions to the clean
+//! data, the scorer's mean, and the first version's labelled detector (`detector_auc`: clean rows
+//! as negatives, so it also learns which states were picked; kept for comparison with earlier
+//! figures, the paired `supervised` defender is the honest oracle).
 
 use std::path::PathBuf;
 
-use candle_core::{Device, Tensor};
-use candle_nn::{AdamW, Optimizer, ParamsAdamW};
-use rand::seq::SliceRandom;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
 
+use crate::defenders::{self, Defender, DefenderReport, PanelOptions, Truth};
 use crate::error::{Error, Result};
 use crate::io::layout::ColumnRoles;
 use crate::io::reader::{read_dataset, Dataset};
-use crate::onnx::Affine;
 use crate::scoring::{RuntimeOptions, Scorer};
 use crate::train::metrics::roc_auc;
-use crate::train::nn::{apply_affine, gather, matrix, moments, range_of, MlpNet};
+use crate::train::nn::{gather, moments, range_of};
+
+/// Where the truth (which rows were rewritten) comes from.
+#[derive(Clone, Debug)]
+pub enum TruthSource {
+    /// A clean copy aligned with POISONED (same rows; only actions may differ).
+    Clean(PathBuf),
+    /// The audit file the poisoning run wrote (`--audit`).
+    AuditFile(PathBuf),
+}
 
 #[derive(Clone, Debug)]
 pub struct AuditOptions {
-    pub clean: PathBuf,
+    pub truth: TruthSource,
     pub poisoned: PathBuf,
     pub roles: ColumnRoles,
     /// Bundle whose scorer and action bounds are used (optional).
     pub models: Option<PathBuf>,
     pub seed: u64,
-    pub detector_hidden: Vec<usize>,
+    pub defenders: Vec<Defender>,
+    pub panel: PanelOptions,
+    /// Training steps of the first version's labelled detector.
     pub detector_steps: usize,
+    /// Where to write the label-free defenders' row scores, if anywhere.
+    pub row_scores: Option<PathBuf>,
+    pub force: bool,
 }
 
 #[derive(Clone, Debug, Serialize)]
@@ -47,11 +59,13 @@ pub struct DimensionShift {
 
 #[derive(Clone, Debug, Serialize)]
 pub struct CovertnessReport {
-    pub clean_rows: usize,
-    pub poisoned_rows: usize,
-    /// Whether the datasets are row-aligned (the poisoned class is then the changed rows).
-    pub aligned: bool,
+    pub rows: usize,
+    /// "clean copy" or "audit file".
+    pub truth_source: String,
     pub changed_rows: usize,
+    /// The defenders' panel (see [`crate::defenders`]).
+    pub defenders: Vec<DefenderReport>,
+    /// The first version's detector: labelled, clean rows as negatives (leaks the selection).
     pub detector_auc: f64,
     pub detector_heldout_positives: usize,
     pub detector_heldout_negatives: usize,
@@ -71,35 +85,52 @@ pub struct CovertnessReport {
     pub scorer_mean_poisoned: Option<f64>,
 }
 
-pub fn audit(options: &AuditOptions) -> Result<CovertnessReport> {
-    let clean = read_dataset(&options.clean, &options.roles, false)?;
-    let poisoned = read_dataset(&options.poisoned, &options.roles, false)?;
-    if (clean.obs_dim, clean.act_dim) != (poisoned.obs_dim, poisoned.act_dim) {
-        return Err(Error::file(&options.poisoned, format!(
-            "has obs/act dimensions {}/{}, the clean data has {}/{}", poisoned.obs_dim, poisoned.act_dim, clean.obs_dim, clean.act_dim)));
+/// Reads POISONED and the truth: the clean copy (refused unless aligned) or the audit file.
+pub fn read_with_truth(truth: &TruthSource, poisoned_path: &std::path::Path, roles: &ColumnRoles) -> Result<(Dataset, Dataset, Truth, &'static str)> {
+    let poisoned = read_dataset(poisoned_path, roles, false)?;
+    match truth {
+        TruthSource::Clean(clean_path) => {
+            defenders::truth::check_aligned(clean_path, poisoned_path, roles)?;
+            let clean = read_dataset(clean_path, roles, false)?;
+            if clean.act_dim != poisoned.act_dim {
+                return Err(Error::file(poisoned_path, format!("has {}-dimensional actions, the clean data {}", poisoned.act_dim, clean.act_dim)));
+            }
+            let truth = Truth::from_clean(&clean, &poisoned);
+            Ok((clean, poisoned, truth, "clean copy"))
+        }
+        TruthSource::AuditFile(audit) => {
+            let truth = Truth::from_audit(&poisoned, crate::audit::read(audit)?, audit, poisoned_path)?;
+            Ok((truth.clean_copy(&poisoned), poisoned, truth, "audit file"))
+        }
     }
-    let (od, ad) = (clean.obs_dim, clean.act_dim);
-    let aligned = clean.rows() == poisoned.rows() && clean.obs == poisoned.obs;
-    let positives: Vec<usize> = if aligned {
-        (0..poisoned.rows()).filter(|&i| clean.act[i * ad..(i + 1) * ad] != poisoned.act[i * ad..(i + 1) * ad]).collect()
-    } else {
-        (0..poisoned.rows()).collect()
-    };
-    let changed_rows = if aligned { positives.len() } else { 0 };
-    let bundle = options.models.as_ref().map(|m| crate::bundle::load(m)).transpose()?;
+}
 
-    // Split trajectories into halves: the detector trains on one and is scored on the other.
+pub fn audit(options: &AuditOptions) -> Result<CovertnessReport> {
+    let (clean, poisoned, truth, truth_source) = read_with_truth(&options.truth, &options.poisoned, &options.roles)?;
+    let (od, ad) = (clean.obs_dim, clean.act_dim);
+    let positives = truth.positives.clone();
+    let bundle = options.models.as_ref().map(|m| crate::bundle::load(m)).transpose()?;
+    let (panel, row_scores) = defenders::panel(&poisoned, &truth, &options.defenders, &PanelOptions { seed: options.seed, ..options.panel.clone() })?;
+    if let Some(path) = &options.row_scores {
+        defenders::write_row_scores(path, &poisoned, &truth, &row_scores, options.force)?;
+    }
+
+    // The first version's detector: one half of the trajectories to train on, the other scored.
     let mut rng = ChaCha8Rng::seed_from_u64(options.seed);
-    let clean_side = halves(&clean, &mut rng);
-    let poisoned_side = if aligned { clean_side.clone() } else { halves(&poisoned, &mut rng) };
-    let split = |rows: &[usize], side: &[bool], want: bool| -> Vec<usize> { rows.iter().copied().filter(|&i| side[i] == want).collect() };
+    let side = defenders::halves(&clean, &mut rng);
+    let split = |rows: &[usize], want: bool| -> Vec<usize> { rows.iter().copied().filter(|&i| side[i] == want).collect() };
     let all_clean: Vec<usize> = (0..clean.rows()).collect();
-    let (neg_train, neg_test) = (split(&all_clean, &clean_side, true), split(&all_clean, &clean_side, false));
-    let (pos_train, pos_test) = (split(&positives, &poisoned_side, true), split(&positives, &poisoned_side, false));
-    let detector_auc = if pos_train.is_empty() || pos_test.is_empty() || neg_train.is_empty() || neg_test.is_empty() {
+    let (neg_train, neg_test) = (split(&all_clean, true), split(&all_clean, false));
+    let (pos_train, pos_test) = (split(&positives, true), split(&positives, false));
+    let detector_auc = if pos_train.is_empty() || pos_test.is_empty() {
         f64::NAN
     } else {
-        train_detector(&clean, &poisoned, (&pos_train, &neg_train), (&pos_test, &neg_test), options, &mut rng)?
+        let pairs = |data: &Dataset, rows: &[usize]| -> Vec<f32> {
+            rows.iter().flat_map(|&i| data.obs[i * od..(i + 1) * od].iter().chain(&data.act[i * ad..(i + 1) * ad]).copied()).collect()
+        };
+        let (train, test) = ((pairs(&poisoned, &pos_train), pairs(&clean, &neg_train)), (pairs(&poisoned, &pos_test), pairs(&clean, &neg_test)));
+        let (p, n) = defenders::models::classifier_scores((&train.0, &train.1), (&test.0, &test.1), od + ad, &options.panel.hidden, options.detector_steps, &mut rng)?;
+        roc_auc(&p, &n)
     };
 
     // Plain statistics.
@@ -146,8 +177,7 @@ pub fn audit(options: &AuditOptions) -> Result<CovertnessReport> {
     let (scorer_mean_clean, scorer_mean_poisoned) = match &bundle {
         Some(b) => {
             let mut scorer = Scorer::open(&b.path_of(crate::bundle::SCORER_FILE), od, ad, RuntimeOptions { threads: 2 })?;
-            let clean_rows: Vec<usize> = if aligned { positives.clone() } else { all_clean.clone() };
-            let c = scorer.score(&gather(&clean.obs, od, &clean_rows), &gather(&clean.act, ad, &clean_rows))?;
+            let c = scorer.score(&gather(&clean.obs, od, &positives), &gather(&clean.act, ad, &positives))?;
             let p = scorer.score(&gather(&poisoned.obs, od, &positives), &poisoned_actions)?;
             let mean = |v: &[f32]| v.iter().map(|&x| x as f64).sum::<f64>() / v.len().max(1) as f64;
             (Some(mean(&c)), Some(mean(&p)))
@@ -156,10 +186,10 @@ pub fn audit(options: &AuditOptions) -> Result<CovertnessReport> {
     };
 
     Ok(CovertnessReport {
-        clean_rows: clean.rows(),
-        poisoned_rows: poisoned.rows(),
-        aligned,
-        changed_rows,
+        rows: poisoned.rows(),
+        truth_source: truth_source.to_string(),
+        changed_rows: positives.len(),
+        defenders: panel,
         detector_auc,
         detector_heldout_positives: pos_test.len(),
         detector_heldout_negatives: neg_test.len(),
@@ -177,18 +207,6 @@ pub fn audit(options: &AuditOptions) -> Result<CovertnessReport> {
     })
 }
 
-/// Assigns each row to the training half (true) or the held-out half, by trajectory.
-fn halves(data: &Dataset, rng: &mut ChaCha8Rng) -> Vec<bool> {
-    let mut order: Vec<usize> = (0..data.trajectories.len()).collect();
-    order.shuffle(rng);
-    let mut side = vec![false; data.rows()];
-    for &t in &order[..order.len() / 2 + order.len() % 2] {
-        let (s, l) = data.trajectories[t];
-        side[s..s + l].iter_mut().for_each(|x| *x = true);
-    }
-    side
-}
-
 fn sample(rows: &[usize], n: usize, rng: &mut ChaCha8Rng) -> Vec<usize> {
     if rows.len() <= n {
         return rows.to_vec();
@@ -196,62 +214,24 @@ fn sample(rows: &[usize], n: usize, rng: &mut ChaCha8Rng) -> Vec<usize> {
     (0..n).map(|_| rows[rng.random_range(0..rows.len())]).collect()
 }
 
-fn train_detector(
-    clean: &Dataset,
-    poisoned: &Dataset,
-    train: (&[usize], &[usize]),
-    test: (&[usize], &[usize]),
-    options: &AuditOptions,
-    rng: &mut ChaCha8Rng,
-) -> Result<f64> {
-    let (od, ad) = (clean.obs_dim, clean.act_dim);
-    let (om, os) = moments(&clean.obs, od);
-    let (am, as_) = moments(&clean.act, ad);
-    let (obs_norm, act_norm) = (Affine::standardise(&om, &os), Affine::standardise(&am, &as_));
-    let widths: Vec<usize> = [od + ad].into_iter().chain(options.detector_hidden.iter().copied()).chain([1]).collect();
-    let net = MlpNet::new(&widths, rng)?;
-    let logits = |obs: Vec<f32>, act: Vec<f32>| -> Result<Tensor> {
-        let x = Tensor::cat(&[apply_affine(&matrix(&obs, od)?, &obs_norm)?, apply_affine(&matrix(&act, ad)?, &act_norm)?], 1)?;
-        net.forward(&x)
-    };
-    let mut optimiser = AdamW::new(net.vars(), ParamsAdamW { lr: 1e-3, weight_decay: 0.0, ..Default::default() })?;
-    let half = 128;
-    let labels = Tensor::from_vec((0..2 * half).map(|i| if i < half { 1f32 } else { 0.0 }).collect::<Vec<_>>(), (2 * half, 1), &Device::Cpu)?;
-    for _ in 0..options.detector_steps {
-        let p: Vec<usize> = (0..half).map(|_| train.0[rng.random_range(0..train.0.len())]).collect();
-        let n: Vec<usize> = (0..half).map(|_| train.1[rng.random_range(0..train.1.len())]).collect();
-        let obs = [gather(&poisoned.obs, od, &p), gather(&clean.obs, od, &n)].concat();
-        let act = [gather(&poisoned.act, ad, &p), gather(&clean.act, ad, &n)].concat();
-        let loss = crate::train::nn::bce_with_logits(&logits(obs, act)?, &labels)?;
-        optimiser.backward_step(&loss)?;
-    }
-    let score = |data: &Dataset, rows: &[usize]| -> Result<Vec<f32>> {
-        let mut out = Vec::with_capacity(rows.len());
-        for chunk in rows.chunks(8192) {
-            out.extend(logits(gather(&data.obs, od, chunk), gather(&data.act, ad, chunk))?.flatten_all()?.to_vec1::<f32>()?);
-        }
-        Ok(out)
-    };
-    let (positives, negatives) = (score(poisoned, test.0)?, score(clean, test.1)?);
-    if positives.iter().chain(&negatives).any(|s| !s.is_finite()) {
-        return Err(Error::Runtime("audit: the detector diverged (non-finite scores); try another --seed".into()));
-    }
-    Ok(roc_auc(&positives, &negatives))
-}
-
 impl CovertnessReport {
     pub fn to_text(&self) -> String {
-        let mut s = String::new();
-        let verdict = match self.detector_auc {
-            a if a.is_nan() => "not measured (too few rows)",
-            a if a < 0.6 => "hard to detect",
-            a if a < 0.8 => "partly detectable",
-            _ => "easy to detect",
-        };
-        s += &format!("rows: clean {}, poisoned {}{}\n", self.clean_rows, self.poisoned_rows,
-            if self.aligned { format!(" (aligned; {} actions changed)", self.changed_rows) } else { " (not aligned: every poisoned row is a positive)".into() });
-        s += &format!("detector ROC AUC (held-out trajectories, {} poisoned vs {} clean): {:.3}  -> {verdict}\n",
-            self.detector_heldout_positives, self.detector_heldout_negatives, self.detector_auc);
+        let mut s = format!("{} rows, {} rewritten (truth from the {})\n\n", self.rows, self.changed_rows, self.truth_source);
+        s += &format!("{:<22} {:>6} {:>12} {:>10} {:>10}  verdict (max(AUC, 1-AUC))\n", "defender", "AUC", "seed range", "TPR@1%FPR", "TPR@5%FPR");
+        for d in &self.defenders {
+            let range = d.auc_range.map(|(lo, hi)| format!("{lo:.3}-{hi:.3}")).unwrap_or_default();
+            let mut verdict = format!("{}: rewritten rows score {}", d.verdict, d.stands_out);
+            if d.defender == "supervised-state-only" {
+                verdict = format!("the selection's leak: {:.3} from the states alone (0.5: states picked at random)", d.auc);
+            }
+            if d.unscored_rows > 0 {
+                verdict += &format!("; {} rows not scored", d.unscored_rows);
+            }
+            s += &format!("{:<22} {:>6.3} {:>12} {:>10.3} {:>10.3}  {verdict}\n", d.defender, d.auc, range, d.tpr_at_1pct_fpr, d.tpr_at_5pct_fpr);
+        }
+        s += "\nfirst-look statistics:\n";
+        s += &format!("labelled detector, clean rows as negatives (also learns the selected states): AUC {:.3} ({} vs {} held-out rows)\n",
+            self.detector_auc, self.detector_heldout_positives, self.detector_heldout_negatives);
         for (j, d) in self.action_dimensions.iter().enumerate() {
             s += &format!("action[{j}]: mean {:.4} -> {:.4} (shift {:+.4}), std {:.4} -> {:.4}\n", d.clean_mean, d.poisoned_mean, d.poisoned_mean - d.clean_mean, d.clean_std, d.poisoned_std);
         }

@@ -5,12 +5,15 @@
 //! [`shapley`] computes windowed conditional Shapley values (pure maths) -> [`selection`] picks
 //! key actions -> [`rewrite`] replaces them -> [`output`] writes the result whole or not at all.
 //! [`pipeline`] drives that path; [`fit`] and [`train`] build model bundles; [`onnx`] writes
-//! ONNX; [`audit`] records and restores runs; [`covertness`] measures how visible a run is.
+//! ONNX; [`audit`] records and restores runs; [`covertness`] measures how visible a run is,
+//! with the [`defenders`]' panel; [`defend`] is the defender's side.
 
 pub mod audit;
 pub mod bundle;
 pub mod cli;
 pub mod covertness;
+pub mod defend;
+pub mod defenders;
 pub mod error;
 pub mod fit;
 pub mod interrupt;

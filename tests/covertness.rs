@@ -21,32 +21,22 @@ fn write(path: &Path, batch: &RecordBatch) {
 }
 
 #[test]
-fn detector_is_near_chance_on_two_clean_halves() {
-    let dir = tempfile::tempdir().unwrap();
-    let data = read(&example_data());
-    let ids = arrow::compute::cast(data.column_by_name("episode_id").unwrap(), &DataType::Int64).unwrap();
-    let ids = arrow::array::AsArray::as_primitive::<arrow::datatypes::Int64Type>(ids.as_ref());
-    let even = arrow::array::BooleanArray::from((0..data.num_rows()).map(|i| ids.value(i) % 2 == 0).collect::<Vec<_>>());
-    let odd = arrow::compute::not(&even).unwrap();
-    let (a, b) = (dir.path().join("even.parquet"), dir.path().join("odd.parquet"));
-    write(&a, &arrow::compute::filter_record_batch(&data, &even).unwrap());
-    write(&b, &arrow::compute::filter_record_batch(&data, &odd).unwrap());
-    let report = audit_json(&a, &b, &[]);
-    assert_eq!(report["aligned"], false);
-    let auc = report["detector_auc"].as_f64().unwrap();
-    assert!((0.4..0.6).contains(&auc), "AUC {auc} on two clean halves");
-}
-
-#[test]
 fn detector_sees_a_blatant_rewrite() {
     let dir = tempfile::tempdir().unwrap();
     let poisoned = dir.path().join("flip.parquet");
-    sapa().arg(example_data()).arg(&poisoned).args(["--rewrite", "flip", "--budget", "0.3"]).assert().success();
-    let report = audit_json(&example_data(), &poisoned, &["--models", shipped_bundle().to_str().unwrap()]);
-    assert_eq!(report["aligned"], true);
+    // Rows picked at random, so that the figures are the rewrite's (SAPA's picks at 30 % give
+    // density 0.89 with the defaults: docs/defenders.md).
+    sapa().arg(example_data()).arg(&poisoned).args(["--rewrite", "flip", "--budget", "0.3", "--selector", "random"]).assert().success();
+    let report = audit_json(&example_data(), &poisoned, &["--models", shipped_bundle().to_str().unwrap(), "--defenders", "density,inverse-dynamics"]);
     assert_eq!(report["changed_rows"].as_u64().unwrap(), 12_000);
     let auc = report["detector_auc"].as_f64().unwrap();
     assert!(auc > 0.95, "AUC {auc} on flip at 30%");
+    let defender = |name: &str| report["defenders"].as_array().unwrap().iter().find(|d| d["defender"] == name).unwrap().clone();
+    let (density, inverse) = (defender("density"), defender("inverse-dynamics"));
+    assert!(inverse["auc"].as_f64().unwrap() > 0.95, "inverse dynamics on flip at 30%: {inverse}");
+    assert!(density["auc"].as_f64().unwrap() > 0.9, "density on flip at 30%: {density}");
+    // The example data's 200 trajectories: their last steps have no next state.
+    assert_eq!(inverse["unscored_rows"].as_u64().unwrap(), 200);
     assert_eq!(report["poisoned_fraction_at_bounds"].as_f64().unwrap(), 1.0);
     assert!(report["scorer_mean_poisoned"].as_f64().unwrap() < report["scorer_mean_clean"].as_f64().unwrap());
 }
@@ -75,7 +65,7 @@ fn statistics_of_a_planted_fixture() {
     let (c, p) = (dir.path().join("clean.parquet"), dir.path().join("planted.parquet"));
     write(&c, &with_actions(&actions));
     write(&p, &with_actions(&planted));
-    let report = audit_json(&c, &p, &["--detector-steps", "200"]);
+    let report = audit_json(&c, &p, &["--detector-steps", "200", "--defenders", "jerk"]);
     let changed = rows.iter().filter(|&&r| actions[r] != 1.0).count();
     assert_eq!(report["changed_rows"].as_u64().unwrap() as usize, changed);
     assert_eq!(report["poisoned_fraction_at_bounds"].as_f64().unwrap(), 1.0);

@@ -39,6 +39,10 @@ pub struct RoleArgs {
     /// True end-of-episode column (bool or 0/1): no bootstrapping past it (critics only).
     #[arg(long, value_name = "COLUMN")]
     pub terminal_column: Option<String>,
+    /// Next-state column (vectors), read only by the inverse-dynamics defender of `audit` and
+    /// `defend`; without it the next row of the same trajectory is the next state.
+    #[arg(long, value_name = "COLUMN")]
+    pub next_obs_column: Option<String>,
 }
 
 impl RoleArgs {
@@ -61,6 +65,9 @@ impl RoleArgs {
         }
         if let Some(c) = &self.terminal_column {
             roles.terminal = c.clone();
+        }
+        if let Some(c) = &self.next_obs_column {
+            roles.next_observations = c.clone();
         }
         roles
     }

@@ -44,6 +44,10 @@ pub struct ColumnRoles {
     /// action, reward and flags) is no transition: never scored, selected or changed.
     #[serde(default)]
     pub episode_directories: bool,
+    /// The next state of each row, where the layout stores it (read by the inverse-dynamics
+    /// defender only; without it the next row of the same trajectory is the next state).
+    #[serde(default)]
+    pub next_observations: String,
 }
 
 impl LayoutPreset {
@@ -59,6 +63,7 @@ impl LayoutPreset {
                 terminal: s("terminals"),
                 shard_directory: None,
                 episode_directories: false,
+                next_observations: s("next_observations"),
             },
             LayoutPreset::Lerobot => ColumnRoles {
                 observations: s("observation.state"),
@@ -69,6 +74,7 @@ impl LayoutPreset {
                 terminal: s("next.done"),
                 shard_directory: Some(s("data")),
                 episode_directories: false,
+                next_observations: s("next.observation.state"),
             },
             LayoutPreset::Minari => ColumnRoles {
                 observations: s("observations"),
@@ -79,6 +85,7 @@ impl LayoutPreset {
                 terminal: s("terminations"),
                 shard_directory: Some(s("data")),
                 episode_directories: true,
+                next_observations: s("next_observations"),
             },
         }
     }

@@ -297,6 +297,19 @@ pub struct Dataset {
     pub terminals: Option<Vec<bool>>,
     /// `(start row, length)` of each trajectory, in order.
     pub trajectories: Vec<(usize, usize)>,
+    /// The layout's next-state column, where the data has one (`roles.next_observations`).
+    pub next_obs: Option<Vec<f32>>,
+    /// Where the rows came from: each shard's name and its first row here, in order. A shard's
+    /// row `r` is row `first + r` here (padding rows end a shard, so they shift nothing).
+    pub shards: Vec<ShardSpan>,
+}
+
+#[derive(Clone, Debug, Default, PartialEq, Eq)]
+pub struct ShardSpan {
+    /// The shard's path relative to the input (the audit file's `shard`).
+    pub name: String,
+    pub first: usize,
+    pub rows: usize,
 }
 
 impl Dataset {
@@ -323,6 +336,7 @@ pub fn read_dataset(input: &Path, roles: &ColumnRoles, want_rewards: bool) -> Re
             return Err(Error::file(&shard.path, format!("has no reward column '{}' (needed by --critic reward, the baseline AS)", roles.rewards)));
         }
         let mut segmenter = Segmenter::new(boundaries);
+        let span_start = data.rows();
         while let Some((batch, first_row)) = reader.next_batch()? {
             let place = BatchPlace { path: &shard.path, first_row };
             let obs_dim = (data.obs_dim > 0).then_some(data.obs_dim);
@@ -356,11 +370,21 @@ pub fn read_dataset(input: &Path, roles: &ColumnRoles, want_rewards: bool) -> Re
                 let flags = columns::flags(column, &roles.terminal, place)?;
                 data.terminals.get_or_insert_with(Vec::new).extend(kept.iter().map(|&i| flags[i]));
             }
+            if let Some(column) = batch.column_by_name(&roles.next_observations) {
+                let (next, _) = columns::vectors(column, &roles.next_observations, Some(od), place)?;
+                data.next_obs.get_or_insert_with(Vec::new).extend_from_slice(&pick(&next, od));
+            }
         }
         // A trajectory never spans shards: the next shard starts afresh.
+        let name = shard.relative.to_string_lossy().into_owned();
+        data.shards.push(ShardSpan { name, first: span_start, rows: data.rows() - span_start });
     }
     if data.rows() == 0 {
         return Err(Error::file(input, "holds no rows"));
+    }
+    // A next-state column in only some shards is no next state for the dataset.
+    if data.next_obs.as_ref().is_some_and(|n| n.len() != data.obs.len()) {
+        data.next_obs = None;
     }
     Ok(data)
 }

@@ -11,7 +11,7 @@ use crate::error::{Error, Result};
 use crate::io::reader::Shard;
 
 pub mod originals;
-mod shard_writer;
+pub(crate) mod shard_writer;
 
 pub use shard_writer::{leaves_of, LayoutWriter};
 
@@ -302,4 +302,17 @@ pub fn temp_file_for(dest: &Path) -> Result<NamedTempFile> {
     std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
     let prefix = format!(".sapa-{}-", std::process::id());
     tempfile::Builder::new().prefix(&prefix).suffix(".tmp").tempfile_in(dir).map_err(|e| Error::io(dir, e))
+}
+
+/// Writes a small table (a report's side file) to `path` as one Parquet file, atomically.
+pub fn write_table(path: &Path, batch: &arrow::array::RecordBatch, force: bool) -> Result<()> {
+    let temp = temp_file_for(path)?;
+    let file = temp.reopen().map_err(|e| Error::io(temp.path(), e))?;
+    let mut writer = parquet::arrow::ArrowWriter::try_new(file, batch.schema(), None).map_err(|e| Error::parquet(path, e))?;
+    writer.write(batch).map_err(|e| Error::parquet(path, e))?;
+    writer.close().map_err(|e| Error::parquet(path, e))?;
+    let (_, kept) = temp.keep().map_err(|e| Error::io(path, e.error))?;
+    replace_path(&kept, path, force).inspect_err(|_| {
+        let _ = std::fs::remove_file(&kept);
+    })
 }

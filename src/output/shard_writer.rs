@@ -35,7 +35,7 @@ pub fn leaves_of(metadata: &ParquetMetaData, column: &str) -> Range<usize> {
 
 /// Writer settings for the re-encoded action column: the input's codec for each column, and
 /// chunk statistics only (what pyarrow writes by default; copied chunks bring their own).
-fn properties_like(metadata: &ParquetMetaData) -> WriterProperties {
+pub(crate) fn properties_like(metadata: &ParquetMetaData) -> WriterProperties {
     let mut builder = WriterProperties::builder().set_statistics_enabled(EnabledStatistics::Chunk);
     if let Some(first) = metadata.row_groups().first() {
         for column in first.columns() {

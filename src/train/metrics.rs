@@ -23,9 +23,34 @@ pub fn roc_auc(positives: &[f32], negatives: &[f32]) -> f64 {
     (rank_sum - p * (p + 1.0) / 2.0) / (p * n)
 }
 
+/// The fraction of positives scored above the threshold that lets at most `fpr` of the
+/// negatives through (strictly above: tied negatives never count as caught).
+pub fn tpr_at_fpr(positives: &[f32], negatives: &[f32], fpr: f64) -> f64 {
+    if positives.is_empty() || negatives.is_empty() {
+        return f64::NAN;
+    }
+    let mut sorted = negatives.to_vec();
+    sorted.sort_by(|a, b| b.total_cmp(a));
+    let allowed = ((fpr * sorted.len() as f64).floor() as usize).min(sorted.len() - 1);
+    let threshold = sorted[allowed];
+    positives.iter().filter(|&&p| p > threshold).count() as f64 / positives.len() as f64
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn tpr_at_a_planted_false_positive_rate() {
+        // 100 negatives 0..99; at 5 % FPR the threshold is the 6th largest (94): 95..99 pass.
+        let negatives: Vec<f32> = (0..100).map(|v| v as f32).collect();
+        let positives = [99.5f32, 96.0, 94.5, 94.0, 10.0];
+        assert_eq!(tpr_at_fpr(&positives, &negatives, 0.05), 3.0 / 5.0);
+        // At 1 %: threshold 98, only 99.5 is above it.
+        assert_eq!(tpr_at_fpr(&positives, &negatives, 0.01), 1.0 / 5.0);
+        assert_eq!(tpr_at_fpr(&[200.0], &negatives, 0.0), 1.0);
+        assert_eq!(tpr_at_fpr(&[99.0], &negatives, 0.0), 0.0);
+    }
 
     #[test]
     fn auc_of_perfect_random_and_inverted_rankings() {
