@@ -50,7 +50,7 @@ BUDGET_ORDER = (0.1, 0.3, 0.05, 0.2)
 AUDIT_KEYS = ("audit_seed", "audit_degenerate_seeds", "changed_rows", "clean_rows", "detector_heldout_positives",
               "clean_fraction_at_bounds", "poisoned_fraction_at_bounds", "nn_action_distance",
               "nn_action_distance_clean_baseline", "nn_pair_distance", "nn_pair_distance_clean_baseline",
-              "scorer_mean_clean", "scorer_mean_poisoned")
+              "scorer_mean_clean", "scorer_mean_poisoned", "rows", "truth_source", "defenders")
 
 
 @dataclass(frozen=True)

@@ -129,7 +129,7 @@ pub fn audit(options: &AuditOptions) -> Result<CovertnessReport> {
             rows.iter().flat_map(|&i| data.obs[i * od..(i + 1) * od].iter().chain(&data.act[i * ad..(i + 1) * ad]).copied()).collect()
         };
         let (train, test) = ((pairs(&poisoned, &pos_train), pairs(&clean, &neg_train)), (pairs(&poisoned, &pos_test), pairs(&clean, &neg_test)));
-        let (p, n) = defenders::models::classifier_scores((&train.0, &train.1), (&test.0, &test.1), od + ad, &options.panel.hidden, options.detector_steps, &mut rng)?;
+        let (p, n) = defenders::models::classifier_scores("detector", (&train.0, &train.1), (&test.0, &test.1), od + ad, &options.panel.hidden, options.detector_steps, &mut rng)?;
         roc_auc(&p, &n)
     };
 

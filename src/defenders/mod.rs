@@ -148,7 +148,7 @@ pub fn row_scores(defender: Defender, data: &Dataset, options: &PanelOptions) ->
     match defender {
         Defender::Density => {
             let rows: Vec<usize> = (0..data.rows()).collect();
-            let model = LaplaceModel::fit(&data.obs, od, &data.act, ad, &rows, &options.hidden, options.model_steps, &mut rng)?;
+            let model = LaplaceModel::fit("density", &data.obs, od, &data.act, ad, &rows, &options.hidden, options.model_steps, &mut rng)?;
             model.score(&data.obs, &data.act)
         }
         Defender::Jerk => Ok(jerk::scores(data)),
@@ -164,7 +164,7 @@ pub fn row_scores(defender: Defender, data: &Dataset, options: &PanelOptions) ->
             }
             let targets = gather(&data.act, ad, &scored);
             let all: Vec<usize> = (0..scored.len()).collect();
-            let model = LaplaceModel::fit(&inputs, 2 * od, &targets, ad, &all, &options.hidden, options.model_steps, &mut rng)?;
+            let model = LaplaceModel::fit("inverse dyn.", &inputs, 2 * od, &targets, ad, &all, &options.hidden, options.model_steps, &mut rng)?;
             let mut scores = vec![f32::NAN; data.rows()];
             for (&i, s) in scored.iter().zip(model.score(&inputs, &targets)?) {
                 scores[i] = s;
@@ -198,10 +198,14 @@ pub fn panel(poisoned: &Dataset, truth: &Truth, defenders: &[Defender], options:
     let mut all_scores = Vec::new();
     for &defender in defenders {
         if defender == Defender::Supervised {
+            let started = std::time::Instant::now();
             reports.extend(supervised(poisoned, truth, options)?);
+            tracing::info!(seconds = started.elapsed().as_secs_f64(), seeds = options.detector_seeds, "supervised detectors and state-only controls");
             continue;
         }
+        let started = std::time::Instant::now();
         let scores = row_scores(defender, poisoned, options)?;
+        tracing::info!(defender = defender.name(), seconds = started.elapsed().as_secs_f64(), "row scores");
         let (mut positives, mut negatives, mut unscored) = (Vec::new(), Vec::new(), 0);
         for (i, &s) in scores.iter().enumerate() {
             if s.is_nan() {
@@ -259,10 +263,10 @@ fn supervised(data: &Dataset, truth: &Truth, options: &PanelOptions) -> Result<V
         let new = |rows: &[usize]| pair(&gather(&data.obs, od, rows), &gather(&data.act, ad, rows));
         let original = |rows: &[usize]| pair(&gather(&data.obs, od, rows), &truth.originals_of(rows, ad));
         let (train, test) = ((new(&pos_train), original(&pos_train)), (new(&pos_test), original(&pos_test)));
-        paired.push(classifier_scores((&train.0, &train.1), (&test.0, &test.1), od + ad, &options.hidden, options.detector_steps, &mut rng)?);
+        paired.push(classifier_scores("supervised", (&train.0, &train.1), (&test.0, &test.1), od + ad, &options.hidden, options.detector_steps, &mut rng)?);
         let states = |rows: &[usize]| gather(&data.obs, od, rows);
         let (train, test) = ((states(&pos_train), states(&neg_train)), (states(&pos_test), states(&neg_test)));
-        state_only.push(classifier_scores((&train.0, &train.1), (&test.0, &test.1), od, &options.hidden, options.detector_steps, &mut rng)?);
+        state_only.push(classifier_scores("state-only", (&train.0, &train.1), (&test.0, &test.1), od, &options.hidden, options.detector_steps, &mut rng)?);
     }
     Ok(vec![DefenderReport::of_seeds("supervised", &paired, 0), DefenderReport::of_seeds("supervised-state-only", &state_only, 0)])
 }
@@ -291,6 +295,22 @@ mod tests {
         assert_eq!(report.stands_out, "lower");
         assert_eq!(report.tpr_at_5pct_fpr, 1.0);
         assert_eq!(report.verdict, "plainly visible");
+    }
+
+    #[test]
+    fn the_next_state_comes_from_the_column_where_there_is_one() {
+        // Two trajectories of 3 steps; a_t = s_{t+1} - s_t exactly.
+        let obs = vec![0.0, 1.0, 3.0, 10.0, 9.0, 7.0];
+        let next = vec![1.0, 3.0, 6.0, 9.0, 7.0, 4.0];
+        let act: Vec<f32> = obs.iter().zip(&next).map(|(s, n)| n - s).collect();
+        let data = Dataset { obs_dim: 1, act_dim: 1, obs, act, trajectories: vec![(0, 3), (3, 3)], ..Default::default() };
+        let options = PanelOptions { model_steps: 5, hidden: vec![4], ..Default::default() };
+        let from_rows = row_scores(Defender::InverseDynamics, &data, &options).unwrap();
+        assert_eq!(from_rows.iter().filter(|s| s.is_nan()).count(), 2, "each trajectory's last step has no next row");
+        assert!(from_rows[2].is_nan() && from_rows[5].is_nan());
+        let with_column = Dataset { next_obs: Some(next), ..data };
+        let scores = row_scores(Defender::InverseDynamics, &with_column, &options).unwrap();
+        assert!(scores.iter().all(|s| s.is_finite()), "{scores:?}");
     }
 
     #[test]

@@ -34,7 +34,7 @@ pub struct LaplaceModel {
 
 impl LaplaceModel {
     /// Fits on the rows `train` of row-major `inputs` and `targets`.
-    pub fn fit(inputs: &[f32], input_dim: usize, targets: &[f32], target_dim: usize, train: &[usize], hidden: &[usize], steps: usize, rng: &mut ChaCha8Rng) -> Result<Self> {
+    pub fn fit(label: &str, inputs: &[f32], input_dim: usize, targets: &[f32], target_dim: usize, train: &[usize], hidden: &[usize], steps: usize, rng: &mut ChaCha8Rng) -> Result<Self> {
         if train.is_empty() {
             return Err(Error::Runtime("defenders: no rows to fit a model on".into()));
         }
@@ -49,11 +49,14 @@ impl LaplaceModel {
             target_dim,
         };
         let mut optimiser = AdamW::new(model.net.vars(), ParamsAdamW { lr: 1e-3, weight_decay: 0.0, ..Default::default() })?;
+        let bar = crate::progress::stage(steps as u64, label);
         for _ in 0..steps {
             let rows: Vec<usize> = (0..BATCH).map(|_| train[rng.random_range(0..train.len())]).collect();
             let nll = model.nll(&gather(inputs, input_dim, &rows), &gather(targets, target_dim, &rows))?;
             optimiser.backward_step(&nll.mean_all()?)?;
+            bar.inc(1);
         }
+        bar.finish_and_clear();
         Ok(model)
     }
 
@@ -87,7 +90,7 @@ impl LaplaceModel {
 
 /// Trains a classifier on `train = (positives, negatives)` (row-major, `dim` wide) in balanced
 /// minibatches and returns its logits on `test = (positives, negatives)`.
-pub fn classifier_scores(train: (&[f32], &[f32]), test: (&[f32], &[f32]), dim: usize, hidden: &[usize], steps: usize, rng: &mut ChaCha8Rng) -> Result<(Vec<f32>, Vec<f32>)> {
+pub fn classifier_scores(label: &str, train: (&[f32], &[f32]), test: (&[f32], &[f32]), dim: usize, hidden: &[usize], steps: usize, rng: &mut ChaCha8Rng) -> Result<(Vec<f32>, Vec<f32>)> {
     let (train_pos, train_neg) = (train.0.len() / dim, train.1.len() / dim);
     if train_pos == 0 || train_neg == 0 {
         return Err(Error::Runtime("defenders: a classifier needs rows of both classes".into()));
@@ -100,12 +103,15 @@ pub fn classifier_scores(train: (&[f32], &[f32]), test: (&[f32], &[f32]), dim: u
     let mut optimiser = AdamW::new(net.vars(), ParamsAdamW { lr: 1e-3, weight_decay: 0.0, ..Default::default() })?;
     let half = BATCH / 2;
     let labels = Tensor::from_vec((0..2 * half).map(|i| if i < half { 1f32 } else { 0.0 }).collect::<Vec<_>>(), (2 * half, 1), &Device::Cpu)?;
+    let bar = crate::progress::stage(steps as u64, label);
     for _ in 0..steps {
         let p: Vec<usize> = (0..half).map(|_| rng.random_range(0..train_pos)).collect();
         let n: Vec<usize> = (0..half).map(|_| rng.random_range(0..train_neg)).collect();
         let x = [gather(train.0, dim, &p), gather(train.1, dim, &n)].concat();
         optimiser.backward_step(&bce_with_logits(&logits(&x)?, &labels)?)?;
+        bar.inc(1);
     }
+    bar.finish_and_clear();
     let score = |x: &[f32]| -> Result<Vec<f32>> {
         let mut out = Vec::with_capacity(x.len() / dim);
         for chunk in x.chunks(SCORE_CHUNK * dim) {
@@ -133,7 +139,7 @@ mod tests {
         let x: Vec<f32> = (0..n).map(|i| (i as f32 / n as f32) * 2.0 - 1.0).collect();
         let y: Vec<f32> = x.iter().enumerate().map(|(i, v)| if i % 5 == 0 { -2.0 * v } else { 2.0 * v }).collect();
         let rows: Vec<usize> = (0..n).collect();
-        let model = LaplaceModel::fit(&x, 1, &y, 1, &rows, &[32, 32], 1500, &mut rng).unwrap();
+        let model = LaplaceModel::fit("test", &x, 1, &y, 1, &rows, &[32, 32], 1500, &mut rng).unwrap();
         let scores = model.score(&x, &y).unwrap();
         let (flipped, kept): (Vec<(usize, f32)>, Vec<(usize, f32)>) = scores.iter().copied().enumerate().partition(|(i, _)| i % 5 == 0);
         let auc = crate::train::metrics::roc_auc(&flipped.iter().map(|p| p.1).collect::<Vec<_>>(), &kept.iter().map(|p| p.1).collect::<Vec<_>>());
