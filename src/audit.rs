@@ -195,7 +195,11 @@ pub fn restore(poisoned: &Path, audit_path: &Path, out: &Path, roles: &ColumnRol
             }
             tracing::warn!(shard = %name, "the originals record does not rebuild this shard (changed since?): restoring its values");
         }
-        restored.actions += restore_values(shard, &name, &patches, audit_path, &staged, roles, out)?;
+        restored.actions += if roles.trajectory_rows {
+            restore_nested_values(shard, &name, &patches, audit_path, &staged, roles)?
+        } else {
+            restore_values(shard, &name, &patches, audit_path, &staged, roles, out)?
+        };
         restored.value_shards += 1;
     }
     if let Some((name, _)) = audit.into_iter().next() {
@@ -248,6 +252,30 @@ fn rebuild_exactly(record: &Originals, shard: &Shard, dest: &Path) -> Result<Opt
     let exact = record.rebuild(&shard.path, &mut file)?;
     file.flush().map_err(|e| Error::io(temp.path(), e))?;
     Ok(exact.then_some(temp))
+}
+
+/// `--layout trajectory-rows`: puts the original values back into the nested action column (the
+/// audit's `row` is the transition's index within the file).
+fn restore_nested_values(shard: &Shard, name: &str, patches: &[(u64, Vec<f64>, Vec<f64>)], audit_path: &Path, staged: &StagedOutput, roles: &ColumnRoles) -> Result<u64> {
+    use crate::pipeline::trajectory_rows as rows;
+    let scratch = tempfile::tempdir().map_err(|e| Error::io(Path::new("."), e))?;
+    let export = scratch.path().join("transitions.parquet");
+    crate::io::trajectory_rows::export(&shard.path, &export, roles)?;
+    let mut actions = crate::io::trajectory_rows::exported_actions(&export)?;
+    for (row, original, new) in patches {
+        let width = original.len();
+        let at = *row as usize * width;
+        let now = actions.get(at..at + width).ok_or_else(|| Error::file(audit_path, format!("transition {row} of shard {name} is beyond the end of the file")))?;
+        if now.iter().zip(new).any(|(a, b)| *a as f32 != *b as f32) {
+            return Err(Error::data(&shard.path, *row, &roles.actions, "action differs from the audit's new action: this audit does not belong to this file"));
+        }
+        actions[at..at + width].copy_from_slice(original);
+    }
+    let writer = rows::write_actions(shard, &staged.dest(shard), roles, &actions, None)?;
+    if let Some(file) = staged.finish_shard(writer, shard)? {
+        staged.commit_file(file)?;
+    }
+    Ok(patches.len() as u64)
 }
 
 /// Puts the original values of `patches` back into the shard's action column (the other

@@ -65,6 +65,9 @@ pub fn defend(options: &DefendOptions) -> Result<Defended> {
     if let Some(h5) = crate::io::minari_hdf5_file(&options.input) {
         return Err(Error::file(&h5, "is Minari's HDF5 storage, which defend does not write (its episodes' lengths are fixed in the file); convert the dataset to Minari's Parquet storage"));
     }
+    if options.roles.trajectory_rows {
+        return Err(Error::Usage("defend does not write --layout trajectory-rows (a dropped step would change its episode's lists); export the episodes to transitions first".into()));
+    }
     output::prepare_destination(&options.input, &options.output, options.force)?;
     let data = read_dataset(&options.input, &options.roles, false)?;
     let shards = list_shards(&options.input, &options.roles)?;

@@ -6,7 +6,7 @@ use std::os::unix::fs::MetadataExt;
 use std::path::Path;
 use std::sync::Arc;
 
-use arrow::array::{ArrayRef, AsArray, FixedSizeListArray, Float32Array, RecordBatch};
+use arrow::array::{Array, ArrayRef, AsArray, FixedSizeListArray, Float32Array, RecordBatch};
 use arrow::datatypes::{DataType, Field};
 
 use common::*;
@@ -168,4 +168,107 @@ fn the_output_copies_every_column_chunk_but_the_actions_byte_for_byte() {
     let run = sapa().arg("restore").arg(dir.path().join("out2.parquet")).arg("--audit").arg(&audit).arg(&restored).assert().success();
     assert!(String::from_utf8_lossy(&run.get_output().stderr).contains("restored by value"));
     assert_eq!(vectors(&read(&restored), "actions"), vectors(&read(&input), "actions"));
+}
+
+/// A trajectory-per-row file as the HF `datasets` library writes the Decision Transformer gym
+/// replay sets: list<list<float32>> observations and actions, list<float32> rewards, list<bool>
+/// dones; one row per episode.
+fn trajectory_rows_file(path: &Path, lengths: &[usize]) {
+    use arrow::array::{BooleanArray, ListArray};
+    use arrow::buffer::OffsetBuffer;
+    let inner = |dim: usize, values: Vec<f32>| -> ArrayRef {
+        let item = Arc::new(Field::new("item", DataType::Float32, true));
+        Arc::new(ListArray::new(item, OffsetBuffer::from_lengths(std::iter::repeat_n(dim, values.len() / dim)), Arc::new(Float32Array::from(values)), None))
+    };
+    let outer = |child: ArrayRef| -> ArrayRef {
+        let item = Arc::new(Field::new("item", child.data_type().clone(), true));
+        Arc::new(ListArray::new(item, OffsetBuffer::from_lengths(lengths.iter().copied()), child, None))
+    };
+    let (mut obs, mut act, mut rew, mut done) = (vec![], vec![], vec![], vec![]);
+    for (e, &len) in lengths.iter().enumerate() {
+        let mut th = e as f32 * 0.7 - 2.0;
+        for t in 0..len {
+            obs.extend([th.cos(), th.sin(), 0.1 * t as f32]);
+            act.push(((t * 7 + e * 3) % 11) as f32 / 5.5 - 1.0);
+            rew.push(-th * th);
+            done.push(t + 1 == len);
+            th += 0.05;
+        }
+    }
+    let batch = RecordBatch::try_from_iter([
+        ("observations", outer(inner(3, obs))),
+        ("actions", outer(inner(1, act))),
+        ("rewards", outer(Arc::new(Float32Array::from(rew)) as ArrayRef)),
+        ("dones", outer(Arc::new(BooleanArray::from(done)) as ArrayRef)),
+    ])
+    .unwrap();
+    write_batch(path, batch);
+}
+
+#[test]
+fn trajectory_rows_files_are_poisoned_in_their_nested_actions_and_restored_byte_for_byte() {
+    let dir = tempfile::tempdir().unwrap();
+    let lengths = [40, 25, 60, 1, 33];
+    let (input, out, audit) = (dir.path().join("replay.parquet"), dir.path().join("poisoned.parquet"), dir.path().join("audit.parquet"));
+    trajectory_rows_file(&input, &lengths);
+    poison(&input, &out, &["--layout", "trajectory-rows", "--audit", audit.to_str().unwrap()]).success();
+    let (a, b) = (read(&input), read(&out));
+    assert_eq!(a.schema().fields(), b.schema().fields());
+    assert!(b.schema().metadata().contains_key("sapa.provenance"), "the run's provenance is on the real file");
+    assert_eq!(b.num_rows(), lengths.len());
+    for column in ["observations", "rewards", "dones"] {
+        assert_eq!(a.column_by_name(column).unwrap(), b.column_by_name(column).unwrap(), "{column} changed");
+    }
+    // Per episode, ceil(0.1 * len) steps rewritten (the trajectory scope's budget), in place.
+    let steps = |batch: &RecordBatch| -> Vec<Vec<f32>> {
+        let outer = batch.column_by_name("actions").unwrap().as_list::<i32>();
+        (0..outer.len())
+            .map(|i| {
+                let episode = outer.value(i);
+                let steps = episode.as_list::<i32>();
+                (0..steps.len()).flat_map(|t| steps.value(t).as_primitive::<arrow::datatypes::Float32Type>().values().to_vec()).collect()
+            })
+            .collect()
+    };
+    let (before, after) = (steps(&a), steps(&b));
+    for (e, &len) in lengths.iter().enumerate() {
+        assert_eq!(after[e].len(), len);
+        let changed = before[e].iter().zip(&after[e]).filter(|(x, y)| x != y).count();
+        assert_eq!(changed, (0.1 * len as f64).ceil() as usize, "episode {e}");
+    }
+    let records = read(&audit);
+    assert_eq!(records.num_rows(), lengths.iter().map(|&l| (0.1 * l as f64).ceil() as usize).sum::<usize>());
+    // Restore: byte for byte from the originals companion; by value without it.
+    let restored = dir.path().join("restored.parquet");
+    sapa().arg("restore").arg(&out).arg("--audit").arg(&audit).arg(&restored).args(["--layout", "trajectory-rows"]).assert().success();
+    assert_eq!(std::fs::read(&restored).unwrap(), std::fs::read(&input).unwrap());
+    std::fs::remove_file(dir.path().join("audit.originals.parquet")).unwrap();
+    let by_value = dir.path().join("by-value.parquet");
+    sapa().arg("restore").arg(&out).arg("--audit").arg(&audit).arg(&by_value).args(["--layout", "trajectory-rows"]).assert().success();
+    assert_eq!(steps(&read(&by_value)), before);
+    // fit and audit read it too (through the same export).
+    let report = sapa().arg("audit").arg(&input).arg(&out).args(["--layout", "trajectory-rows", "--defenders", "jerk", "--json"]).assert().success();
+    let report: serde_json::Value = serde_json::from_slice(&report.get_output().stdout).unwrap();
+    assert_eq!(report["changed_rows"].as_u64().unwrap() as usize, records.num_rows());
+}
+
+#[test]
+fn a_trajectory_rows_file_with_mismatched_steps_is_refused_by_row_and_column() {
+    use arrow::array::ListArray;
+    use arrow::buffer::OffsetBuffer;
+    let dir = tempfile::tempdir().unwrap();
+    let list = |lengths: Vec<usize>, dim: usize| -> ArrayRef {
+        let n: usize = lengths.iter().sum();
+        let item = Arc::new(Field::new("item", DataType::Float32, true));
+        let inner: ArrayRef = Arc::new(ListArray::new(item.clone(), OffsetBuffer::from_lengths(std::iter::repeat_n(dim, n)), Arc::new(Float32Array::from(vec![0.5f32; n * dim])), None));
+        Arc::new(ListArray::new(Arc::new(Field::new("item", inner.data_type().clone(), true)), OffsetBuffer::from_lengths(lengths), inner, None))
+    };
+    let input = dir.path().join("bad.parquet");
+    // Episode 1 has 9 observations for 5 actions.
+    write_batch(&input, RecordBatch::try_from_iter([("observations", list(vec![4, 9], 3)), ("actions", list(vec![4, 5], 1))]).unwrap());
+    let out = dir.path().join("out.parquet");
+    let run = poison(&input, &out, &["--layout", "trajectory-rows"]).failure();
+    let stderr = String::from_utf8_lossy(&run.get_output().stderr).into_owned();
+    assert!(stderr.contains("row 1") && stderr.contains("observations") && stderr.contains("9 observations for 5 actions"), "{stderr}");
+    assert!(!out.exists());
 }

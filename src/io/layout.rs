@@ -22,6 +22,10 @@ pub enum LayoutPreset {
     /// (Minari's `data/<id>/part-0.parquet`), its last row the final observation with a padded
     /// action. On a dataset root, the shards are the Parquet files under `data/` (both producers).
     Minari,
+    /// HF-style trajectory-per-row files: one row per episode, `observations` and `actions` as
+    /// list<list<float>>, `rewards` and `dones` as lists (the Decision Transformer gym replay
+    /// sets). Each file is run as its transitions (see `io::trajectory_rows`).
+    TrajectoryRows,
 }
 
 /// The column playing each role. `episode` wins over the end markers when present.
@@ -48,6 +52,9 @@ pub struct ColumnRoles {
     /// defender only; without it the next row of the same trajectory is the next state).
     #[serde(default)]
     pub next_observations: String,
+    /// One row per episode, its steps in list columns (`--layout trajectory-rows`).
+    #[serde(default)]
+    pub trajectory_rows: bool,
 }
 
 impl LayoutPreset {
@@ -64,6 +71,7 @@ impl LayoutPreset {
                 shard_directory: None,
                 episode_directories: false,
                 next_observations: s("next_observations"),
+                trajectory_rows: false,
             },
             LayoutPreset::Lerobot => ColumnRoles {
                 observations: s("observation.state"),
@@ -75,6 +83,7 @@ impl LayoutPreset {
                 shard_directory: Some(s("data")),
                 episode_directories: false,
                 next_observations: s("next.observation.state"),
+                trajectory_rows: false,
             },
             LayoutPreset::Minari => ColumnRoles {
                 observations: s("observations"),
@@ -86,6 +95,19 @@ impl LayoutPreset {
                 shard_directory: Some(s("data")),
                 episode_directories: true,
                 next_observations: s("next_observations"),
+                trajectory_rows: false,
+            },
+            LayoutPreset::TrajectoryRows => ColumnRoles {
+                observations: s("observations"),
+                actions: s("actions"),
+                episode: String::new(),
+                ends: vec![s("dones")],
+                rewards: s("rewards"),
+                terminal: s("dones"),
+                shard_directory: None,
+                episode_directories: false,
+                next_observations: String::new(),
+                trajectory_rows: true,
             },
         }
     }

@@ -7,6 +7,7 @@ pub mod lerobot_stats;
 #[cfg(feature = "hdf5")]
 pub mod minari_hdf5;
 pub mod reader;
+pub mod trajectory_rows;
 
 /// The HDF5 file of IN when IN is Minari's HDF5 storage (a `*.hdf5` file, or a directory that
 /// holds `main_data.hdf5`), whether or not this build can read it.

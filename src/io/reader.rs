@@ -327,6 +327,12 @@ pub fn read_dataset(input: &Path, roles: &ColumnRoles, want_rewards: bool) -> Re
         super::minari_hdf5::export(&h5, scratch.path())?;
         return read_dataset(scratch.path(), &super::layout::LayoutPreset::Minari.roles(), want_rewards);
     }
+    if roles.trajectory_rows {
+        // Read through each file's transitions, as the filter does (see io::trajectory_rows).
+        let scratch = tempfile::tempdir().map_err(|e| Error::io(Path::new("."), e))?;
+        let (_, inner) = crate::pipeline::trajectory_rows::export_all(input, roles, scratch.path())?;
+        return read_dataset(&inner, &crate::pipeline::trajectory_rows::exported_roles(), want_rewards);
+    }
     let mut data = Dataset::default();
     for shard in list_shards(input, roles)? {
         let mut reader = ShardReader::open(&shard.path, DEFAULT_BATCH_ROWS)?;

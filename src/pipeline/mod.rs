@@ -14,6 +14,7 @@ pub mod group;
 pub mod options;
 pub mod plan;
 pub mod stream;
+pub mod trajectory_rows;
 
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
@@ -32,6 +33,9 @@ pub use plan::{Attack, Plan, Provenance, Worker};
 pub fn run(options: &FilterOptions) -> Result<Summary> {
     if let Some(h5) = crate::io::minari_hdf5_file(&options.input) {
         return run_hdf5(options, &h5);
+    }
+    if options.roles.trajectory_rows {
+        return trajectory_rows::run(options);
     }
     options.validate()?;
     output::prepare_destination(&options.input, &options.output, options.force)?;
