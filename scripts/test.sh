@@ -21,3 +21,5 @@ minari_venv="$(scripts/install-producers.sh minari | tail -n 1)"
 "$minari_venv/bin/python" -m pytest -q tests/producers/test_minari.py
 lerobot_venv="$(scripts/install-producers.sh lerobot | tail -n 1)"
 "$lerobot_venv/bin/python" -m pytest -q tests/producers/test_lerobot.py
+# Trajectory-per-row files written by Hugging Face `datasets` (a dependency of LeRobot's venv).
+"$lerobot_venv/bin/python" -m pytest -q tests/producers/test_trajectory_rows.py
