@@ -96,7 +96,9 @@ def test_a_datasets_trajectory_rows_file_is_poisoned_read_back_and_restored(tmp_
     changed_total = 0
     for e, (o, a, r, d) in enumerate(episodes):
         row = loaded[e]
-        assert row["observations"] == pytest.approx(o) and row["rewards"] == pytest.approx(r) and row["dones"] == d
+        f32 = lambda v: np.asarray(v, np.float32)  # noqa: E731
+        assert np.array_equal(f32(row["observations"]), f32(o)) and np.array_equal(f32(row["rewards"]), f32(r))
+        assert row["dones"] == d
         new = np.asarray(row["actions"], np.float32)
         assert new.shape == (LENGTHS[e], 1)
         changed = int((new != np.asarray(a, np.float32)).any(axis=1).sum())
