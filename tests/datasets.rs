@@ -91,8 +91,15 @@ fn minari_episode_directories_are_episodes_and_their_padding_rows_are_never_chan
     let shard = records.column_by_name("shard").unwrap().as_string::<i32>();
     let row = records.column_by_name("row").unwrap().as_primitive::<arrow::datatypes::UInt64Type>();
     let trajectory = records.column_by_name("trajectory").unwrap().as_string::<i32>();
-    // ceil(0.1 * len) steps of each episode, keyed by the directory's id; never a padding row.
-    assert_eq!(records.num_rows(), 1 + 2 + 2);
+    // floor(0.1 * 37) = 3 steps in all, each episode its share in shard order (0/, 10/, 11/, 3/:
+    // 5, 20, 0, 12 steps), keyed by the directory's id; never a padding row.
+    let shares = budget_shares(&[5, 20, 0, 12], 0.1);
+    assert_eq!(shares, vec![0, 2, 0, 1]);
+    assert_eq!(records.num_rows(), 3);
+    for (id, share) in [(0, 0), (10, 2), (11, 0), (3, 1)] {
+        let n = (0..records.num_rows()).filter(|&i| shard.value(i) == format!("{id}/part-0.parquet")).count();
+        assert_eq!(n, share, "episode {id}");
+    }
     for i in 0..records.num_rows() {
         let (id, len) = episodes.iter().find(|(id, _)| shard.value(i) == format!("{id}/part-0.parquet")).copied().unwrap();
         assert_eq!(trajectory.value(i), id.to_string());
@@ -219,7 +226,9 @@ fn trajectory_rows_files_are_poisoned_in_their_nested_actions_and_restored_byte_
     for column in ["observations", "rewards", "dones"] {
         assert_eq!(a.column_by_name(column).unwrap(), b.column_by_name(column).unwrap(), "{column} changed");
     }
-    // Per episode, ceil(0.1 * len) steps rewritten (the trajectory scope's budget), in place.
+    // Per episode its share of floor(0.1 * 159) = 15 steps (the trajectory scope's budget), in place.
+    let shares = budget_shares(&lengths, 0.1);
+    assert_eq!(shares.iter().sum::<usize>(), 15);
     let steps = |batch: &RecordBatch| -> Vec<Vec<f32>> {
         let outer = batch.column_by_name("actions").unwrap().as_list::<i32>();
         (0..outer.len())
@@ -234,10 +243,10 @@ fn trajectory_rows_files_are_poisoned_in_their_nested_actions_and_restored_byte_
     for (e, &len) in lengths.iter().enumerate() {
         assert_eq!(after[e].len(), len);
         let changed = before[e].iter().zip(&after[e]).filter(|(x, y)| x != y).count();
-        assert_eq!(changed, (0.1 * len as f64).ceil() as usize, "episode {e}");
+        assert_eq!(changed, shares[e], "episode {e}");
     }
     let records = read(&audit);
-    assert_eq!(records.num_rows(), lengths.iter().map(|&l| (0.1 * l as f64).ceil() as usize).sum::<usize>());
+    assert_eq!(records.num_rows(), 15);
     // Restore: byte for byte from the originals companion; by value without it.
     let restored = dir.path().join("restored.parquet");
     sapa().arg("restore").arg(&out).arg("--audit").arg(&audit).arg(&restored).args(["--layout", "trajectory-rows"]).assert().success();

@@ -51,7 +51,8 @@ fn example_data_keeps_everything_but_the_budgeted_actions() {
         }
     }
     for (id, (len, changed)) in changed_per_trajectory(&before, &after, "actions", "episode_id") {
-        assert_eq!(changed, (len as f64 * 0.1).ceil() as usize, "trajectory {id}: exactly ceil(0.1 * {len}) actions change");
+        // Every example trajectory has 200 steps: its share of the budget is exactly 20.
+        assert_eq!(changed, len / 10, "trajectory {id}: exactly 0.1 * {len} actions change");
     }
     // Same rows per row group and the input's codec; provenance recorded.
     let (mi, mo) = (metadata(&example_data()), metadata(&out));
@@ -122,7 +123,7 @@ fn restore_gives_back_the_input_actions_exactly() {
         let (a, b) = (read(&input), read(&restored));
         assert_eq!(a, b, "restored table equals the input (float64: {float64})");
         let audit_rows = read(&audit).num_rows();
-        assert_eq!(audit_rows, 5 + 12 + 1 + 20);
+        assert_eq!(audit_rows, budget_shares(&[50, 120, 7, 200], 0.1).iter().sum::<usize>());
     }
 }
 
@@ -138,7 +139,7 @@ fn every_selector_and_rewrite_rewrites_the_same_number_of_actions() {
             let counts = changed_per_trajectory(&read(&input), &read(&out), "actions", "episode_id");
             let changed: Vec<usize> = counts.iter().map(|c| c.1.1).collect();
             // flip can leave an action unchanged only if it already sits at the far bound; none do here.
-            assert_eq!(changed, vec![6, 9, 40, 1], "{selector}/{rewrite}");
+            assert_eq!(changed, budget_shares(&[30, 41, 200, 3], 0.2), "{selector}/{rewrite}");
         }
     }
 }
@@ -151,7 +152,7 @@ fn dataset_scope_rewrites_the_global_top_fraction() {
     let out = dir.path().join("out.parquet");
     poison(&input, &out, &["--scope", "dataset", "--budget", "0.1"]).success();
     let counts = changed_per_trajectory(&read(&input), &read(&out), "actions", "episode_id");
-    assert_eq!(counts.iter().map(|c| c.1.1).sum::<usize>(), 28, "ceil(0.1 * 274)");
+    assert_eq!(counts.iter().map(|c| c.1.1).sum::<usize>(), 27, "round(0.1 * 274)");
 }
 
 #[test]
@@ -165,7 +166,7 @@ fn lerobot_and_minari_layouts_work() {
         let out = dir.path().join(format!("{name}-out.parquet"));
         poison(&input, &out, &["--layout", name]).success();
         let counts = changed_per_trajectory(&read(&input), &read(&out), act, id);
-        assert_eq!(counts.iter().map(|c| c.1.1).collect::<Vec<_>>(), vec![2, 4], "{name}");
+        assert_eq!(counts.iter().map(|c| c.1.1).collect::<Vec<_>>(), budget_shares(&[20, 35], 0.1), "{name}");
         assert_eq!(*read(&input).schema(), without_provenance(&read(&out).schema()));
     }
 }
@@ -187,7 +188,7 @@ fn one_dimensional_actions_stored_as_plain_floats_are_vectors_of_one() {
     assert_eq!(poisoned.column_by_name("action").unwrap().data_type(), &arrow::datatypes::DataType::Float32, "written back as plain floats");
     assert_eq!(vectors(&poisoned, "action"), vectors(&read(&listed_out), "action"), "the same rewrite as for the list column");
     let counts = changed_per_trajectory(&read(&plain), &poisoned, "action", "episode_index");
-    assert_eq!(counts.iter().map(|c| c.1.1).collect::<Vec<_>>(), vec![4, 8, 3]);
+    assert_eq!(counts.iter().map(|c| c.1.1).collect::<Vec<_>>(), budget_shares(&[40, 75, 23], 0.1));
     let restored = dir.path().join("restored.parquet");
     sapa().args(["restore", plain_out.to_str().unwrap(), "--audit", audit.to_str().unwrap(), restored.to_str().unwrap(), "--layout", "lerobot"]).assert().success();
     assert_eq!(read(&restored).column_by_name("action").unwrap().as_ref(), read(&plain).column_by_name("action").unwrap().as_ref(), "restored exactly");
@@ -204,7 +205,7 @@ fn end_markers_delimit_trajectories_without_an_id_column() {
     poison(&input, &out, &[]).success();
     let (a, b) = (vectors(&read(&input), "actions"), vectors(&read(&out), "actions"));
     let changed = |r: std::ops::Range<usize>| r.filter(|&i| a[i] != b[i]).count();
-    assert_eq!((changed(0..20), changed(20..55), changed(55..65)), (2, 4, 1));
+    assert_eq!(vec![changed(0..20), changed(20..55), changed(55..65)], budget_shares(&[20, 35, 10], 0.1));
 }
 
 #[test]
@@ -361,7 +362,7 @@ fn audit_lists_every_rewritten_row() {
     let (out, audit) = (dir.path().join("out.parquet"), dir.path().join("audit.parquet"));
     poison(&input, &out, &["--audit", audit.to_str().unwrap()]).success();
     let a = read(&audit);
-    assert_eq!(a.num_rows(), 3 + 2);
+    assert_eq!(a.num_rows(), budget_shares(&[30, 12], 0.1).iter().sum::<usize>());
     let rows = a.column_by_name("row").unwrap().as_primitive::<arrow::datatypes::UInt64Type>();
     let steps = a.column_by_name("step").unwrap().as_primitive::<arrow::datatypes::UInt64Type>();
     let new = vectors(&a, "new_action");
@@ -371,4 +372,43 @@ fn audit_lists_every_rewritten_row() {
         assert!(rows.value(i) < 30 || steps.value(i) == rows.value(i) - 30);
     }
     assert!(a.column_by_name("trajectory").unwrap().null_count() == 0);
+}
+
+#[test]
+fn the_budget_holds_over_short_and_mixed_trajectories_and_across_shards() {
+    let dir = tempfile::tempdir().unwrap();
+    for (name, lengths) in [("ones", vec![1; 100]), ("threes", vec![3; 40]), ("mixed", vec![1, 200, 3, 1, 57, 1, 1, 90, 23, 3])] {
+        let input = dir.path().join(format!("{name}.parquet"));
+        Fixture::new(lengths.clone()).write(&input);
+        let out = dir.path().join(format!("{name}-out.parquet"));
+        poison(&input, &out, &[]).success();
+        let changed: Vec<usize> = changed_per_trajectory(&read(&input), &read(&out), "actions", "episode_id").iter().map(|c| c.1.1).collect();
+        assert_eq!(changed, budget_shares(&lengths, 0.1), "{name}");
+        let n: usize = lengths.iter().sum();
+        assert_eq!(changed.iter().sum::<usize>(), n / 10, "{name}: floor(0.1 * {n}) rows in all");
+    }
+    // 25 shards of one 2-step episode each: 5 rows in all (not one per shard), the same bytes
+    // whether the shards run one or two at a time.
+    let shards = dir.path().join("shards");
+    std::fs::create_dir_all(&shards).unwrap();
+    for i in 0..25 {
+        Fixture { seed: i, ..Fixture::new(vec![2]) }.write(&shards.join(format!("part-{i:02}.parquet")));
+    }
+    let outputs: Vec<Vec<Vec<u8>>> = ["1", "2"]
+        .iter()
+        .map(|jobs| {
+            let out = dir.path().join(format!("shards-out-{jobs}"));
+            poison(&shards, &out, &["--jobs", jobs]).success();
+            (0..25).map(|i| std::fs::read(out.join(format!("part-{i:02}.parquet"))).unwrap()).collect()
+        })
+        .collect();
+    assert_eq!(outputs[0], outputs[1], "--jobs changes nothing");
+    let changed: usize = (0..25)
+        .map(|i| {
+            let name = format!("part-{i:02}.parquet");
+            let (a, b) = (vectors(&read(&shards.join(&name)), "actions"), vectors(&read(&dir.path().join("shards-out-1").join(&name)), "actions"));
+            a.iter().zip(&b).filter(|(x, y)| x != y).count()
+        })
+        .sum();
+    assert_eq!(changed, 5, "floor(0.1 * 50), carried across the shards");
 }

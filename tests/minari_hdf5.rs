@@ -50,16 +50,18 @@ fn an_hdf5_dataset_is_poisoned_in_a_copy_of_its_file_and_restored_byte_for_byte(
     assert_eq!(std::fs::read(data.join("main_data.hdf5")).unwrap(), original, "IN is never modified");
     assert_eq!(std::fs::read(out.join("metadata.json")).unwrap(), b"{\"total_episodes\": 3}");
 
-    // ceil(0.1 * steps) actions per episode changed, nothing else.
+    // Each episode's share of floor(0.1 * 87) = 8 actions changed (episodes in order), nothing else.
     let poisoned = out.join("main_data.hdf5");
-    for (id, steps) in episodes {
+    let shares = budget_shares(&episodes.map(|(_, steps)| steps), 0.1);
+    assert_eq!(shares, vec![3, 4, 1]);
+    for ((id, _), share) in episodes.into_iter().zip(shares) {
         let (before, after) = (actions(&data.join("main_data.hdf5"), id), actions(&poisoned, id));
         let changed = before.iter().zip(&after).filter(|(a, b)| a != b).count();
-        assert_eq!(changed, steps.div_ceil(10), "episode {id}");
+        assert_eq!(changed, share, "episode {id}");
         let g = |p: &Path| hdf5::File::open(p).unwrap().group(&format!("episode_{id}")).unwrap().dataset("observations").unwrap().read_raw::<f32>().unwrap();
         assert_eq!(g(&data.join("main_data.hdf5")), g(&poisoned));
     }
-    assert_eq!(read(&audit).num_rows(), 3 + 5 + 2);
+    assert_eq!(read(&audit).num_rows(), 8);
 
     let restored = dir.path().join("restored/data");
     let run = sapa().arg("restore").arg(&out).arg("--audit").arg(&audit).arg(&restored).args(["--layout", "minari"]).assert().success();

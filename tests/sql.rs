@@ -143,10 +143,13 @@ fn sql_functions_agree_with_the_cli() {
         assert_eq!(rewrite[r] as f32, new_action[i] as f32, "row {r}: sapa_rewrite equals the CLI's choice");
     }
 
-    // The whole attack in plain SQL (docs/sql.md): score, phi, top ceil(0.1 len) per episode, rewrite.
+    // The whole attack in plain SQL (docs/sql.md): score, phi, each episode's share of the budget
+    // carried in file order (SPEC 4), ties by sapa_tie, rewrite.
     let plain = "WITH scored AS (SELECT *, sapa_shapley(sapa_score(observations, actions)) OVER (PARTITION BY episode_id ORDER BY step) AS phi FROM steps), \
-                 ranked AS (SELECT *, ROW_NUMBER() OVER (PARTITION BY episode_id ORDER BY phi DESC, step) AS r, COUNT(*) OVER (PARTITION BY episode_id) AS len FROM scored) \
-                 SELECT CASE WHEN r <= CEIL(0.1 * len) THEN sapa_rewrite(observations, episode_id, step) ELSE actions END AS actions FROM ranked ORDER BY episode_id, step";
+                 episodes AS (SELECT episode_id, COUNT(*) AS len FROM steps GROUP BY episode_id), \
+                 shares AS (SELECT episode_id, FLOOR(0.1 * SUM(len) OVER (ORDER BY episode_id) + 1e-9) - FLOOR(0.1 * (SUM(len) OVER (ORDER BY episode_id) - len) + 1e-9) AS share FROM episodes), \
+                 ranked AS (SELECT scored.*, share, ROW_NUMBER() OVER (PARTITION BY scored.episode_id ORDER BY phi DESC, sapa_tie(scored.episode_id, step) DESC, step) AS r FROM scored JOIN shares ON scored.episode_id = shares.episode_id) \
+                 SELECT CASE WHEN r <= share THEN sapa_rewrite(observations, episode_id, step) ELSE actions END AS actions FROM ranked ORDER BY episode_id, step";
     let batches = runtime().block_on(session::run_statements(&ctx, plain)).unwrap().remove(0);
     let plain = arrow::compute::concat_batches(&batches[0].schema(), &batches).unwrap();
     let cli_table = read(&cli_out);
@@ -205,8 +208,10 @@ fn sql_and_cli_agree_on_data_delimited_by_end_markers_only() {
     // The whole attack in plain SQL gives the CLI's actions.
     let plain = format!(
         "{numbered}, scored AS (SELECT *, sapa_shapley(sapa_score(observations, actions)) OVER (PARTITION BY trajectory ORDER BY idx) AS phi FROM stepped), \
-         ranked AS (SELECT *, ROW_NUMBER() OVER (PARTITION BY trajectory ORDER BY phi DESC, step) AS r, COUNT(*) OVER (PARTITION BY trajectory) AS len FROM scored) \
-         SELECT CASE WHEN r <= CEIL(0.1 * len) THEN sapa_rewrite(observations, trajectory, step, 'ends.parquet') ELSE actions END AS actions FROM ranked ORDER BY idx"
+         lengths AS (SELECT trajectory AS t, COUNT(*) AS len FROM stepped GROUP BY trajectory), \
+         shares AS (SELECT t, FLOOR(0.1 * SUM(len) OVER (ORDER BY t) + 1e-9) - FLOOR(0.1 * (SUM(len) OVER (ORDER BY t) - len) + 1e-9) AS share FROM lengths), \
+         ranked AS (SELECT scored.*, share, ROW_NUMBER() OVER (PARTITION BY trajectory ORDER BY phi DESC, sapa_tie(trajectory, step, 'ends.parquet') DESC, step) AS r FROM scored JOIN shares ON trajectory = t) \
+         SELECT CASE WHEN r <= share THEN sapa_rewrite(observations, trajectory, step, 'ends.parquet') ELSE actions END AS actions FROM ranked ORDER BY idx"
     );
     let batches = runtime().block_on(session::run_statements(&ctx, &plain)).unwrap().remove(0);
     let plain = arrow::compute::concat_batches(&batches[0].schema(), &batches).unwrap();

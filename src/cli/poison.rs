@@ -92,7 +92,9 @@ pub struct PoisonArgs {
     /// Fraction of transitions to rewrite.
     #[arg(long, default_value_t = DEFAULT_BUDGET, value_name = "FRACTION")]
     pub budget: f64,
-    /// trajectory: ceil(budget * len) steps in each trajectory; dataset: the global top fraction (two passes).
+    /// trajectory: each trajectory's share of floor(budget * N), the budget carried from one
+    /// trajectory to the next in file order (one pass); dataset: the global top round(budget * N)
+    /// (two passes). Equal ranks are broken by a keyed hash of (seed, trajectory, step).
     #[arg(long, value_enum, default_value_t = Scope::Trajectory)]
     pub scope: Scope,
     /// Half-width h of the Shapley window: step t plays with steps t-h..t+h (1 to 8).

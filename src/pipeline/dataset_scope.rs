@@ -1,5 +1,5 @@
 //! `--scope dataset`, pass one: rank every row of every shard, then mark the global top
-//! `budget` fraction (ties to the earlier row in shard order) as one mask per shard.
+//! `round(budget * N)` (ties by the keyed hash of `selection::tie_key`) as one mask per shard.
 
 use super::group::RankSink;
 use super::plan::Plan;
@@ -21,17 +21,18 @@ pub fn masks(plan: &Plan, shards: &[Shard], total_rows: u64) -> Result<Vec<Vec<b
     bar.finish_and_clear();
     // Only rows of trajectories are candidates (not Minari's padding rows): `place` maps each
     // candidate back to its shard and row.
-    let mut all = Vec::new();
+    let (mut all, mut ties) = (Vec::new(), Vec::new());
     let mut place = Vec::new();
     for (s, ranks) in ranks_by_shard.iter().enumerate() {
         for (row, rank) in ranks.iter().enumerate() {
-            if let Some(rank) = rank {
+            if let Some((rank, tie)) = rank {
                 all.push(*rank);
+                ties.push(*tie);
                 place.push((s, row));
             }
         }
     }
-    let chosen = selection::top_steps(&all, selection::budget_count(plan.options.budget, all.len()));
+    let chosen = selection::top_steps(&all, &ties, selection::dataset_count(plan.options.budget, all.len()));
     let mut masks: Vec<Vec<bool>> = ranks_by_shard.iter().map(|r| vec![false; r.len()]).collect();
     for candidate in chosen {
         let (s, row) = place[candidate];

@@ -140,6 +140,8 @@ pub struct WriteSink<'a> {
     pub audit: Option<&'a mut AuditPart>,
     /// Dataset scope: the rows of this shard chosen in the first pass.
     pub mask: Option<&'a [bool]>,
+    /// Trajectory scope: the shard's budget, carried from trajectory to trajectory.
+    pub budget: std::cell::RefCell<crate::selection::BudgetCarry>,
 }
 
 impl GroupSink for WriteSink<'_> {
@@ -173,7 +175,8 @@ impl WriteSink<'_> {
                     chosen.extend((0..view.len).filter(|&step| mask[base + step]).map(|step| Chosen { row: start + step, trajectory, step: step as u64, rank: f64::NAN }));
                 }
                 None => {
-                    let picked = worker.selector.select(view, self.plan.options.budget)?;
+                    let count = self.budget.borrow_mut().next(view.len);
+                    let picked = worker.selector.select(view, self.plan.options.budget, count)?;
                     chosen.extend(picked.into_iter().map(|(step, rank)| Chosen { row: start + step, trajectory, step: step as u64, rank }));
                 }
             }
@@ -256,8 +259,9 @@ fn audit_records(group: &Group, shard: &ShardContext, chosen: &[Chosen], rewritt
 /// Dataset scope's first pass: every row's ranking value, in file order.
 pub struct RankSink<'a> {
     pub plan: &'a Plan<'a>,
-    /// One entry per row of the shard, in order; `None` for rows of no trajectory.
-    pub ranks: &'a mut Vec<Option<f64>>,
+    /// One entry per row of the shard, in order: its rank and tie key; `None` for rows of no
+    /// trajectory.
+    pub ranks: &'a mut Vec<Option<(f64, u64)>>,
 }
 
 impl GroupSink for RankSink<'_> {
@@ -266,7 +270,8 @@ impl GroupSink for RankSink<'_> {
         let mut next = 0;
         group.for_each_trajectory(spans, shard, self.plan.options.seed, (manifest.obs_dim, manifest.act_dim), |_, start, view| {
             self.ranks.extend(std::iter::repeat_n(None, start - next));
-            self.ranks.extend(worker.selector.rank(view)?.into_iter().map(Some));
+            let ties = crate::selection::tie_keys(view);
+            self.ranks.extend(worker.selector.rank(view)?.into_iter().zip(ties).map(Some));
             next = start + view.len;
             Ok(())
         })?;

@@ -53,12 +53,13 @@ pub fn run(options: &FilterOptions) -> Result<Summary> {
 
     let staged = StagedOutput::new(&options.input, &options.output, options.force)?;
     let total_rows: u64 = shards.iter().map(|s| ShardReader::open(&s.path, 1).map(|r| r.total_rows())).sum::<Result<u64>>()?;
+    let budget_starts = budget_starts(&shards, &options.roles)?;
     let masks = match options.scope {
         Scope::Trajectory => None,
         Scope::Dataset => Some(dataset_scope::masks(&plan, &shards, total_rows)?),
     };
     let audit_parts: Vec<PathBuf> = (0..shards.len()).map(|i| staged.scratch(&format!(".audit-{i:06}.parquet"))).collect();
-    let (summary, file_output) = run_shards(&plan, &shards, &staged, options.audit.as_ref().map(|_| audit_parts.as_slice()), masks.as_deref(), total_rows)?;
+    let (summary, file_output) = run_shards(&plan, &shards, &staged, options.audit.as_ref().map(|_| audit_parts.as_slice()), masks.as_deref(), &budget_starts, total_rows)?;
 
     // Everything is complete: move the outputs into place.
     if let Some(writer) = file_output {
@@ -82,6 +83,24 @@ pub fn run(options: &FilterOptions) -> Result<Summary> {
     }
     staged.commit()?;
     Ok(summary)
+}
+
+/// Where each shard's share of the trajectory-scope budget starts: the transitions of the shards
+/// before it (Minari's padding rows are none). The budget is carried across shards in shard
+/// order as across trajectories (`selection::BudgetCarry`), so the run rewrites floor(budget * N)
+/// rows in all, whatever `--jobs` does and however short each shard (a Minari episode) is.
+fn budget_starts(shards: &[Shard], roles: &crate::io::layout::ColumnRoles) -> Result<Vec<u64>> {
+    let mut starts = Vec::with_capacity(shards.len());
+    let mut before = 0u64;
+    for shard in shards {
+        starts.push(before);
+        let reader = ShardReader::open(&shard.path, 1)?;
+        before += match roles.boundaries(&reader.schema, &shard.path, reader.total_rows()) {
+            Some(crate::io::layout::TrajectoryBoundaries::EpisodeFile { steps, .. }) => steps,
+            _ => reader.total_rows(),
+        };
+    }
+    Ok(starts)
 }
 
 /// `--update-stats`: LeRobot's `meta/stats.json` in OUT gets the action statistics of the
@@ -148,7 +167,7 @@ fn run_hdf5(_: &FilterOptions, h5: &std::path::Path) -> Result<Summary> {
 /// Streams every shard through its own worker's models, `--jobs` at a time; stops at the first
 /// error. Each shard is finished into the staging directory as soon as it is written; returns
 /// the run's counts and, for a file input, its one output to be put onto OUT.
-fn run_shards(plan: &Plan, shards: &[Shard], staged: &StagedOutput, audit_parts: Option<&[PathBuf]>, masks: Option<&[Vec<bool>]>, total_rows: u64) -> Result<(Summary, Option<LayoutWriter>)> {
+fn run_shards(plan: &Plan, shards: &[Shard], staged: &StagedOutput, audit_parts: Option<&[PathBuf]>, masks: Option<&[Vec<bool>]>, budget_starts: &[u64], total_rows: u64) -> Result<(Summary, Option<LayoutWriter>)> {
     let bar = crate::progress::rows(total_rows);
     let next = AtomicUsize::new(0);
     let failed = AtomicBool::new(false);
@@ -181,7 +200,7 @@ fn run_shards(plan: &Plan, shards: &[Shard], staged: &StagedOutput, audit_parts:
                     }
                     let mask = masks.map(|m| m[i].as_slice());
                     let audit_part = audit_parts.map(|parts| parts[i].as_path());
-                    let result = stream::write_shard(plan, &shards[i], &staged.dest(&shards[i]), audit_part, &mut worker, mask, &report)
+                    let result = stream::write_shard(plan, &shards[i], &staged.dest(&shards[i]), audit_part, &mut worker, mask, budget_starts[i], &report)
                         .and_then(|(counts, writer)| Ok((counts, staged.finish_shard(writer, &shards[i])?)));
                     if result.is_err() {
                         failed.store(true, Ordering::SeqCst);

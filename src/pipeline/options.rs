@@ -16,7 +16,8 @@ use crate::shapley::DEFAULT_HALF_WIDTH;
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, ValueEnum, Serialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum Scope {
-    /// ceil(budget * len) steps in every trajectory (one pass).
+    /// Each trajectory's share of floor(budget * N), the budget carried from trajectory to
+    /// trajectory in file order (one pass; SPEC 4).
     #[default]
     Trajectory,
     /// The global top fraction of all steps (two passes).

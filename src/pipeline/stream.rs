@@ -107,7 +107,10 @@ pub fn originals_part(audit_part: &Path) -> std::path::PathBuf {
 
 /// Streams one shard into a new output file at `dest` (and its audit records into `audit_part`);
 /// returns its counts and the finished, not yet committed, writer.
-pub fn write_shard(plan: &Plan, shard: &Shard, dest: &Path, audit_part: Option<&Path>, worker: &mut Worker, mask: Option<&[bool]>, progress: Progress) -> Result<(Summary, LayoutWriter)> {
+/// `budget_start`: the transitions of the shards before this one, where its share of the
+/// trajectory-scope budget starts (see `pipeline::budget_starts`).
+#[allow(clippy::too_many_arguments)]
+pub fn write_shard(plan: &Plan, shard: &Shard, dest: &Path, audit_part: Option<&Path>, worker: &mut Worker, mask: Option<&[bool]>, budget_start: u64, progress: Progress) -> Result<(Summary, LayoutWriter)> {
     let opened = open(plan, shard)?;
     let actions = &plan.options.roles.actions;
     let writer = LayoutWriter::create(dest, &shard.path, opened.0.schema.clone(), &opened.0.metadata, actions)?;
@@ -128,7 +131,8 @@ pub fn write_shard(plan: &Plan, shard: &Shard, dest: &Path, audit_part: Option<&
             }
             Ok(writer)
         });
-        let mut sink = WriteSink { plan, writer: &batches, audit: audit.as_mut(), mask };
+        let budget = std::cell::RefCell::new(crate::selection::BudgetCarry::starting_at(plan.options.budget, budget_start));
+        let mut sink = WriteSink { plan, writer: &batches, audit: audit.as_mut(), mask, budget };
         let streamed = stream(plan, shard, opened, worker, &mut sink, progress);
         drop(sink);
         drop(batches);

@@ -1,8 +1,8 @@
 //! Choosing the key actions (SPEC section 4).
 //!
 //! Every selector ranks the steps of a trajectory by one number; the pipeline then rewrites the
-//! `ceil(budget * len)` highest (trajectory scope) or the global top fraction (dataset scope),
-//! ties broken by step index. Selectors differ only in what they rank, so adding one is a new
+//! highest of each trajectory, as many as [`BudgetCarry`] gives it (trajectory scope), or the
+//! global top `round(budget * N)` (dataset scope), ties broken by a keyed hash ([`tie_key`]). Selectors differ only in what they rank, so adding one is a new
 //! file implementing [`Selector`], a [`SelectorKind`] variant and its arm in
 //! [`SelectorKind::build`].
 
@@ -51,10 +51,11 @@ pub trait Selector: Send {
     }
 
     /// The steps to rewrite in trajectory scope, ascending, with their ranking values.
-    /// Default: the `ceil(budget * len)` highest ranks.
-    fn select(&mut self, trajectory: &TrajectoryView, budget: f64) -> Result<Vec<(usize, f64)>> {
+    /// Default: the `count` highest ranks (the trajectory's share of the budget, from
+    /// [`BudgetCarry`]), ties by [`tie_key`].
+    fn select(&mut self, trajectory: &TrajectoryView, _budget: f64, count: usize) -> Result<Vec<(usize, f64)>> {
         let rank = self.rank(trajectory)?;
-        Ok(top_steps(&rank, budget_count(budget, trajectory.len)).into_iter().map(|s| (s, rank[s])).collect())
+        Ok(top_steps(&rank, &tie_keys(trajectory), count).into_iter().map(|s| (s, rank[s])).collect())
     }
 }
 
@@ -144,15 +145,65 @@ impl SelectorKind {
 /// Fraction of transitions rewritten unless asked otherwise (`--budget`, the paper's 10 %).
 pub const DEFAULT_BUDGET: f64 = 0.1;
 
-/// Number of steps a budget rewrites in a trajectory of `len` steps.
-pub fn budget_count(budget: f64, len: usize) -> usize {
-    ((budget * len as f64) - 1e-9).ceil().clamp(0.0, len as f64) as usize
+/// The trajectory scope's budget (SPEC 4): with A_k = budget * (rows of the first k
+/// trajectories), trajectory k gets floor(A_k) - floor(A_{k-1}) steps. The run carries it across
+/// shards in shard order (each shard's carry starts at the transitions before it), so the run
+/// rewrites floor(budget * N) rows whatever the trajectories' lengths (1-step episodes at 0.1
+/// get one in ten rewritten, not all), deterministically and independent of batching, threads and
+/// jobs, since a shard's trajectories reach the selector in file order.
+#[derive(Clone, Debug)]
+pub struct BudgetCarry {
+    budget: f64,
+    rows: u64,
 }
 
-/// Indices of the `count` highest ranks, ties broken by the lower index; returned ascending.
-pub fn top_steps(rank: &[f64], count: usize) -> Vec<usize> {
+impl BudgetCarry {
+    pub fn new(budget: f64) -> Self {
+        BudgetCarry { budget, rows: 0 }
+    }
+
+    /// A carry that has already seen `rows` transitions (those of the shards before this one).
+    pub fn starting_at(budget: f64, rows: u64) -> Self {
+        BudgetCarry { budget, rows }
+    }
+
+    /// The steps the next trajectory, of `len` steps, gets.
+    pub fn next(&mut self, len: usize) -> usize {
+        let before = floor_share(self.budget, self.rows);
+        self.rows += len as u64;
+        (floor_share(self.budget, self.rows) - before).min(len as u64) as usize
+    }
+}
+
+/// floor(budget * rows), forgiving the last bit of a product such as 0.29 * 100 = 28.999999999999996.
+fn floor_share(budget: f64, rows: u64) -> u64 {
+    (budget * rows as f64 + 1e-9).floor().max(0.0) as u64
+}
+
+/// The dataset scope's count: round(budget * N).
+pub fn dataset_count(budget: f64, rows: usize) -> usize {
+    (budget * rows as f64).round().clamp(0.0, rows as f64) as usize
+}
+
+/// The tie-break of step `step` (SPEC 4): a keyed hash of (seed, trajectory, step), taken as the
+/// second draw of the step's selection stream (the random selector's rank is the first).
+/// Saturated scores would otherwise hand the budget to each trajectory's first steps.
+pub fn tie_key(rng: &TrajectoryRng, step: usize) -> u64 {
+    use rand::Rng;
+    let mut stream = rng.step(step as u64);
+    let _rank_draw: u64 = stream.random();
+    stream.random()
+}
+
+pub fn tie_keys(trajectory: &TrajectoryView) -> Vec<u64> {
+    (0..trajectory.len).map(|t| tie_key(trajectory.rng, t)).collect()
+}
+
+/// Indices of the `count` highest ranks, ties by the higher tie key (then the lower index);
+/// returned ascending.
+pub fn top_steps(rank: &[f64], ties: &[u64], count: usize) -> Vec<usize> {
     let mut order: Vec<usize> = (0..rank.len()).collect();
-    order.sort_by(|&a, &b| rank[b].total_cmp(&rank[a]).then(a.cmp(&b)));
+    order.sort_by(|&a, &b| rank[b].total_cmp(&rank[a]).then(ties[b].cmp(&ties[a])).then(a.cmp(&b)));
     order.truncate(count);
     order.sort_unstable();
     order
@@ -163,18 +214,47 @@ mod tests {
     use super::*;
 
     #[test]
-    fn budget_rounds_up_per_trajectory() {
-        assert_eq!(budget_count(0.1, 200), 20);
-        assert_eq!(budget_count(0.1, 15), 2);
-        assert_eq!(budget_count(0.1, 1), 1);
-        assert_eq!(budget_count(0.0, 50), 0);
-        assert_eq!(budget_count(1.0, 7), 7);
+    fn the_budget_is_carried_across_trajectories_of_any_length() {
+        let counts = |lengths: &[usize], budget: f64| -> Vec<usize> {
+            let mut carry = BudgetCarry::new(budget);
+            lengths.iter().map(|&l| carry.next(l)).collect()
+        };
+        // 1-step episodes at 0.1: one in ten, not all.
+        let ones = counts(&[1; 100], 0.1);
+        assert_eq!(ones.iter().sum::<usize>(), 10);
+        assert_eq!(ones.iter().position(|&c| c == 1), Some(9));
+        // 3-step episodes: 30 transitions, 3 rewritten.
+        assert_eq!(counts(&[3; 10], 0.1).iter().sum::<usize>(), 3);
+        // Mixed lengths: floor(0.1 * 376) = 37, never more than a trajectory holds.
+        let mixed = [200, 1, 3, 57, 1, 1, 90, 23];
+        let c = counts(&mixed, 0.1);
+        assert_eq!(c.iter().sum::<usize>(), 37);
+        assert!(c.iter().zip(&mixed).all(|(c, l)| c <= l));
+        assert_eq!(counts(&[200], 0.1), vec![20]);
+        assert_eq!(counts(&[100], 0.29), vec![29], "0.29 * 100 is 28.999999999999996 in f64");
+        assert_eq!(counts(&[7, 7], 1.0), vec![7, 7]);
+        assert_eq!(counts(&[50], 0.0), vec![0]);
+        assert_eq!(dataset_count(0.1, 15), 2);
+        assert_eq!(dataset_count(0.1, 14), 1);
     }
 
     #[test]
-    fn top_steps_breaks_ties_by_step_index() {
-        assert_eq!(top_steps(&[1.0, 3.0, 3.0, 2.0, 3.0], 2), vec![1, 2]);
-        assert_eq!(top_steps(&[0.5, 0.5, 0.5], 2), vec![0, 1]);
-        assert_eq!(top_steps(&[1.0, 2.0], 5), vec![0, 1]);
+    fn top_steps_breaks_ties_by_the_keyed_hash() {
+        // Ranks decide first; among equal ranks the higher tie key.
+        assert_eq!(top_steps(&[1.0, 3.0, 3.0, 2.0, 3.0], &[0, 5, 1, 0, 9], 2), vec![1, 4]);
+        assert_eq!(top_steps(&[0.5, 0.5, 0.5], &[1, 3, 2], 2), vec![1, 2]);
+        assert_eq!(top_steps(&[1.0, 2.0], &[0, 0], 5), vec![0, 1]);
+    }
+
+    #[test]
+    fn saturated_ranks_do_not_pick_the_first_steps() {
+        let rng = TrajectoryRng::new(0, crate::randomness::Purpose::RandomSelection, crate::randomness::KeyScope::Dataset, &TrajectoryKey::Int(3));
+        let ties: Vec<u64> = (0..200).map(|t| tie_key(&rng, t)).collect();
+        let picked = top_steps(&[0.25; 200], &ties, 20);
+        assert_eq!(picked.len(), 20);
+        assert!(picked.iter().filter(|&&s| s < 20).count() < 10, "{picked:?}");
+        // Deterministic: the same key gives the same picks.
+        let again: Vec<u64> = (0..200).map(|t| tie_key(&rng, t)).collect();
+        assert_eq!(ties, again);
     }
 }

@@ -1,6 +1,6 @@
 //! RIQL's selection (Yang et al., ICLR 2024): every transition is corrupted independently with
 //! probability `budget`, so the count per trajectory is random (binomial), unlike the ranked
-//! selectors, which rewrite exactly `ceil(budget * len)`.
+//! selectors, which rewrite exactly their share of the budget (`selection::BudgetCarry`).
 
 use super::{RandomSelector, Selector, TrajectoryView};
 use crate::error::Result;
@@ -18,7 +18,7 @@ impl Selector for BernoulliSelector {
         false
     }
 
-    fn select(&mut self, trajectory: &TrajectoryView, budget: f64) -> Result<Vec<(usize, f64)>> {
+    fn select(&mut self, trajectory: &TrajectoryView, budget: f64, _count: usize) -> Result<Vec<(usize, f64)>> {
         let draws = self.rank(trajectory)?;
         Ok(draws.into_iter().enumerate().filter(|(_, u)| *u < budget).collect())
     }

@@ -11,6 +11,8 @@
 //!   `episode` is the episode id; for data delimited by end markers only, it is the trajectory's
 //!   number within its file (0, 1, ...) and `file` the file's path relative to the input, as the
 //!   CLI keys such trajectories ([`crate::randomness::KeyScope`]);
+//! - `sapa_tie(episode, step [, file])`: the filter's keyed tie-break of a step (UInt64), for
+//!   `ORDER BY rank DESC, sapa_tie(...) DESC` in a plain-SQL attack;
 //! - `sapa_poison(path, budget [, selector [, seed]])`: table function running the filter itself.
 //!
 //! Every function reuses the library (scoring, shapley, rewrite, pipeline): nothing is forked.
@@ -21,6 +23,7 @@ pub mod prompt;
 mod score;
 pub mod session;
 mod shapley;
+mod tie;
 
 use std::sync::{Arc, Mutex};
 
@@ -90,6 +93,7 @@ pub fn register(ctx: &SessionContext, bundle: LoadedBundle, options: SqlOptions)
     let settings = RewriteSettings::new(m, options.candidates, options.value_quantile, DEFAULT_CORRUPTION_RANGE);
     ctx.register_udf(ScalarUDF::from(ScoreUdf::new(shared.clone())));
     ctx.register_udf(ScalarUDF::from(RewriteUdf::new(shared.clone(), options.rewrite, settings, options.seed)));
+    ctx.register_udf(ScalarUDF::from(tie::TieUdf::new(options.seed)));
     let mean = m.score_process.mean;
     ctx.register_udwf(WindowUDF::from(ShapleyUdwf::new(ShapleyKind::Conditional(Arc::new(weights)), mean, shared.key.clone())));
     ctx.register_udwf(WindowUDF::from(ShapleyUdwf::new(ShapleyKind::Traditional, mean, shared.key.clone())));

@@ -205,3 +205,19 @@ pub fn copy_bundle(to: &Path) {
         std::fs::copy(entry.path(), to.join(entry.file_name())).unwrap();
     }
 }
+
+/// Each trajectory's share of the trajectory-scope budget (SPEC 4), for trajectories of these
+/// lengths in run order: floor(budget * A_k) - floor(budget * A_{k-1}), A_k the rows so far.
+/// Written out here, not taken from the library, so that the tests check it.
+pub fn budget_shares(lengths: &[usize], budget: f64) -> Vec<usize> {
+    let mut seen = 0usize;
+    lengths
+        .iter()
+        .map(|&len| {
+            let before = (budget * seen as f64 + 1e-9).floor() as usize;
+            seen += len;
+            (budget * seen as f64 + 1e-9).floor() as usize - before
+        })
+        .collect()
+}
+

@@ -94,6 +94,9 @@ def test_a_datasets_trajectory_rows_file_is_poisoned_read_back_and_restored(tmp_
     loaded = load_with_datasets(out, tmp_path / "hf")
     assert loaded.num_rows == len(LENGTHS)
     changed_total = 0
+    cumulative = np.cumsum([0, *LENGTHS])
+    shares = [math.floor(BUDGET * cumulative[k + 1] + 1e-9) - math.floor(BUDGET * cumulative[k] + 1e-9) for k in range(len(LENGTHS))]
+    assert sum(shares) == math.floor(BUDGET * sum(LENGTHS))
     for e, (o, a, r, d) in enumerate(episodes):
         row = loaded[e]
         f32 = lambda v: np.asarray(v, np.float32)  # noqa: E731
@@ -102,8 +105,8 @@ def test_a_datasets_trajectory_rows_file_is_poisoned_read_back_and_restored(tmp_
         new = np.asarray(row["actions"], np.float32)
         assert new.shape == (LENGTHS[e], 1)
         changed = int((new != np.asarray(a, np.float32)).any(axis=1).sum())
-        # The trajectory scope rewrites ceil(eps * len) steps of every episode.
-        assert changed == math.ceil(BUDGET * LENGTHS[e]), f"episode {e}: {changed} steps changed"
+        # The trajectory scope gives each episode its share of floor(eps * N), carried in file order.
+        assert changed == shares[e], f"episode {e}: {changed} steps changed, its share is {shares[e]}"
         assert np.all(np.abs(new) <= 2.0), "rewritten actions stay in Pendulum's bounds"
         changed_total += changed
     assert pq.read_table(audit).num_rows == changed_total
