@@ -217,22 +217,9 @@ fn restore_hdf5(poisoned: &Path, h5: &Path, audit_path: &Path, out: &Path, roles
     output::prepare_destination(poisoned, out, force)?;
     let staged = StagedOutput::new(poisoned, out, force)?;
     let audit = read(audit_path)?;
-    let temp = if poisoned.is_file() { Some(output::temp_file_for(out)?) } else { None };
-    let copy = match &temp {
-        Some(temp) => {
-            std::fs::copy(h5, temp.path()).map_err(|e| Error::io(h5, e))?;
-            temp.path().to_path_buf()
-        }
-        None => {
-            staged.carry_other_files(poisoned, roles)?;
-            staged.scratch(&h5.strip_prefix(poisoned).expect("the HDF5 file is in POISONED").to_string_lossy())
-        }
-    };
-    let actions = crate::io::minari_hdf5::restore_actions(&copy, &audit)?;
-    if let Some(temp) = temp {
-        let name = PathBuf::from(h5.file_name().expect("a file"));
-        staged.finish_file(temp, &Shard { path: h5.to_path_buf(), relative: name })?;
-    }
+    let copy = staged.copy_to_change_in_place(poisoned, h5, roles)?;
+    let actions = crate::io::minari_hdf5::restore_actions(&copy.path, &audit)?;
+    staged.finish_in_place(copy)?;
     staged.commit()?;
     // Values written back in place: the file's other bytes were never changed.
     Ok(Restored { actions, in_place_files: 1, ..Default::default() })

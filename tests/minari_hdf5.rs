@@ -68,6 +68,14 @@ fn an_hdf5_dataset_is_poisoned_in_a_copy_of_its_file_and_restored_byte_for_byte(
     assert!(String::from_utf8_lossy(&run.get_output().stderr).contains("in place"));
     assert_eq!(std::fs::read(restored.join("main_data.hdf5")).unwrap(), original, "restored byte for byte");
 
+    // The HDF5 file itself as IN and OUT: the same actions, restored byte for byte.
+    let (file_out, file_audit) = (dir.path().join("poisoned.hdf5"), dir.path().join("file-audit.parquet"));
+    poison(&data.join("main_data.hdf5"), &file_out, &["--layout", "minari", "--audit", file_audit.to_str().unwrap()]).success();
+    assert_eq!(std::fs::read(&file_out).unwrap(), std::fs::read(&poisoned).unwrap(), "a file input gives the directory's file");
+    let file_restored = dir.path().join("restored.hdf5");
+    sapa().arg("restore").arg(&file_out).arg("--audit").arg(&file_audit).arg(&file_restored).args(["--layout", "minari"]).assert().success();
+    assert_eq!(std::fs::read(&file_restored).unwrap(), original, "a restored file, byte for byte");
+
     // fit reads the same episodes (padding rows left out): the dataset's 87 steps.
     let bundle = dir.path().join("bundle");
     let fitted = fit(&data, &data, &bundle).args(["--layout", "minari", "--scorer-steps", "20", "--cvae-steps", "20"]).assert();

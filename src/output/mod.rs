@@ -189,6 +189,31 @@ impl StagedOutput {
         Ok(files.len() as u64)
     }
 
+    /// A copy of `file`, one file of IN, to be changed in place (Minari's HDF5 file) and put into
+    /// OUT by [`StagedOutput::finish_in_place`]: for a file input a temporary beside OUT, else its
+    /// place in the staging directory, where IN's other files are carried with it.
+    pub fn copy_to_change_in_place(&self, input: &Path, file: &Path, roles: &crate::io::layout::ColumnRoles) -> Result<InPlaceCopy> {
+        if self.single_file {
+            let temp = temp_file_for(&self.out)?;
+            std::fs::copy(file, temp.path()).map_err(|e| Error::io(file, e))?;
+            return Ok(InPlaceCopy { path: temp.path().to_path_buf(), temp: Some(temp), source: file.to_path_buf() });
+        }
+        self.carry_other_files(input, roles)?;
+        let relative = file.strip_prefix(input).expect("the file is in IN");
+        Ok(InPlaceCopy { path: self.scratch(&relative.to_string_lossy()), temp: None, source: file.to_path_buf() })
+    }
+
+    /// Puts a changed [`InPlaceCopy`] where it belongs (a directory's is in staging already).
+    pub fn finish_in_place(&self, copy: InPlaceCopy) -> Result<()> {
+        match copy.temp {
+            Some(temp) => {
+                let relative = PathBuf::from(copy.source.file_name().expect("a file"));
+                self.finish_file(temp, &Shard { path: copy.source, relative })
+            }
+            None => Ok(()),
+        }
+    }
+
     /// Puts a directory output in place (a file output is in place once its shard finished).
     pub fn commit(self) -> Result<()> {
         if self.single_file {
@@ -200,6 +225,14 @@ impl StagedOutput {
         }
         replace_dir(self.staging, &self.out, self.force)
     }
+}
+
+/// See [`StagedOutput::copy_to_change_in_place`].
+pub struct InPlaceCopy {
+    /// Where to change the copy.
+    pub path: PathBuf,
+    temp: Option<NamedTempFile>,
+    source: PathBuf,
 }
 
 /// Keeps two runs from writing the same OUT at once: `.sapa-lock-NAME` beside OUT, created

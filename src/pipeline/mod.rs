@@ -138,23 +138,13 @@ fn run_hdf5(options: &FilterOptions, h5: &std::path::Path) -> Result<Summary> {
         // Its byte records describe the scratch files, not the HDF5 file: restore writes values.
         let _ = std::fs::remove_file(originals::companion_of(audit));
     }
-    // The copy: beside OUT for a file input, else with the directory's other files in staging.
-    let (copy, file_output) = if options.input.is_file() {
-        let temp = output::temp_file_for(&options.output)?;
-        std::fs::copy(h5, temp.path()).map_err(|e| Error::io(h5, e))?;
-        (temp.path().to_path_buf(), Some(temp))
-    } else {
-        staged.carry_other_files(&options.input, &options.roles)?;
-        (staged.scratch(&h5.strip_prefix(&options.input).expect("the HDF5 file is in IN").to_string_lossy()), None)
-    };
-    let changed = minari_hdf5::import_actions(&poisoned, &copy, &inner.roles.actions)?;
+    let copy = staged.copy_to_change_in_place(&options.input, h5, &options.roles)?;
+    let changed = minari_hdf5::import_actions(&poisoned, &copy.path, &inner.roles.actions)?;
     tracing::info!(changed, "episodes rewritten in the HDF5 copy");
     for scratch in [&episodes, &poisoned] {
         std::fs::remove_dir_all(scratch).map_err(|e| Error::io(scratch, e))?;
     }
-    if let Some(temp) = file_output {
-        staged.finish_file(temp, &crate::io::reader::Shard { path: h5.to_path_buf(), relative: PathBuf::from(minari_hdf5::MAIN_FILE) })?;
-    }
+    staged.finish_in_place(copy)?;
     staged.commit()?;
     Ok(summary)
 }
