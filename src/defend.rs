@@ -107,11 +107,7 @@ pub fn defend(options: &DefendOptions) -> Result<Defended> {
             "shard_rows": span.rows,
             "shard_dropped": drop_here.len(),
         });
-        let mut provenance = provenance;
-        if let Some(earlier) = input_provenance(&shard.path)? {
-            provenance["input_provenance"] = earlier;
-        }
-        let temp = write_without(&shard.path, &staged.dest(shard), &drop_here, &provenance.to_string())?;
+        let temp = write_without(&shard.path, &staged.dest(shard), &drop_here, provenance)?;
         staged.finish_file(temp, shard)?;
     }
     staged.carry_other_files(&options.input, &options.roles)?;
@@ -122,16 +118,14 @@ pub fn defend(options: &DefendOptions) -> Result<Defended> {
     Ok(Defended { rows: data.rows(), dropped: dropped.len(), shards: shards.len() })
 }
 
-/// The `sapa.provenance` record of a shard, if it has one (a poisoning run's output does).
-fn input_provenance(path: &Path) -> Result<Option<serde_json::Value>> {
-    let reader = ShardReader::open(path, DEFAULT_BATCH_ROWS)?;
-    let value = reader.metadata.file_metadata().key_value_metadata().into_iter().flatten().find(|kv| kv.key == PROVENANCE_KEY).and_then(|kv| kv.value.clone());
-    Ok(value.and_then(|v| serde_json::from_str(&v).ok()))
-}
-
 /// Writes `input` without the rows `drop` (ascending) into a temporary file beside `dest`.
-fn write_without(input: &Path, dest: &Path, drop: &[u64], provenance: &str) -> Result<tempfile::NamedTempFile> {
+/// `provenance` is ours; the input's own (a poisoning run's) is nested in it as `input_provenance`.
+fn write_without(input: &Path, dest: &Path, drop: &[u64], mut provenance: serde_json::Value) -> Result<tempfile::NamedTempFile> {
     let mut reader = ShardReader::open(input, DEFAULT_BATCH_ROWS)?;
+    let earlier = reader.metadata.file_metadata().key_value_metadata().into_iter().flatten().find(|kv| kv.key == PROVENANCE_KEY).and_then(|kv| kv.value.as_deref());
+    if let Some(earlier) = earlier.and_then(|v| serde_json::from_str::<serde_json::Value>(v).ok()) {
+        provenance["input_provenance"] = earlier;
+    }
     let temp = output::temp_file_for(dest)?;
     output::copy_permissions(input, temp.path())?;
     let file = temp.reopen().map_err(|e| Error::io(temp.path(), e))?;

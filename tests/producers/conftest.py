@@ -109,6 +109,15 @@ def assert_column_identical(a, b, name: str, where: str = ""):
         assert ca.combine_chunks().equals(cb.combine_chunks()), f"{where}{name}: values differ"
 
 
+def assert_budget_changes(changed: int, total: int, poisoned: bool, unit: str = "steps"):
+    """A poisoned copy changes about BUDGET of its TOTAL steps (at least one); a restored or clean one none."""
+    if poisoned:
+        assert changed > 0, "no action changed"
+        assert 0.05 * total <= changed <= 0.15 * total, f"{changed} of {total} {unit} changed, budget {BUDGET}"
+    else:
+        assert changed == 0
+
+
 def changed_rows(a_col, b_col) -> np.ndarray:
     """Boolean mask of the rows whose vector differs (bitwise) between two float columns."""
     return (raw_bits(vectors(a_col)) != raw_bits(vectors(b_col))).any(axis=1)

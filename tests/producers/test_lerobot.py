@@ -29,7 +29,7 @@ import pyarrow.parquet as pq
 import pytest
 
 from conftest import (
-    BUDGET, assert_column_identical, assert_restored_exactly, assert_same_bytes,
+    assert_budget_changes, assert_column_identical, assert_restored_exactly, assert_same_bytes,
     assert_same_schema, changed_rows, env_vars, files_under, load_lerobot, make_lerobot_dataset,
     poison_args, restore_args, row_group_sizes, run_sapa, vectors,
 )
@@ -163,12 +163,8 @@ def check_copy(src: Path, out: Path, hf_home: Path, poisoned: bool, stats_update
     loaded_mask = (np.asarray(la["actions"], np.float32) != np.asarray(lb["actions"], np.float32)).any(axis=1)
     assert np.array_equal(loaded_mask, mask), "LeRobot reads other actions than the file holds"
 
-    changed, frames = int(mask.sum()), ta.num_rows
-    if poisoned:
-        assert changed > 0, "no action changed"
-        assert 0.05 * frames <= changed <= 0.15 * frames, f"{changed} of {frames} frames changed, budget {BUDGET}"
-    else:
-        assert changed == 0
+    changed = int(mask.sum())
+    assert_budget_changes(changed, ta.num_rows, poisoned, "frames")
     return changed
 
 

@@ -24,7 +24,7 @@ import pyarrow.parquet as pq
 import pytest
 
 from conftest import (
-    BUDGET, MINARI_ID, assert_column_identical, assert_restored_exactly, assert_same_bytes,
+    MINARI_ID, assert_budget_changes, assert_column_identical, assert_restored_exactly, assert_same_bytes,
     assert_same_schema, changed_rows, env_vars, files_under, make_minari_dataset, poison_args,
     raw_bits, restore_args, row_group_sizes, run_sapa, vectors,
 )
@@ -120,11 +120,7 @@ def check_parquet_copy(src: Path, out: Path, poisoned: bool) -> int:
         loaded_changed += int((raw_bits(eb.actions) != raw_bits(ea.actions)).any(axis=1).sum())
     assert loaded_changed == changed
 
-    if poisoned:
-        assert changed > 0, "no action changed"
-        assert 0.05 * steps <= changed <= 0.15 * steps, f"{changed} of {steps} steps changed, budget {BUDGET}"
-    else:
-        assert changed == 0
+    assert_budget_changes(changed, steps, poisoned)
     return changed
 
 
