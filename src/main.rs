@@ -5,8 +5,13 @@
 use clap::Parser;
 
 fn main() {
-    sapa_filter::runtime::bound_heap_growth();
     let cli = sapa_filter::cli::Cli::parse();
+    // The streaming commands pin glibc's mmap threshold (flat memory over long runs); training
+    // does not: candle's 256 x 256 activations are just over the pinned 128 KiB, and fit's
+    // critic then spent a third of its time in mmap/munmap (89 ms a step instead of about 21).
+    if !matches!(cli.command, Some(sapa_filter::cli::Command::Fit(_) | sapa_filter::cli::Command::Audit(_))) {
+        sapa_filter::runtime::bound_heap_growth();
+    }
     let level = match cli.verbose {
         0 => "warn",
         1 => "info",

@@ -69,7 +69,8 @@ pub fn locate_library() -> Option<PathBuf> {
     None
 }
 
-/// Keeps peak memory independent of the length of a run (call once, first thing in `main`).
+/// Keeps peak memory independent of the length of a run (call once, before any other thread
+/// exists; `main` does for the streaming commands, not for `fit` and `audit`, which train networks).
 ///
 /// glibc serves large allocations with `mmap` and returns them on `free`, but after each such
 /// free it raises its mmap threshold (up to 32 MiB), so later large buffers (the Parquet
