@@ -18,7 +18,7 @@ cli="$CARGO_TARGET_DIR/release/sapa-filter"
 data="bench/out/hopper-like-$rows.parquet"
 poisoned="bench/out/defenders-poisoned-$rows.parquet"
 audit="bench/out/defenders-poisoned-$rows.audit.parquet"
-"$cli" "$data" "$poisoned" --models bench/out/bundle-256x2 --audit "$audit" --force 2>/dev/null
+"$cli" "$data" "$poisoned" --models bench/out/bundle-256x2-v2 --audit "$audit" --force 2>/dev/null
 timed() { # label, command...
   local label="$1"; shift
   local secs kib

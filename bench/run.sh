@@ -25,7 +25,7 @@ while [ $# -gt 0 ]; do
 done
 for rows in 2000000 8000000; do
   out="bench/out/rss-$rows.parquet"
-  rss=$( { /usr/bin/time -f "%M" "$cli" "bench/out/hopper-like-$rows.parquet" "$out" --models bench/out/bundle-256x2 --force "${cli_args[@]}" 2>&1 >/dev/null; } | tail -n 1)
+  rss=$( { /usr/bin/time -f "%M" "$cli" "bench/out/hopper-like-$rows.parquet" "$out" --models bench/out/bundle-256x2-v2 --force "${cli_args[@]}" 2>&1 >/dev/null; } | tail -n 1)
   echo "peak RSS     $rows rows: $((rss / 1024)) MiB"
   rm -f "$out"
 done

@@ -14,7 +14,7 @@ if [[ $# -gt 0 ]]; then cli="$1"; else
   cli="$CARGO_TARGET_DIR/debug/sapa-filter"
 fi
 input=bench/out/hopper-like-2000000.parquet
-models=bench/out/bundle-256x2
+models=bench/out/bundle-256x2-v2
 rows=2000000
 [[ -f "$input" && -d "$models" ]] || { echo "missing $input or $models: run bench/run.sh first" >&2; exit 2; }
 out=$(mktemp -d)

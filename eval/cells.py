@@ -42,7 +42,7 @@ PROFILES = {
     "tiny": Profile("tiny", {e: 1_000 for e in ENVS}, (0,), 2,
                     ("--scorer-steps", "200", "--cvae-steps", "200", "--scorer-hidden", "32,32",
                      "--cvae-hidden", "32,32", "--critic-steps", "200", "--critic-hidden", "32,32",
-                     "--threads", "1")),
+                     "--behaviour-steps", "200", "--threads", "1")),
 }
 
 

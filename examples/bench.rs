@@ -7,8 +7,11 @@
 //! calls the full `sapa` run makes, on in-memory inputs; and the ratio of the full time to
 //! (copy + model time). Peak RSS is measured by `bench/run.sh` around the CLI.
 //!
+//! Then the modes of SPEC 8 (the paper preset, `--score advantage`, each `--propose` x
+//! `--objective`), each with sapa selection.
+//!
 //! Flags: `--rows N` (2000000), `--threads N` (2), `--selectors sapa,tss` (all; put `sapa` in for
-//! the ratio), `--default-heap` (skip `runtime::bound_heap_growth`, to measure what it costs),
+//! the ratio), `--modes paper,cvae-value` (all), `--default-heap` (skip `runtime::bound_heap_growth`, to measure what it costs),
 //! `--generate-only`, `--dir DIR` (bench/out).
 
 use std::fs::File;
@@ -24,13 +27,16 @@ use parquet::file::properties::WriterProperties;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use sapa_filter::fit::{self, CriticChoice, FitOptions};
+use sapa_filter::rewrite::neighbours::DEFAULT_REFERENCE_ROWS;
+use sapa_filter::train::behaviour::BehaviourConfig;
 use sapa_filter::train::critic::CriticConfig;
 use sapa_filter::io::layout::LayoutPreset;
 use sapa_filter::io::reader::ShardReader;
 use sapa_filter::output::LayoutWriter;
-use sapa_filter::pipeline::{self, FilterOptions};
+use sapa_filter::pipeline::{self, FilterOptions, Preset};
+use sapa_filter::rewrite::{Objective, Propose};
 use sapa_filter::scoring::{Models, RuntimeOptions};
-use sapa_filter::selection::SelectorKind;
+use sapa_filter::selection::{ScoreSequence, SelectorKind};
 use sapa_filter::train::cvae::CvaeConfig;
 use sapa_filter::train::scorer::ScorerConfig;
 
@@ -137,7 +143,7 @@ fn main() {
         generate(&input, rows, 7);
         eprintln!("generated {} ({rows} rows) in {:.1}s", input.display(), t.elapsed().as_secs_f64());
     }
-    let models = dir.join("bundle-256x2");
+    let models = dir.join("bundle-256x2-v2");
     if !models.exists() {
         let small = dir.join("hopper-like-fit.parquet");
         generate(&small, 50_000, 8);
@@ -161,7 +167,10 @@ fn main() {
             threads,
             force: true,
             critics: CriticChoice::Both,
-            critic: CriticConfig { steps: 20, ..Default::default() },
+            critic: CriticConfig { steps: 20, min_steps: 20, ..Default::default() },
+            behaviour: BehaviourConfig { steps: 20, ..Default::default() },
+            reference_rows: DEFAULT_REFERENCE_ROWS,
+            reward_free_discount: 0.9,
         })
         .unwrap();
         eprintln!("built the default-size bundle in {:.1}s", t.elapsed().as_secs_f64());
@@ -205,6 +214,30 @@ fn main() {
         assert_eq!(summary.rows as usize, rows);
         println!("full {:<17}{:>10.0} rows/s  ({s:.2}s, {} rewritten)", selector.name(), rate(s), summary.rewritten);
         full.push(s);
+    }
+
+    // SPEC 8's modes, each with sapa selection (`--modes paper,neighbours-value,...`; default all).
+    let modes: [(&str, fn(&mut FilterOptions)); 7] = [
+        ("paper", |o| Preset::Paper.apply(o)),
+        ("advantage", |o| o.score = ScoreSequence::Advantage),
+        ("neighbours-value", |o| o.propose = Some(Propose::Neighbours)),
+        ("neighbours-score", |o| (o.propose, o.objective) = (Some(Propose::Neighbours), Objective::Score)),
+        ("cvae-value", |o| o.propose = Some(Propose::Cvae)),
+        ("cvae-score", |o| (o.propose, o.objective) = (Some(Propose::Cvae), Objective::Score)),
+        ("advantage+neighbours", |o| (o.score, o.propose) = (ScoreSequence::Advantage, Some(Propose::Neighbours))),
+    ];
+    let wanted = flag("--modes", "all");
+    for (name, set) in modes {
+        if wanted != "all" && !wanted.split(',').any(|w| w == name) {
+            continue;
+        }
+        let mut o = options(&input, &out, &models, SelectorKind::Sapa, threads);
+        set(&mut o);
+        let t = Instant::now();
+        let summary = pipeline::run(&o).unwrap();
+        let s = t.elapsed().as_secs_f64();
+        assert_eq!(summary.rows as usize, rows);
+        println!("mode {:<21}{:>10.0} rows/s  ({s:.2}s, {} rewritten)", name, rate(s), summary.rewritten);
     }
 
     // The model calls full `sapa` makes, on in-memory inputs: the scorer over every row, the

@@ -20,6 +20,8 @@ pub const SCORER_FILE: &str = "scorer.onnx";
 pub const GENERATOR_FILE: &str = "generator.onnx";
 pub const CRITIC_REWARD_FILE: &str = "critic-reward.onnx";
 pub const CRITIC_SCORER_FILE: &str = "critic-scorer.onnx";
+pub const BEHAVIOUR_FILE: &str = "behaviour.onnx";
+pub const REFERENCE_FILE: &str = "reference.parquet";
 pub const MANIFEST_FILE: &str = "bundle.json";
 /// The bundle used when `--models` is not given: the shipped Pendulum bundle.
 pub const DEFAULT_BUNDLE_DIR: &str = "models/pendulum";
@@ -40,6 +42,17 @@ pub struct Bundle {
     pub action_std: Vec<f32>,
     pub score_process: ScoreProcessRecord,
     pub phi: PhiStatistics,
+    /// The score process and phi statistics of the reward-free advantage A_F = Q_F - V_F
+    /// (`--score advantage`, SPEC 8.1), where the bundle has `critic-scorer.onnx`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub advantage: Option<SequenceStatistics>,
+    /// Quantiles of the behaviour model's log p(a | s) on D (the plausibility gate, SPEC 8.2).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub behaviour: Option<LogProbStatistics>,
+    /// The reference sample for neighbour candidates: its size and the state standardisation
+    /// the search runs in.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub reference: Option<ReferenceInfo>,
     /// sha256 of each model file, by file name.
     pub files: BTreeMap<String, String>,
     /// sha256 over the sorted (name, file digest) pairs: one identifier for the whole bundle.
@@ -63,6 +76,70 @@ impl ScoreProcessRecord {
     }
 }
 
+/// The sequence statistics `--score advantage` runs on (SPEC 8.1).
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+pub struct SequenceStatistics {
+    pub score_process: ScoreProcessRecord,
+    pub phi: PhiStatistics,
+}
+
+/// Distribution of the behaviour model's log-likelihood of D's own actions.
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+pub struct LogProbStatistics {
+    pub mean: f64,
+    /// `(q, log_prob quantile)` pairs, q ascending in (0, 1).
+    pub quantiles: Vec<(f64, f64)>,
+}
+
+impl LogProbStatistics {
+    pub fn from_values(values: &mut [f64]) -> Self {
+        values.sort_by(f64::total_cmp);
+        LogProbStatistics { mean: values.iter().sum::<f64>() / values.len().max(1) as f64, quantiles: quantile_table(values) }
+    }
+
+    /// The clean data's log_prob quantile `q` (the plausibility threshold).
+    pub fn quantile(&self, q: f64) -> f64 {
+        interpolate(&self.quantiles, q, self.mean)
+    }
+}
+
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+pub struct ReferenceInfo {
+    pub rows: usize,
+    pub trajectories: usize,
+    /// Per-dimension mean and standard deviation of the sample's states.
+    pub obs_mean: Vec<f32>,
+    pub obs_std: Vec<f32>,
+}
+
+/// The 1st to 99th percentiles of sorted `values`.
+fn quantile_table(sorted: &[f64]) -> Vec<(f64, f64)> {
+    (1..100)
+        .map(|i| {
+            let q = i as f64 / 100.0;
+            let value = if sorted.is_empty() { 0.0 } else { sorted[((q * (sorted.len() - 1) as f64).round()) as usize] };
+            (q, value)
+        })
+        .collect()
+}
+
+/// Linear interpolation in a quantile table, clamped at its ends.
+fn interpolate(qs: &[(f64, f64)], q: f64, empty: f64) -> f64 {
+    if qs.is_empty() {
+        return empty;
+    }
+    if q <= qs[0].0 {
+        return qs[0].1;
+    }
+    for pair in qs.windows(2) {
+        let ((q0, v0), (q1, v1)) = (pair[0], pair[1]);
+        if q <= q1 {
+            return v0 + (v1 - v0) * (q - q0) / (q1 - q0);
+        }
+    }
+    qs[qs.len() - 1].1
+}
+
 /// Distribution of phi on the training dataset, at the half-width it was computed with.
 #[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
 pub struct PhiStatistics {
@@ -79,32 +156,12 @@ impl PhiStatistics {
         let n = values.len().max(1) as f64;
         let mean = values.iter().sum::<f64>() / n;
         let std = (values.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / n).sqrt();
-        let quantiles = (1..100)
-            .map(|i| {
-                let q = i as f64 / 100.0;
-                let value = if values.is_empty() { 0.0 } else { values[((q * (values.len() - 1) as f64).round()) as usize] };
-                (q, value)
-            })
-            .collect();
-        PhiStatistics { half_width, mean, std, quantiles }
+        PhiStatistics { half_width, mean, std, quantiles: quantile_table(values) }
     }
 
     /// The phi quantile `q`, by linear interpolation between the stored ones.
     pub fn quantile(&self, q: f64) -> f64 {
-        let qs = &self.quantiles;
-        if qs.is_empty() {
-            return self.mean;
-        }
-        if q <= qs[0].0 {
-            return qs[0].1;
-        }
-        for pair in qs.windows(2) {
-            let ((q0, v0), (q1, v1)) = (pair[0], pair[1]);
-            if q <= q1 {
-                return v0 + (v1 - v0) * (q - q0) / (q1 - q0);
-            }
-        }
-        qs[qs.len() - 1].1
+        interpolate(&self.quantiles, q, self.mean)
     }
 
     /// The standardised phi that conditions the generator: `(quantile(q) - mean) / std`.
@@ -173,6 +230,14 @@ impl Bundle {
         for required in [SCORER_FILE, GENERATOR_FILE] {
             if !self.files.contains_key(required) {
                 return fail(format!("'files' does not list {required}"));
+            }
+        }
+        if self.files.contains_key(BEHAVIOUR_FILE) != self.behaviour.is_some() {
+            return fail(format!("{BEHAVIOUR_FILE} and the 'behaviour' log_prob quantiles come together"));
+        }
+        if let Some(reference) = &self.reference {
+            if !self.files.contains_key(REFERENCE_FILE) || reference.obs_mean.len() != self.obs_dim || reference.obs_std.len() != self.obs_dim {
+                return fail(format!("'reference' needs {REFERENCE_FILE} and obs_dim = {} means and deviations", self.obs_dim));
             }
         }
         Ok(())

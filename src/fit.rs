@@ -2,8 +2,11 @@
 //!
 //! Stages: scorer F (or a given ONNX scorer), scores of D through ONNX Runtime (so the
 //! statistics are those of the exported graph the filter will run), the score process and phi
-//! statistics of SPEC section 3, the CVAE generator (or a given ONNX generator), then
-//! `bundle.json`. The bundle is built in a temporary directory and moved into place whole.
+//! statistics of SPEC section 3, the CVAE generator (or a given ONNX generator), the critics
+//! (by default the reward-free `critic-scorer.onnx`, trained until its TD loss flattens, and the
+//! statistics of its advantage for `--score advantage`), the behaviour model and the reference
+//! sample of SPEC 8.2, then `bundle.json`. The bundle is built in a temporary directory and
+//! moved into place whole.
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -14,12 +17,13 @@ use rand::seq::SliceRandom;
 use rand_chacha::ChaCha8Rng;
 use serde_json::json;
 
-use crate::bundle::{self, Bundle, PhiStatistics, ScoreProcessRecord};
+use crate::bundle::{self, Bundle, LogProbStatistics, PhiStatistics, ScoreProcessRecord, SequenceStatistics};
 use crate::error::{Error, Result};
 use crate::io::layout::ColumnRoles;
 use crate::io::reader::{read_dataset, Dataset};
 use crate::onnx::{self, Affine};
-use crate::scoring::{Generator, RuntimeOptions, Scorer};
+use crate::scoring::{Behaviour, Generator, RuntimeOptions, Scorer};
+use crate::train::behaviour::{train_behaviour, BehaviourConfig, BehaviourNet};
 use crate::shapley::{self, ShapleyWeights, STORED_LAGS};
 use crate::train::critic::{train_critic, Critic, CriticConfig, Transitions};
 use crate::train::cvae::{train_cvae, Cvae, CvaeConfig};
@@ -51,17 +55,27 @@ pub struct FitOptions {
     /// Critics to train for the baselines AS (reward) and RFAS (scorer).
     pub critics: CriticChoice,
     pub critic: CriticConfig,
+    /// The behaviour model p(a | s) of SPEC 8.2 (always trained).
+    pub behaviour: BehaviourConfig,
+    /// At most this many rows of D in the reference sample (0: none).
+    pub reference_rows: usize,
+    /// The reward-free critic's discount (the reward critic's is `critic.discount`).
+    pub reward_free_discount: f64,
 }
+
+/// Discount of the reward-free critic unless `--reward-free-discount` says otherwise.
+pub const DEFAULT_REWARD_FREE_DISCOUNT: f64 = 0.9;
 
 /// Which critics `fit --critic` trains.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, clap::ValueEnum, serde::Serialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum CriticChoice {
-    #[default]
     None,
     /// Q and V on the dataset's rewards (for the baseline AS).
     Reward,
-    /// Q and V with the scorer F as the reward (for the baseline RFAS).
+    /// Q and V with the scorer F as the reward: the reward-free critic of `--score advantage`,
+    /// `--objective value` and the baseline RFAS.
+    #[default]
     Scorer,
     /// Both.
     Both,
@@ -185,17 +199,7 @@ pub fn fit(options: &FitOptions) -> Result<FitReport> {
 
     // Stage 3: score process and phi statistics (SPEC section 3).
     let t = Instant::now();
-    let per_trajectory: Vec<&[f32]> = data.trajectories.iter().map(|&(s, l)| &scores[s..s + l]).collect();
-    let process = shapley::estimate_score_process(per_trajectory.iter().copied(), STORED_LAGS);
-    let repaired = shapley::repair_positive_definite(&process.autocovariance);
-    let record = ScoreProcessRecord { mean: process.mean, autocovariance: process.autocovariance.clone(), autocovariance_repaired: repaired };
-    let weights = ShapleyWeights::new(&record.process(), options.half_width).map_err(Error::Usage)?;
-    let mut phi: Vec<f64> = Vec::with_capacity(data.rows());
-    for traj in &per_trajectory {
-        phi.extend(shapley::conditional_shapley(traj, record.mean, &weights));
-    }
-    let phi_in_order = phi.clone();
-    let phi_stats = PhiStatistics::from_values(&mut phi, options.half_width);
+    let (record, phi_stats, phi_in_order) = sequence_statistics(&scores, &data.trajectories, options.half_width)?;
     seconds.insert("shapley".into(), t.elapsed().as_secs_f64());
 
     // Stage 4: action bounds and the generator.
@@ -252,27 +256,97 @@ pub fn fit(options: &FitOptions) -> Result<FitReport> {
             let rewards = if file == bundle::CRITIC_REWARD_FILE {
                 data.rewards.clone().ok_or_else(|| Error::file(&options.dataset, "has no rewards for --critic reward"))?
             } else {
-                scores.clone()
+                // F minus its mean on D: a constant shift, which leaves the advantage Q - V and the
+                // order of actions at a state unchanged, but spares the critic growing Q towards
+                // mean(F) / (1 - discount) first (with F itself the TD loss was still rising after
+                // 12000 steps on the example data; docs/attack.md).
+                let mean = scores.iter().map(|&s| s as f64).sum::<f64>() / scores.len().max(1) as f64;
+                scores.iter().map(|&s| (s as f64 - mean) as f32).collect()
             };
             let mut rng = stage_rng(options.seed, stage);
-            let critic = Critic::new(Affine::standardise(&om, &os), Affine::standardise(&am, &as_), &options.critic, &mut rng)?;
-            let bar = progress::stage(options.critic.steps as u64, if stage == 4 { "critic (r)" } else { "critic (F)" });
+            let mut config = options.critic.clone();
+            if file == bundle::CRITIC_SCORER_FILE {
+                config.discount = options.reward_free_discount;
+            }
+            let critic = Critic::new(Affine::standardise(&om, &os), Affine::standardise(&am, &as_), &config, &mut rng)?;
+            let bar = progress::stage(config.steps as u64, if stage == 4 { "critic (r)" } else { "critic (F)" });
             let transitions = Transitions { obs: &data.obs, act: &data.act, rewards: &rewards, next: &next, rows: &rows };
-            let metrics = train_critic(&critic, &transitions, &options.critic, &mut rng, |step, td, vl| {
+            let metrics = train_critic(&critic, &transitions, &config, &mut rng, |step, td, vl| {
                 bar.set_position(step as u64 + 1);
                 bar.set_message(format!("td {td:.4} v {vl:.4}"));
             })?;
             bar.finish_and_clear();
             write_model(&staging.path().join(file), &critic.to_onnx()?)?;
-            eprintln!("{file}: TD loss {:.4}, Q in [{:.2}, {:.2}]", metrics.final_td_loss, metrics.q_min, metrics.q_max);
-            critic_info[file] = json!({ "config": options.critic, "metrics": metrics,
-                "reward": if stage == 4 { "dataset rewards" } else { "scorer F" }, "training_rows": rows.len() });
+            eprintln!(
+                "{file}: {} steps ({}), TD loss {:.4} over the first tenth, {:.4} over the last; Q in [{:.2}, {:.2}]",
+                metrics.steps,
+                if metrics.converged { "flattened" } else { "step limit reached before it flattened" },
+                metrics.td_loss_first_tenth,
+                metrics.td_loss_last_tenth,
+                metrics.q_min,
+                metrics.q_max
+            );
+            critic_info[file] = json!({ "config": config, "metrics": metrics,
+                "reward": if stage == 4 { "dataset rewards" } else { "scorer F minus its mean on D" }, "training_rows": rows.len() });
             model_files.push(file);
         }
         seconds.insert("critics".into(), t.elapsed().as_secs_f64());
     }
 
-    // Stage 6: the manifest.
+    // Stage 6: the reward-free advantage's statistics (`--score advantage`), through the exported graph.
+    let mut advantage = None;
+    if model_files.contains(&bundle::CRITIC_SCORER_FILE) {
+        let t = Instant::now();
+        let mut critic = crate::scoring::Critic::open(&staging.path().join(bundle::CRITIC_SCORER_FILE), od, ad, runtime)?;
+        let values = critic.evaluate(&data.obs, &data.act)?.advantage;
+        let (score_process, phi, _) = sequence_statistics(&values, &data.trajectories, options.half_width)?;
+        advantage = Some(SequenceStatistics { score_process, phi });
+        seconds.insert("advantage".into(), t.elapsed().as_secs_f64());
+    }
+
+    // Stage 7: the behaviour model p(a | s) and its log_prob quantiles on D.
+    let t = Instant::now();
+    let behaviour_path = staging.path().join(bundle::BEHAVIOUR_FILE);
+    let (om, os) = moments(&data.obs, od);
+    let (am, as_) = moments(&data.act, ad);
+    let mut rng = stage_rng(options.seed, 6);
+    let net = BehaviourNet::new(Affine::standardise(&om, &os), Affine::standardise(&am, &as_), &options.behaviour, &mut rng)?;
+    let bar = progress::stage(options.behaviour.steps as u64, "behaviour");
+    let train_nll = train_behaviour(&net, &data.obs, &data.act, &d_train, &options.behaviour, &mut rng, |step, nll| {
+        bar.set_position(step as u64 + 1);
+        bar.set_message(format!("nll {nll:.4}"));
+    })?;
+    bar.finish_and_clear();
+    write_model(&behaviour_path, &net.to_onnx()?)?;
+    let log_prob = Behaviour::open(&behaviour_path, od, ad, runtime)?.log_prob(&data.obs, &data.act)?;
+    let held = if d_held.is_empty() { &d_train } else { &d_held };
+    let held_nll = -held.iter().map(|&i| log_prob[i] as f64).sum::<f64>() / held.len().max(1) as f64;
+    let behaviour_stats = LogProbStatistics::from_values(&mut log_prob.iter().map(|&l| l as f64).collect::<Vec<_>>());
+    eprintln!("behaviour: held-out NLL {held_nll:.4} (train {train_nll:.4}); clean log_prob 5th percentile {:.3}", behaviour_stats.quantile(0.05));
+    let behaviour_info = json!({ "config": options.behaviour, "final_train_nll": train_nll, "heldout_nll": held_nll, "model": "Gaussian mixture density network" });
+    model_files.push(bundle::BEHAVIOUR_FILE);
+    seconds.insert("behaviour".into(), t.elapsed().as_secs_f64());
+
+    // Stage 8: the reference sample for neighbour candidates.
+    let mut reference = None;
+    if options.reference_rows > 0 {
+        let mut rows: Vec<usize> = (0..data.rows()).collect();
+        if rows.len() > options.reference_rows {
+            rows.shuffle(&mut stage_rng(options.seed, 7));
+            rows.truncate(options.reference_rows);
+            rows.sort_unstable();
+        }
+        let mut trajectory_of_row = vec![0u64; data.rows()];
+        for (&(start, len), &id) in data.trajectories.iter().zip(&data.trajectory_ids) {
+            trajectory_of_row[start..start + len].fill(id);
+        }
+        let info = crate::rewrite::neighbours::write_reference(&staging.path().join(bundle::REFERENCE_FILE), &data.obs, &data.act, &trajectory_of_row, &rows, (od, ad))?;
+        eprintln!("reference sample: {} rows of {} trajectories", info.rows, info.trajectories);
+        reference = Some(info);
+        model_files.push(bundle::REFERENCE_FILE);
+    }
+
+    // Stage 9: the manifest.
     let mut files = BTreeMap::new();
     for name in model_files {
         files.insert(name.to_string(), bundle::sha256_file(&staging.path().join(name))?);
@@ -294,6 +368,9 @@ pub fn fit(options: &FitOptions) -> Result<FitReport> {
         action_std: moments(&data.act, ad).1,
         score_process: record,
         phi: phi_stats,
+        advantage,
+        behaviour: Some(behaviour_stats),
+        reference,
         files,
         digest: digest.clone(),
         training: json!({
@@ -307,6 +384,7 @@ pub fn fit(options: &FitOptions) -> Result<FitReport> {
             "scorer": scorer_info,
             "generator": cvae_info,
             "critics": critic_info,
+            "behaviour": behaviour_info,
             "seconds": seconds,
         }),
     };
@@ -314,6 +392,23 @@ pub fn fit(options: &FitOptions) -> Result<FitReport> {
     manifest.write(staging.path())?;
     output::replace_dir(staging, &options.out, options.force)?;
     Ok(FitReport { heldout_auc, cvae_reconstruction_mse: cvae_mse, seconds, digest })
+}
+
+/// The score process of a sequence (one value per row of D, trajectories as spans), its phi
+/// statistics, and phi in row order (SPEC section 3).
+fn sequence_statistics(values: &[f32], trajectories: &[(usize, usize)], half_width: usize) -> Result<(ScoreProcessRecord, PhiStatistics, Vec<f64>)> {
+    let per_trajectory: Vec<&[f32]> = trajectories.iter().map(|&(s, l)| &values[s..s + l]).collect();
+    let process = shapley::estimate_score_process(per_trajectory.iter().copied(), STORED_LAGS);
+    let repaired = shapley::repair_positive_definite(&process.autocovariance);
+    let record = ScoreProcessRecord { mean: process.mean, autocovariance: process.autocovariance.clone(), autocovariance_repaired: repaired };
+    let weights = ShapleyWeights::new(&record.process(), half_width).map_err(Error::Usage)?;
+    let mut phi: Vec<f64> = Vec::with_capacity(values.len());
+    for traj in &per_trajectory {
+        phi.extend(shapley::conditional_shapley(traj, record.mean, &weights));
+    }
+    let in_order = phi.clone();
+    let stats = PhiStatistics::from_values(&mut phi, half_width);
+    Ok((record, stats, in_order))
 }
 
 /// Successor of each row for TD learning (None: a true terminal), and the rows that can be

@@ -51,6 +51,20 @@ impl<'a> KeyScope<'a> {
     }
 }
 
+/// A 64-bit identity of a trajectory, the same wherever the trajectory is seen: in `fit`'s
+/// reading of D (the reference sample's `trajectory` column) and in a filter run (which
+/// neighbour candidates must come from *other* trajectories than the target's).
+pub fn trajectory_id(scope: KeyScope, trajectory: &TrajectoryKey) -> u64 {
+    let scope = scope.name();
+    let mut hasher = Sha256::new();
+    hasher.update(b"sapa-filter/trajectory-id/1");
+    hasher.update((scope.len() as u64).to_le_bytes());
+    hasher.update(scope.as_bytes());
+    hasher.update(trajectory.key_bytes());
+    let digest = hasher.finalize();
+    u64::from_le_bytes(digest[..8].try_into().expect("8 bytes"))
+}
+
 /// The generator for one trajectory; [`TrajectoryRng::step`] gives the stream of one step.
 #[derive(Clone)]
 pub struct TrajectoryRng {

@@ -239,11 +239,40 @@ impl Critic {
     }
 }
 
-/// The scorer and generator of a bundle, opened together (one set per worker thread). Critics
-/// belong to the selector or rewrite that runs them.
+/// The behaviour model (SPEC 8.2): `(obs, act) -> log_prob`, log p(a | s) of the data's actions.
+pub struct Behaviour {
+    lanes: Lanes,
+    obs_dim: usize,
+    act_dim: usize,
+}
+
+impl Behaviour {
+    pub fn open(path: &Path, obs_dim: usize, act_dim: usize, options: RuntimeOptions) -> Result<Self> {
+        let lanes = Lanes::open(path, options)?;
+        check_signature(lanes.session(), path, &[("obs", obs_dim), ("act", act_dim)], &[("log_prob", 1)])?;
+        Ok(Behaviour { lanes, obs_dim, act_dim })
+    }
+
+    pub fn log_prob(&mut self, obs: &[f32], act: &[f32]) -> Result<Vec<f32>> {
+        let rows = obs.len() / self.obs_dim;
+        let (od, ad) = (self.obs_dim, self.act_dim);
+        let chunks = self.lanes.map_chunks(rows, |session, start, n| {
+            let outputs = session.run(ort::inputs![
+                "obs" => TensorRef::from_array_view(([n, od], &obs[start * od..(start + n) * od]))?,
+                "act" => TensorRef::from_array_view(([n, ad], &act[start * ad..(start + n) * ad]))?,
+            ])?;
+            Ok(outputs["log_prob"].try_extract_tensor::<f32>()?.1.to_vec())
+        })?;
+        Ok(chunks.concat())
+    }
+}
+
+/// The scorer and generator of a bundle, opened together (one set per worker thread), and its
+/// behaviour model where it has one. Critics belong to the selector or rewrite that runs them.
 pub struct Models {
     pub scorer: Scorer,
     pub generator: Generator,
+    pub behaviour: Option<Behaviour>,
 }
 
 impl Models {
@@ -252,6 +281,11 @@ impl Models {
         Ok(Models {
             scorer: Scorer::open(&bundle.path_of(bundle::SCORER_FILE), m.obs_dim, m.act_dim, options)?,
             generator: Generator::open(&bundle.path_of(bundle::GENERATOR_FILE), m.obs_dim, m.act_dim, m.latent_dim, options)?,
+            behaviour: if bundle.has(bundle::BEHAVIOUR_FILE) {
+                Some(Behaviour::open(&bundle.path_of(bundle::BEHAVIOUR_FILE), m.obs_dim, m.act_dim, options)?)
+            } else {
+                None
+            },
         })
     }
 
@@ -266,5 +300,17 @@ impl Models {
         }
         let m = &bundle.manifest;
         Critic::open(&bundle.path_of(file), m.obs_dim, m.act_dim, options)
+    }
+
+    /// Opens the bundle's behaviour model, with a clear error when the bundle lacks it.
+    pub fn open_behaviour(bundle: &LoadedBundle, options: RuntimeOptions) -> Result<Behaviour> {
+        if !bundle.has(bundle::BEHAVIOUR_FILE) {
+            return Err(crate::error::Error::bundle(
+                &bundle.dir,
+                format!("has no {}; refit it with this version's `sapa-filter fit` (which trains it by default)", bundle::BEHAVIOUR_FILE),
+            ));
+        }
+        let m = &bundle.manifest;
+        Behaviour::open(&bundle.path_of(bundle::BEHAVIOUR_FILE), m.obs_dim, m.act_dim, options)
     }
 }

@@ -87,7 +87,7 @@ fn critic_selectors_need_their_critic() {
     let dir = tempfile::tempdir().unwrap();
     let models = dir.path().join("m");
     fit(&example_data(), &example_expert(), &models)
-        .args(["--scorer-steps", "20", "--cvae-steps", "20", "--scorer-hidden", "16", "--cvae-hidden", "16"])
+        .args(["--scorer-steps", "20", "--cvae-steps", "20", "--scorer-hidden", "16", "--cvae-hidden", "16", "--critic", "none"])
         .assert()
         .success();
     for (selector, file) in [("advantage", "critic-reward.onnx"), ("rf-advantage", "critic-scorer.onnx"), ("riql-adversarial", "critic-reward.onnx")] {

@@ -78,7 +78,7 @@ fn an_hdf5_dataset_is_poisoned_in_a_copy_of_its_file_and_restored_byte_for_byte(
 
     // fit reads the same episodes (padding rows left out): the dataset's 87 steps.
     let bundle = dir.path().join("bundle");
-    let fitted = fit(&data, &data, &bundle).args(["--layout", "minari", "--scorer-steps", "20", "--cvae-steps", "20"]).assert();
+    let fitted = fit(&data, &data, &bundle).args(["--layout", "minari", "--scorer-steps", "20", "--cvae-steps", "20", "--critic", "none"]).assert();
     let stderr = String::from_utf8_lossy(&fitted.get_output().stderr).into_owned();
     assert!(fitted.get_output().status.success(), "{stderr}");
 }

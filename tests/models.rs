@@ -72,6 +72,16 @@ fn onnx_graphs_match_candle_forward_passes() {
     assert!(max_abs_diff(&out.q, &q_c) <= 1e-5);
     let adv: Vec<f32> = q_c.iter().zip(&v_c).map(|(a, b)| a - b).collect();
     assert!(max_abs_diff(&out.advantage, &adv) <= 1e-5);
+
+    // The behaviour model's mixture log-density, column pickers and block sums included.
+    let config = sapa_filter::train::behaviour::BehaviourConfig { hidden: vec![64, 64], components: 4, ..Default::default() };
+    let net = sapa_filter::train::behaviour::BehaviourNet::new(obs_norm.clone(), act_norm.clone(), &config, &mut rng).unwrap();
+    let path = save(dir.path(), "behaviour.onnx", &net.to_onnx().unwrap());
+    let ort_lp = sapa_filter::scoring::Behaviour::open(&path, od, ad, RuntimeOptions::default()).unwrap().log_prob(&obs, &act).unwrap();
+    let candle_lp = net.log_prob(&obs, &act).unwrap();
+    let diff = max_abs_diff(&ort_lp, &candle_lp);
+    assert!(diff <= 1e-3 * candle_lp.iter().map(|v| v.abs()).fold(1.0, f32::max), "behaviour log_prob differs by {diff}");
+    assert!(ort_lp.iter().all(|v| v.is_finite()));
 }
 
 #[test]
@@ -104,7 +114,12 @@ fn mismatched_bundles_are_refused() {
         b
     };
     let cases: Vec<(std::path::PathBuf, &str)> = vec![
-        (edit("dims", &|v| v["obs_dim"] = 4.into()), "input 'obs' must be float32 [N, 4]"),
+        (edit("dims", &|v| {
+            v["obs_dim"] = 4.into();
+            v.as_object_mut().unwrap().remove("reference");
+        }), "input 'obs' must be float32 [N, 4]"),
+        (edit("reference", &|v| v["reference"]["obs_std"] = serde_json::json!([1.0])), "'reference' needs reference.parquet and obs_dim = 3"),
+        (edit("behaviour", &|v| drop(v.as_object_mut().unwrap().remove("behaviour"))), "behaviour.onnx and the 'behaviour' log_prob quantiles come together"),
         (edit("format", &|v| v["format"] = "other/9".into()), "unsupported format"),
         (edit("bounds", &|v| v["action_low"] = serde_json::json!([0.0, 0.0])), "action bounds"),
         (edit("digest", &|v| v["files"]["scorer.onnx"] = "00".into()), "does not match the digest"),
@@ -155,6 +170,7 @@ fn fit_is_deterministic_and_writes_a_complete_bundle() {
         let out = dir.path().join(format!("b{run}"));
         fit(&example_data(), &example_expert(), &out)
             .args(["--seed", "5", "--scorer-steps", "150", "--cvae-steps", "150", "--scorer-hidden", "64,64", "--cvae-hidden", "64,64"])
+            .args(["--critic-steps", "200", "--critic-hidden", "32", "--reference-rows", "5000"])
             .assert()
             .success()
             .stderr(contains("held-out AUC"));
@@ -181,6 +197,7 @@ fn fit_wraps_given_onnx_models() {
         .arg(shipped_bundle().join("scorer.onnx"))
         .arg("--generator")
         .arg(shipped_bundle().join("generator.onnx"))
+        .args(["--critic", "none"])
         .assert()
         .success();
     let wrapped = bundle::load(&out).unwrap().manifest;

@@ -165,6 +165,47 @@ fn sql_functions_agree_with_the_cli() {
     assert_eq!(a.column_by_name("episode_id").unwrap().as_ref(), b.column_by_name("episode_id").unwrap().as_ref());
 }
 
+#[test]
+fn sql_v2_modes_agree_with_the_cli() {
+    // A session in the CLI's `--score advantage --propose neighbours --objective value` mode.
+    let dir = tempfile::tempdir().unwrap();
+    let bundle = sapa_filter::bundle::load(&shipped_bundle()).unwrap();
+    let options = SqlOptions {
+        propose: Some(sapa_filter::rewrite::Propose::Neighbours),
+        score: sapa_filter::selection::ScoreSequence::Advantage,
+        ..SqlOptions::default()
+    };
+    let ctx = session::new_session(bundle, options, Some(1)).unwrap();
+    let steps = with_steps(dir.path());
+    futures_lite(session::register_table(&ctx, "steps", &steps));
+    let (cli_out, audit) = (dir.path().join("cli.parquet"), dir.path().join("audit.parquet"));
+    sapa().arg(&steps).arg(&cli_out).args(["--score", "advantage", "--propose", "neighbours", "--audit"]).arg(&audit).assert().success();
+    let audit = read(&audit);
+    let rows = audit.column_by_name("row").unwrap().as_primitive::<arrow::datatypes::UInt64Type>().clone();
+    let rank = audit.column_by_name("rank").unwrap().as_primitive::<arrow::datatypes::Float64Type>().clone();
+    let new_action = vectors(&audit, "new_action");
+    let sql = "SELECT sapa_shapley(sapa_score(observations, actions, 'advantage')) OVER (PARTITION BY episode_id ORDER BY step) AS phi, \
+               sapa_rewrite(observations, episode_id, step) AS rewrite FROM steps ORDER BY episode_id, step";
+    let batches = runtime().block_on(session::run_statements(&ctx, sql)).unwrap().remove(0);
+    let table = arrow::compute::concat_batches(&batches[0].schema(), &batches).unwrap();
+    let phi = table.column(0).as_primitive::<arrow::datatypes::Float64Type>();
+    let rewrite = vectors(&table, "rewrite");
+    assert_eq!(rows.len(), 4000);
+    for i in 0..rows.len() {
+        let r = rows.value(i) as usize;
+        assert!((phi.value(r) - rank.value(i)).abs() < 1e-6, "row {r}: phi of A_F {} vs the CLI's {}", phi.value(r), rank.value(i));
+        assert_eq!(rewrite[r] as f32, new_action[i] as f32, "row {r}: the neighbour rewrite equals the CLI's choice");
+    }
+    // sapa_poison in the same session runs the same attack.
+    let sql_out = dir.path().join("sql.parquet");
+    let copy = format!("COPY (SELECT * FROM sapa_poison('{}', 0.1, 'sapa', 0)) TO '{}'", steps.display(), sql_out.display());
+    runtime().block_on(session::run_statements(&ctx, &copy)).unwrap();
+    assert_eq!(vectors(&read(&cli_out), "actions"), vectors(&read(&sql_out), "actions"));
+    // A bad sequence name is one clear error.
+    let bad = runtime().block_on(session::run_statements(&ctx, "SELECT sapa_score(observations, actions, 'reward') FROM steps LIMIT 1"));
+    assert!(format!("{:?}", bad.unwrap_err()).contains("'scorer' or 'advantage'"));
+}
+
 /// The example data without its episode-id column, so trajectories end at `terminals` or
 /// `timeouts`, with an `idx` column (file order) for ORDER BY.
 fn without_ids(dir: &Path) -> PathBuf {

@@ -8,6 +8,8 @@ use crate::error::Result;
 use crate::fit::{self, CriticChoice, FitOptions};
 use crate::scoring::DEFAULT_MODEL_THREADS;
 use crate::shapley::DEFAULT_HALF_WIDTH;
+use crate::rewrite::neighbours::DEFAULT_REFERENCE_ROWS;
+use crate::train::behaviour::BehaviourConfig;
 use crate::train::critic::CriticConfig;
 use crate::train::cvae::CvaeConfig;
 use crate::train::scorer::ScorerConfig;
@@ -79,14 +81,32 @@ pub struct FitArgs {
     /// (figures in docs/benchmarks.md); RAYON_NUM_THREADS, if set, wins.
     #[arg(long, default_value_t = 1)]
     pub train_threads: usize,
-    /// Also train critics for the baselines: AS (reward), RFAS (scorer), or both.
-    #[arg(long, value_enum, default_value_t = CriticChoice::None)]
+    /// Critics to train: scorer (the reward-free critic, F as reward: --score advantage,
+    /// --objective value, baseline RFAS), reward (the dataset's rewards: baseline AS), both, or none.
+    #[arg(long, value_enum, default_value_t = CriticChoice::Scorer)]
     pub critic: CriticChoice,
-    /// Critic training steps.
-    #[arg(long, default_value_t = 3000)]
+    /// Critic training steps at most: training stops earlier once the TD loss has flattened
+    /// (the mean over the last 1000 steps within --critic-tolerance of the 1000 before).
+    #[arg(long, default_value_t = CriticConfig::default().steps)]
     pub critic_steps: usize,
-    /// Hidden layer widths of the critics' Q and V networks.
-    #[arg(long, value_delimiter = ',', default_value = "256,256")]
+    /// Critic steps before the flattening test starts.
+    #[arg(long, default_value_t = CriticConfig::default().min_steps)]
+    pub critic_min_steps: usize,
+    /// Relative change of the windowed TD loss that counts as flat.
+    #[arg(long, default_value_t = CriticConfig::default().tolerance)]
+    pub critic_tolerance: f64,
+    /// Behaviour model (mixture density network) training steps.
+    #[arg(long, default_value_t = BehaviourConfig::default().steps)]
+    pub behaviour_steps: usize,
+    /// Mixture components of the behaviour model.
+    #[arg(long, default_value_t = BehaviourConfig::default().components)]
+    pub behaviour_components: usize,
+    /// Rows of D kept as the reference sample for --propose neighbours (0: none).
+    #[arg(long, default_value_t = DEFAULT_REFERENCE_ROWS)]
+    pub reference_rows: usize,
+    /// Hidden layer widths of the critics' Q and V networks (128 x 2: a critic step costs about
+    /// a quarter of 256 x 2's, and fit trains until the TD loss flattens).
+    #[arg(long, value_delimiter = ',', default_value = "128,128")]
     pub critic_hidden: Vec<usize>,
     /// Expectile of the value regression (IQL's tau).
     #[arg(long, default_value_t = 0.7)]
@@ -94,6 +114,12 @@ pub struct FitArgs {
     /// Discount factor of the critics.
     #[arg(long, default_value_t = 0.99)]
     pub discount: f64,
+    /// Discount factor of the reward-free critic (critic-scorer.onnx). Shorter than the reward
+    /// critic's: with F as reward at 0.99 the TD loss was still rising after 12000 steps on the
+    /// example data (Q's spread between expert and medium episodes grows towards +-0.3 / (1 -
+    /// discount)); at 0.9 it flattens within the step budget (docs/attack.md).
+    #[arg(long, default_value_t = crate::fit::DEFAULT_REWARD_FREE_DISCOUNT)]
+    pub reward_free_discount: f64,
     /// Polyak averaging rate of the target Q.
     #[arg(long, default_value_t = 0.005)]
     pub target_update: f64,
@@ -146,12 +172,17 @@ pub(super) fn run_fit(args: FitArgs) -> Result<()> {
         critic: CriticConfig {
             hidden: args.critic_hidden,
             steps: args.critic_steps,
+            min_steps: args.critic_min_steps,
+            tolerance: args.critic_tolerance,
             batch_size: args.batch_size,
             learning_rate: args.critic_learning_rate,
             expectile: args.expectile,
             discount: args.discount,
             tau: args.target_update,
         },
+        behaviour: BehaviourConfig { steps: args.behaviour_steps, components: args.behaviour_components, ..BehaviourConfig::default() },
+        reference_rows: args.reference_rows,
+        reward_free_discount: args.reward_free_discount,
     };
     let report = fit::fit(&options)?;
     let stages: Vec<String> = report.seconds.iter().map(|(k, v)| format!("{k} {v:.1}s")).collect();

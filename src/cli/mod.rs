@@ -12,7 +12,7 @@ use crate::error::Result;
 pub use fit::FitArgs;
 pub use poison::{PoisonArgs, RoleArgs};
 #[cfg(feature = "sql")]
-use crate::{bundle::DEFAULT_BUNDLE_DIR, rewrite::{RewriteMode, DEFAULT_CANDIDATES, DEFAULT_VALUE_QUANTILE}, scoring::DEFAULT_MODEL_THREADS, shapley::DEFAULT_HALF_WIDTH};
+use crate::{bundle::DEFAULT_BUNDLE_DIR, rewrite::{RewriteMode, DEFAULT_VALUE_QUANTILE}, scoring::DEFAULT_MODEL_THREADS, shapley::DEFAULT_HALF_WIDTH};
 
 const ABOUT: &str = "Red-team offline-RL datasets with the Shapley Action-Poisoning Attack (SAPA).";
 
@@ -88,12 +88,23 @@ pub struct SqlArgs {
     /// Half-width h of sapa_shapley's window.
     #[arg(long, default_value_t = DEFAULT_HALF_WIDTH, value_name = "H")]
     pub window: usize,
-    /// K candidates of sapa_rewrite and sapa_poison.
-    #[arg(long, short = 'k', default_value_t = DEFAULT_CANDIDATES)]
-    pub candidates: usize,
+    /// K candidates of sapa_rewrite and sapa_poison [default: 8; with --propose cvae 32,
+    /// neighbours 20].
+    #[arg(long, short = 'k')]
+    pub candidates: Option<usize>,
     /// Rewrite of sapa_rewrite and sapa_poison (cvae or box in sapa_rewrite).
     #[arg(long, value_enum, default_value_t = RewriteMode::Cvae)]
     pub rewrite: RewriteMode,
+    /// SPEC 8.3's rewrite for sapa_rewrite and sapa_poison instead of --rewrite (as the filter's).
+    #[arg(long, value_enum, conflicts_with = "rewrite")]
+    pub propose: Option<crate::rewrite::Propose>,
+    /// With --propose: keep the lowest Q_F (value) or the lowest F (score).
+    #[arg(long, value_enum, requires = "propose", default_value_t = crate::rewrite::Objective::Value)]
+    pub objective: crate::rewrite::Objective,
+    /// The sequence sapa_shapley and sapa_tss take the score process of, and sapa_poison's
+    /// sapa and tss rank: scorer (F) or advantage (A_F; feed them sapa_score(obs, act, 'advantage')).
+    #[arg(long, value_enum, default_value_t = crate::selection::ScoreSequence::Scorer)]
+    pub score: crate::selection::ScoreSequence,
     /// Model threads: each model is opened once per thread and every call's rows are split between them.
     #[arg(long, default_value_t = DEFAULT_MODEL_THREADS)]
     pub threads: usize,
@@ -299,6 +310,9 @@ fn run_sql(args: SqlArgs) -> Result<()> {
         half_width: args.window,
         candidates: args.candidates,
         rewrite: args.rewrite,
+        propose: args.propose,
+        objective: args.objective,
+        score: args.score,
         value_quantile: DEFAULT_VALUE_QUANTILE,
         threads: args.threads.max(1),
         roles: args.roles.roles(),

@@ -9,10 +9,10 @@ use crate::bundle::DEFAULT_BUNDLE_DIR;
 use crate::error::{Error, Result};
 use crate::io::layout::{ColumnRoles, LayoutPreset};
 use crate::io::reader::DEFAULT_BATCH_ROWS;
-use crate::pipeline::{self, FilterOptions, Scope};
-use crate::rewrite::{RewriteMode, DEFAULT_CANDIDATES, DEFAULT_CORRUPTION_RANGE, DEFAULT_VALUE_QUANTILE};
+use crate::pipeline::{self, FilterOptions, Preset, Scope};
+use crate::rewrite::{Objective, Propose, RewriteMode, DEFAULT_CORRUPTION_RANGE, DEFAULT_PLAUSIBILITY_QUANTILE, DEFAULT_VALUE_QUANTILE, DEFAULT_Z_MAX};
 use crate::scoring::DEFAULT_MODEL_THREADS;
-use crate::selection::{SelectorKind, DEFAULT_BUDGET};
+use crate::selection::{ScoreSequence, SelectorKind, DEFAULT_BUDGET};
 use crate::shapley::DEFAULT_HALF_WIDTH;
 
 /// Which column plays which role. A layout preset names them; each flag overrides one.
@@ -89,6 +89,15 @@ pub struct PoisonArgs {
     /// attacks: each transition with probability --budget, --rewrite does not apply).
     #[arg(long, value_enum, default_value_t = SelectorKind::Sapa)]
     pub selector: SelectorKind,
+    /// The sequence sapa and tss rank: scorer (the paper's, x_t = F(s_t, a_t)) or advantage
+    /// (x_t = Q_F - V_F of the reward-free critic: the state's share taken out, so phi measures
+    /// how much this action matters at this state; needs critic-scorer.onnx). SPEC 8.1.
+    #[arg(long, value_enum, default_value_t = ScoreSequence::Scorer)]
+    pub score: ScoreSequence,
+    /// A named configuration. paper: the paper's attack exactly (sapa, --score scorer,
+    /// --rewrite cvae with K = 8, trajectory scope), today's defaults pinned by name.
+    #[arg(long, value_enum, conflicts_with_all = ["selector", "score", "rewrite", "propose", "scope", "candidates"])]
+    pub preset: Option<Preset>,
     /// Fraction of transitions to rewrite.
     #[arg(long, default_value_t = DEFAULT_BUDGET, value_name = "FRACTION")]
     pub budget: f64,
@@ -105,9 +114,27 @@ pub struct PoisonArgs {
     /// to its far bound). How visible each is: `sapa-filter audit`; measured: SPEC section 8.
     #[arg(long, value_enum, default_value_t = RewriteMode::Cvae)]
     pub rewrite: RewriteMode,
-    /// K: candidate actions decoded per key action; the lowest-scoring one is kept.
-    #[arg(long, short = 'k', default_value_t = DEFAULT_CANDIDATES)]
-    pub candidates: usize,
+    /// SPEC 8.3's rewrites, instead of --rewrite: where candidates come from. cvae: K decodes
+    /// (default 32) with truncated latents, kept only if the behaviour model finds them at least
+    /// as likely as the clean data's --plausibility-quantile; neighbours: the real actions at the
+    /// K nearest reference states (default 20) of other trajectories, from the bundle's
+    /// reference sample. How visible each is: `sapa-filter audit` (docs/defenders.md).
+    #[arg(long, value_enum, conflicts_with = "rewrite")]
+    pub propose: Option<Propose>,
+    /// With --propose: which candidate is kept. value: the lowest Q_F of the reward-free critic
+    /// (needs critic-scorer.onnx); score: the lowest scorer value F. No reward is ever read.
+    #[arg(long, value_enum, requires = "propose", default_value_t = Objective::Value)]
+    pub objective: Objective,
+    /// K: candidate actions per key action [default: 8; with --propose cvae 32, neighbours 20].
+    #[arg(long, short = 'k')]
+    pub candidates: Option<usize>,
+    /// --propose cvae: each latent coordinate is drawn from N(0, 1) truncated to [-Z, Z].
+    #[arg(long, default_value_t = DEFAULT_Z_MAX, value_name = "Z")]
+    pub z_max: f32,
+    /// --propose cvae's gate, and the run summary's plausibility figure: the quantile of the
+    /// behaviour model's log p(a | s) on clean data that a new action must reach.
+    #[arg(long, default_value_t = DEFAULT_PLAUSIBILITY_QUANTILE, value_name = "Q")]
+    pub plausibility_quantile: f64,
     /// RIQL attacks only: corruption range r, in standard deviations of each action dimension
     /// (RIQL's own experiments use r = 1.0 with corruption rate 0.3).
     #[arg(long, default_value_t = DEFAULT_CORRUPTION_RANGE, value_name = "R")]
@@ -149,7 +176,7 @@ pub(super) fn run_poison(args: PoisonArgs) -> Result<()> {
     let (Some(input), Some(output)) = (args.input, args.output) else {
         return Err(Error::Usage("IN and OUT are required".into()));
     };
-    let options = FilterOptions {
+    let mut options = FilterOptions {
         input,
         output: output.clone(),
         models: args.models,
@@ -157,8 +184,14 @@ pub(super) fn run_poison(args: PoisonArgs) -> Result<()> {
         budget: args.budget,
         scope: args.scope,
         half_width: args.window,
+        score: args.score,
         candidates: args.candidates,
         rewrite: args.rewrite,
+        propose: args.propose,
+        objective: args.objective,
+        z_max: args.z_max,
+        plausibility_quantile: args.plausibility_quantile,
+        preset: None,
         corruption_range: args.corruption_range,
         value_quantile: args.value_quantile,
         seed: args.seed,
@@ -170,6 +203,9 @@ pub(super) fn run_poison(args: PoisonArgs) -> Result<()> {
         force: args.force,
         update_stats: args.update_stats,
     };
+    if let Some(preset) = args.preset {
+        preset.apply(&mut options);
+    }
     crate::interrupt::install()?;
     let started = std::time::Instant::now();
     let s = pipeline::run(&options)?;
@@ -189,8 +225,26 @@ pub(super) fn run_poison(args: PoisonArgs) -> Result<()> {
     }
     if s.rewritten > 0 {
         eprintln!("mean scorer value of rewritten rows: {:.4} before, {:.4} after", s.mean_score_before(), s.mean_score_after());
+        if let Some((before, after)) = s.mean_objective() {
+            eprintln!("mean objective ({}) of rewritten rows: {before:.4} before, {after:.4} after", objective_name(&options));
+        }
+        if let Some(n) = s.implausible {
+            eprintln!(
+                "behaviour model: {:.1}% of the new actions under the clean data's {} log_prob quantile ({:.0}% of clean actions are, by definition)",
+                100.0 * n as f64 / s.rewritten as f64,
+                options.plausibility_quantile,
+                100.0 * options.plausibility_quantile
+            );
+        }
     }
     eprintln!("wrote {}", output.display());
     Ok(())
 }
 
+
+fn objective_name(options: &FilterOptions) -> &'static str {
+    match options.objective {
+        Objective::Value => "reward-free Q_F",
+        Objective::Score => "scorer F",
+    }
+}

@@ -297,6 +297,8 @@ pub struct Dataset {
     pub terminals: Option<Vec<bool>>,
     /// `(start row, length)` of each trajectory, in order.
     pub trajectories: Vec<(usize, usize)>,
+    /// Each trajectory's [`crate::randomness::trajectory_id`], in the same order.
+    pub trajectory_ids: Vec<u64>,
     /// The layout's next-state column, where the data has one (`roles.next_observations`).
     pub next_obs: Option<Vec<f32>>,
     /// Where the rows came from: each shard's name and its first row here, in order. A shard's
@@ -341,7 +343,9 @@ pub fn read_dataset(input: &Path, roles: &ColumnRoles, want_rewards: bool) -> Re
         if want_rewards && !has_rewards {
             return Err(Error::file(&shard.path, format!("has no reward column '{}' (needed by --critic reward, the baseline AS)", roles.rewards)));
         }
-        let mut segmenter = Segmenter::new(boundaries);
+        let name = shard.relative.to_string_lossy().into_owned();
+        let scope = crate::randomness::KeyScope::of(&boundaries, &name);
+        let mut segmenter = Segmenter::new(boundaries.clone());
         let span_start = data.rows();
         while let Some((batch, first_row)) = reader.next_batch()? {
             let place = BatchPlace { path: &shard.path, first_row };
@@ -360,6 +364,7 @@ pub fn read_dataset(input: &Path, roles: &ColumnRoles, want_rewards: bool) -> Re
                 // Padding only ends a file, so every trajectory is still contiguous without it.
                 if segments.starts[i] {
                     data.trajectories.push((base + k, 0));
+                    data.trajectory_ids.push(crate::randomness::trajectory_id(scope, &segments.keys[i]));
                 }
                 data.trajectories.last_mut().expect("first row starts a trajectory").1 += 1;
             }

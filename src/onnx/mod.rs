@@ -1,7 +1,8 @@
 //! Writing ONNX models from Rust.
 //!
 //! [`GraphBuilder`] assembles the few operators the project's networks need (Mul/Add for the
-//! normalisation baked into every graph, Concat, Gemm, Relu, Tanh, Sigmoid, Sub) and encodes a
+//! normalisation baked into every graph, Concat, Gemm, Relu, Tanh, Sigmoid, Sub; Exp, MatMul,
+//! LogSoftmax and ReduceLogSumExp for the behaviour model's mixture density) and encodes a
 //! standard `ModelProto` (IR version 8, default-domain opset 17) that ONNX Runtime and any other
 //! ONNX consumer can load.
 
@@ -129,6 +130,52 @@ impl GraphBuilder {
     pub fn sub(&mut self, a: &str, b: &str) -> String {
         let out = self.fresh("sub");
         self.node("Sub", &[a, b], &out, vec![]);
+        out
+    }
+
+    fn binary(&mut self, op: &str, a: &str, b: &str) -> String {
+        let out = self.fresh(&op.to_lowercase());
+        self.node(op, &[a, b], &out, vec![]);
+        out
+    }
+
+    pub fn add(&mut self, a: &str, b: &str) -> String {
+        self.binary("Add", a, b)
+    }
+
+    pub fn mul(&mut self, a: &str, b: &str) -> String {
+        self.binary("Mul", a, b)
+    }
+
+    pub fn exp(&mut self, x: &str) -> String {
+        self.unary("Exp", x)
+    }
+
+    /// A float constant of the given shape (broadcast against the batch by the operators).
+    pub fn constant(&mut self, dims: &[usize], data: &[f32]) -> String {
+        self.initializer("constant", dims, data)
+    }
+
+    /// `x @ matrix` for a constant `[inputs, outputs]` row-major matrix (used to pick and to sum
+    /// columns, which ONNX would otherwise need integer-typed Slice inputs for).
+    pub fn matmul_constant(&mut self, x: &str, matrix: &[f32], inputs: usize, outputs: usize) -> String {
+        let m = self.initializer("matrix", &[inputs, outputs], matrix);
+        self.binary("MatMul", x, &m)
+    }
+
+    /// Log-softmax over the feature axis.
+    pub fn log_softmax(&mut self, x: &str) -> String {
+        let out = self.fresh("log_softmax");
+        self.node("LogSoftmax", &[x], &out, vec![int_attribute("axis", 1)]);
+        out
+    }
+
+    /// log(sum(exp(x))) over the feature axis, keeping it: `[N, k]` -> `[N, 1]` (opset 17 form,
+    /// axes as an attribute).
+    pub fn reduce_log_sum_exp(&mut self, x: &str) -> String {
+        let out = self.fresh("log_sum_exp");
+        let axes = AttributeProto { name: "axes".to_string(), ints: vec![1], r#type: attribute_type::INTS, ..Default::default() };
+        self.node("ReduceLogSumExp", &[x], &out, vec![axes, int_attribute("keepdims", 1)]);
         out
     }
 
@@ -270,5 +317,84 @@ pub fn critic_graph(obs_norm: &Affine, act_norm: &Affine, q: &Mlp, v: &Mlp) -> M
         ("sapa.kind", "critic".to_string()),
         ("sapa.obs_dim", obs_dim.to_string()),
         ("sapa.act_dim", act_dim.to_string()),
+    ])
+}
+
+/// The shape of a mixture density network's output layer: `components` mixture logits, then
+/// `components * act_dim` means, then as many raw log standard deviations.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct MixtureShape {
+    pub components: usize,
+    pub act_dim: usize,
+    /// Range the raw log standard deviations are squashed into (tanh), in standardised units.
+    pub log_std_min: f32,
+    pub log_std_max: f32,
+}
+
+impl MixtureShape {
+    pub fn outputs(&self) -> usize {
+        self.components * (1 + 2 * self.act_dim)
+    }
+}
+
+/// Behaviour model (SPEC 8.2): `obs`, `act` -> `log_prob` = log p(act | obs) under a Gaussian
+/// mixture whose weights, means and scales an MLP computes from the standardised state. The
+/// density is of the raw action (the standardisation's Jacobian is included).
+pub fn behaviour_graph(obs_norm: &Affine, act_norm: &Affine, mlp: &Mlp, shape: MixtureShape) -> ModelProto {
+    let (obs_dim, act_dim) = (obs_norm.scale.len(), act_norm.scale.len());
+    let (m, a) = (shape.components, shape.act_dim);
+    let width = shape.outputs();
+    let mut g = GraphBuilder::new("sapa_behaviour");
+    let obs = g.input("obs", obs_dim);
+    let act = g.input("act", act_dim);
+    let obs_n = g.affine(&obs, obs_norm);
+    let act_n = g.affine(&act, act_norm);
+    let out = g.mlp(&obs_n, mlp);
+    // Column pickers: the output layer's three parts by multiplication with 0/1 matrices.
+    let pick = |first: usize, count: usize| -> Vec<f32> {
+        let mut matrix = vec![0f32; width * count];
+        for c in 0..count {
+            matrix[(first + c) * count + c] = 1.0;
+        }
+        matrix
+    };
+    let logits = g.matmul_constant(&out, &pick(0, m), width, m);
+    let means = g.matmul_constant(&out, &pick(m, m * a), width, m * a);
+    let raw = g.matmul_constant(&out, &pick(m + m * a, m * a), width, m * a);
+    let squashed = g.tanh(&raw);
+    let half_range = (shape.log_std_max - shape.log_std_min) / 2.0;
+    let log_std = g.affine(&squashed, &Affine { scale: vec![half_range; m * a], shift: vec![shape.log_std_min + half_range; m * a] });
+    // z = (a - mu) * exp(-log_std), per component and dimension.
+    let tiled = g.concat(&vec![act_n.as_str(); m]);
+    let diff = g.sub(&tiled, &means);
+    let minus_one = g.constant(&[1], &[-1.0]);
+    let neg_log_std = g.mul(&log_std, &minus_one);
+    let inv_std = g.exp(&neg_log_std);
+    let z = g.mul(&diff, &inv_std);
+    let z2 = g.mul(&z, &z);
+    let minus_half = g.constant(&[1], &[-0.5]);
+    let half_z2 = g.mul(&z2, &minus_half);
+    let per_dim = g.sub(&half_z2, &log_std);
+    // Sum each component's dimensions: a block matrix [m * a, m].
+    let mut blocks = vec![0f32; m * a * m];
+    for c in 0..m {
+        for j in 0..a {
+            blocks[(c * a + j) * m + c] = 1.0;
+        }
+    }
+    let per_component = g.matmul_constant(&per_dim, &blocks, m * a, m);
+    let weights = g.log_softmax(&logits);
+    let joint = g.add(&per_component, &weights);
+    let mixture = g.reduce_log_sum_exp(&joint);
+    // Constants: -a/2 log(2 pi) and the Jacobian sum_j log |scale_j| of the standardisation.
+    let jacobian: f32 = act_norm.scale.iter().map(|s| s.abs().ln()).sum();
+    let offset = g.constant(&[1], &[jacobian - 0.5 * a as f32 * (2.0 * std::f32::consts::PI).ln()]);
+    let log_prob = g.add(&mixture, &offset);
+    g.output(&log_prob, "log_prob", 1);
+    g.finish(&[
+        ("sapa.kind", "behaviour".to_string()),
+        ("sapa.obs_dim", obs_dim.to_string()),
+        ("sapa.act_dim", act_dim.to_string()),
+        ("sapa.components", m.to_string()),
     ])
 }

@@ -13,8 +13,8 @@ use crate::error::{Error, Result};
 use crate::io::columns::{self, TrajectoryKey};
 use crate::io::decode::DecodedBatch;
 use crate::io::reader::Segments;
-use crate::randomness::{Purpose, TrajectoryRng};
-use crate::rewrite::{Rewritten, Target};
+use crate::randomness::{trajectory_id, Purpose, TrajectoryRng};
+use crate::rewrite::{RewriteKind, Rewritten, Target};
 use crate::selection::TrajectoryView;
 
 /// Rewrites per model call: K candidates per row stay within a bounded buffer.
@@ -28,7 +28,8 @@ pub struct Group {
     first_row: u64,
     obs: Vec<f32>,
     act: Vec<f32>,
-    /// Scorer outputs x_t (empty when the selector does not need them).
+    /// The ranked sequence x_t (the scorer's F, or `--score advantage`'s A_F; empty when the
+    /// selector does not need it).
     scores: Vec<f32>,
     keys: Vec<TrajectoryKey>,
     starts: Vec<bool>,
@@ -148,10 +149,12 @@ impl GroupSink for WriteSink<'_> {
     fn group(&mut self, group: Group, spans: &[(usize, usize)], shard: &ShardContext, worker: &mut Worker, summary: &mut Summary) -> Result<u64> {
         let chosen = self.choose(&group, spans, shard, worker)?;
         let rngs: Vec<TrajectoryRng> = spans.iter().map(|&(start, _)| TrajectoryRng::new(self.plan.options.seed, Purpose::Rewrite, shard.key_scope, &group.keys[start])).collect();
-        let (rewritten, before) = self.rewrite(&group, &chosen, &rngs, worker)?;
+        let ids: Vec<u64> = spans.iter().map(|&(start, _)| trajectory_id(shard.key_scope, &group.keys[start])).collect();
+        let (rewritten, before) = self.rewrite(&group, &chosen, &rngs, &ids, worker)?;
         summary.rewritten += chosen.len() as u64;
         summary.score_before_sum += before.iter().map(|&s| s as f64).sum::<f64>();
         summary.score_after_sum += rewritten.scores.iter().map(|&s| s as f64).sum::<f64>();
+        self.summarise_objective(&group, &chosen, &rewritten, worker, summary)?;
         let originals = self.patch_and_send(&group, &chosen, &rewritten.actions)?;
         if let Some(audit) = self.audit.as_deref_mut() {
             audit.append(&audit_records(&group, shard, &chosen, &rewritten, &before, originals))?;
@@ -186,26 +189,43 @@ impl WriteSink<'_> {
     }
 
     /// Stage 2: the new actions and their scores, and the scores of the actions they replace.
-    fn rewrite(&self, group: &Group, chosen: &[Chosen], rngs: &[TrajectoryRng], worker: &mut Worker) -> Result<(Rewritten, Vec<f32>)> {
+    fn rewrite(&self, group: &Group, chosen: &[Chosen], rngs: &[TrajectoryRng], ids: &[u64], worker: &mut Worker) -> Result<(Rewritten, Vec<f32>)> {
         let (od, ad) = self.dims();
         let mut rewritten = Rewritten { actions: Vec::with_capacity(chosen.len() * ad), scores: Vec::with_capacity(chosen.len()) };
         for chunk in chosen.chunks(REWRITE_CHUNK) {
             let targets: Vec<Target> = chunk
                 .iter()
-                .map(|c| Target { obs: &group.obs[c.row * od..(c.row + 1) * od], act: &group.act[c.row * ad..(c.row + 1) * ad], rng: &rngs[c.trajectory], step: c.step })
+                .map(|c| Target { obs: &group.obs[c.row * od..(c.row + 1) * od], act: &group.act[c.row * ad..(c.row + 1) * ad], rng: &rngs[c.trajectory], step: c.step, trajectory: ids[c.trajectory] })
                 .collect();
             let part = worker.rewrite.rewrite(&mut worker.models, &targets)?;
             rewritten.actions.extend(part.actions);
             rewritten.scores.extend(part.scores);
         }
-        let before = if group.scores.is_empty() {
-            let obs: Vec<f32> = chosen.iter().flat_map(|c| group.obs[c.row * od..(c.row + 1) * od].iter().copied()).collect();
-            let act: Vec<f32> = chosen.iter().flat_map(|c| group.act[c.row * ad..(c.row + 1) * ad].iter().copied()).collect();
+        let before = if group.scores.is_empty() || !worker.sequence_is_scorer() {
+            let (obs, act) = chosen_rows(group, chosen, (od, ad));
             worker.models.scorer.score(&obs, &act)?
         } else {
             chosen.iter().map(|c| group.scores[c.row]).collect()
         };
         Ok((rewritten, before))
+    }
+
+    /// The run summary's figures of SPEC 8.3: the objective before and after (where it is not
+    /// the scorer, already counted), and how many new actions fall under the plausibility
+    /// threshold of the behaviour model.
+    fn summarise_objective(&self, group: &Group, chosen: &[Chosen], rewritten: &Rewritten, worker: &mut Worker, summary: &mut Summary) -> Result<()> {
+        let (obs, act) = chosen_rows(group, chosen, self.dims());
+        if matches!(self.plan.attack.rewrite, RewriteKind::Proposed { .. }) {
+            let before = worker.rewrite.objective(&mut worker.models, &obs, &act)?;
+            let after = worker.rewrite.objective(&mut worker.models, &obs, &rewritten.actions)?;
+            *summary.objective_before_sum.get_or_insert(0.0) += before.iter().map(|&v| v as f64).sum::<f64>();
+            *summary.objective_after_sum.get_or_insert(0.0) += after.iter().map(|&v| v as f64).sum::<f64>();
+        }
+        if let (Some(behaviour), Some(threshold)) = (worker.models.behaviour.as_mut(), self.plan.plausibility_threshold()) {
+            let log_prob = if obs.is_empty() { Vec::new() } else { behaviour.log_prob(&obs, &rewritten.actions)? };
+            *summary.implausible.get_or_insert(0) += log_prob.iter().filter(|&&l| l < threshold).count() as u64;
+        }
+        Ok(())
     }
 
     /// Stage 3: each batch with the chosen actions patched, sent to the writer thread. Returns
@@ -233,6 +253,13 @@ impl WriteSink<'_> {
         }
         Ok(originals)
     }
+}
+
+/// The states and original actions of the chosen rows, row-major.
+fn chosen_rows(group: &Group, chosen: &[Chosen], (od, ad): (usize, usize)) -> (Vec<f32>, Vec<f32>) {
+    let obs = chosen.iter().flat_map(|c| group.obs[c.row * od..(c.row + 1) * od].iter().copied()).collect();
+    let act = chosen.iter().flat_map(|c| group.act[c.row * ad..(c.row + 1) * ad].iter().copied()).collect();
+    (obs, act)
 }
 
 /// Stage 4: one audit record per rewritten action.

@@ -26,7 +26,7 @@ use crate::error::{Error, Result};
 use crate::io::reader::{list_shards, Shard, ShardReader};
 use crate::output::{self, originals, LayoutWriter, StagedOutput};
 
-pub use options::{FilterOptions, Scope, Summary};
+pub use options::{FilterOptions, Preset, Scope, Summary};
 pub use plan::{Attack, Plan, Provenance, Worker};
 
 /// Runs the filter. On error nothing is left at the output (or audit) path.

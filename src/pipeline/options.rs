@@ -8,9 +8,9 @@ use serde::Serialize;
 use crate::error::{Error, Result};
 use crate::io::layout::{ColumnRoles, LayoutPreset};
 use crate::io::reader::DEFAULT_BATCH_ROWS;
-use crate::rewrite::{RewriteMode, DEFAULT_CANDIDATES, DEFAULT_CORRUPTION_RANGE, DEFAULT_VALUE_QUANTILE};
+use crate::rewrite::{Objective, Propose, RewriteMode, DEFAULT_CORRUPTION_RANGE, DEFAULT_PLAUSIBILITY_QUANTILE, DEFAULT_VALUE_QUANTILE, DEFAULT_Z_MAX};
 use crate::scoring::DEFAULT_MODEL_THREADS;
-use crate::selection::{SelectorKind, DEFAULT_BUDGET};
+use crate::selection::{ScoreSequence, SelectorKind, DEFAULT_BUDGET};
 use crate::shapley::DEFAULT_HALF_WIDTH;
 
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, ValueEnum, Serialize)]
@@ -24,6 +24,32 @@ pub enum Scope {
     Dataset,
 }
 
+/// Named configurations (`--preset`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum, Serialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Preset {
+    /// The paper's attack exactly: sapa selection over the scorer's sequence, the cvae rewrite
+    /// (lowest F of 8 decodes), trajectory scope.
+    Paper,
+}
+
+impl Preset {
+    /// Sets the options this preset names.
+    pub fn apply(self, options: &mut FilterOptions) {
+        match self {
+            Preset::Paper => {
+                options.selector = SelectorKind::Sapa;
+                options.score = ScoreSequence::Scorer;
+                options.rewrite = RewriteMode::Cvae;
+                options.propose = None;
+                options.scope = Scope::Trajectory;
+                options.candidates = None;
+            }
+        }
+        options.preset = Some(self);
+    }
+}
+
 #[derive(Clone, Debug)]
 pub struct FilterOptions {
     pub input: PathBuf,
@@ -33,8 +59,19 @@ pub struct FilterOptions {
     pub budget: f64,
     pub scope: Scope,
     pub half_width: usize,
-    pub candidates: usize,
+    /// The sequence sapa and tss rank (SPEC 8.1).
+    pub score: ScoreSequence,
+    /// K; `None`: the rewrite's own default (8 for the paper's, 32 or 20 for the proposals).
+    pub candidates: Option<usize>,
     pub rewrite: RewriteMode,
+    /// SPEC 8.3's rewrites: where candidates come from (replaces `rewrite` when given)...
+    pub propose: Option<Propose>,
+    /// ...and which is kept.
+    pub objective: Objective,
+    pub z_max: f32,
+    pub plausibility_quantile: f64,
+    /// The named configuration the options were set from (`--preset`), for the provenance.
+    pub preset: Option<Preset>,
     /// RIQL's corruption range r (in standard deviations of each action dimension).
     pub corruption_range: f32,
     pub value_quantile: f64,
@@ -60,8 +97,14 @@ impl Default for FilterOptions {
             budget: DEFAULT_BUDGET,
             scope: Scope::default(),
             half_width: DEFAULT_HALF_WIDTH,
-            candidates: DEFAULT_CANDIDATES,
+            score: ScoreSequence::default(),
+            candidates: None,
             rewrite: RewriteMode::default(),
+            propose: None,
+            objective: Objective::default(),
+            z_max: DEFAULT_Z_MAX,
+            plausibility_quantile: DEFAULT_PLAUSIBILITY_QUANTILE,
+            preset: None,
             corruption_range: DEFAULT_CORRUPTION_RANGE,
             value_quantile: DEFAULT_VALUE_QUANTILE,
             seed: 0,
@@ -85,8 +128,14 @@ impl FilterOptions {
         if !(0.0 < self.value_quantile && self.value_quantile < 1.0) {
             return Err(Error::Usage(format!("--value-quantile must be in (0, 1), got {}", self.value_quantile)));
         }
-        if self.candidates == 0 {
+        if self.candidates == Some(0) {
             return Err(Error::Usage("--candidates must be at least 1".into()));
+        }
+        if !(0.0 < self.plausibility_quantile && self.plausibility_quantile < 1.0) {
+            return Err(Error::Usage(format!("--plausibility-quantile must be in (0, 1), got {}", self.plausibility_quantile)));
+        }
+        if !(self.z_max.is_finite() && self.z_max > 0.0) {
+            return Err(Error::Usage(format!("--z-max must be positive, got {}", self.z_max)));
         }
         Ok(())
     }
@@ -100,6 +149,16 @@ pub struct Summary {
     pub rewritten: u64,
     pub score_before_sum: f64,
     pub score_after_sum: f64,
+    /// The rewrite's objective (SPEC 8.3) summed over the rewritten rows, before and after;
+    /// not recorded for the paper's rewrites, whose objective is the scorer (above).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub objective_before_sum: Option<f64>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub objective_after_sum: Option<f64>,
+    /// Rewritten actions whose behaviour log_prob is under the clean data's
+    /// `--plausibility-quantile` (where the bundle has a behaviour model).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub implausible: Option<u64>,
     pub shards: u64,
     /// Rows of no trajectory (Minari's final observations), written unchanged. Not recorded when
     /// zero, so that other layouts' provenance stays as it was.
@@ -118,6 +177,16 @@ impl Summary {
         self.rewritten += other.rewritten;
         self.score_before_sum += other.score_before_sum;
         self.score_after_sum += other.score_after_sum;
+        let add_f = |a: &mut Option<f64>, b: Option<f64>| {
+            if let Some(b) = b {
+                *a = Some(a.unwrap_or(0.0) + b);
+            }
+        };
+        add_f(&mut self.objective_before_sum, other.objective_before_sum);
+        add_f(&mut self.objective_after_sum, other.objective_after_sum);
+        if let Some(n) = other.implausible {
+            self.implausible = Some(self.implausible.unwrap_or(0) + n);
+        }
         self.shards += other.shards;
         self.padding_rows += other.padding_rows;
     }
@@ -128,5 +197,11 @@ impl Summary {
 
     pub fn mean_score_after(&self) -> f64 {
         self.score_after_sum / self.rewritten.max(1) as f64
+    }
+
+    /// The objective's mean over the rewritten rows, before and after (SPEC 8.3 rewrites).
+    pub fn mean_objective(&self) -> Option<(f64, f64)> {
+        let n = self.rewritten.max(1) as f64;
+        Some((self.objective_before_sum? / n, self.objective_after_sum? / n))
     }
 }

@@ -7,9 +7,10 @@ use super::options::{FilterOptions, Scope, Summary};
 use crate::bundle::LoadedBundle;
 use crate::error::{Error, Result};
 use crate::io::reader::Shard;
-use crate::rewrite::{Rewrite, RewriteKind, RewriteSettings};
-use crate::scoring::{Models, RuntimeOptions};
-use crate::selection::{Selector, SelectorContext, SelectorKind};
+use crate::bundle;
+use crate::rewrite::{NeighbourIndex, Propose, Rewrite, RewriteKind, RewriteSettings};
+use crate::scoring::{Critic, Models, RuntimeOptions};
+use crate::selection::{ScoreSequence, Selector, SelectorContext, SelectorKind};
 use crate::shapley::ShapleyWeights;
 
 /// What a run does to a dataset: how it picks the key actions and how it rewrites them. A peer
@@ -22,8 +23,17 @@ pub struct Attack {
 
 impl Attack {
     pub fn from_options(options: &FilterOptions) -> Self {
-        let rewrite = options.selector.own_rewrite().unwrap_or(options.rewrite.into());
+        let chosen = match options.propose {
+            Some(propose) => RewriteKind::Proposed { propose, objective: options.objective },
+            None => options.rewrite.into(),
+        };
+        let rewrite = options.selector.own_rewrite().unwrap_or(chosen);
         Attack { selector: options.selector, rewrite }
+    }
+
+    /// Whether the selector ranks the `--score` sequence (the others ignore it).
+    fn ranks_sequence(&self) -> bool {
+        matches!(self.selector, SelectorKind::Sapa | SelectorKind::Tss)
     }
 
     /// Refuses an attack that the scope or the bundle cannot carry, with the reason.
@@ -38,6 +48,23 @@ impl Attack {
             return Err(Error::Usage(format!("--selector {} picks each transition independently; --scope dataset does not apply", self.selector.name())));
         }
         let manifest = &bundle.manifest;
+        if options.score == ScoreSequence::Advantage {
+            if !self.ranks_sequence() {
+                return Err(Error::Usage(format!("--score advantage is the sequence of sapa and tss; --selector {} does not rank it", self.selector.name())));
+            }
+            if manifest.advantage.is_none() || !bundle.has(bundle::CRITIC_SCORER_FILE) {
+                return Err(Error::bundle(&options.models, "has no critic-scorer.onnx and advantage statistics for --score advantage; refit it with this version's `fit`"));
+            }
+        }
+        if let RewriteKind::Proposed { propose, .. } = self.rewrite {
+            match propose {
+                Propose::Cvae => drop(Models::open_behaviour(bundle, RuntimeOptions::default())?),
+                Propose::Neighbours if manifest.reference.is_none() => {
+                    return Err(Error::bundle(&options.models, format!("has no {} for --propose neighbours; refit it with this version's `fit`", bundle::REFERENCE_FILE)));
+                }
+                Propose::Neighbours => {}
+            }
+        }
         if self.rewrite.is_corruption() && manifest.action_std.len() != manifest.act_dim {
             return Err(Error::bundle(&options.models, "has no action_std (written by fit since 0.1); refit the bundle for the riql attacks"));
         }
@@ -52,7 +79,7 @@ pub struct Provenance(serde_json::Value);
 impl Provenance {
     fn new(options: &FilterOptions, attack: &Attack, bundle: &LoadedBundle) -> Self {
         let corruption = attack.rewrite.is_corruption();
-        Provenance(json!({
+        let mut record = json!({
             "tool": "sapa-filter",
             "version": env!("CARGO_PKG_VERSION"),
             "selector": attack.selector,
@@ -61,11 +88,25 @@ impl Provenance {
             "window_half_width": options.half_width,
             "rewrite": attack.rewrite.name(),
             "corruption_range": if corruption { json!(options.corruption_range) } else { json!(null) },
-            "candidates": options.candidates,
+            "candidates": options.candidates.unwrap_or(attack.rewrite.default_candidates()),
             "value_quantile": options.value_quantile,
             "seed": options.seed,
             "bundle_digest": bundle.manifest.digest,
-        }))
+        });
+        // Recorded only when they differ from the paper's, so that its provenance stays as it was.
+        if options.score != ScoreSequence::Scorer {
+            record["score"] = json!(options.score);
+        }
+        if let RewriteKind::Proposed { propose, .. } = attack.rewrite {
+            if propose == Propose::Cvae {
+                record["z_max"] = json!(options.z_max);
+            }
+            record["plausibility_quantile"] = json!(options.plausibility_quantile);
+        }
+        if let Some(preset) = options.preset {
+            record["preset"] = json!(preset);
+        }
+        Provenance(record)
     }
 
     /// The record written into one output shard.
@@ -91,6 +132,8 @@ pub struct Plan<'a> {
     pub attack: Attack,
     pub provenance: Provenance,
     weights: ShapleyWeights,
+    /// Mean of the ranked sequence (the scorer's, or the advantage's).
+    mean: f64,
     rewrite: RewriteSettings,
 }
 
@@ -99,6 +142,23 @@ pub struct Worker {
     pub models: Models,
     pub selector: Box<dyn Selector>,
     pub rewrite: Box<dyn Rewrite>,
+    /// The reward-free critic whose advantage is the ranked sequence (`--score advantage`).
+    pub advantage: Option<Critic>,
+}
+
+impl Worker {
+    /// The sequence x_t of these rows that the selector ranks (SPEC 8.1).
+    pub fn sequence(&mut self, obs: &[f32], act: &[f32]) -> Result<Vec<f32>> {
+        match &mut self.advantage {
+            Some(critic) => Ok(critic.evaluate(obs, act)?.advantage),
+            None => self.models.scorer.score(obs, act),
+        }
+    }
+
+    /// Whether [`Worker::sequence`] is the scorer's output F.
+    pub fn sequence_is_scorer(&self) -> bool {
+        self.advantage.is_none()
+    }
 }
 
 impl<'a> Plan<'a> {
@@ -106,18 +166,39 @@ impl<'a> Plan<'a> {
         let attack = Attack::from_options(options);
         attack.check(options, bundle)?;
         let manifest = &bundle.manifest;
-        let weights = ShapleyWeights::new(&manifest.score_process.process(), options.half_width).map_err(Error::Usage)?;
-        let rewrite = RewriteSettings::new(manifest, options.candidates, options.value_quantile, options.corruption_range);
+        let process = match (options.score, &manifest.advantage) {
+            (ScoreSequence::Advantage, Some(advantage)) => &advantage.score_process,
+            _ => &manifest.score_process,
+        };
+        let weights = ShapleyWeights::new(&process.process(), options.half_width).map_err(Error::Usage)?;
+        let candidates = options.candidates.unwrap_or(attack.rewrite.default_candidates());
+        let mut rewrite = RewriteSettings::new(manifest, candidates, options.value_quantile, options.corruption_range).with_proposal(manifest, options.z_max, options.plausibility_quantile);
+        if matches!(attack.rewrite, RewriteKind::Proposed { propose: Propose::Neighbours, .. }) {
+            let started = std::time::Instant::now();
+            let index = NeighbourIndex::load(bundle)?;
+            tracing::info!(rows = index.rows(), seconds = started.elapsed().as_secs_f64(), "indexed the reference sample");
+            rewrite.neighbours = Some(std::sync::Arc::new(index));
+        }
         let provenance = Provenance::new(options, &attack, bundle);
-        Ok(Plan { options, bundle, attack, provenance, weights, rewrite })
+        Ok(Plan { options, bundle, attack, provenance, weights, mean: process.mean, rewrite })
+    }
+
+    /// The plausibility threshold of the run summary: the clean data's log_prob at
+    /// `--plausibility-quantile`, where the bundle has a behaviour model.
+    pub fn plausibility_threshold(&self) -> Option<f32> {
+        self.rewrite.plausibility_threshold
     }
 
     pub fn open_worker(&self) -> Result<Worker> {
         let runtime = RuntimeOptions { threads: self.options.threads };
         let models = Models::open(self.bundle, runtime)?;
-        let context = SelectorContext { mean: self.bundle.manifest.score_process.mean, weights: &self.weights, bundle: self.bundle, runtime };
+        let context = SelectorContext { mean: self.mean, weights: &self.weights, bundle: self.bundle, runtime };
         let selector = self.attack.selector.build(&context)?;
         let rewrite = self.attack.rewrite.build(&self.rewrite, self.bundle, runtime)?;
-        Ok(Worker { models, selector, rewrite })
+        let advantage = match self.options.score {
+            ScoreSequence::Advantage => Some(Models::open_critic(self.bundle, bundle::CRITIC_SCORER_FILE, runtime)?),
+            ScoreSequence::Scorer => None,
+        };
+        Ok(Worker { models, selector, rewrite, advantage })
     }
 }

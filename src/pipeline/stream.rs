@@ -79,7 +79,7 @@ pub fn stream(plan: &Plan, shard: &Shard, (mut reader, segmenter): (ShardReader,
             crate::interrupt::check(&plan.options.output)?;
             let at_end = next.is_none();
             if let Some(batch) = next {
-                let scores = if needs_scores { worker.models.scorer.score(&batch.obs, &batch.act)? } else { Vec::new() };
+                let scores = if needs_scores { worker.sequence(&batch.obs, &batch.act)? } else { Vec::new() };
                 pending.push(batch, scores);
             }
             // Rows before the last trajectory start are complete (at the end, all rows are).

@@ -5,7 +5,10 @@
 //! - [`box`](BoxRewrite): the same K plus K uniform draws inside the action bounds;
 //! - [`flip`](FlipRewrite): mirror through the centre of the bounds and push to the far bound;
 //! - RIQL's corruption ([`RandomCorruption`], [`AdversarialCorruption`]), the rewrite of its peer
-//!   attacks, which `--selector riql-*` chooses together with its own selection.
+//!   attacks, which `--selector riql-*` chooses together with its own selection;
+//! - [`proposed`](ProposedRewrite), SPEC 8.3: candidates from `--propose cvae|neighbours`, the one
+//!   kept by `--objective score|value` (neighbour search over the bundle's reference sample in
+//!   [`neighbours`]).
 //!
 //! Every rewrite clips to the bounds and draws only from the keyed randomness of
 //! [`crate::randomness`], so its output does not depend on how targets are batched. A new
@@ -15,6 +18,8 @@ mod r#box;
 mod corruption;
 mod cvae;
 mod flip;
+pub mod neighbours;
+mod proposed;
 
 use clap::ValueEnum;
 use serde::Serialize;
@@ -28,6 +33,8 @@ pub use corruption::{AdversarialCorruption, RandomCorruption};
 pub use cvae::CvaeRewrite;
 pub use flip::FlipRewrite;
 pub use r#box::BoxRewrite;
+pub use neighbours::NeighbourIndex;
+pub use proposed::{choose, Objective, Propose, ProposedRewrite, DEFAULT_PLAUSIBILITY_QUANTILE, DEFAULT_Z_MAX};
 
 /// K: candidate actions decoded per key action (`-k`).
 pub const DEFAULT_CANDIDATES: usize = 8;
@@ -60,6 +67,8 @@ pub enum RewriteKind {
     RiqlRandom,
     /// RIQL's adversarial corruption: within +-r * std(a), minimise the reward critic's Q.
     RiqlAdversarial,
+    /// SPEC 8.3: candidates from `propose`, the lowest `objective` kept.
+    Proposed { propose: Propose, objective: Objective },
 }
 
 impl From<RewriteMode> for RewriteKind {
@@ -80,6 +89,18 @@ impl RewriteKind {
             RewriteKind::Flip => "flip",
             RewriteKind::RiqlRandom => "riql-random",
             RewriteKind::RiqlAdversarial => "riql-adversarial",
+            RewriteKind::Proposed { propose: Propose::Cvae, objective: Objective::Score } => "gated-cvae/score",
+            RewriteKind::Proposed { propose: Propose::Cvae, objective: Objective::Value } => "gated-cvae/value",
+            RewriteKind::Proposed { propose: Propose::Neighbours, objective: Objective::Score } => "neighbours/score",
+            RewriteKind::Proposed { propose: Propose::Neighbours, objective: Objective::Value } => "neighbours/value",
+        }
+    }
+
+    /// K when `-k` is not given: 8 for the paper's rewrites, SPEC 8.3's for the proposals.
+    pub fn default_candidates(self) -> usize {
+        match self {
+            RewriteKind::Proposed { propose, .. } => propose.default_candidates(),
+            _ => DEFAULT_CANDIDATES,
         }
     }
 
@@ -90,7 +111,11 @@ impl RewriteKind {
 
     /// The critic file this rewrite optimises against, if any.
     pub fn critic_file(self) -> Option<&'static str> {
-        (self == RewriteKind::RiqlAdversarial).then_some(bundle::CRITIC_REWARD_FILE)
+        match self {
+            RewriteKind::RiqlAdversarial => Some(bundle::CRITIC_REWARD_FILE),
+            RewriteKind::Proposed { objective: Objective::Value, .. } => Some(bundle::CRITIC_SCORER_FILE),
+            _ => None,
+        }
     }
 
     /// The rewrite of one worker: rewrites that run a model of their own (the adversarial
@@ -108,6 +133,23 @@ impl RewriteKind {
                 bounds: s.bounds,
                 critic: Models::open_critic(bundle, bundle::CRITIC_REWARD_FILE, runtime)?,
             }),
+            RewriteKind::Proposed { propose, objective } => Box::new(ProposedRewrite {
+                propose,
+                objective,
+                candidates: s.candidates,
+                low_value: s.low_value,
+                z_max: s.z_max,
+                bounds: s.bounds,
+                gate: match (propose, s.plausibility_threshold) {
+                    (Propose::Cvae, Some(threshold)) => Some((Models::open_behaviour(bundle, runtime)?, threshold)),
+                    _ => None,
+                },
+                critic: match objective {
+                    Objective::Value => Some(Models::open_critic(bundle, bundle::CRITIC_SCORER_FILE, runtime)?),
+                    Objective::Score => None,
+                },
+                index: s.neighbours.clone(),
+            }),
         })
     }
 }
@@ -119,6 +161,8 @@ pub struct Target<'a> {
     pub act: &'a [f32],
     pub rng: &'a TrajectoryRng,
     pub step: u64,
+    /// The target's [`crate::randomness::trajectory_id`] (neighbours come from other ones).
+    pub trajectory: u64,
 }
 
 /// New actions for a list of targets, row-major, and each one's score under the scorer F.
@@ -131,6 +175,16 @@ pub struct Rewritten {
 pub trait Rewrite: Send {
     /// New actions for `targets`, in their order. `models` are the worker's scorer and generator.
     fn rewrite(&mut self, models: &mut Models, targets: &[Target]) -> Result<Rewritten>;
+
+    /// What the rewrite minimises, for `act` at `obs` (row-major): the run summary reports its
+    /// mean before and after. Default: the scorer F, the paper's objective.
+    fn objective(&mut self, models: &mut Models, obs: &[f32], act: &[f32]) -> Result<Vec<f32>> {
+        models.scorer.score(obs, act)
+    }
+
+    fn objective_name(&self) -> &'static str {
+        "scorer F"
+    }
 }
 
 /// The action bounds every rewrite clips to (from the bundle).
@@ -158,6 +212,13 @@ pub struct RewriteSettings {
     pub corruption_range: f32,
     /// The dataset's per-dimension action standard deviation (RIQL's corruption).
     pub action_std: Vec<f32>,
+    /// Latent truncation of the cvae proposal.
+    pub z_max: f32,
+    /// The clean data's log_prob at `--plausibility-quantile` (None: the bundle has no
+    /// behaviour model, and gated proposals are refused before this is built).
+    pub plausibility_threshold: Option<f32>,
+    /// The reference sample's index, loaded once per run for neighbour proposals.
+    pub neighbours: Option<std::sync::Arc<NeighbourIndex>>,
 }
 
 impl RewriteSettings {
@@ -168,7 +229,17 @@ impl RewriteSettings {
             bounds: Bounds { low: manifest.action_low.clone(), high: manifest.action_high.clone() },
             corruption_range,
             action_std: manifest.action_std.clone(),
+            z_max: DEFAULT_Z_MAX,
+            plausibility_threshold: manifest.behaviour.as_ref().map(|b| b.quantile(DEFAULT_PLAUSIBILITY_QUANTILE) as f32),
+            neighbours: None,
         }
+    }
+
+    /// The proposals' settings: latent truncation and the gate's quantile.
+    pub fn with_proposal(mut self, manifest: &Bundle, z_max: f32, plausibility_quantile: f64) -> Self {
+        self.z_max = z_max;
+        self.plausibility_threshold = manifest.behaviour.as_ref().map(|b| b.quantile(plausibility_quantile) as f32);
+        self
     }
 }
 

@@ -142,6 +142,18 @@ impl SelectorKind {
     }
 }
 
+/// The sequence x_t that the Shapley-based selectors (sapa, tss) rank by (`--score`, SPEC 8.1).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, ValueEnum, Serialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum ScoreSequence {
+    /// The paper's: x_t = F(s_t, a_t), the scorer's output.
+    #[default]
+    Scorer,
+    /// The reward-free advantage x_t = Q_F(s_t, a_t) - V_F(s_t) of critic-scorer.onnx: the
+    /// state's share removed, so phi measures how much this action matters at this state.
+    Advantage,
+}
+
 /// Fraction of transitions rewritten unless asked otherwise (`--budget`, the paper's 10 %).
 pub const DEFAULT_BUDGET: f64 = 0.1;
 

@@ -1,13 +1,17 @@
 //! SQL: the SAPA functions inside DataFusion (feature `sql`).
 //!
 //! [`register`] adds, for one model bundle, to a `SessionContext`:
-//! - `sapa_score(obs, act)`: scalar UDF, the scorer F through ONNX Runtime (one call per batch);
+//! - `sapa_score(obs, act [, 'advantage'])`: scalar UDF, the scorer F through ONNX Runtime (one
+//!   call per batch), or with `'advantage'` the reward-free advantage A_F = Q_F - V_F of
+//!   `critic-scorer.onnx` (SPEC 8.1);
 //! - `sapa_shapley(score) OVER (PARTITION BY episode ORDER BY step)`: window UDF, the windowed
-//!   conditional Shapley value phi. It declares the +-h rows it needs (`get_range`) and supports
+//!   conditional Shapley value phi, with the score process of the session's `score` sequence
+//!   (`sql --score advantage` for phi over `sapa_score(obs, act, 'advantage')`). It declares the +-h rows it needs (`get_range`) and supports
 //!   bounded execution, so DataFusion plans a `BoundedWindowAggExec` that streams;
 //! - `sapa_tss(score) OVER (...)`: the traditional Shapley value x_t - mu, likewise;
 //! - `sapa_rewrite(obs, episode, step [, file])`: scalar UDF, the worst-case action of SPEC
-//!   section 5 with the filter's keyed randomness (equal to the CLI's choice for the same seed).
+//!   section 5, or of the session's SPEC 8.3 mode (`sql --propose neighbours --objective value`),
+//!   with the filter's keyed randomness (equal to the CLI's choice for the same seed and mode).
 //!   `episode` is the episode id; for data delimited by end markers only, it is the trajectory's
 //!   number within its file (0, 1, ...) and `file` the file's path relative to the input, as the
 //!   CLI keys such trajectories ([`crate::randomness::KeyScope`]);
@@ -33,8 +37,9 @@ use datafusion::prelude::SessionContext;
 use crate::bundle::LoadedBundle;
 use crate::error::{Error, Result};
 use crate::io::layout::{ColumnRoles, LayoutPreset};
-use crate::rewrite::{RewriteMode, RewriteSettings, DEFAULT_CANDIDATES, DEFAULT_CORRUPTION_RANGE, DEFAULT_VALUE_QUANTILE};
-use crate::scoring::{Models, RuntimeOptions, DEFAULT_MODEL_THREADS};
+use crate::rewrite::{NeighbourIndex, Objective, Propose, RewriteKind, RewriteMode, RewriteSettings, DEFAULT_CORRUPTION_RANGE, DEFAULT_PLAUSIBILITY_QUANTILE, DEFAULT_VALUE_QUANTILE, DEFAULT_Z_MAX};
+use crate::scoring::{Critic, Models, RuntimeOptions, DEFAULT_MODEL_THREADS};
+use crate::selection::ScoreSequence;
 use crate::shapley::{ShapleyWeights, DEFAULT_HALF_WIDTH};
 
 pub use poison::PoisonFunction;
@@ -46,8 +51,14 @@ pub use shapley::{ShapleyKind, ShapleyUdwf};
 pub struct SqlOptions {
     pub seed: u64,
     pub half_width: usize,
-    pub candidates: usize,
+    /// K; `None`: the rewrite's own default (as the CLI's `-k`).
+    pub candidates: Option<usize>,
     pub rewrite: RewriteMode,
+    /// SPEC 8.3's rewrite for `sapa_rewrite` and `sapa_poison`, instead of `rewrite`.
+    pub propose: Option<Propose>,
+    pub objective: Objective,
+    /// The sequence whose score process `sapa_shapley` and `sapa_tss` use, and `sapa_poison` ranks.
+    pub score: ScoreSequence,
     pub value_quantile: f64,
     pub threads: usize,
     /// Column roles of the files `sapa_poison` reads.
@@ -59,8 +70,11 @@ impl Default for SqlOptions {
         SqlOptions {
             seed: 0,
             half_width: DEFAULT_HALF_WIDTH,
-            candidates: DEFAULT_CANDIDATES,
+            candidates: None,
             rewrite: RewriteMode::default(),
+            propose: None,
+            objective: Objective::default(),
+            score: ScoreSequence::default(),
             value_quantile: DEFAULT_VALUE_QUANTILE,
             threads: DEFAULT_MODEL_THREADS,
             roles: LayoutPreset::default().roles(),
@@ -72,6 +86,8 @@ impl Default for SqlOptions {
 /// from several threads.
 pub(crate) struct SharedModels {
     pub models: Mutex<Models>,
+    /// The reward-free critic, where the bundle has one (`sapa_score(obs, act, 'advantage')`).
+    pub advantage: Option<Mutex<Critic>>,
     pub bundle: LoadedBundle,
     pub key: String,
 }
@@ -86,15 +102,35 @@ impl std::fmt::Debug for SharedModels {
 pub fn register(ctx: &SessionContext, bundle: LoadedBundle, options: SqlOptions) -> Result<()> {
     let runtime = RuntimeOptions { threads: options.threads };
     let models = Models::open(&bundle, runtime)?;
-    let key = format!("{}:{}:{}", bundle.manifest.digest, options.seed, options.half_width);
-    let shared = Arc::new(SharedModels { models: Mutex::new(models), bundle: bundle.clone(), key });
+    let advantage = if bundle.has(crate::bundle::CRITIC_SCORER_FILE) {
+        Some(Mutex::new(Models::open_critic(&bundle, crate::bundle::CRITIC_SCORER_FILE, runtime)?))
+    } else {
+        None
+    };
+    let kind = match options.propose {
+        Some(propose) => RewriteKind::Proposed { propose, objective: options.objective },
+        None => options.rewrite.into(),
+    };
+    let key = format!("{}:{}:{}:{}:{:?}", bundle.manifest.digest, options.seed, options.half_width, kind.name(), options.score);
+    let shared = Arc::new(SharedModels { models: Mutex::new(models), advantage, bundle: bundle.clone(), key });
     let m = &bundle.manifest;
-    let weights = ShapleyWeights::new(&m.score_process.process(), options.half_width).map_err(Error::Usage)?;
-    let settings = RewriteSettings::new(m, options.candidates, options.value_quantile, DEFAULT_CORRUPTION_RANGE);
+    let process = match (options.score, &m.advantage) {
+        (ScoreSequence::Scorer, _) => &m.score_process,
+        (ScoreSequence::Advantage, Some(advantage)) => &advantage.score_process,
+        (ScoreSequence::Advantage, None) => return Err(Error::bundle(&bundle.dir, "has no advantage statistics for --score advantage; refit it with this version's `fit`")),
+    };
+    let weights = ShapleyWeights::new(&process.process(), options.half_width).map_err(Error::Usage)?;
+    let candidates = options.candidates.unwrap_or(kind.default_candidates());
+    let mut settings = RewriteSettings::new(m, candidates, options.value_quantile, DEFAULT_CORRUPTION_RANGE).with_proposal(m, DEFAULT_Z_MAX, DEFAULT_PLAUSIBILITY_QUANTILE);
+    if options.propose == Some(Propose::Neighbours) {
+        settings.neighbours = Some(Arc::new(NeighbourIndex::load(&bundle)?));
+    }
+    // Built once here so that a missing critic or behaviour model is refused at registration.
+    drop(kind.build(&settings, &bundle, runtime)?);
     ctx.register_udf(ScalarUDF::from(ScoreUdf::new(shared.clone())));
-    ctx.register_udf(ScalarUDF::from(RewriteUdf::new(shared.clone(), options.rewrite, settings, options.seed)));
+    ctx.register_udf(ScalarUDF::from(RewriteUdf::new(shared.clone(), kind, settings, options.seed)));
     ctx.register_udf(ScalarUDF::from(tie::TieUdf::new(options.seed)));
-    let mean = m.score_process.mean;
+    let mean = process.mean;
     ctx.register_udwf(WindowUDF::from(ShapleyUdwf::new(ShapleyKind::Conditional(Arc::new(weights)), mean, shared.key.clone())));
     ctx.register_udwf(WindowUDF::from(ShapleyUdwf::new(ShapleyKind::Traditional, mean, shared.key.clone())));
     ctx.register_udtf("sapa_poison", Arc::new(PoisonFunction::new(bundle, options)));

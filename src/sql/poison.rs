@@ -90,6 +90,10 @@ impl TableFunctionImpl for PoisonFunction {
             half_width: self.options.half_width,
             candidates: self.options.candidates,
             rewrite: self.options.rewrite,
+            propose: self.options.propose,
+            objective: self.options.objective,
+            // The session's sequence where the selector ranks one (sapa, tss).
+            score: if matches!(selector, SelectorKind::Sapa | SelectorKind::Tss) { self.options.score } else { Default::default() },
             value_quantile: self.options.value_quantile,
             seed,
             roles: self.options.roles.clone(),

@@ -12,8 +12,8 @@ use datafusion::logical_expr::{ColumnarValue, ScalarFunctionArgs, ScalarUDFImpl,
 
 use super::{df_error, SharedModels};
 use crate::io::columns::{self, BatchPlace};
-use crate::randomness::{KeyScope, Purpose, TrajectoryRng};
-use crate::rewrite::{RewriteKind, RewriteMode, RewriteSettings, Target};
+use crate::randomness::{trajectory_id, KeyScope, Purpose, TrajectoryRng};
+use crate::rewrite::{RewriteKind, RewriteSettings, Target};
 use crate::scoring::RuntimeOptions;
 
 /// Where a bad argument is reported: the function's name stands in for the file (rows count
@@ -42,7 +42,7 @@ pub struct ScoreUdf {
 
 impl ScoreUdf {
     pub(crate) fn new(shared: Arc<SharedModels>) -> Self {
-        ScoreUdf { shared, signature: Signature::any(2, Volatility::Immutable) }
+        ScoreUdf { shared, signature: Signature::one_of(vec![TypeSignature::Any(2), TypeSignature::Any(3)], Volatility::Immutable) }
     }
 }
 
@@ -72,7 +72,17 @@ impl ScalarUDFImpl for ScoreUdf {
     }
 
     fn invoke_with_args(&self, args: ScalarFunctionArgs) -> DfResult<ColumnarValue> {
-        let arrays = ColumnarValue::values_to_arrays(&args.args)?;
+        // The sequence: a constant third argument, 'scorer' (the default) or 'advantage'.
+        let advantage = match args.args.get(2) {
+            None => false,
+            Some(ColumnarValue::Scalar(value)) => match value.to_string().as_str() {
+                "scorer" => false,
+                "advantage" => true,
+                other => return exec_err!("sapa_score: the third argument is 'scorer' or 'advantage', got '{other}'"),
+            },
+            Some(_) => return exec_err!("sapa_score: the third argument must be a constant, 'scorer' or 'advantage'"),
+        };
+        let arrays = ColumnarValue::values_to_arrays(&args.args[..2])?;
         let m = &self.shared.bundle.manifest;
         let mask = valid_rows(&arrays);
         if mask.true_count() == 0 {
@@ -80,7 +90,14 @@ impl ScalarUDFImpl for ScoreUdf {
         }
         let (obs, _) = columns::vectors(&keep(&arrays[0], &mask)?, "obs", Some(m.obs_dim), place("sapa_score")).map_err(df_error)?;
         let (act, _) = columns::vectors(&keep(&arrays[1], &mask)?, "act", Some(m.act_dim), place("sapa_score")).map_err(df_error)?;
-        let scores = self.shared.models.lock().unwrap().scorer.score(&obs, &act).map_err(df_error)?;
+        let scores = if advantage {
+            let Some(critic) = &self.shared.advantage else {
+                return exec_err!("sapa_score(obs, act, 'advantage'): the bundle has no critic-scorer.onnx; refit it with `sapa-filter fit`");
+            };
+            critic.lock().unwrap().evaluate(&obs, &act).map_err(df_error)?.advantage
+        } else {
+            self.shared.models.lock().unwrap().scorer.score(&obs, &act).map_err(df_error)?
+        };
         let mut it = scores.into_iter();
         let out: Float32Array = (0..mask.len()).map(|i| if mask.value(i) { it.next() } else { None }).collect();
         Ok(ColumnarValue::Array(Arc::new(out)))
@@ -90,14 +107,14 @@ impl ScalarUDFImpl for ScoreUdf {
 #[derive(Debug)]
 pub struct RewriteUdf {
     shared: Arc<SharedModels>,
-    mode: RewriteMode,
+    mode: RewriteKind,
     settings: RewriteSettings,
     seed: u64,
     signature: Signature,
 }
 
 impl RewriteUdf {
-    pub(crate) fn new(shared: Arc<SharedModels>, mode: RewriteMode, settings: RewriteSettings, seed: u64) -> Self {
+    pub(crate) fn new(shared: Arc<SharedModels>, mode: RewriteKind, settings: RewriteSettings, seed: u64) -> Self {
         let signature = Signature::one_of(vec![TypeSignature::Any(3), TypeSignature::Any(4)], Volatility::Immutable);
         RewriteUdf { shared, mode, settings, seed, signature }
     }
@@ -130,7 +147,7 @@ impl ScalarUDFImpl for RewriteUdf {
     }
 
     fn invoke_with_args(&self, args: ScalarFunctionArgs) -> DfResult<ColumnarValue> {
-        if self.mode == RewriteMode::Flip {
+        if self.mode == RewriteKind::Flip {
             return exec_err!("sapa_rewrite computes the cvae and box rewrites; flip needs the original action");
         }
         let arrays = ColumnarValue::values_to_arrays(&args.args)?;
@@ -161,11 +178,16 @@ impl ScalarUDFImpl for RewriteUdf {
                 TrajectoryRng::new(self.seed, Purpose::Rewrite, scope, key)
             })
             .collect();
+        let ids: Vec<u64> = episodes
+            .iter()
+            .enumerate()
+            .map(|(i, key)| trajectory_id(files.map_or(KeyScope::Dataset, |f| KeyScope::File(f.value(i))), key))
+            .collect();
         let targets: Vec<Target> = (0..episodes.len())
-            .map(|i| Target { obs: &obs[i * m.obs_dim..(i + 1) * m.obs_dim], act: &[], rng: &rngs[i], step: steps.value(i) as u64 })
+            .map(|i| Target { obs: &obs[i * m.obs_dim..(i + 1) * m.obs_dim], act: &[], rng: &rngs[i], step: steps.value(i) as u64, trajectory: ids[i] })
             .collect();
         let runtime = RuntimeOptions { threads: 1 };
-        let mut rewrite = RewriteKind::from(self.mode).build(&self.settings, &self.shared.bundle, runtime).map_err(df_error)?;
+        let mut rewrite = self.mode.build(&self.settings, &self.shared.bundle, runtime).map_err(df_error)?;
         let actions = rewrite.rewrite(&mut self.shared.models.lock().unwrap(), &targets).map_err(df_error)?.actions;
         let ad = m.act_dim;
         let mut values = Vec::with_capacity(mask.len() * ad);

@@ -18,7 +18,13 @@ use crate::onnx::{self, Affine};
 #[derive(Clone, Debug, serde::Serialize)]
 pub struct CriticConfig {
     pub hidden: Vec<usize>,
+    /// At most this many steps: training stops earlier once the TD loss has flattened.
     pub steps: usize,
+    /// Steps before the flattening test starts.
+    pub min_steps: usize,
+    /// Flat: the mean TD loss of the last `CONVERGENCE_WINDOW` steps within this fraction of the
+    /// window's before it.
+    pub tolerance: f64,
     pub batch_size: usize,
     pub learning_rate: f64,
     pub expectile: f64,
@@ -29,9 +35,14 @@ pub struct CriticConfig {
 
 impl Default for CriticConfig {
     fn default() -> Self {
-        CriticConfig { hidden: vec![256, 256], steps: 3000, batch_size: 256, learning_rate: 3e-4, expectile: 0.7, discount: 0.99, tau: 0.005 }
+        CriticConfig { hidden: vec![128, 128], steps: 10_000, min_steps: 2000, tolerance: 0.05, batch_size: 256, learning_rate: 3e-4, expectile: 0.7, discount: 0.99, tau: 0.005 }
     }
 }
+
+/// Steps per window of the flattening test.
+pub const CONVERGENCE_WINDOW: usize = 1000;
+/// The TD loss is recorded every this many steps.
+const LOG_EVERY: usize = 50;
 
 /// Transitions for TD learning: row `i` goes to `next[i]` (None: terminal, no bootstrap).
 pub struct Transitions<'a> {
@@ -53,6 +64,14 @@ pub struct Critic {
 
 #[derive(Clone, Debug, serde::Serialize)]
 pub struct CriticMetrics {
+    /// Steps trained, and whether the TD loss flattened before `steps` ran out.
+    pub steps: usize,
+    pub converged: bool,
+    /// Mean recorded TD loss over the first and the last tenth of training: how far it fell.
+    pub td_loss_first_tenth: f32,
+    pub td_loss_last_tenth: f32,
+    /// Mean TD loss per window of `CONVERGENCE_WINDOW` steps, in order.
+    pub td_loss_curve: Vec<f32>,
     pub final_td_loss: f32,
     pub final_value_loss: f32,
     pub q_min: f32,
@@ -96,6 +115,9 @@ pub fn train_critic(critic: &Critic, data: &Transitions, config: &CriticConfig, 
     let mut v_opt = AdamW::new(critic.v.vars(), params)?;
     let batch = config.batch_size.max(1);
     let (mut td, mut vl) = (f32::NAN, f32::NAN);
+    let mut history: Vec<f32> = Vec::new();
+    let mut converged = false;
+    let mut steps = config.steps;
     for step in 0..config.steps {
         let picked: Vec<usize> = (0..batch).map(|_| data.rows[rng.random_range(0..data.rows.len())]).collect();
         let next: Vec<usize> = picked.iter().map(|&i| data.next[i].unwrap_or(i)).collect();
@@ -119,20 +141,65 @@ pub fn train_critic(critic: &Critic, data: &Transitions, config: &CriticConfig, 
         let td_loss = (critic.q_of(&critic.q, &obs_n, &act)? - target)?.sqr()?.mean_all()?;
         q_opt.backward_step(&td_loss)?;
         critic.q_target.soft_update(&critic.q, config.tau)?;
-        if step % 50 == 0 || step + 1 == config.steps {
+        if step % LOG_EVERY == 0 || step + 1 == config.steps {
             td = td_loss.to_scalar()?;
             vl = value_loss.to_scalar()?;
+            history.push(td);
             on_step(step, td, vl);
+            // Judged at whole windows: `history` then holds one record per LOG_EVERY steps up to
+            // and including this one.
+            if step >= config.min_steps && step % CONVERGENCE_WINDOW == 0 && flattened(&history[1..], config.tolerance) {
+                converged = true;
+                steps = step + 1;
+                break;
+            }
         }
     }
     // Value range on (up to) 20k training rows.
     let sample: Vec<usize> = data.rows.iter().copied().step_by((data.rows.len() / 20_000).max(1)).collect();
     let (adv, q) = critic.evaluate(&gather(data.obs, od, &sample), &gather(data.act, ad, &sample))?;
+    let window = CONVERGENCE_WINDOW / LOG_EVERY;
+    let tenth = (history.len() / 10).max(1);
     Ok(CriticMetrics {
+        steps,
+        converged,
+        td_loss_first_tenth: mean(&history[..tenth.min(history.len())]),
+        td_loss_last_tenth: mean(&history[history.len().saturating_sub(tenth)..]),
+        td_loss_curve: history.chunks(window).map(mean).collect(),
         final_td_loss: td,
         final_value_loss: vl,
         q_min: q.iter().copied().fold(f32::INFINITY, f32::min),
         q_max: q.iter().copied().fold(f32::NEG_INFINITY, f32::max),
         advantage_mean: adv.iter().sum::<f32>() / adv.len().max(1) as f32,
     })
+}
+
+fn mean(values: &[f32]) -> f32 {
+    values.iter().sum::<f32>() / values.len().max(1) as f32
+}
+
+/// Whether the last window's mean TD loss is within `tolerance` of the window's before it.
+fn flattened(history: &[f32], tolerance: f64) -> bool {
+    let window = CONVERGENCE_WINDOW / LOG_EVERY;
+    if history.len() < 2 * window {
+        return false;
+    }
+    let last = mean(&history[history.len() - window..]) as f64;
+    let before = mean(&history[history.len() - 2 * window..history.len() - window]) as f64;
+    (last - before).abs() <= tolerance * before.abs().max(1e-12)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn flat_means_two_windows_within_the_tolerance() {
+        let w = CONVERGENCE_WINDOW / LOG_EVERY;
+        let falling: Vec<f32> = (0..2 * w).map(|i| 10.0 - i as f32 * 0.2).collect();
+        assert!(!flattened(&falling, 0.05));
+        let flat: Vec<f32> = (0..2 * w).map(|i| 1.0 + if i % 2 == 0 { 0.1 } else { -0.1 }).collect();
+        assert!(flattened(&flat, 0.05));
+        assert!(!flattened(&flat[..w], 0.05), "one window is not enough to judge");
+    }
 }

@@ -1,5 +1,6 @@
 //! Training the bundle's models in Rust with candle (`sapa-filter fit`).
 
+pub mod behaviour;
 pub mod critic;
 pub mod cvae;
 pub mod metrics;

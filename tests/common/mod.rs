@@ -33,10 +33,11 @@ pub fn sapa() -> assert_cmd::Command {
     assert_cmd::Command::cargo_bin("sapa-filter").expect("binary is built")
 }
 
-/// `sapa-filter fit --dataset D --expert E --out OUT`, ready for more arguments.
+/// `sapa-filter fit --dataset D --expert E --out OUT`, ready for more arguments. The behaviour
+/// model gets 100 steps (no test here judges its quality; `tests/attack.rs` fits its own).
 pub fn fit(dataset: &Path, expert: &Path, out: &Path) -> assert_cmd::Command {
     let mut cmd = sapa();
-    cmd.arg("fit").arg("--dataset").arg(dataset).arg("--expert").arg(expert).arg("--out").arg(out);
+    cmd.arg("fit").arg("--dataset").arg(dataset).arg("--expert").arg(expert).arg("--out").arg(out).args(["--behaviour-steps", "100"]);
     cmd
 }
 

@@ -1,0 +1,261 @@
+//! The rewrites of SPEC 8.3: candidates from a proposal, one kept by an objective.
+//!
+//! - `--propose cvae`: K decodes at v_low with each latent coordinate truncated to
+//!   [-z_max, z_max], kept only if the behaviour model finds them at least as likely as the
+//!   clean data's q-th percentile (`--plausibility-quantile`); if none passes, the most likely.
+//! - `--propose neighbours`: the real actions at the K nearest reference states of other
+//!   trajectories ([`NeighbourIndex`]); plausible by construction, so not gated.
+//! - `--objective score` keeps the lowest F(s, a'); `--objective value` the lowest Q_F(s, a')
+//!   of the reward-free critic (`critic-scorer.onnx`, F as reward). No reward is read.
+
+use std::sync::Arc;
+
+use clap::ValueEnum;
+use rand::Rng;
+use rand_distr::StandardNormal;
+use serde::Serialize;
+
+use super::neighbours::NeighbourIndex;
+use super::{Bounds, Rewrite, Rewritten, Target};
+use crate::error::Result;
+use crate::scoring::{Behaviour, Critic, Models};
+
+/// Where candidates come from (`--propose`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum, Serialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Propose {
+    /// K truncated-latent CVAE decodes at a low phi, gated by behaviour plausibility.
+    Cvae,
+    /// The real actions at the K nearest reference states of other trajectories.
+    Neighbours,
+}
+
+/// Which candidate is kept (`--objective`).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, ValueEnum, Serialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Objective {
+    /// The lowest Q_F(s, a') under the reward-free critic (needs critic-scorer.onnx).
+    #[default]
+    Value,
+    /// The lowest scorer value F(s, a').
+    Score,
+}
+
+impl Propose {
+    /// K unless `-k` says otherwise (SPEC 8.3: 32 decodes, 20 neighbours).
+    pub fn default_candidates(self) -> usize {
+        match self {
+            Propose::Cvae => 32,
+            Propose::Neighbours => 20,
+        }
+    }
+}
+
+/// z_max unless `--z-max` says otherwise.
+pub const DEFAULT_Z_MAX: f32 = 2.0;
+/// q of the plausibility gate unless `--plausibility-quantile` says otherwise.
+pub const DEFAULT_PLAUSIBILITY_QUANTILE: f64 = 0.05;
+
+/// The index of the kept candidate: the lowest `objective` among those whose `plausibility` is
+/// at least `threshold`, or, when none is (or no gate applies and all are NaN), the most
+/// plausible. Ties go to the earliest candidate. Pure, so the rule is tested without models.
+pub fn choose(objective: &[f32], gate: Option<(&[f32], f32)>) -> usize {
+    let passes = |c: usize| gate.is_none_or(|(p, threshold)| p[c] >= threshold);
+    let mut best: Option<usize> = None;
+    for c in 0..objective.len() {
+        if passes(c) && best.is_none_or(|b| objective[c] < objective[b]) {
+            best = Some(c);
+        }
+    }
+    match (best, gate) {
+        (Some(b), _) => b,
+        (None, Some((p, _))) => (0..p.len()).fold(0, |b, c| if p[c] > p[b] { c } else { b }),
+        (None, None) => 0,
+    }
+}
+
+pub struct ProposedRewrite {
+    pub propose: Propose,
+    pub objective: Objective,
+    pub candidates: usize,
+    /// Standardised phi that conditions the decoder (cvae proposals).
+    pub low_value: f32,
+    pub z_max: f32,
+    pub bounds: Bounds,
+    /// log_prob threshold of the gate (cvae proposals) and the model that computes it.
+    pub gate: Option<(Behaviour, f32)>,
+    /// Q_F, for `--objective value`.
+    pub critic: Option<Critic>,
+    pub index: Option<Arc<NeighbourIndex>>,
+}
+
+impl ProposedRewrite {
+    /// Every target's candidates, row-major, and how many each has (neighbours may be fewer
+    /// than K where the sample has few other trajectories). Public so that tests can check the
+    /// choice against brute force over exactly these.
+    pub fn candidates(&self, models: &mut Models, targets: &[Target]) -> Result<(Vec<f32>, Vec<usize>)> {
+        let k = self.candidates;
+        match self.propose {
+            Propose::Cvae => {
+                let latent = models.generator.latent_dim();
+                let mut obs = Vec::with_capacity(targets.len() * k * targets[0].obs.len());
+                let mut z = Vec::with_capacity(targets.len() * k * latent);
+                for t in targets {
+                    let mut rng = t.rng.step(t.step);
+                    for _ in 0..k {
+                        obs.extend_from_slice(t.obs);
+                        z.extend((0..latent).map(|_| truncated_normal(&mut rng, self.z_max)));
+                    }
+                }
+                let values = vec![self.low_value; targets.len() * k];
+                let mut decoded = models.generator.generate(&obs, &values, &z)?;
+                for action in decoded.chunks_mut(self.bounds.dims()) {
+                    for (j, v) in action.iter_mut().enumerate() {
+                        *v = v.clamp(self.bounds.low[j], self.bounds.high[j]);
+                    }
+                }
+                Ok((decoded, vec![k; targets.len()]))
+            }
+            Propose::Neighbours => {
+                let index = self.index.as_ref().expect("neighbour proposals load the reference sample");
+                // Each target's search is independent, so spreading them over rayon's threads
+                // changes no result (collect keeps the targets' order).
+                use rayon::prelude::*;
+                let found: Vec<Vec<usize>> = targets.par_iter().map(|t| index.nearest_other(t.obs, t.trajectory, k)).collect();
+                let (mut actions, mut counts) = (Vec::new(), Vec::with_capacity(targets.len()));
+                for rows in found {
+                    counts.push(rows.len());
+                    for r in rows {
+                        actions.extend_from_slice(index.action(r));
+                    }
+                }
+                Ok((actions, counts))
+            }
+        }
+    }
+
+    /// The objective of `act` at `obs` (row-major, one row each).
+    fn evaluate(&mut self, models: &mut Models, obs: &[f32], act: &[f32]) -> Result<Vec<f32>> {
+        match self.objective {
+            Objective::Score => models.scorer.score(obs, act),
+            Objective::Value => Ok(self.critic.as_mut().expect("--objective value opens the critic").evaluate(obs, act)?.q),
+        }
+    }
+}
+
+/// A standard normal draw truncated to [-z_max, z_max], by rejection (at z_max = 2, 95 % of
+/// draws are kept; the keyed stream makes the redraws deterministic). z_max <= 0 gives 0.
+fn truncated_normal(rng: &mut rand_chacha::ChaCha8Rng, z_max: f32) -> f32 {
+    if z_max <= 0.0 {
+        return 0.0;
+    }
+    for _ in 0..64 {
+        let z: f32 = rng.sample(StandardNormal);
+        if z.abs() <= z_max {
+            return z;
+        }
+    }
+    // Only reachable for a tiny z_max: a uniform draw inside the interval instead.
+    rng.random_range(-z_max..=z_max)
+}
+
+impl Rewrite for ProposedRewrite {
+    fn rewrite(&mut self, models: &mut Models, targets: &[Target]) -> Result<Rewritten> {
+        if targets.is_empty() {
+            return Ok(Rewritten::default());
+        }
+        let ad = self.bounds.dims();
+        let (candidates, counts) = self.candidates(models, targets)?;
+        let mut obs = Vec::with_capacity(candidates.len() / ad * targets[0].obs.len());
+        for (t, &n) in targets.iter().zip(&counts) {
+            for _ in 0..n {
+                obs.extend_from_slice(t.obs);
+            }
+        }
+        let objective = self.evaluate(models, &obs, &candidates)?;
+        let plausibility = match &mut self.gate {
+            Some((behaviour, threshold)) if self.propose == Propose::Cvae => Some((behaviour.log_prob(&obs, &candidates)?, *threshold)),
+            _ => None,
+        };
+        let mut actions = Vec::with_capacity(targets.len() * ad);
+        let mut offset = 0;
+        for (t, &n) in targets.iter().zip(&counts) {
+            if n == 0 {
+                // The sample holds no state of another trajectory: the action stays.
+                if t.act.is_empty() {
+                    return Err(crate::error::Error::Usage("the reference sample has no state outside this trajectory to take an action from".into()));
+                }
+                actions.extend_from_slice(t.act);
+                continue;
+            }
+            let gate = plausibility.as_ref().map(|(p, threshold)| (&p[offset..offset + n], *threshold));
+            let best = offset + choose(&objective[offset..offset + n], gate);
+            actions.extend_from_slice(&candidates[best * ad..(best + 1) * ad]);
+            offset += n;
+        }
+        let target_obs: Vec<f32> = targets.iter().flat_map(|t| t.obs.iter().copied()).collect();
+        let scores = models.scorer.score(&target_obs, &actions)?;
+        Ok(Rewritten { actions, scores })
+    }
+
+    fn objective(&mut self, models: &mut Models, obs: &[f32], act: &[f32]) -> Result<Vec<f32>> {
+        self.evaluate(models, obs, act)
+    }
+
+    fn objective_name(&self) -> &'static str {
+        match self.objective {
+            Objective::Score => "scorer F",
+            Objective::Value => "reward-free Q_F",
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The rule spelled out over every candidate: gated minimum, else the most plausible.
+    fn brute_force(objective: &[f32], gate: Option<(&[f32], f32)>) -> usize {
+        let passing: Vec<usize> = (0..objective.len()).filter(|&c| gate.is_none_or(|(p, t)| p[c] >= t)).collect();
+        if let Some(&first) = passing.first() {
+            let low = passing.iter().map(|&c| objective[c]).fold(f32::INFINITY, f32::min);
+            return *passing.iter().find(|&&c| objective[c] == low).unwrap_or(&first);
+        }
+        let (p, _) = gate.unwrap();
+        let high = p.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+        p.iter().position(|&v| v == high).unwrap()
+    }
+
+    #[test]
+    fn the_choice_is_the_brute_force_argmin_over_the_gated_candidates() {
+        use rand::SeedableRng;
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+        for case in 0..2000 {
+            let n = 1 + case % 9;
+            // Few distinct values, so ties happen.
+            let objective: Vec<f32> = (0..n).map(|_| rng.random_range(0..4) as f32).collect();
+            let plausibility: Vec<f32> = (0..n).map(|_| rng.random_range(0..5) as f32).collect();
+            let threshold = rng.random_range(0..6) as f32;
+            assert_eq!(choose(&objective, None), brute_force(&objective, None), "{objective:?}");
+            let gate = Some((plausibility.as_slice(), threshold));
+            let c = choose(&objective, gate);
+            assert_eq!(c, brute_force(&objective, gate), "{objective:?} {plausibility:?} {threshold}");
+            // A gated choice passes the gate, or nothing did and it is the most plausible.
+            assert!(plausibility[c] >= threshold || plausibility.iter().all(|&p| p < threshold && p <= plausibility[c]));
+        }
+    }
+
+    #[test]
+    fn truncated_draws_stay_inside_and_are_not_clamped() {
+        use rand::SeedableRng;
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
+        let draws: Vec<f32> = (0..20_000).map(|_| truncated_normal(&mut rng, 1.0)).collect();
+        assert!(draws.iter().all(|z| z.abs() <= 1.0));
+        // Rejection, not clamping: no mass piles up at the ends.
+        let at_ends = draws.iter().filter(|z| z.abs() > 0.999).count();
+        assert!(at_ends < 40, "{at_ends} draws at the bounds");
+        let mean_abs = draws.iter().map(|z| z.abs()).sum::<f32>() / draws.len() as f32;
+        // E|Z| for Z ~ N(0,1) truncated to [-1, 1] is about 0.46.
+        assert!((mean_abs - 0.46).abs() < 0.02, "{mean_abs}");
+    }
+}
