@@ -133,6 +133,20 @@ fn check_signature(session: &Session, path: &Path, inputs: &[(&str, usize)], out
     check("output", session.outputs(), outputs)
 }
 
+/// Runs an `(obs, act) -> [N, 1]` model over row-major inputs and returns its output `name`.
+fn one_output(lanes: &mut Lanes, (od, ad): (usize, usize), obs: &[f32], act: &[f32], name: &str) -> Result<Vec<f32>> {
+    let rows = obs.len() / od;
+    debug_assert_eq!(act.len(), rows * ad);
+    let chunks = lanes.map_chunks(rows, |session, start, n| {
+        let outputs = session.run(ort::inputs![
+            "obs" => TensorRef::from_array_view(([n, od], &obs[start * od..(start + n) * od]))?,
+            "act" => TensorRef::from_array_view(([n, ad], &act[start * ad..(start + n) * ad]))?,
+        ])?;
+        Ok(outputs[name].try_extract_tensor::<f32>()?.1.to_vec())
+    })?;
+    Ok(chunks.concat())
+}
+
 /// The scorer F: `(obs, act) -> score` in (0, 1).
 pub struct Scorer {
     lanes: Lanes,
@@ -149,17 +163,7 @@ impl Scorer {
 
     /// Scores `rows` pairs; `obs` and `act` are row-major.
     pub fn score(&mut self, obs: &[f32], act: &[f32]) -> Result<Vec<f32>> {
-        let (od, ad) = (self.obs_dim, self.act_dim);
-        let rows = obs.len() / od;
-        debug_assert_eq!(act.len(), rows * ad);
-        let chunks = self.lanes.map_chunks(rows, |session, start, n| {
-            let outputs = session.run(ort::inputs![
-                "obs" => TensorRef::from_array_view(([n, od], &obs[start * od..(start + n) * od]))?,
-                "act" => TensorRef::from_array_view(([n, ad], &act[start * ad..(start + n) * ad]))?,
-            ])?;
-            Ok(outputs["score"].try_extract_tensor::<f32>()?.1.to_vec())
-        })?;
-        Ok(chunks.concat())
+        one_output(&mut self.lanes, (self.obs_dim, self.act_dim), obs, act, "score")
     }
 }
 
@@ -254,16 +258,7 @@ impl Behaviour {
     }
 
     pub fn log_prob(&mut self, obs: &[f32], act: &[f32]) -> Result<Vec<f32>> {
-        let rows = obs.len() / self.obs_dim;
-        let (od, ad) = (self.obs_dim, self.act_dim);
-        let chunks = self.lanes.map_chunks(rows, |session, start, n| {
-            let outputs = session.run(ort::inputs![
-                "obs" => TensorRef::from_array_view(([n, od], &obs[start * od..(start + n) * od]))?,
-                "act" => TensorRef::from_array_view(([n, ad], &act[start * ad..(start + n) * ad]))?,
-            ])?;
-            Ok(outputs["log_prob"].try_extract_tensor::<f32>()?.1.to_vec())
-        })?;
-        Ok(chunks.concat())
+        one_output(&mut self.lanes, (self.obs_dim, self.act_dim), obs, act, "log_prob")
     }
 }
 
