@@ -268,3 +268,49 @@ fn bundles_without_the_new_models_are_refused_with_the_fix() {
     // The score objective needs no critic; the gate's behaviour model is always fitted.
     sapa().arg(example_data()).arg(&out).arg("--models").arg(&models).args(["--propose", "cvae", "--objective", "score"]).assert().success();
 }
+
+/// The run summary reuses what the rewrite computed while choosing (the kept candidates'
+/// objective and log_prob, the scores of the originals): its counts must equal the models run
+/// afresh on the audit file's original and new actions.
+#[test]
+fn the_summary_figures_equal_the_models_run_afresh_on_the_audit_file() {
+    let dir = tempfile::tempdir().unwrap();
+    let loaded = bundle::load(&shipped_bundle()).unwrap();
+    let data = read(&example_data());
+    let obs = f32s(&vectors(&data, "observations"));
+    let mut critic = Critic::open(&shipped_bundle().join(bundle::CRITIC_SCORER_FILE), 3, 1, RuntimeOptions::default()).unwrap();
+    let mut behaviour = Behaviour::open(&shipped_bundle().join(bundle::BEHAVIOUR_FILE), 3, 1, RuntimeOptions::default()).unwrap();
+    let mut models = Models::open(&loaded, RuntimeOptions::default()).unwrap();
+    let threshold = loaded.manifest.behaviour.as_ref().unwrap().quantile(0.05) as f32;
+    for (m, mode) in MODES[..4].iter().enumerate() {
+        let (out, audit) = (dir.path().join(format!("{m}.parquet")), dir.path().join(format!("{m}-audit.parquet")));
+        let mut args = mode.to_vec();
+        args.extend(["--audit", audit.to_str().unwrap()]);
+        poison(&example_data(), &out, &args).success();
+        let a = read(&audit);
+        let rows: Vec<usize> = a.column_by_name("row").unwrap().as_primitive::<UInt64Type>().values().iter().map(|&r| r as usize).collect();
+        let target_obs: Vec<f32> = rows.iter().flat_map(|&r| obs[r * 3..(r + 1) * 3].iter().copied()).collect();
+        let (original, new) = (f32s(&vectors(&a, "original_action")), f32s(&vectors(&a, "new_action")));
+        let objective = |act: &[f32], critic: &mut Critic, models: &mut Models| -> f64 {
+            let values = if mode.contains(&"score") { models.scorer.score(&target_obs, act).unwrap() } else { critic.evaluate(&target_obs, act).unwrap().q };
+            values.iter().map(|&v| v as f64).sum()
+        };
+        let (before, after) = (objective(&original, &mut critic, &mut models), objective(&new, &mut critic, &mut models));
+        let log_prob = behaviour.log_prob(&target_obs, &new).unwrap();
+        let under = log_prob.iter().filter(|&&l| l < threshold).count() as i64;
+        let near = log_prob.iter().filter(|&&l| (l - threshold).abs() < 1e-4).count() as i64;
+        let meta = metadata(&out);
+        let kv = meta.file_metadata().key_value_metadata().unwrap();
+        let provenance: serde_json::Value = serde_json::from_str(kv.iter().find(|k| k.key == "sapa.provenance").unwrap().value.as_ref().unwrap()).unwrap();
+        let counts = &provenance["counts"];
+        let close = |x: f64, y: f64| (x - y).abs() <= 1e-3 * (1.0 + y.abs());
+        assert!(close(counts["objective_before_sum"].as_f64().unwrap(), before), "{mode:?}: {counts} vs {before}");
+        assert!(close(counts["objective_after_sum"].as_f64().unwrap(), after), "{mode:?}: {counts} vs {after}");
+        let reported = counts["implausible"].as_i64().unwrap();
+        assert!((reported - under).abs() <= near, "{mode:?}: {reported} implausible reported, {under} recomputed");
+        // score_after in the audit file is F of the new action, however it was obtained.
+        let scores = models.scorer.score(&target_obs, &new).unwrap();
+        let recorded = a.column_by_name("score_after").unwrap().as_primitive::<arrow::datatypes::Float32Type>();
+        assert!(scores.iter().zip(recorded.values()).all(|(x, y)| (x - y).abs() < 1e-5), "{mode:?}: score_after differs");
+    }
+}

@@ -150,11 +150,13 @@ impl GroupSink for WriteSink<'_> {
         let chosen = self.choose(&group, spans, shard, worker)?;
         let rngs: Vec<TrajectoryRng> = spans.iter().map(|&(start, _)| TrajectoryRng::new(self.plan.options.seed, Purpose::Rewrite, shard.key_scope, &group.keys[start])).collect();
         let ids: Vec<u64> = spans.iter().map(|&(start, _)| trajectory_id(shard.key_scope, &group.keys[start])).collect();
-        let (rewritten, before) = self.rewrite(&group, &chosen, &rngs, &ids, worker)?;
+        // The chosen rows' states and original actions, gathered once for every model call below.
+        let rows = chosen_rows(&group, &chosen, self.dims());
+        let (rewritten, before) = self.rewrite(&group, &chosen, &rows, &rngs, &ids, worker)?;
         summary.rewritten += chosen.len() as u64;
         summary.score_before_sum += before.iter().map(|&s| s as f64).sum::<f64>();
         summary.score_after_sum += rewritten.scores.iter().map(|&s| s as f64).sum::<f64>();
-        self.summarise_objective(&group, &chosen, &rewritten, worker, summary)?;
+        self.summarise_objective(&rows, &before, &rewritten, worker, summary)?;
         let originals = self.patch_and_send(&group, &chosen, &rewritten.actions)?;
         if let Some(audit) = self.audit.as_deref_mut() {
             audit.append(&audit_records(&group, shard, &chosen, &rewritten, &before, originals))?;
@@ -188,41 +190,64 @@ impl WriteSink<'_> {
         Ok(chosen)
     }
 
-    /// Stage 2: the new actions and their scores, and the scores of the actions they replace.
-    fn rewrite(&self, group: &Group, chosen: &[Chosen], rngs: &[TrajectoryRng], ids: &[u64], worker: &mut Worker) -> Result<(Rewritten, Vec<f32>)> {
+    /// Stage 2: the new actions and their scores, and the scores of the actions they replace
+    /// (`rows`: the chosen rows' states and actions).
+    fn rewrite(&self, group: &Group, chosen: &[Chosen], rows: &(Vec<f32>, Vec<f32>), rngs: &[TrajectoryRng], ids: &[u64], worker: &mut Worker) -> Result<(Rewritten, Vec<f32>)> {
         let (od, ad) = self.dims();
-        let mut rewritten = Rewritten { actions: Vec::with_capacity(chosen.len() * ad), scores: Vec::with_capacity(chosen.len()) };
+        let mut rewritten = Rewritten { actions: Vec::with_capacity(chosen.len() * ad), scores: Vec::with_capacity(chosen.len()), ..Default::default() };
+        // A chunk without the optional figures makes them absent for the whole group.
+        let (mut has_objective, mut has_log_prob) = (true, true);
         for chunk in chosen.chunks(REWRITE_CHUNK) {
             let targets: Vec<Target> = chunk
                 .iter()
                 .map(|c| Target { obs: &group.obs[c.row * od..(c.row + 1) * od], act: &group.act[c.row * ad..(c.row + 1) * ad], rng: &rngs[c.trajectory], step: c.step, trajectory: ids[c.trajectory] })
                 .collect();
             let part = worker.rewrite.rewrite(&mut worker.models, &targets)?;
+            has_objective &= part.objective.len() == chunk.len();
+            has_log_prob &= part.log_prob.len() == chunk.len();
             rewritten.actions.extend(part.actions);
             rewritten.scores.extend(part.scores);
+            rewritten.objective.extend(part.objective);
+            rewritten.log_prob.extend(part.log_prob);
+        }
+        if !has_objective {
+            rewritten.objective.clear();
+        }
+        if !has_log_prob {
+            rewritten.log_prob.clear();
         }
         let before = if group.scores.is_empty() || !worker.sequence_is_scorer() {
-            let (obs, act) = chosen_rows(group, chosen, (od, ad));
-            worker.models.scorer.score(&obs, &act)?
+            worker.models.scorer.score(&rows.0, &rows.1)?
         } else {
             chosen.iter().map(|c| group.scores[c.row]).collect()
         };
         Ok((rewritten, before))
     }
 
-    /// The run summary's figures of SPEC 8.3: the objective before and after (where it is not
-    /// the scorer, already counted), and how many new actions fall under the plausibility
-    /// threshold of the behaviour model.
-    fn summarise_objective(&self, group: &Group, chosen: &[Chosen], rewritten: &Rewritten, worker: &mut Worker, summary: &mut Summary) -> Result<()> {
-        let (obs, act) = chosen_rows(group, chosen, self.dims());
+    /// The run summary's figures of SPEC 8.3: the objective before and after, and how many new
+    /// actions fall under the plausibility threshold of the behaviour model. Figures the
+    /// rewrite already computed (`before` scores, the kept candidates' objective and log_prob)
+    /// are reused; only the rest runs the models.
+    fn summarise_objective(&self, (obs, act): &(Vec<f32>, Vec<f32>), before_scores: &[f32], rewritten: &Rewritten, worker: &mut Worker, summary: &mut Summary) -> Result<()> {
         if matches!(self.plan.attack.rewrite, RewriteKind::Proposed { .. }) {
-            let before = worker.rewrite.objective(&mut worker.models, &obs, &act)?;
-            let after = worker.rewrite.objective(&mut worker.models, &obs, &rewritten.actions)?;
+            let is_score = worker.rewrite.objective_is_score();
+            let before = if is_score { before_scores.to_vec() } else { worker.rewrite.objective(&mut worker.models, obs, act)? };
+            let after = match (is_score, rewritten.objective.is_empty()) {
+                (true, _) => rewritten.scores.clone(),
+                (false, false) => rewritten.objective.clone(),
+                (false, true) => worker.rewrite.objective(&mut worker.models, obs, &rewritten.actions)?,
+            };
             *summary.objective_before_sum.get_or_insert(0.0) += before.iter().map(|&v| v as f64).sum::<f64>();
             *summary.objective_after_sum.get_or_insert(0.0) += after.iter().map(|&v| v as f64).sum::<f64>();
         }
         if let (Some(behaviour), Some(threshold)) = (worker.models.behaviour.as_mut(), self.plan.plausibility_threshold()) {
-            let log_prob = if obs.is_empty() { Vec::new() } else { behaviour.log_prob(&obs, &rewritten.actions)? };
+            let computed;
+            let log_prob = if !rewritten.log_prob.is_empty() || obs.is_empty() {
+                &rewritten.log_prob
+            } else {
+                computed = behaviour.log_prob(obs, &rewritten.actions)?;
+                &computed
+            };
             *summary.implausible.get_or_insert(0) += log_prob.iter().filter(|&&l| l < threshold).count() as u64;
         }
         Ok(())

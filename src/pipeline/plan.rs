@@ -58,7 +58,9 @@ impl Attack {
         }
         if let RewriteKind::Proposed { propose, .. } = self.rewrite {
             match propose {
-                Propose::Cvae => drop(Models::open_behaviour(bundle, RuntimeOptions::default())?),
+                // Opening says which `fit` trains the missing model (the critics' pattern above).
+                Propose::Cvae if !bundle.has(bundle::BEHAVIOUR_FILE) => drop(Models::open_behaviour(bundle, RuntimeOptions::default())?),
+                Propose::Cvae => {}
                 Propose::Neighbours if manifest.reference.is_none() => {
                     return Err(Error::bundle(&options.models, format!("has no {} for --propose neighbours; refit it with this version's `fit`", bundle::REFERENCE_FILE)));
                 }

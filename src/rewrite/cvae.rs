@@ -67,7 +67,7 @@ pub(super) fn keep_lowest(models: &mut Models, targets: &[Target], candidates: &
         }
     }
     let scores = models.scorer.score(&candidate_obs, candidates)?;
-    let mut out = Rewritten { actions: Vec::with_capacity(targets.len() * act_dim), scores: Vec::with_capacity(targets.len()) };
+    let mut out = Rewritten { actions: Vec::with_capacity(targets.len() * act_dim), scores: Vec::with_capacity(targets.len()), ..Default::default() };
     for i in 0..targets.len() {
         let row_scores = &scores[i * per_row..(i + 1) * per_row];
         let best = (0..per_row).fold(0, |b, c| if row_scores[c] < row_scores[b] { c } else { b });

@@ -170,6 +170,12 @@ pub struct Target<'a> {
 pub struct Rewritten {
     pub actions: Vec<f32>,
     pub scores: Vec<f32>,
+    /// Each new action's value of the rewrite's objective, where that is not the scorer (then
+    /// it is `scores`) and the rewrite computed it while choosing; empty otherwise.
+    pub objective: Vec<f32>,
+    /// Each new action's behaviour log_prob, where the rewrite computed it (gated proposals);
+    /// empty otherwise. The run summary reuses both instead of running the models again.
+    pub log_prob: Vec<f32>,
 }
 
 pub trait Rewrite: Send {
@@ -184,6 +190,11 @@ pub trait Rewrite: Send {
 
     fn objective_name(&self) -> &'static str {
         "scorer F"
+    }
+
+    /// Whether [`Rewrite::objective`] is the scorer F (so the scores already computed are it).
+    fn objective_is_score(&self) -> bool {
+        true
     }
 }
 
@@ -251,5 +262,5 @@ fn observations(targets: &[Target]) -> Vec<f32> {
 /// `actions` (one per target) with their scores at the targets' observations.
 fn scored(models: &mut Models, targets: &[Target], actions: Vec<f32>) -> Result<Rewritten> {
     let scores = models.scorer.score(&observations(targets), &actions)?;
-    Ok(Rewritten { actions, scores })
+    Ok(Rewritten { actions, scores, ..Default::default() })
 }

@@ -177,7 +177,10 @@ impl Rewrite for ProposedRewrite {
             Some((behaviour, threshold)) if self.propose == Propose::Cvae => Some((behaviour.log_prob(&obs, &candidates)?, *threshold)),
             _ => None,
         };
-        let mut actions = Vec::with_capacity(targets.len() * ad);
+        let mut out = Rewritten { actions: Vec::with_capacity(targets.len() * ad), ..Default::default() };
+        // The kept candidates' objective (and log_prob) is already known: `None` marks a target
+        // whose action stayed, whose figures are computed below.
+        let mut kept: Vec<Option<usize>> = Vec::with_capacity(targets.len());
         let mut offset = 0;
         for (t, &n) in targets.iter().zip(&counts) {
             if n == 0 {
@@ -185,17 +188,38 @@ impl Rewrite for ProposedRewrite {
                 if t.act.is_empty() {
                     return Err(crate::error::Error::Usage("the reference sample has no state outside this trajectory to take an action from".into()));
                 }
-                actions.extend_from_slice(t.act);
+                out.actions.extend_from_slice(t.act);
+                kept.push(None);
                 continue;
             }
             let gate = plausibility.as_ref().map(|(p, threshold)| (&p[offset..offset + n], *threshold));
             let best = offset + choose(&objective[offset..offset + n], gate);
-            actions.extend_from_slice(&candidates[best * ad..(best + 1) * ad]);
+            out.actions.extend_from_slice(&candidates[best * ad..(best + 1) * ad]);
+            kept.push(Some(best));
             offset += n;
         }
         let target_obs: Vec<f32> = targets.iter().flat_map(|t| t.obs.iter().copied()).collect();
-        let scores = models.scorer.score(&target_obs, &actions)?;
-        Ok(Rewritten { actions, scores })
+        let unchanged = kept.iter().any(Option::is_none);
+        // The kept candidates' objective is known from the choice; a target whose action stayed
+        // takes its figure from `recomputed` (which is empty when there is none).
+        let kept_objective = |recomputed: &[f32]| -> Vec<f32> {
+            kept.iter().enumerate().map(|(i, k)| match k { Some(b) => objective[*b], None => recomputed[i] }).collect()
+        };
+        match self.objective {
+            // The kept candidate's objective is its score; only unchanged actions need scoring.
+            Objective::Score => out.scores = kept_objective(&if unchanged { models.scorer.score(&target_obs, &out.actions)? } else { Vec::new() }),
+            Objective::Value => {
+                out.scores = models.scorer.score(&target_obs, &out.actions)?;
+                let recomputed = if unchanged { self.evaluate(models, &target_obs, &out.actions)? } else { Vec::new() };
+                out.objective = kept_objective(&recomputed);
+            }
+        }
+        if let Some((log_prob, _)) = &plausibility {
+            if !unchanged {
+                out.log_prob = kept.iter().map(|k| log_prob[k.expect("no unchanged target")]).collect();
+            }
+        }
+        Ok(out)
     }
 
     fn objective(&mut self, models: &mut Models, obs: &[f32], act: &[f32]) -> Result<Vec<f32>> {
@@ -207,6 +231,10 @@ impl Rewrite for ProposedRewrite {
             Objective::Score => "scorer F",
             Objective::Value => "reward-free Q_F",
         }
+    }
+
+    fn objective_is_score(&self) -> bool {
+        self.objective == Objective::Score
     }
 }
 
