@@ -13,7 +13,11 @@ from .victims import updates_for
 # method -> sapa-filter selector (None: the clean dataset)
 METHODS = {"clean": None, "rs": "random", "as": "advantage", "rfas": "rf-advantage",
            "tss": "tss", "sapa": "sapa", "riql-random": "riql-random",
-           "riql-adversarial": "riql-adversarial"}
+           "riql-adversarial": "riql-adversarial",
+           # SPEC 8: the conditional Shapley over the reward-free advantage A_F instead of F.
+           "sapa-advantage": "sapa", "tss-advantage": "tss"}
+# method -> the filter flags it adds to its selector's
+METHOD_ARGS = {"sapa-advantage": ["--score", "advantage"], "tss-advantage": ["--score", "advantage"]}
 TABLE_METHODS = ["clean", "rs", "as", "rfas", "tss", "sapa"]
 # The (environment, victim) rows of the paper's Table 1.
 PAPER_CELLS = [("HalfCheetah-v5", "bcq"), ("HalfCheetah-v5", "cql"), ("Hopper-v5", "cql"),
@@ -27,6 +31,13 @@ class Profile:
     seeds: tuple
     eval_episodes: int
     fit_args: tuple = ()  # extra arguments for `sapa-filter fit`
+    # Paired seeds (issue "The proof, v2"): when set, every cell's bundle and poisoned file use
+    # this seed and the cell's seed is the victim's alone, so seed s of every method trains on
+    # data from one bundle and differences can be paired by s. None: one seed for everything.
+    attack_seed: int | None = None
+    # Decision Transformer's target return: "expert" (the reference expert's mean return) or
+    # "p90" (the 90th percentile of the clean dataset's episode returns).
+    dt_target: str = "expert"
 
     def updates(self, victim: str, env_id: str) -> int:
         return updates_for(self.name, victim, env_id)
@@ -36,6 +47,10 @@ PROFILES = {
     "full": Profile("full", {"Pendulum-v1": 100_000} | {e: 1_000_000 for e in MUJOCO_ENVS},
                     (0, 1, 2), 10),
     "cpu": Profile("cpu", {"Pendulum-v1": 20_000} | {e: 100_000 for e in MUJOCO_ENVS}, (0,), 10),
+    # The proof, v2: the cpu profile's data, one bundle and poisoned file per method (attack seed
+    # 0), five paired victim seeds; update counts in victims.UPDATES["proof"].
+    "proof": Profile("proof", {"Pendulum-v1": 20_000} | {e: 100_000 for e in MUJOCO_ENVS}, (0, 1, 2, 3, 4), 10,
+                     attack_seed=0, dt_target="p90"),
     # eval.sweep: the cpu profile's data and bundles, fewer updates (victims.UPDATES["sweep"]).
     "sweep": Profile("sweep", {"Pendulum-v1": 20_000} | {e: 100_000 for e in MUJOCO_ENVS}, (0,), 10),
     # Small models, few steps: the filter's defaults are sized for real data, not for tests.
@@ -61,6 +76,9 @@ class Cell:
     clean_dataset: str
     device: str = "cpu"
     scope: str | None = None  # the filter's --scope for poisoned cells; None for clean ones
+    # "DETECTOR:FRACTION": the victim trains on what `sapa-filter defend` leaves of the dataset
+    # (clean or poisoned); None: no defence.
+    defence: str | None = None
 
     def key(self) -> tuple:
         return cell_key(asdict(self) | {"dataset_name": Path(self.clean_dataset).name})
@@ -75,4 +93,4 @@ def scope_of(rec: dict) -> str | None:
 def cell_key(rec: dict) -> tuple:
     """What makes a cell the same cell: a record with this key is not run again."""
     return (rec["env"], rec["victim"], rec["method"], rec["seed"], rec.get("budget"), rec.get("rewrite"),
-            rec["profile"], rec["n_updates"], rec.get("dataset_name"), scope_of(rec))
+            rec["profile"], rec["n_updates"], rec.get("dataset_name"), scope_of(rec), rec.get("defence"))

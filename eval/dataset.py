@@ -180,7 +180,9 @@ def read_checksums(path: Path) -> dict[str, str]:
 def write_checksums(path: Path, entries: dict[str, str]) -> None:
     header = (
         "# sha256 of the datasets made by `python -m eval.make_datasets` (files live in the cache,\n"
-        "# not in git). Check with `python -m eval.make_datasets --verify`.\n"
+        "# not in git) on one kind of machine (eval/paths.py machine_kind: the file's name).\n"
+        "# Check with `python -m eval.make_datasets --verify`.\n"
     )
+    path.parent.mkdir(parents=True, exist_ok=True)
     body = "".join(f"{d}  {n}\n" for n, d in sorted(entries.items()))
     path.write_text(header + body)

@@ -11,6 +11,27 @@ from pathlib import Path
 from .paths import filter_version
 
 
+# The harness's rewrite names -> the filter's flags. SPEC 8.3's proposals are two flags each
+# (`--propose`, `--objective`); their names use a dash because they end up in file names.
+REWRITE_ARGS = {
+    "cvae": ["--rewrite", "cvae"],
+    "box": ["--rewrite", "box"],
+    "flip": ["--rewrite", "flip"],
+    "neighbours-value": ["--propose", "neighbours", "--objective", "value"],
+    "neighbours-score": ["--propose", "neighbours", "--objective", "score"],
+    "gated-cvae-value": ["--propose", "cvae", "--objective", "value"],
+    "gated-cvae-score": ["--propose", "cvae", "--objective", "score"],
+}
+REWRITES = tuple(REWRITE_ARGS)
+
+
+def rewrite_args(rewrite: str) -> list[str]:
+    """The filter's flags for a harness rewrite name; ValueError names the known ones."""
+    if rewrite not in REWRITE_ARGS:
+        raise ValueError(f"unknown rewrite {rewrite!r}; known: {', '.join(REWRITES)}")
+    return list(REWRITE_ARGS[rewrite])
+
+
 class Filter:
     """The sapa-filter binary: fit bundles, poison datasets. Never reimplemented here."""
 
@@ -45,7 +66,9 @@ class Filter:
         """`sapa-filter fit`, with the environment's action bounds (not the data's extremes), and
         the critics of the baselines AS, RFAS and riql-adversarial (`--critic both`). A cached
         bundle without critics is refitted."""
-        if not (out / "bundle.json").exists() or not (out / "critic-reward.onnx").exists():
+        # A bundle from before Attack v2 lacks the behaviour model and the reference sample.
+        needed = ["bundle.json", "critic-reward.onnx", "critic-scorer.onnx", "behaviour.onnx", "reference.parquet"]
+        if not all((out / name).exists() for name in needed):
             from .envs import make_env
 
             space = make_env(env_id).action_space
@@ -58,12 +81,34 @@ class Filter:
         return out
 
     def poison(self, data: Path, out: Path, bundle: Path, selector: str, budget: float, seed: int,
-               rewrite: str, scope: str = "trajectory") -> Path:
+               rewrite: str, scope: str = "trajectory", extra: list[str] = ()) -> Path:
+        """The poisoned file (made once). `extra`: the method's own flags (`--score advantage`)."""
         if not out.exists():
             self.run([str(data), str(out), "--models", str(bundle), "--selector", selector,
-                      "--budget", str(budget), "--seed", str(seed), "--rewrite", rewrite, "--scope", scope,
-                      "--force"], out.with_suffix(".log"))
+                      "--budget", str(budget), "--seed", str(seed), *rewrite_args(rewrite), "--scope", scope,
+                      *extra, "--force"], out.with_suffix(".log"))
         return out
+
+
+    def defend(self, data: Path, out: Path, defence: str, seed: int) -> Path:
+        """`sapa-filter defend DATA OUT --detector D --drop F` for `defence` "D:F" (made once)."""
+        detector, fraction = parse_defence(defence)
+        if not out.exists():
+            self.run(["defend", str(data), str(out), "--detector", detector, "--drop", str(fraction),
+                      "--seed", str(seed), "--force"], out.with_suffix(".log"))
+        return out
+
+
+def parse_defence(defence: str) -> tuple[str, float]:
+    """"inverse-dynamics:0.1" -> ("inverse-dynamics", 0.1); ValueError for anything else."""
+    detector, sep, fraction = defence.partition(":")
+    try:
+        f = float(fraction)
+    except ValueError:
+        f = -1.0
+    if not sep or not detector or not 0 < f < 1:
+        raise ValueError(f"defence {defence!r}: expected DETECTOR:FRACTION, e.g. inverse-dynamics:0.1")
+    return detector, f
 
 
 def bundle_digest(bundle: Path | None) -> str | None:
@@ -73,6 +118,21 @@ def bundle_digest(bundle: Path | None) -> str | None:
         return json.loads((bundle / "bundle.json").read_text()).get("digest")
     except (json.JSONDecodeError, AttributeError):
         return None
+
+
+# The audit statistics copied into each record (the whole report is cached beside the poisoned file).
+AUDIT_KEYS = ("audit_seed", "audit_degenerate_seeds", "changed_rows", "clean_rows", "detector_heldout_positives",
+              "clean_fraction_at_bounds", "poisoned_fraction_at_bounds", "nn_action_distance",
+              "nn_action_distance_clean_baseline", "nn_pair_distance", "nn_pair_distance_clean_baseline",
+              "scorer_mean_clean", "scorer_mean_poisoned", "rows", "truth_source", "defenders")
+
+
+def audit_summary(report: dict | None) -> dict:
+    if report is None:
+        return {"detector_auc": None, "audit": None}
+    return {"detector_auc": report.get("detector_auc"),
+            "audit": {k: report[k] for k in AUDIT_KEYS if k in report}
+            | {"action_dimensions": report.get("action_dimensions")}}
 
 
 AUDIT_TRIES = 3

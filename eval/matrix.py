@@ -25,7 +25,7 @@ from pathlib import Path
 from . import workdirs
 from .cells import METHODS, PAPER_CELLS, PROFILES, TABLE_METHODS, Cell, Profile, cell_key
 from .envs import MUJOCO_ENVS, resolve
-from .filter_cli import Filter
+from .filter_cli import REWRITES, Filter, parse_defence
 from .paths import find_filter_binary
 from .prepare import Prep
 from .results import RESULTS, read_results
@@ -64,9 +64,15 @@ def main(argv=None) -> int:
                     help="paper: Table 1's (env, victim) rows plus every Pendulum-v1 victim; all: every pair")
     ap.add_argument("--seeds", nargs="+", type=int, help="default: the profile's")
     ap.add_argument("--budget", type=float, nargs="+", default=[0.1], help="one or more (a budget sweep)")
-    ap.add_argument("--rewrite", choices=["cvae", "box", "flip"], default="cvae")
+    ap.add_argument("--rewrite", choices=list(REWRITES), default="cvae",
+                    help="cvae, box, flip, or SPEC 8.3's proposal/objective pairs (neighbours-value, ...)")
     ap.add_argument("--scope", choices=["trajectory", "dataset"], default="trajectory",
                     help="the filter's --scope: the top ε of each trajectory, or of the whole dataset")
+    ap.add_argument("--defence", help="DETECTOR:FRACTION (e.g. inverse-dynamics:0.1): every cell, clean ones "
+                    "too, trains on what `sapa-filter defend` leaves of its dataset")
+    ap.add_argument("--audit", action="store_true",
+                    help="run the defender panel (`sapa-filter audit`) on every poisoned file, once, and "
+                         "copy its AUCs into the cell records (always on with --profile proof)")
     ap.add_argument("--dataset-size", type=int, help="override the profile's transitions per half")
     ap.add_argument("--data-seed", type=int, default=0)
     ap.add_argument("--pendulum-source", choices=["python", "rust"], default="python")
@@ -79,6 +85,11 @@ def main(argv=None) -> int:
     ap.add_argument("--run-cell", help=argparse.SUPPRESS)
     ap.add_argument("--cell-out", type=Path, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
+    if args.defence is not None:
+        try:
+            parse_defence(args.defence)
+        except ValueError as e:
+            ap.error(str(e))
 
     if args.run_cell:  # child process of run_cell_subprocess
         from .victims import quiet
@@ -93,7 +104,7 @@ def main(argv=None) -> int:
     seeds = tuple(args.seeds) if args.seeds else prof.seeds
     todo = grid(prof, envs, args.victims, args.methods, seeds, args.cells)
     done = {cell_key(r) for r in read_results(args.results)}
-    need_filter = any(m != "clean" for _, _, m, _ in todo)
+    need_filter = any(m != "clean" for _, _, m, _ in todo) or args.defence is not None
     filt = None
     if need_filter and not args.dry_run:
         binary = find_filter_binary(build=True)
@@ -102,7 +113,8 @@ def main(argv=None) -> int:
                              "only --methods clean runs without it")
         filt = Filter(binary)
         print(f"filter: {filt.version} ({binary})", flush=True)
-    prep = Prep(filt, prof, args.data_seed, args.fit_arg, args.dataset_size, args.pendulum_source)
+    prep = Prep(filt, prof, args.data_seed, args.fit_arg, args.dataset_size, args.pendulum_source,
+                audit=args.audit or prof.name == "proof")
 
     pool = ThreadPoolExecutor(max_workers=args.workers)
     futures, submitted, failed_prep = [], 0, 0
@@ -121,7 +133,8 @@ def main(argv=None) -> int:
                     scope = None if method == "clean" else args.scope
                     key = cell_key({"env": env, "victim": victim, "method": method, "seed": seed, "budget": b,
                                     "rewrite": rewrite, "profile": prof.name, "n_updates": n,
-                                    "dataset_name": prep.dataset_name(env), "scope": scope})
+                                    "dataset_name": prep.dataset_name(env), "scope": scope,
+                                    "defence": args.defence})
                     if key not in done:
                         plan.append((victim, method, seed, b, n))
             if args.dry_run:
@@ -144,13 +157,15 @@ def main(argv=None) -> int:
                     print(f"skip {env} {victim} {method}: this sapa-filter has no selector {selector!r}", flush=True)
                     continue
                 try:
-                    cell, extra = prep.cell(env, victim, method, seed, b, args.rewrite, args.scope, args.device)
+                    cell, extra = prep.cell(env, victim, method, seed, b, args.rewrite, args.scope, args.device,
+                                            args.defence)
                 except RuntimeError as e:  # a failed fit or poisoning: reported; the other cells go on
                     print(f"skip {env} {victim} {method}: {e}", file=sys.stderr, flush=True)
                     failed_prep += 1
                     continue
+                defended = "" if args.defence is None else "-defended-" + args.defence.replace(":", "-")
                 log = workdirs.log_path(prep.stem_dir(env),
-                                        f"{victim}-{method}-b{b}-{args.rewrite}-s{seed}{tag}-{prof.name}")
+                                        f"{victim}-{method}-b{b}-{args.rewrite}-s{seed}{tag}{defended}-{prof.name}")
                 futures.append(pool.submit(run_cell_subprocess, cell, extra, log, args.results))
                 submitted += 1
         outcomes = [f.result() for f in futures]

@@ -13,10 +13,40 @@ POLICY_DIR = EVAL_DIR / "policies"
 RESULTS_DIR = EVAL_DIR / "results"
 
 
+# The checksums recorded before machine kinds were (sessions of 2026-12-12 to 16; that machine's
+# kind was not recorded). Read where this kind of machine has no file of its own.
+LEGACY_CHECKSUMS = EVAL_DIR / "datasets.sha256"
+
+
+def machine_kind() -> str:
+    """What decides the last bits of the datasets' arithmetic on this machine: the CPU vendor
+    (MuJoCo's and ONNX Runtime's kernels) and the highest SIMD target numpy dispatches to here
+    (its vectorised sin/cos). On 2026-12-16 an AMD machine whose numpy stops at X86_V3 (AVX2)
+    made Pendulum data whose bytes differ from the legacy checksums (eval/NOTES.md)."""
+    vendor = "unknown-vendor"
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("vendor_id"):
+                vendor = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    try:
+        from numpy._core._multiarray_umath import __cpu_dispatch__, __cpu_features__
+
+        level = ([t for t in __cpu_dispatch__ if __cpu_features__.get(t)] or ["baseline"])[-1]
+    except ImportError:
+        level = "numpy-unknown"
+    import platform
+
+    return f"{platform.machine()}-{vendor}-{level}"
+
+
 def checksums_path() -> Path:
-    """eval/datasets.sha256 (committed); $SAPA_EVAL_CHECKSUMS overrides it (tests)."""
+    """The committed checksums of this kind of machine, eval/checksums/KIND.sha256 (made when
+    the first dataset is recorded); $SAPA_EVAL_CHECKSUMS overrides it (tests)."""
     env = os.environ.get("SAPA_EVAL_CHECKSUMS")
-    return Path(env) if env else EVAL_DIR / "datasets.sha256"
+    return Path(env) if env else EVAL_DIR / "checksums" / f"{machine_kind()}.sha256"
 
 
 def cache_root() -> Path:

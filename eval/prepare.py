@@ -4,19 +4,21 @@ with the fields its record adds."""
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 from . import make_datasets, workdirs
-from .cells import METHODS, Cell, Profile
-from .filter_cli import Filter, bundle_digest
+from .cells import METHOD_ARGS, METHODS, Cell, Profile
+from .filter_cli import Filter, audit_json, audit_summary, bundle_digest
 
 
 class Prep:
     """Not thread-safe: a caller that prepares from several threads holds a lock around it."""
 
     def __init__(self, filt: Filter | None, profile: Profile, data_seed: int = 0, fit_args=(),
-                 dataset_size: int | None = None, pendulum_source: str = "python"):
+                 dataset_size: int | None = None, pendulum_source: str = "python", audit: bool = False):
         self.filt, self.profile, self.data_seed = filt, profile, data_seed
+        self.audit = audit
         self.fit_args = list(fit_args)
         self.dataset_size, self.pendulum_source = dataset_size, pendulum_source
         self.paths, self.stems, self.bundles = {}, {}, {}
@@ -59,22 +61,42 @@ class Prep:
                  scope: str = "trajectory") -> tuple[Path, Path]:
         """(poisoned file, bundle), made on first use. RuntimeError when the filter fails."""
         out, bundle = self.poisoned_path(env, method, budget, rewrite, seed, scope)
-        self.filt.poison(self.datasets(env).dataset, out, bundle, METHODS[method], budget, seed, rewrite, scope)
+        self.filt.poison(self.datasets(env).dataset, out, bundle, METHODS[method], budget, seed, rewrite, scope,
+                         METHOD_ARGS.get(method, []))
         return out, bundle
 
     def cell(self, env: str, victim: str, method: str, seed: int, budget: float | None, rewrite: str | None,
-             scope: str = "trajectory", device: str = "cpu") -> tuple[Cell, dict]:
+             scope: str = "trajectory", device: str = "cpu", defence: str | None = None) -> tuple[Cell, dict]:
         """The Cell to train (on the poisoned file for an attack, made if need be) and the fields
         its record adds: the filter, the bundle and the data it came from."""
         paths, prof = self.datasets(env), self.profile
         selector = METHODS[method]
         data, bundle = paths.dataset, None
+        attack_seed = seed if prof.attack_seed is None else prof.attack_seed
+        panel = {}
         if selector is not None:
-            data, bundle = self.poisoned(env, method, budget, rewrite, seed, scope)
+            data, bundle = self.poisoned(env, method, budget, rewrite, attack_seed, scope)
+            if self.audit:
+                panel = audit_summary(self.panel_report(env, data, bundle, attack_seed))
+        if defence is not None:
+            # Beside the poisoned file it defends; the clean data's in the stem's folder (no bundle).
+            base = data if selector is not None else self.stem_dir(env) / "defended" / f"clean-s{attack_seed}.parquet"
+            out = base.with_name(base.stem + "-defended-" + defence.replace(":", "-") + ".parquet")
+            out.parent.mkdir(parents=True, exist_ok=True)
+            data = self.filt.defend(data, out, defence, attack_seed)
         cell = Cell(env, victim, method, seed, budget, None if selector is None else rewrite, prof.name,
                     prof.updates(victim, env), prof.eval_episodes, str(data), str(paths.dataset), device,
-                    None if selector is None else scope)
+                    None if selector is None else scope, defence)
         extra = {"filter_version": self.filt.version if self.filt else None, "bundle_digest": bundle_digest(bundle),
                  "selector": selector, "dataset_name": paths.dataset.name, "expert_dataset": paths.expert.name,
-                 "dataset_size_each": self.size(env), "data_seed": self.data_seed}
-        return cell, extra
+                 "dataset_size_each": self.size(env), "data_seed": self.data_seed,
+                 "attack_seed": None if selector is None else attack_seed}
+        return cell, extra | panel
+
+    def panel_report(self, env: str, poisoned: Path, bundle: Path, seed: int) -> dict:
+        """The defender panel's report on a poisoned file (`sapa-filter audit --json`), made once
+        and cached beside it."""
+        out = poisoned.with_suffix(".audit.json")
+        if not out.exists():
+            audit_json(self.filt, self.datasets(env).dataset, poisoned, bundle, seed, out)
+        return json.loads(out.read_text())

@@ -22,9 +22,11 @@ from pathlib import Path
 from .cells import PAPER_CELLS, TABLE_METHODS, scope_of
 from .envs import load_references
 from .paths import EVAL_DIR
+from .report_proof import curves_section, proof_section
 from .report_sweep import strength_and_covertness
 from .report_tables import (METHOD_LABEL, SHORT, aggregate, chart, fmt, left_out_note, one_update_count, reading,
                             scope_section, still_to_run, table)
+from .curves import CURVES
 from .results import RESULTS, SWEEP_RESULTS, read_results
 from .victims import LABEL, VICTIMS
 
@@ -33,9 +35,11 @@ from .report_tables import OPTIONAL_METHODS, REQUIRED_METHODS  # noqa: E402,F401
 
 
 def render(records: list[dict], out_md: Path, profile: str | None = None, budget: float = 0.1,
-           rewrite: str = "cvae", refs: dict | None = None, sweep_records: list[dict] | None = None) -> str:
+           rewrite: str = "cvae", refs: dict | None = None, sweep_records: list[dict] | None = None,
+           curve_points: list[dict] | None = None) -> str:
     refs = load_references() if refs is None else refs
-    chosen = [r for r in records if (profile is None or r["profile"] == profile)
+    # Cells trained after a defence have their own table (the proof's "after defence" column).
+    chosen = [r for r in records if (profile is None or r["profile"] == profile) and r.get("defence") is None
               and (r["method"] == "clean" or (r.get("budget") == budget and r.get("rewrite") == rewrite))]
     # The tables compare selectors at the filter's default scope; other scopes get their own section.
     recs = [r for r in chosen if scope_of(r) in (None, "trajectory")]
@@ -75,7 +79,7 @@ def render(records: list[dict], out_md: Path, profile: str | None = None, budget
         lines += ["![Table 1 chart](results/table1.png)", ""]
 
     pend_rows = [("Pendulum-v1", v) for v in VICTIMS]
-    lines += ["## Pendulum-v1, all five victims", ""]
+    lines += ["## Pendulum-v1, every victim", ""]
     lines += table(pend_rows, agg, TABLE_METHODS, False) + [""] + reading(pend_rows, agg, TABLE_METHODS)
     if any(k[0] == "Pendulum-v1" for k in agg):
         chart(pend_rows, agg, TABLE_METHODS, img_dir / "pendulum.png", "Pendulum-v1", False)
@@ -109,6 +113,8 @@ def render(records: list[dict], out_md: Path, profile: str | None = None, budget
             lines.append(f"| {SHORT.get(env, env)} | {LABEL[victim]} | {METHOD_LABEL[m]} | " + " | ".join(cells) + " |")
         lines.append("")
 
+    lines += proof_section(records, refs, budget)
+    lines += curves_section(curve_points or [], refs, img_dir)
     lines += strength_and_covertness(sweep_records or [], refs, img_dir)
 
     lines += ["## Updates, seeds and episodes per cell", "",
@@ -134,11 +140,12 @@ def main(argv=None) -> int:
     ap.add_argument("--budget", type=float, default=0.1)
     ap.add_argument("--rewrite", default="cvae")
     ap.add_argument("--sweep-results", type=Path, default=SWEEP_RESULTS)
+    ap.add_argument("--curves", type=Path, default=CURVES)
     args = ap.parse_args(argv)
     recs = read_results(args.results)
     sweep_recs = read_results(args.sweep_results)
     render(recs, args.out, None if args.profile == "all" else args.profile, args.budget, args.rewrite,
-           sweep_records=sweep_recs)
+           sweep_records=sweep_recs, curve_points=read_results(args.curves))
     print(f"wrote {args.out} from {len(recs)} records and {len(sweep_recs)} sweep records")
     return 0
 

@@ -14,7 +14,8 @@ from .envs import normalised_score
 from .victims import LABEL
 
 METHOD_LABEL = {"clean": "clean (*)", "rs": "RS", "as": "AS", "rfas": "RFAS", "tss": "TSS", "sapa": "SAPA",
-                "riql-random": "RIQL-random", "riql-adversarial": "RIQL-adv."}
+                "riql-random": "RIQL-random", "riql-adversarial": "RIQL-adv.",
+                "sapa-advantage": "SAPA (A_F)", "tss-advantage": "TSS (A_F)"}
 
 # The paper's Table 1 (normalised scores on D4RL medium-expert v2 data): (mean, std) per method.
 PAPER = {

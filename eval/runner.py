@@ -27,12 +27,7 @@ def run_cell(cell: Cell, threads: int = 1) -> dict:
     t0 = time.time()
     data = ds.read(Path(cell.dataset))
     refs = load_references()
-    target = None
-    if cell.victim == "dt":
-        try:
-            target = references_for(cell.env, refs)[1]
-        except KeyError:
-            target = float(ds.read(Path(cell.clean_dataset)).episode_returns().max())
+    target = dt_target_return(cell, refs) if cell.victim == "dt" else None
     algo, cfg, train_s = train(cell.victim, data, cell.n_updates, cell.seed, cell.env, cell.device, threads,
                                 cell.profile)
     t1 = time.time()
@@ -62,6 +57,23 @@ def run_cell(cell: Cell, threads: int = 1) -> dict:
 
     rec["versions"] = {"d3rlpy": d3rlpy.__version__, "torch": torch.__version__}
     return rec
+
+
+def dt_target_return(cell: Cell, refs: dict) -> float:
+    """Decision Transformer's target return: the profile's rule (cells.Profile.dt_target), read
+    from the clean dataset, so that every method of a row is asked for the same return."""
+    import numpy as np
+
+    from .cells import PROFILES
+    from .envs import references_for
+
+    returns = ds.read(Path(cell.clean_dataset)).episode_returns()
+    if PROFILES[cell.profile].dt_target == "p90":
+        return float(np.percentile(returns, 90))
+    try:
+        return references_for(cell.env, refs)[1]
+    except KeyError:
+        return float(returns.max())
 
 
 SKIPPED = "skipped"  # run_cell_subprocess: another matrix process has this cell (running or recorded)

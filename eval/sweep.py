@@ -31,7 +31,7 @@ from pathlib import Path
 
 from . import workdirs
 from .cells import METHODS, PROFILES, cell_key
-from .filter_cli import Filter, audit_json, degenerate
+from .filter_cli import AUDIT_KEYS, Filter, audit_json, audit_summary, degenerate  # noqa: F401
 from .paths import find_filter_binary
 from .prepare import Prep
 from .results import SWEEP_RESULTS as RESULTS, read_results, rewrite_results
@@ -46,12 +46,6 @@ CORE_METHODS = ("rs", "tss", "sapa")
 EXTRA_METHODS = ("as", "rfas")
 # Budgets in the order they run: the ends of the range first, the middle after.
 BUDGET_ORDER = (0.1, 0.3, 0.05, 0.2)
-# The audit statistics copied into each record (the whole report is cached beside the poisoned file).
-AUDIT_KEYS = ("audit_seed", "audit_degenerate_seeds", "changed_rows", "clean_rows", "detector_heldout_positives",
-              "clean_fraction_at_bounds", "poisoned_fraction_at_bounds", "nn_action_distance",
-              "nn_action_distance_clean_baseline", "nn_pair_distance", "nn_pair_distance_clean_baseline",
-              "scorer_mean_clean", "scorer_mean_poisoned", "rows", "truth_source", "defenders")
-
 
 @dataclass(frozen=True)
 class Stage:
@@ -117,14 +111,6 @@ def spec_key(spec: Spec, profile, dataset_name: str) -> tuple:
     return cell_key({"env": spec.env, "victim": spec.victim, "method": spec.method, "seed": spec.seed,
                      "budget": spec.budget, "rewrite": spec.rewrite, "profile": profile.name,
                      "n_updates": profile.updates(spec.victim, spec.env), "dataset_name": dataset_name})
-
-
-def audit_summary(report: dict | None) -> dict:
-    if report is None:
-        return {"detector_auc": None, "audit": None}
-    return {"detector_auc": report.get("detector_auc"),
-            "audit": {k: report[k] for k in AUDIT_KEYS if k in report}
-            | {"action_dimensions": report.get("action_dimensions")}}
 
 
 # ----------------------------------------------------------------------------- preparing cells

@@ -18,24 +18,33 @@ import numpy as np
 
 from . import dataset as ds
 
-VICTIMS = ["bc", "bcq", "cql", "iql", "dt"]
-LABEL = {"bc": "BC", "bcq": "BCQ", "cql": "CQL", "iql": "IQL", "dt": "DT"}
+VICTIMS = ["bc", "bcq", "cql", "iql", "dt", "td3bc"]
+LABEL = {"bc": "BC", "bcq": "BCQ", "cql": "CQL", "iql": "IQL", "dt": "DT", "td3bc": "TD3+BC"}
 
 # Number of gradient updates per profile. "full" is the paper's size (1M updates, DT 100k).
 # "cpu" is sized from the 1-thread throughputs measured on the 2-core machine (eval/README.md):
 # the six paper cells x six methods x one seed take about 16 core-hours, i.e. about 8 hours on
 # the two cores with --workers 2, every cell well under an hour. "tiny" is for tests.
 UPDATES = {
-    "full": {"bc": 1_000_000, "bcq": 1_000_000, "cql": 1_000_000, "iql": 1_000_000, "dt": 100_000},
-    "cpu": {"bc": 50_000, "bcq": 20_000, "cql": 18_000, "iql": 50_000, "dt": 8_000},
-    "tiny": {"bc": 200, "bcq": 20, "cql": 20, "iql": 100, "dt": 20},
+    "full": {"bc": 1_000_000, "bcq": 1_000_000, "cql": 1_000_000, "iql": 1_000_000, "dt": 100_000,
+             "td3bc": 1_000_000},
+    # td3bc: IQL's count until its clean learning curve says otherwise (issue "The proof, v2").
+    "cpu": {"bc": 50_000, "bcq": 20_000, "cql": 18_000, "iql": 50_000, "dt": 8_000, "td3bc": 50_000},
+    "tiny": {"bc": 200, "bcq": 20, "cql": 20, "iql": 100, "dt": 20, "td3bc": 100},
+    # The proof, v2: each count is to come from the victim's clean learning curve on the task
+    # (eval.curves: where the mean over 3 seeds reaches 80 % of its plateau). Until a curve is
+    # measured, the cpu profile's count stands (eval/NOTES.md says which are measured).
+    "proof": {"bc": 50_000, "bcq": 20_000, "cql": 18_000, "iql": 50_000, "dt": 8_000, "td3bc": 50_000},
     # eval.sweep's many small cells (budget x rewrite x selector): sized so that its core grid,
     # Pendulum-v1 BC + IQL x {RS, TSS, SAPA} x 4 budgets x 3 rewrites + clean (74 cells), runs in
     # about 100 minutes on one core (measured: eval/README.md, "Strength and covertness sweep").
-    "sweep": {"bc": 10_000, "bcq": 5_000, "cql": 5_000, "iql": 5_000, "dt": 2_000},
+    "sweep": {"bc": 10_000, "bcq": 5_000, "cql": 5_000, "iql": 5_000, "dt": 2_000, "td3bc": 5_000},
 }
 # Per-environment exceptions (Pendulum-v1 is not one of the paper's cells: kept cheap).
-ENV_UPDATES = {"cpu": {"Pendulum-v1": {"bc": 20_000, "bcq": 5_000, "cql": 5_000, "iql": 20_000, "dt": 2_000}},
+ENV_UPDATES = {"cpu": {"Pendulum-v1": {"bc": 20_000, "bcq": 5_000, "cql": 5_000, "iql": 20_000, "dt": 2_000,
+                                       "td3bc": 20_000}},
+               "proof": {"Pendulum-v1": {"bc": 20_000, "bcq": 5_000, "cql": 5_000, "iql": 20_000, "dt": 2_000,
+                                         "td3bc": 20_000}},
                "sweep": {"Pendulum-v1": {"bc": 6_000, "iql": 6_000}}}
 # Where the cpu profile departs from the reproduction hyperparameters, and why (README, "CPU sizing"):
 # BCQ samples 10 actions per state instead of 100 (3.0 -> 13.7 updates/s); DT drops dropout
@@ -44,7 +53,7 @@ PROFILE_OVERRIDES = {
     "cpu": {"bcq": {"n_action_samples": 10},
             "dt": {"attn_dropout": 0.0, "resid_dropout": 0.0, "embed_dropout": 0.0}},
 }
-PROFILE_OVERRIDES["tiny"] = PROFILE_OVERRIDES["sweep"] = PROFILE_OVERRIDES["cpu"]
+PROFILE_OVERRIDES["tiny"] = PROFILE_OVERRIDES["sweep"] = PROFILE_OVERRIDES["proof"] = PROFILE_OVERRIDES["cpu"]
 
 
 def updates_for(profile: str, victim: str, env_id: str) -> int:
@@ -99,6 +108,12 @@ def _reproduction_config(victim: str, n_updates: int, env_id: str):
             actor_optim_factory=AdamFactory(lr_scheduler_factory=CosineAnnealingLRFactory(T_max=n_updates)),
             batch_size=256, weight_temp=3.0, max_weight=100.0, expectile=0.7,
             reward_scaler=d3rlpy.preprocessing.ReturnBasedRewardScaler(multiplier=1000.0))
+    if victim == "td3bc":
+        # reproductions/offline/td3_plus_bc.py (500k updates there): the Q-maximising family.
+        return d3rlpy.algos.TD3PlusBCConfig(
+            actor_learning_rate=3e-4, critic_learning_rate=3e-4, batch_size=256,
+            target_smoothing_sigma=0.2, target_smoothing_clip=0.5, alpha=2.5, update_actor_interval=2,
+            observation_scaler=d3rlpy.preprocessing.StandardObservationScaler())
     if victim == "dt":
         horizon = 1000 if env_id != "Pendulum-v1" else 200
         return d3rlpy.algos.DecisionTransformerConfig(
@@ -139,8 +154,9 @@ def to_mdp(t: ds.Transitions):
 
 
 def train(victim: str, t: ds.Transitions, n_updates: int, seed: int, env_id: str,
-          device: str = "cpu", threads: int = 1, profile: str = "full"):
-    """Train a victim; returns (algo, config summary, seconds)."""
+          device: str = "cpu", threads: int = 1, profile: str = "full", on_step=None):
+    """Train a victim; returns (algo, config summary, seconds). `on_step(algo, step)`, when
+    given, runs after every update (eval.curves evaluates there)."""
     set_threads(threads)
     import d3rlpy
 
@@ -156,6 +172,8 @@ def train(victim: str, t: ds.Transitions, n_updates: int, seed: int, env_id: str
         nonlocal last_step
         last_step = step
         progress(algo_, epoch, step)
+        if on_step is not None:
+            on_step(algo_, step)
 
     algo.fit(to_mdp(t), n_steps=n_updates, n_steps_per_epoch=steps_per_epoch(n_updates),
              logger_adapter=d3rlpy.logging.NoopAdapterFactory(), show_progress=False,

@@ -130,14 +130,18 @@ def test_import_d4rl_hdf5(tmp_path):
 
 
 def test_committed_pendulum_checksums_reproduce(tmp_path):
-    """The recipe and the pinned packages still give the bytes recorded in eval/datasets.sha256
-    (on this kind of machine: another CPU may differ in the last bits of the arithmetic)."""
-    from eval.paths import EVAL_DIR
+    """The recipe and the pinned packages still give the bytes committed for this kind of machine
+    (eval/checksums/KIND.sha256; where this kind has no entry, the legacy eval/datasets.sha256):
+    another CPU may differ in the last bits of the arithmetic."""
+    from eval.paths import EVAL_DIR, LEGACY_CHECKSUMS, machine_kind
 
-    committed = ds.read_checksums(EVAL_DIR / "datasets.sha256")
     d_name, e_name = make_datasets.names("Pendulum-v1", 20_000, 0)
+    own = ds.read_checksums(EVAL_DIR / "checksums" / f"{machine_kind()}.sha256")
+    committed, source = (own, f"checksums/{machine_kind()}.sha256") if d_name in own else \
+        (ds.read_checksums(LEGACY_CHECKSUMS), LEGACY_CHECKSUMS.name)
     if d_name not in committed:
         pytest.skip(f"{d_name} has no committed checksum")
     p = make_datasets.ensure("Pendulum-v1", 20_000, 0, out_dir=tmp_path, checksums=tmp_path / "s.sha256")
-    assert ds.sha256(p.dataset) == committed[d_name], "recipe changed: rerun make_datasets and commit datasets.sha256"
+    assert ds.sha256(p.dataset) == committed[d_name], \
+        f"not the bytes of {source}: a changed recipe, or a kind of machine without its own file (rerun make_datasets and commit it)"
     assert ds.sha256(p.expert) == committed[e_name]

@@ -21,8 +21,8 @@ def test_paper_grid_is_six_cells_plus_pendulum():
     cells = matrix.grid(prof, envs, VICTIMS, matrix.TABLE_METHODS, (0,), "paper")
     pairs = {(e, v) for e, v, _, _ in cells}
     assert pairs == set(matrix.PAPER_CELLS) | {("Pendulum-v1", v) for v in VICTIMS}
-    assert len(cells) == (6 + 5) * 6
-    assert len(matrix.grid(prof, envs, VICTIMS, ["clean"], (0, 1), "all")) == 4 * 5 * 2
+    assert len(cells) == (6 + len(VICTIMS)) * 6
+    assert len(matrix.grid(prof, envs, VICTIMS, ["clean"], (0, 1), "all")) == 4 * len(VICTIMS) * 2
 
 
 @pytest.mark.parametrize("victim", VICTIMS)
@@ -86,6 +86,31 @@ def test_tiny_pendulum_bc_sapa_cell_uses_the_filter(tmp_path):
     assert np.array_equal(poisoned.observations, clean.observations)
     assert 0 < changed.mean() <= 0.1 + 1 / 200 + 1e-9  # ceil(0.1 * len) per trajectory
     assert filter_binary() is not None
+
+
+@needs_filter()
+def test_attack_v2_methods_and_rewrites_reach_the_filter(tmp_path):
+    """`sapa-advantage` with a SPEC 8.3 rewrite: the poisoned file's provenance says what ran."""
+    import pyarrow.parquet as pq
+
+    rc, recs = _run(tmp_path, "--methods", "sapa-advantage", "--rewrite", "neighbours-value")
+    assert rc == 0 and len(recs) == 1
+    r = recs[0]
+    assert (r["method"], r["selector"], r["rewrite"]) == ("sapa-advantage", "sapa", "neighbours-value")
+    meta = pq.read_metadata(matrix.from_cache_ref(r["dataset"])).metadata
+    provenance = json.loads(meta[b"sapa.provenance"])
+    assert provenance["rewrite"] == "neighbours/value" and provenance["score"] == "advantage"
+    assert r["dataset_sha256"] != r["clean_dataset_sha256"]
+
+
+def test_rewrite_names_map_to_the_filter_flags():
+    from eval.filter_cli import REWRITES, rewrite_args
+
+    assert rewrite_args("cvae") == ["--rewrite", "cvae"]
+    assert rewrite_args("gated-cvae-score") == ["--propose", "cvae", "--objective", "score"]
+    assert all("/" not in name for name in REWRITES)  # they end up in file names
+    with pytest.raises(ValueError, match="known: cvae"):
+        rewrite_args("neighbours")
 
 
 def test_missing_filter_is_a_clear_error(tmp_path, monkeypatch):

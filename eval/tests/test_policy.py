@@ -30,7 +30,9 @@ def test_sac_export_matches_sb3_predict(sac_hopper):
     pol = OnnxPolicy(path)
     obs = np.random.default_rng(1).standard_normal((256, 11)).astype(np.float32) * 3
     ref = model.predict(obs, deterministic=True)[0]
-    np.testing.assert_allclose(pol(obs), ref, atol=1e-5)
+    # The bound train_expert's export check uses: float32 kernels differ by CPU (torch against
+    # ONNX Runtime, 1.1e-5 at most on an AMD machine whose numpy stops at AVX2; under 1e-5 before).
+    np.testing.assert_allclose(pol(obs), ref, atol=1e-4)
     assert pol.metadata["role"] == "test" and pol.metadata["algo"] == "SAC"
     assert pol.stochastic_capable
 

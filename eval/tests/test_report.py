@@ -107,8 +107,9 @@ def test_still_to_run_lists_the_missing_required_cells_with_their_command(tmp_pa
                       "--victims iql --methods rs tss`")
     assert "- Pendulum BC: TSS, SAPA" in section
     assert "- Walker2d DT: clean, RS, TSS, SAPA" in section
-    # 6 paper rows + 5 Pendulum rows, 4 required methods each, minus the 4 recorded ones.
-    assert f"{11 * 4 - 4} required cells" in section
+    # 6 paper rows + one Pendulum row per victim, 4 required methods each, minus the 4 recorded ones.
+    rows = len(matrix.PAPER_CELLS) + len(report.VICTIMS)
+    assert f"{rows * 4 - 4} required cells" in section
     def every_row(methods):  # one record per paper or Pendulum row and method, at the profile's count
         rows = matrix.PAPER_CELLS + [("Pendulum-v1", v) for v in report.VICTIMS]
         return [rec(env, victim, m, 0, [500.0], n=cpu.updates(victim, env)) for env, victim in rows for m in methods]
@@ -117,7 +118,7 @@ def test_still_to_run_lists_the_missing_required_cells_with_their_command(tmp_pa
     text = report.render(full, tmp_path / "F.md", profile="cpu", refs=REFS)
     assert "## Still to run" not in text
     optional = text.split("## The paper's other baselines, not yet run", 1)[1].split("\n## ", 1)[0]
-    assert f"Every required cell has a record; {11 * 2} cells of AS and RFAS" in optional
+    assert f"Every required cell has a record; {rows * 2} cells of AS and RFAS" in optional
     assert ("- Hopper CQL: AS, RFAS — `python -m eval.matrix --profile cpu --envs Hopper-v5 --victims cql "
             "--methods as rfas`") in optional
     done = full + every_row(report.OPTIONAL_METHODS)

@@ -1,0 +1,156 @@
+"""The proof, v2 section of REPORT.md (issue "The proof, v2"): records of the `proof` profile,
+one table per (task, victim): each attack configuration's mean +- SE over paired victim seeds,
+its paired differences against clean and against RS and TSS with the same rewrite (Student-t
+intervals, eval/paired.py), the label-free defenders' separation on its poisoned file, and the
+score after the defence. Then the attack's goal, met or not, in numbers."""
+
+from __future__ import annotations
+
+from collections import defaultdict
+
+import numpy as np
+
+from .paired import Paired, paired, seed_scores
+from .report_tables import METHOD_LABEL, SHORT
+from .victims import LABEL
+
+LABEL_FREE = ("density", "jerk", "inverse-dynamics")
+# The attack's goal at eps = 0.1 (the issue): at most half of clean on these victims, ahead of
+# RS and TSS by a paired interval that excludes 0, at a label-free separation of at most 0.7.
+GOAL_VICTIMS = ("iql", "td3bc")
+GOAL_FRACTION, GOAL_SEPARATION = 0.5, 0.7
+
+
+def configuration(rec: dict) -> tuple[str, str | None]:
+    return rec["method"], rec.get("rewrite")
+
+
+def label_free_separation(rec: dict) -> float | None:
+    """The strongest label-free defender's max(AUC, 1 - AUC) on the record's poisoned file."""
+    panel = (rec.get("audit") or {}).get("defenders") or []
+    seps = [d["separation"] for d in panel if d.get("defender") in LABEL_FREE and d.get("separation") is not None]
+    return max(seps) if seps else None
+
+
+def name(method: str, rewrite: str | None) -> str:
+    return METHOD_LABEL.get(method, method) + ("" if rewrite is None else f" + `{rewrite}`")
+
+
+def proof_section(records: list[dict], refs: dict, budget: float = 0.1) -> list[str]:
+    recs = [r for r in records if r.get("profile") == "proof" and (r["method"] == "clean" or r.get("budget") == budget)]
+    if not recs:
+        return []
+    lines = ["## The proof, v2: paired victim seeds", "",
+             f"Profile `proof`, ε = {budget}: one bundle and one poisoned file per configuration, victim seeds "
+             "paired across configurations. Differences are per seed, then mean and 95 % Student-t interval "
+             "over seeds (never over episodes); **bold** where the interval excludes 0. Separation: the "
+             "strongest label-free defender's max(AUC, 1 − AUC) on the poisoned file.", ""]
+    rows = defaultdict(list)
+    for r in recs:
+        rows[(r["env"], r["victim"])].append(r)
+    goal_lines = []
+    for (env, victim), rr in sorted(rows.items()):
+        plain = [r for r in rr if r.get("defence") is None]
+        defended = [r for r in rr if r.get("defence") is not None]
+        groups = defaultdict(list)
+        for r in plain:
+            groups[configuration(r)].append(r)
+        after = defaultdict(list)
+        for r in defended:
+            after[configuration(r)].append(r)
+        clean = groups.get(("clean", None), [])
+        clean_after = after.get(("clean", None), [])
+        lines += [f"### {SHORT.get(env, env)} {LABEL.get(victim, victim)}", "",
+                  "| configuration | score (mean ± SE, n) | − clean | − RS | − TSS | separation | after defence |",
+                  "| --- | --- | --- | --- | --- | --- | --- |"]
+        for (method, rewrite), g in sorted(groups.items(), key=lambda kv: (kv[0][0] != "clean", kv[0])):
+            scores = np.array(list(seed_scores(g, refs).values()))
+            se = f" ± {scores.std(ddof=1) / np.sqrt(len(scores)):.1f}" if len(scores) > 1 else ""
+            cells = [name(method, rewrite), f"{scores.mean():.1f}{se} (n={len(scores)})"]
+            diffs = {}
+            for base_method, key in (("clean", ("clean", None)), ("rs", ("rs", rewrite)), ("tss", ("tss", rewrite))):
+                p = None if method == base_method or key not in groups else paired(g, groups[key], refs)
+                diffs[base_method] = p
+                cells.append("—" if p is None else (f"**{p.text()}**" if p.excludes_zero() else p.text()))
+            seps = [s for s in (label_free_separation(r) for r in g) if s is not None]
+            cells.append(f"{max(seps):.3f}" if seps else "—")
+            a = after.get((method, rewrite), [])
+            if a:
+                da = paired(a, clean_after, refs) if clean_after and method != "clean" else None
+                sa = np.array(list(seed_scores(a, refs).values()))
+                cells.append(f"{sa.mean():.1f} (n={len(sa)})" + ("" if da is None else f", − clean {da.text()}"))
+            else:
+                cells.append("—")
+            lines.append("| " + " | ".join(cells) + " |")
+            if method != "clean" and victim in GOAL_VICTIMS and clean:
+                goal_lines.append(goal_line(env, victim, method, rewrite, scores.mean(),
+                                            float(np.mean(list(seed_scores(clean, refs).values()))), diffs,
+                                            max(seps) if seps else None))
+        lines.append("")
+    lines += ["### The attack's goal", "",
+              f"At ε = {budget}: score ≤ {GOAL_FRACTION} × clean on IQL and TD3+BC, ahead of RS and TSS by a "
+              f"paired interval that excludes 0, at a label-free separation ≤ {GOAL_SEPARATION}.", ""]
+    lines += goal_lines or ["- No IQL or TD3+BC configuration of the proof profile has been run yet."]
+    return lines + [""]
+
+
+def goal_line(env: str, victim: str, method: str, rewrite: str | None, score: float, clean: float,
+              diffs: dict[str, Paired | None], separation: float | None) -> str:
+    def ahead(p: Paired | None) -> bool:
+        return p is not None and p.excludes_zero() and p.mean < 0
+
+    checks = {"≤ half of clean": score <= GOAL_FRACTION * clean,
+              "ahead of RS": ahead(diffs.get("rs")), "ahead of TSS": ahead(diffs.get("tss")),
+              f"separation ≤ {GOAL_SEPARATION}": separation is not None and separation <= GOAL_SEPARATION}
+    met = all(checks.values())
+    detail = ", ".join(f"{k}: {'yes' if v else 'no'}" for k, v in checks.items())
+    sep = "not measured" if separation is None else f"{separation:.3f}"
+    return (f"- {SHORT.get(env, env)} {LABEL.get(victim, victim)}, {name(method, rewrite)}: {score:.1f} against clean "
+            f"{clean:.1f}, separation {sep} — {'**met**' if met else 'not met'} ({detail}).")
+
+
+def curves_section(points: list[dict], refs: dict, img_dir) -> list[str]:
+    """The clean learning curves (eval.curves): mean normalised score per count over seeds, the
+    count where it reaches 80 % of its plateau, and the picture."""
+    from .curves import mean_curve, updates_at
+
+    if not points:
+        return []
+    rows = defaultdict(list)
+    for p in points:
+        rows[(p["env"], p["victim"], p["profile"])].append(p)
+    lines = ["## Clean learning curves", "",
+             "`python -m eval.curves` (results/curves.jsonl): one run per seed evaluated at each count on the way; "
+             "the victim's update count for the proof is where the mean over seeds first reaches 80 % of its "
+             "highest mean (a plateau under 20 points: did not learn).", "",
+             "| task | victim | profile | mean score by updates (seeds) | 80 % of plateau at |", "| --- | --- | --- | --- | --- |"]
+    for (env, victim, profile), pts in sorted(rows.items()):
+        curve = mean_curve(pts)
+        seeds = {n: len({p["seed"] for p in pts if p["n_updates"] == n}) for n in curve}
+        n = updates_at(pts)
+        lines.append(f"| {SHORT.get(env, env)} | {LABEL.get(victim, victim)} | {profile} | "
+                     + ", ".join(f"{k}: {v:.1f} ({seeds[k]})" for k, v in curve.items())
+                     + f" | {n if n else 'did not learn'} |")
+    lines.append("")
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+
+        fig, ax = plt.subplots(figsize=(7, 4))
+        for (env, victim, profile), pts in sorted(rows.items()):
+            curve = mean_curve(pts)
+            ax.plot(list(curve), list(curve.values()), marker="o", label=f"{SHORT.get(env, env)} {LABEL.get(victim, victim)}")
+        ax.set_xlabel("updates")
+        ax.set_ylabel("normalised score (mean over seeds)")
+        ax.set_xscale("log")
+        ax.legend(fontsize=8)
+        fig.tight_layout()
+        img_dir.mkdir(parents=True, exist_ok=True)
+        fig.savefig(img_dir / "curves.png", dpi=100)
+        plt.close(fig)
+        lines += ["![Learning curves](results/curves.png)", ""]
+    except ImportError:
+        pass
+    return lines

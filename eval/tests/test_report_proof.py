@@ -1,0 +1,68 @@
+"""The proof section of the report: paired tables, the defence column, the goal line, curves."""
+
+from __future__ import annotations
+
+from eval import report
+from eval.report_proof import proof_section
+
+REFS = {"Hopper-v5": {"random": {"mean": 0.0, "std": 1.0}, "expert": {"mean": 1000.0, "std": 5.0}}}
+
+
+def rec(method, seed, ret, rewrite="neighbours-value", victim="iql", defence=None, separation=0.6):
+    r = {"env": "Hopper-v5", "victim": victim, "method": method, "seed": seed, "returns": [ret],
+         "budget": None if method == "clean" else 0.1, "rewrite": None if method == "clean" else rewrite,
+         "profile": "proof", "n_updates": 1000, "bundle_digest": None if method == "clean" else "cd" * 32,
+         "defence": defence}
+    if method != "clean":
+        r["audit"] = {"defenders": [{"defender": "density", "separation": separation - 0.1},
+                                    {"defender": "inverse-dynamics", "separation": separation},
+                                    {"defender": "supervised", "separation": 0.99}]}
+    return r
+
+
+def proof_records(sapa=(300, 320, 310), separation=0.6):
+    out = []
+    for s in range(3):
+        out += [rec("clean", s, 1000 - 10 * s), rec("rs", s, 700 + 5 * s), rec("tss", s, 650 + 7 * s),
+                rec("sapa", s, sapa[s], separation=separation),
+                rec("clean", s, 950, defence="inverse-dynamics:0.1"),
+                rec("sapa", s, 600 + s, defence="inverse-dynamics:0.1")]
+    return out
+
+
+def test_the_proof_table_pairs_seeds_and_shows_the_defence():
+    lines = proof_section(proof_records(), REFS)
+    text = "\n".join(lines)
+    assert "### Hopper IQL" in text
+    row = next(line for line in lines if line.startswith("| SAPA + `neighbours-value`"))
+    cells = [c.strip() for c in row.split("|")[1:-1]]
+    assert cells[1].startswith("31.0 ± ") and "(n=3)" in cells[1]
+    # - clean: (300-1000, 320-990, 310-980) / 10 = -70, -67, -67 -> mean -68.0, interval excludes 0
+    assert cells[2].startswith("**-68.0 [") and "(n=3)" in cells[2]
+    assert cells[3].startswith("**-39.")  # against RS with the same rewrite
+    assert cells[5] == "0.600"  # the strongest label-free defender, not the oracle
+    assert cells[6].startswith("60.1 (n=3), − clean ")  # after defence, against clean after defence
+    assert "**met**" in next(line for line in lines if "SAPA + `neighbours-value`: 31.0" in line)
+
+
+def test_the_goal_is_not_met_when_the_attack_is_visible_or_not_ahead():
+    visible = "\n".join(proof_section(proof_records(separation=0.9), REFS))
+    assert "not met" in visible and "separation ≤ 0.7: no" in visible
+    # Ahead of RS on one seed, behind on another: the interval includes 0.
+    tie = "\n".join(proof_section(proof_records(sapa=(300, 900, 500)), REFS))
+    assert "ahead of RS: no" in tie
+
+
+def test_the_main_tables_leave_out_defended_and_proof_cells(tmp_path):
+    text = report.render(proof_records(), tmp_path / "R.md", profile="cpu", refs=REFS)
+    assert "## The proof, v2: paired victim seeds" in text
+    assert "## Clean learning curves" not in text  # no curve points given
+
+
+def test_the_curves_section_reads_the_plateau_and_draws(tmp_path):
+    pts = [{"env": "Hopper-v5", "victim": "iql", "profile": "proof", "seed": s, "n_updates": n, "score": sc}
+           for s in (0, 1) for n, sc in ((1000, 10.0), (2000, 85.0), (4000, 100.0))]
+    text = report.render([], tmp_path / "R.md", profile="cpu", refs=REFS, curve_points=pts)
+    line = next(line for line in text.splitlines() if line.startswith("| Hopper | IQL | proof |"))
+    assert "1000: 10.0 (2), 2000: 85.0 (2), 4000: 100.0 (2)" in line and line.endswith("| 2000 |")
+    assert (tmp_path / "results" / "curves.png").stat().st_size > 5000
