@@ -115,7 +115,7 @@ impl NeighbourIndex {
     /// it has them: a trajectory's own neighbouring steps are often its nearest states.
     pub fn nearest_other(&self, obs: &[f32], exclude: u64, k: usize) -> Vec<usize> {
         let query: Vec<f32> = obs.iter().zip(&self.inv_std).zip(&self.shift).map(|((v, s), b)| v * s + b).collect();
-        let mut asked = (2 * k).min(self.rows).max(1);
+        let mut asked = k.min(self.rows).max(1);
         loop {
             let found = self.tree.nearest(&query, asked);
             let others: Vec<usize> = found.into_iter().filter(|&r| self.trajectory[r] != exclude).take(k).collect();
