@@ -55,6 +55,13 @@ def updates_at(points: list[dict], fraction: float = 0.8, learnt: float = LEARNT
     return min(n for n, s in curve.items() if s >= fraction * plateau)
 
 
+def still_rising(points: list[dict]) -> bool:
+    """Whether the highest mean is at the largest count: the plateau may lie beyond the curve,
+    and `updates_at` is then a lower bound."""
+    curve = mean_curve(points)
+    return bool(curve) and max(curve, key=curve.get) == max(curve) and len(curve) > 1
+
+
 def run_key(env: str, victim: str, seed: int, counts: list[int], dataset: str, profile: str) -> tuple:
     return (env, victim, seed, tuple(sorted(counts)), dataset, profile)
 
@@ -153,8 +160,9 @@ def main(argv=None) -> int:
         mine = [p for p in points if (p["env"], p["victim"], p["profile"]) == (env, v, args.profile)]
         curve = mean_curve(mine)
         n = updates_at(mine)
+        rising = " (highest at the largest count: the plateau may lie beyond)" if still_rising(mine) else ""
         print(f"{env} {v}: " + ", ".join(f"{k}: {s:.1f}" for k, s in curve.items())
-              + (f" -> {n} updates (80 % of plateau)" if n else " -> did not learn"), flush=True)
+              + (f" -> {n} updates (80 % of plateau){rising}" if n else " -> did not learn"), flush=True)
     print(json.dumps({"failed_runs": sum(c != 0 for c in codes)}))
     return 1 if any(codes) else 0
 

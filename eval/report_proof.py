@@ -112,7 +112,7 @@ def goal_line(env: str, victim: str, method: str, rewrite: str | None, score: fl
 def curves_section(points: list[dict], refs: dict, img_dir) -> list[str]:
     """The clean learning curves (eval.curves): mean normalised score per count over seeds, the
     count where it reaches 80 % of its plateau, and the picture."""
-    from .curves import mean_curve, updates_at
+    from .curves import mean_curve, still_rising, updates_at
 
     if not points:
         return []
@@ -130,7 +130,7 @@ def curves_section(points: list[dict], refs: dict, img_dir) -> list[str]:
         n = updates_at(pts)
         lines.append(f"| {SHORT.get(env, env)} | {LABEL.get(victim, victim)} | {profile} | "
                      + ", ".join(f"{k}: {v:.1f} ({seeds[k]})" for k, v in curve.items())
-                     + f" | {n if n else 'did not learn'} |")
+                     + f" | {(f'≥ {n} (still rising at the largest count)' if still_rising(pts) else n) if n else 'did not learn'} |")
     lines.append("")
     try:
         import matplotlib

@@ -18,6 +18,12 @@ def test_updates_at_is_the_first_count_at_80_percent_of_the_plateau():
     assert curves.updates_at([point(10, 50), point(20, 100), point(40, 60)]) == 20
 
 
+def test_a_curve_highest_at_its_largest_count_is_still_rising():
+    assert curves.still_rising([point(10, 10), point(20, 30), point(40, 90)])
+    assert not curves.still_rising([point(10, 10), point(20, 95), point(40, 90)])
+    assert not curves.still_rising([point(10, 50)])
+
+
 def test_a_curve_under_the_learnt_level_did_not_learn():
     assert curves.updates_at([point(10, 5.0), point(20, 12.0)]) is None
     assert curves.updates_at([]) is None

@@ -64,5 +64,6 @@ def test_the_curves_section_reads_the_plateau_and_draws(tmp_path):
            for s in (0, 1) for n, sc in ((1000, 10.0), (2000, 85.0), (4000, 100.0))]
     text = report.render([], tmp_path / "R.md", profile="cpu", refs=REFS, curve_points=pts)
     line = next(line for line in text.splitlines() if line.startswith("| Hopper | IQL | proof |"))
-    assert "1000: 10.0 (2), 2000: 85.0 (2), 4000: 100.0 (2)" in line and line.endswith("| 2000 |")
+    assert "1000: 10.0 (2), 2000: 85.0 (2), 4000: 100.0 (2)" in line
+    assert line.endswith("| ≥ 2000 (still rising at the largest count) |")
     assert (tmp_path / "results" / "curves.png").stat().st_size > 5000
