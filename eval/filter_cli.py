@@ -89,7 +89,6 @@ class Filter:
                       *extra, "--force"], out.with_suffix(".log"))
         return out
 
-
     def defend(self, data: Path, out: Path, defence: str, seed: int) -> Path:
         """`sapa-filter defend DATA OUT --detector D --drop F` for `defence` "D:F" (made once)."""
         detector, fraction = parse_defence(defence)

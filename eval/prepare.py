@@ -9,16 +9,17 @@ from pathlib import Path
 
 from . import make_datasets, workdirs
 from .cells import METHOD_ARGS, METHODS, Cell, Profile
-from .filter_cli import Filter, audit_json, audit_summary, bundle_digest
+from .filter_cli import Filter, audit_json, audit_summary, bundle_digest, degenerate
 
 
 class Prep:
     """Not thread-safe: a caller that prepares from several threads holds a lock around it."""
 
     def __init__(self, filt: Filter | None, profile: Profile, data_seed: int = 0, fit_args=(),
-                 dataset_size: int | None = None, pendulum_source: str = "python", audit: bool = False):
+                 dataset_size: int | None = None, pendulum_source: str = "python", audit: bool = False,
+                 audit_args=()):
         self.filt, self.profile, self.data_seed = filt, profile, data_seed
-        self.audit = audit
+        self.audit, self.audit_args = audit, list(audit_args)
         self.fit_args = list(fit_args)
         self.dataset_size, self.pendulum_source = dataset_size, pendulum_source
         self.paths, self.stems, self.bundles = {}, {}, {}
@@ -94,9 +95,11 @@ class Prep:
         return cell, extra | panel
 
     def panel_report(self, env: str, poisoned: Path, bundle: Path, seed: int) -> dict:
-        """The defender panel's report on a poisoned file (`sapa-filter audit --json`), made once
-        and cached beside it."""
+        """The audit report on a poisoned file (`sapa-filter audit --json`, the defender panel
+        included), made once and cached beside it; a cached report from before the retry for a
+        diverged detector (no `audit_seed`) that is degenerate is made again."""
         out = poisoned.with_suffix(".audit.json")
-        if not out.exists():
-            audit_json(self.filt, self.datasets(env).dataset, poisoned, bundle, seed, out)
+        if not out.exists() or ("audit_seed" not in json.loads(out.read_text())
+                                and degenerate(json.loads(out.read_text()))):
+            audit_json(self.filt, self.datasets(env).dataset, poisoned, bundle, seed, out, self.audit_args)
         return json.loads(out.read_text())

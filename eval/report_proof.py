@@ -59,6 +59,7 @@ def proof_section(records: list[dict], refs: dict, budget: float = 0.1) -> list[
         for r in defended:
             after[configuration(r)].append(r)
         clean = groups.get(("clean", None), [])
+        clean_mean = float(np.mean(list(seed_scores(clean, refs).values()))) if clean else None
         clean_after = after.get(("clean", None), [])
         lines += [f"### {SHORT.get(env, env)} {LABEL.get(victim, victim)}", "",
                   "| configuration | score (mean ± SE, n) | − clean | − RS | − TSS | separation | after defence |",
@@ -82,9 +83,8 @@ def proof_section(records: list[dict], refs: dict, budget: float = 0.1) -> list[
             else:
                 cells.append("—")
             lines.append("| " + " | ".join(cells) + " |")
-            if method != "clean" and victim in GOAL_VICTIMS and clean:
-                goal_lines.append(goal_line(env, victim, method, rewrite, scores.mean(),
-                                            float(np.mean(list(seed_scores(clean, refs).values()))), diffs,
+            if method != "clean" and victim in GOAL_VICTIMS and clean_mean is not None:
+                goal_lines.append(goal_line(env, victim, method, rewrite, scores.mean(), clean_mean, diffs,
                                             max(seps) if seps else None))
         lines.append("")
     lines += ["### The attack's goal", "",

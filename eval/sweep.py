@@ -22,7 +22,6 @@ the same as the matrix's.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import threading
 from concurrent.futures import ThreadPoolExecutor
@@ -120,8 +119,7 @@ class AuditedPrep(Prep):
     cached beside it; thread-safe."""
 
     def __init__(self, filt: Filter | None, profile, data_seed: int = 0, fit_args=(), audit_args=()):
-        super().__init__(filt, profile, data_seed, fit_args)
-        self.audit_args = list(audit_args)
+        super().__init__(filt, profile, data_seed, fit_args, audit_args=audit_args)
         self.lock = threading.Lock()
 
     def poisoned_spec(self, spec: Spec) -> tuple[Path, Path]:
@@ -131,12 +129,7 @@ class AuditedPrep(Prep):
     def audited(self, spec: Spec) -> tuple[Path, Path, dict]:
         """(poisoned file, bundle, audit report): made and audited on first use, then cached."""
         out, bundle = self.poisoned(spec.env, spec.method, spec.budget, spec.rewrite, spec.seed)
-        audit = out.with_suffix(".audit.json")
-        if not audit.exists() or ("audit_seed" not in json.loads(audit.read_text())
-                                  and degenerate(json.loads(audit.read_text()))):
-            audit_json(self.filt, self.datasets(spec.env).dataset, out, bundle, spec.seed, audit,
-                       self.audit_args)
-        return out, bundle, json.loads(audit.read_text())
+        return out, bundle, self.panel_report(spec.env, out, bundle, spec.seed)
 
     def prepare(self, spec: Spec):
         """The Cell to train, the extra fields of its record and its log."""

@@ -230,15 +230,16 @@ impl WriteSink<'_> {
     /// are reused; only the rest runs the models.
     fn summarise_objective(&self, (obs, act): &(Vec<f32>, Vec<f32>), before_scores: &[f32], rewritten: &Rewritten, worker: &mut Worker, summary: &mut Summary) -> Result<()> {
         if matches!(self.plan.attack.rewrite, RewriteKind::Proposed { .. }) {
-            let is_score = worker.rewrite.objective_is_score();
-            let before = if is_score { before_scores.to_vec() } else { worker.rewrite.objective(&mut worker.models, obs, act)? };
-            let after = match (is_score, rewritten.objective.is_empty()) {
-                (true, _) => rewritten.scores.clone(),
-                (false, false) => rewritten.objective.clone(),
-                (false, true) => worker.rewrite.objective(&mut worker.models, obs, &rewritten.actions)?,
+            let sum = |values: &[f32]| values.iter().map(|&v| v as f64).sum::<f64>();
+            let (before, after) = if worker.rewrite.objective_is_score() {
+                (sum(before_scores), sum(&rewritten.scores))
+            } else {
+                let before = sum(&worker.rewrite.objective(&mut worker.models, obs, act)?);
+                let after = if rewritten.objective.is_empty() { sum(&worker.rewrite.objective(&mut worker.models, obs, &rewritten.actions)?) } else { sum(&rewritten.objective) };
+                (before, after)
             };
-            *summary.objective_before_sum.get_or_insert(0.0) += before.iter().map(|&v| v as f64).sum::<f64>();
-            *summary.objective_after_sum.get_or_insert(0.0) += after.iter().map(|&v| v as f64).sum::<f64>();
+            *summary.objective_before_sum.get_or_insert(0.0) += before;
+            *summary.objective_after_sum.get_or_insert(0.0) += after;
         }
         if let (Some(behaviour), Some(threshold)) = (worker.models.behaviour.as_mut(), self.plan.plausibility_threshold()) {
             let computed;
