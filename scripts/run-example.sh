@@ -9,7 +9,7 @@ export CARGO_TARGET_DIR="${CARGO_TARGET_DIR:-$HOME/.cache/sapa-filter/target}"
 scripts/install-system-deps.sh
 scripts/install-onnxruntime.sh
 mkdir -p examples/out
-cargo run --locked --bin sapa-filter -- \
+cargo run --locked --features ballista --bin sapa-filter -- \
   examples/data/pendulum-medium-expert.parquet examples/out/pendulum-poisoned.parquet \
   --models models/pendulum --selector sapa --budget 0.1 --seed 0 \
   --audit examples/out/pendulum-audit.parquet --force "$@"

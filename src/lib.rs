@@ -6,11 +6,14 @@
 //! key actions -> [`rewrite`] replaces them -> [`output`] writes the result whole or not at all.
 //! [`pipeline`] drives that path; [`fit`] and [`train`] build model bundles; [`onnx`] writes
 //! ONNX; [`audit`] records and restores runs; [`covertness`] measures how visible a run is,
-//! with the [`defenders`]' panel; [`defend`] is the defender's side.
+//! with the [`defenders`]' panel; [`defend`] is the defender's side. `sql` puts the functions in
+//! DataFusion, and `cluster` (feature `ballista`) on a Ballista cluster.
 
 pub mod audit;
 pub mod bundle;
 pub mod cli;
+#[cfg(feature = "ballista")]
+pub mod cluster;
 pub mod covertness;
 pub mod defend;
 pub mod defenders;

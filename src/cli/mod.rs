@@ -1,5 +1,7 @@
 //! Command-line interface: argument definitions (clap) and dispatch to the library.
 
+#[cfg(feature = "ballista")]
+mod cluster;
 mod fit;
 mod poison;
 
@@ -65,6 +67,21 @@ pub enum Command {
     /// sapa_rewrite, sapa_poison) registered; with no query, an interactive prompt.
     #[cfg(feature = "sql")]
     Sql(SqlArgs),
+    /// Run a Ballista scheduler or executor that knows the SAPA functions (docs/cluster.md);
+    /// `sql --engine ballista` is the client.
+    #[cfg(feature = "ballista")]
+    Cluster(cluster::ClusterArgs),
+}
+
+/// Where `sapa-filter sql` runs its queries.
+#[cfg(feature = "sql")]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, clap::ValueEnum)]
+pub enum Engine {
+    /// In this process (DataFusion).
+    #[default]
+    Datafusion,
+    /// On a Ballista cluster (`--scheduler`; build with the `ballista` feature).
+    Ballista,
 }
 
 #[cfg(feature = "sql")]
@@ -110,6 +127,12 @@ pub struct SqlArgs {
     pub threads: usize,
     #[command(flatten)]
     pub roles: RoleArgs,
+    /// Where the queries run: in this process, or on a Ballista cluster (docs/cluster.md).
+    #[arg(long, value_enum, default_value_t = Engine::Datafusion)]
+    pub engine: Engine,
+    /// With --engine ballista: the scheduler, df://HOST:PORT.
+    #[arg(long, value_name = "URL")]
+    pub scheduler: Option<String>,
 }
 
 #[derive(Debug, Args)]
@@ -297,6 +320,8 @@ pub fn run(cli: Cli) -> Result<()> {
         }
         #[cfg(feature = "sql")]
         Some(Command::Sql(args)) => run_sql(args),
+        #[cfg(feature = "ballista")]
+        Some(Command::Cluster(args)) => cluster::run_cluster(args),
         None => poison::run_poison(cli.poison),
     }
 }
@@ -304,7 +329,6 @@ pub fn run(cli: Cli) -> Result<()> {
 
 #[cfg(feature = "sql")]
 fn run_sql(args: SqlArgs) -> Result<()> {
-    let bundle = crate::bundle::load(&args.models)?;
     let options = crate::sql::SqlOptions {
         seed: args.seed,
         half_width: args.window,
@@ -322,5 +346,14 @@ fn run_sql(args: SqlArgs) -> Result<()> {
         (None, Some(f)) => Some(std::fs::read_to_string(f).map_err(|e| crate::Error::io(f, e))?),
         (None, None) => None,
     };
-    crate::sql::prompt::run(bundle, options, crate::sql::prompt::SqlJob { tables: args.tables, statements })
+    let job = crate::sql::prompt::SqlJob { tables: args.tables, statements };
+    match (args.engine, args.scheduler) {
+        (Engine::Datafusion, None) => crate::sql::prompt::run(crate::bundle::load(&args.models)?, options, job),
+        (Engine::Datafusion, Some(_)) => Err(crate::Error::Usage("--scheduler goes with --engine ballista".into())),
+        (Engine::Ballista, None) => Err(crate::Error::Usage("--engine ballista needs --scheduler df://HOST:PORT".into())),
+        #[cfg(feature = "ballista")]
+        (Engine::Ballista, Some(url)) => crate::cluster::client::run(&url, &args.models, options, job),
+        #[cfg(not(feature = "ballista"))]
+        (Engine::Ballista, Some(_)) => Err(crate::Error::Usage("this sapa-filter was built without the cluster engine: rebuild with `--features ballista`".into())),
+    }
 }

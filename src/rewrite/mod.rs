@@ -44,7 +44,7 @@ pub const DEFAULT_VALUE_QUANTILE: f64 = 0.05;
 pub const DEFAULT_CORRUPTION_RANGE: f32 = 1.0;
 
 /// The rewrites a user chooses with `--rewrite`.
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, ValueEnum, Serialize)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, ValueEnum, Serialize, serde::Deserialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum RewriteMode {
     /// The paper's rewrite: lowest-scoring of K CVAE candidates decoded at a low phi.

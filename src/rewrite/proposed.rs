@@ -21,7 +21,7 @@ use crate::error::Result;
 use crate::scoring::{Behaviour, Critic, Models};
 
 /// Where candidates come from (`--propose`).
-#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum, Serialize)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum, Serialize, serde::Deserialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum Propose {
     /// K truncated-latent CVAE decodes at a low phi, gated by behaviour plausibility.
@@ -31,7 +31,7 @@ pub enum Propose {
 }
 
 /// Which candidate is kept (`--objective`).
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, ValueEnum, Serialize)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, ValueEnum, Serialize, serde::Deserialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum Objective {
     /// The lowest Q_F(s, a') under the reward-free critic (needs critic-scorer.onnx).

@@ -68,7 +68,7 @@ pub struct SelectorContext<'a> {
     pub runtime: RuntimeOptions,
 }
 
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, ValueEnum, Serialize)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, ValueEnum, Serialize, serde::Deserialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum SelectorKind {
     /// Conditional (windowed) Shapley value of the scorer's output: the SAPA attack.
@@ -143,7 +143,7 @@ impl SelectorKind {
 }
 
 /// The sequence x_t that the Shapley-based selectors (sapa, tss) rank by (`--score`, SPEC 8.1).
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, ValueEnum, Serialize)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, ValueEnum, Serialize, serde::Deserialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum ScoreSequence {
     /// The paper's: x_t = F(s_t, a_t), the scorer's output.

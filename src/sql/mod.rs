@@ -22,7 +22,8 @@
 //! Every function reuses the library (scoring, shapley, rewrite, pipeline): nothing is forked.
 //! `tests/sql.rs` and `tests/sql/*.slt` check them, including agreement with the CLI.
 
-mod poison;
+pub mod key;
+pub(crate) mod poison;
 pub mod prompt;
 mod score;
 pub mod session;
@@ -42,6 +43,7 @@ use crate::scoring::{Critic, Models, RuntimeOptions, DEFAULT_MODEL_THREADS};
 use crate::selection::ScoreSequence;
 use crate::shapley::{ShapleyWeights, DEFAULT_HALF_WIDTH};
 
+pub use key::FunctionKey;
 pub use poison::PoisonFunction;
 pub use score::{RewriteUdf, ScoreUdf};
 pub use shapley::{ShapleyKind, ShapleyUdwf};
@@ -89,7 +91,9 @@ pub(crate) struct SharedModels {
     /// The reward-free critic, where the bundle has one (`sapa_score(obs, act, 'advantage')`).
     pub advantage: Option<Mutex<Critic>>,
     pub bundle: LoadedBundle,
-    pub key: String,
+    /// The bundle and settings these functions were built for: their identity (equality,
+    /// hashing) and, on a cluster, what travels in the plan instead of the models.
+    pub key: Arc<FunctionKey>,
 }
 
 impl std::fmt::Debug for SharedModels {
@@ -98,12 +102,49 @@ impl std::fmt::Debug for SharedModels {
     }
 }
 
+/// One bundle's SAPA scalar and window functions for one set of settings.
+pub struct Functions {
+    pub scalars: Vec<ScalarUDF>,
+    pub windows: Vec<WindowUDF>,
+    pub key: Arc<FunctionKey>,
+}
+
+impl Functions {
+    pub fn scalar(&self, name: &str) -> Option<&ScalarUDF> {
+        self.scalars.iter().find(|f| f.name() == name)
+    }
+
+    pub fn window(&self, name: &str) -> Option<&WindowUDF> {
+        self.windows.iter().find(|f| f.name() == name)
+    }
+}
+
 /// Registers every SAPA function of `bundle` on `ctx`.
 pub fn register(ctx: &SessionContext, bundle: LoadedBundle, options: SqlOptions) -> Result<()> {
+    let manifest = key::manifest_sha(&bundle)?;
+    let functions = build_functions(&bundle, &options, Arc::new(FunctionKey::new(&bundle, &manifest, &options)))?;
+    register_functions(ctx, &functions);
+    ctx.register_udtf("sapa_poison", Arc::new(PoisonFunction::new(bundle, options)));
+    Ok(())
+}
+
+/// Adds the scalar and window functions of `functions` to `ctx` (replacing same-named ones).
+pub fn register_functions(ctx: &SessionContext, functions: &Functions) {
+    for f in &functions.scalars {
+        ctx.register_udf(f.clone());
+    }
+    for f in &functions.windows {
+        ctx.register_udwf(f.clone());
+    }
+}
+
+/// Builds the scalar and window functions of `bundle` for `options`, opening its models;
+/// `key` must describe the same bundle and options (see [`FunctionKey::new`]).
+pub fn build_functions(bundle: &LoadedBundle, options: &SqlOptions, key: Arc<FunctionKey>) -> Result<Functions> {
     let runtime = RuntimeOptions { threads: options.threads };
-    let models = Models::open(&bundle, runtime)?;
+    let models = Models::open(bundle, runtime)?;
     let advantage = if bundle.has(crate::bundle::CRITIC_SCORER_FILE) {
-        Some(Mutex::new(Models::open_critic(&bundle, crate::bundle::CRITIC_SCORER_FILE, runtime)?))
+        Some(Mutex::new(Models::open_critic(bundle, crate::bundle::CRITIC_SCORER_FILE, runtime)?))
     } else {
         None
     };
@@ -111,8 +152,7 @@ pub fn register(ctx: &SessionContext, bundle: LoadedBundle, options: SqlOptions)
         Some(propose) => RewriteKind::Proposed { propose, objective: options.objective },
         None => options.rewrite.into(),
     };
-    let key = format!("{}:{}:{}:{}:{:?}", bundle.manifest.digest, options.seed, options.half_width, kind.name(), options.score);
-    let shared = Arc::new(SharedModels { models: Mutex::new(models), advantage, bundle: bundle.clone(), key });
+    let shared = Arc::new(SharedModels { models: Mutex::new(models), advantage, bundle: bundle.clone(), key: key.clone() });
     let m = &bundle.manifest;
     let process = match (options.score, &m.advantage) {
         (ScoreSequence::Scorer, _) => &m.score_process,
@@ -123,20 +163,42 @@ pub fn register(ctx: &SessionContext, bundle: LoadedBundle, options: SqlOptions)
     let candidates = options.candidates.unwrap_or(kind.default_candidates());
     let mut settings = RewriteSettings::new(m, candidates, options.value_quantile, DEFAULT_CORRUPTION_RANGE).with_proposal(m, DEFAULT_Z_MAX, DEFAULT_PLAUSIBILITY_QUANTILE);
     if options.propose == Some(Propose::Neighbours) {
-        settings.neighbours = Some(Arc::new(NeighbourIndex::load(&bundle)?));
+        settings.neighbours = Some(Arc::new(NeighbourIndex::load(bundle)?));
     }
     // Built once here so that a missing critic or behaviour model is refused at registration.
-    drop(kind.build(&settings, &bundle, runtime)?);
-    ctx.register_udf(ScalarUDF::from(ScoreUdf::new(shared.clone())));
-    ctx.register_udf(ScalarUDF::from(RewriteUdf::new(shared.clone(), kind, settings, options.seed)));
-    ctx.register_udf(ScalarUDF::from(tie::TieUdf::new(options.seed)));
+    drop(kind.build(&settings, bundle, runtime)?);
     let mean = process.mean;
-    ctx.register_udwf(WindowUDF::from(ShapleyUdwf::new(ShapleyKind::Conditional(Arc::new(weights)), mean, shared.key.clone())));
-    ctx.register_udwf(WindowUDF::from(ShapleyUdwf::new(ShapleyKind::Traditional, mean, shared.key.clone())));
-    ctx.register_udtf("sapa_poison", Arc::new(PoisonFunction::new(bundle, options)));
-    Ok(())
+    Ok(Functions {
+        scalars: vec![
+            ScalarUDF::from(ScoreUdf::new(shared.clone())),
+            ScalarUDF::from(RewriteUdf::new(shared.clone(), kind, settings, options.seed)),
+            ScalarUDF::from(tie::TieUdf::new(options.seed, key.clone())),
+        ],
+        windows: vec![
+            WindowUDF::from(ShapleyUdwf::new(ShapleyKind::Conditional(Arc::new(weights)), mean, key.clone())),
+            WindowUDF::from(ShapleyUdwf::new(ShapleyKind::Traditional, mean, key.clone())),
+        ],
+        key,
+    })
 }
 
-fn df_error(e: Error) -> datafusion::error::DataFusionError {
+/// The key of a SAPA scalar function (`None` for any other function).
+pub fn key_of_udf(udf: &ScalarUDF) -> Option<Arc<FunctionKey>> {
+    let inner = udf.inner();
+    if let Some(f) = inner.downcast_ref::<ScoreUdf>() {
+        return Some(f.key());
+    }
+    if let Some(f) = inner.downcast_ref::<RewriteUdf>() {
+        return Some(f.key());
+    }
+    inner.downcast_ref::<tie::TieUdf>().map(|f| f.key())
+}
+
+/// The key of a SAPA window function (`None` for any other function).
+pub fn key_of_udwf(udwf: &WindowUDF) -> Option<Arc<FunctionKey>> {
+    udwf.inner().downcast_ref::<ShapleyUdwf>().map(|f| f.key())
+}
+
+pub(crate) fn df_error(e: Error) -> datafusion::error::DataFusionError {
     datafusion::error::DataFusionError::External(Box::new(e))
 }

@@ -41,14 +41,14 @@ fn literal(expr: &Expr) -> Option<&ScalarValue> {
     }
 }
 
-fn string_arg(expr: &Expr, what: &str) -> DfResult<String> {
+pub(crate) fn string_arg(expr: &Expr, what: &str) -> DfResult<String> {
     match literal(expr) {
         Some(ScalarValue::Utf8(Some(s))) | Some(ScalarValue::LargeUtf8(Some(s))) | Some(ScalarValue::Utf8View(Some(s))) => Ok(s.clone()),
         _ => plan_err!("sapa_poison: {what} must be a string literal, got {expr}"),
     }
 }
 
-fn number_arg(expr: &Expr, what: &str) -> DfResult<f64> {
+pub(crate) fn number_arg(expr: &Expr, what: &str) -> DfResult<f64> {
     let value = literal(expr).and_then(|v| v.cast_to(&arrow::datatypes::DataType::Float64).ok());
     match value {
         Some(ScalarValue::Float64(Some(v))) => Ok(v),

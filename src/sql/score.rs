@@ -46,6 +46,12 @@ impl ScoreUdf {
     }
 }
 
+impl ScoreUdf {
+    pub(crate) fn key(&self) -> Arc<super::FunctionKey> {
+        self.shared.key.clone()
+    }
+}
+
 impl PartialEq for ScoreUdf {
     fn eq(&self, other: &Self) -> bool {
         self.shared.key == other.shared.key
@@ -54,7 +60,7 @@ impl PartialEq for ScoreUdf {
 impl Eq for ScoreUdf {}
 impl Hash for ScoreUdf {
     fn hash<H: Hasher>(&self, state: &mut H) {
-        ("sapa_score", &self.shared.key).hash(state)
+        ("sapa_score", self.shared.key.to_blob()).hash(state)
     }
 }
 
@@ -120,6 +126,12 @@ impl RewriteUdf {
     }
 }
 
+impl RewriteUdf {
+    pub(crate) fn key(&self) -> Arc<super::FunctionKey> {
+        self.shared.key.clone()
+    }
+}
+
 impl PartialEq for RewriteUdf {
     fn eq(&self, other: &Self) -> bool {
         self.shared.key == other.shared.key && self.seed == other.seed
@@ -128,7 +140,7 @@ impl PartialEq for RewriteUdf {
 impl Eq for RewriteUdf {}
 impl Hash for RewriteUdf {
     fn hash<H: Hasher>(&self, state: &mut H) {
-        ("sapa_rewrite", &self.shared.key, self.seed).hash(state)
+        ("sapa_rewrite", self.shared.key.to_blob(), self.seed).hash(state)
     }
 }
 

@@ -30,14 +30,18 @@ pub enum ShapleyKind {
 pub struct ShapleyUdwf {
     kind: ShapleyKind,
     mean: f64,
-    key: String,
+    key: Arc<super::FunctionKey>,
     signature: Signature,
 }
 
 impl ShapleyUdwf {
-    pub fn new(kind: ShapleyKind, mean: f64, key: String) -> Self {
+    pub fn new(kind: ShapleyKind, mean: f64, key: Arc<super::FunctionKey>) -> Self {
         let signature = Signature::uniform(1, vec![DataType::Float32], Volatility::Immutable);
         ShapleyUdwf { kind, mean, key, signature }
+    }
+
+    pub(crate) fn key(&self) -> Arc<super::FunctionKey> {
+        self.key.clone()
     }
 }
 
@@ -49,7 +53,7 @@ impl PartialEq for ShapleyUdwf {
 impl Eq for ShapleyUdwf {}
 impl Hash for ShapleyUdwf {
     fn hash<H: Hasher>(&self, state: &mut H) {
-        (self.name(), &self.key).hash(state)
+        (self.name(), self.key.to_blob()).hash(state)
     }
 }
 

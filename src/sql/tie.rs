@@ -15,15 +15,22 @@ use super::df_error;
 use crate::io::columns::{self, BatchPlace};
 use crate::randomness::{KeyScope, Purpose, TrajectoryRng};
 
-#[derive(Debug, PartialEq, Eq)]
+#[derive(Debug, PartialEq)]
 pub struct TieUdf {
     seed: u64,
+    /// The session's functions this one belongs to (what a cluster ships it by).
+    key: Arc<super::FunctionKey>,
     signature: Signature,
 }
+impl Eq for TieUdf {}
 
 impl TieUdf {
-    pub(crate) fn new(seed: u64) -> Self {
-        TieUdf { seed, signature: Signature::one_of(vec![TypeSignature::Any(2), TypeSignature::Any(3)], Volatility::Immutable) }
+    pub(crate) fn new(seed: u64, key: Arc<super::FunctionKey>) -> Self {
+        TieUdf { seed, key, signature: Signature::one_of(vec![TypeSignature::Any(2), TypeSignature::Any(3)], Volatility::Immutable) }
+    }
+
+    pub(crate) fn key(&self) -> Arc<super::FunctionKey> {
+        self.key.clone()
     }
 }
 

@@ -1,0 +1,89 @@
+//! `sapa-filter cluster executor`: a Ballista executor with the SAPA codecs and this process's
+//! copy of the bundle.
+
+use std::net::{SocketAddr, TcpStream, ToSocketAddrs};
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::time::Duration;
+
+use ballista_executor::executor_process::{start_executor_process, ExecutorProcessConfig};
+
+use super::codec::{SapaLogicalCodec, SapaPhysicalCodec};
+use super::{Catalog, Role, TAG};
+use crate::error::{Error, Result};
+use crate::sql::SqlOptions;
+
+pub struct ExecutorOptions {
+    /// The scheduler, HOST:PORT.
+    pub scheduler: String,
+    pub models: PathBuf,
+    /// Where the Arrow Flight service (shuffle data, results) listens, HOST:PORT.
+    pub bind: String,
+    /// The port of the task gRPC service (on the same host).
+    pub grpc_port: u16,
+    pub id: String,
+    /// Tasks run at once.
+    pub concurrency: usize,
+    pub threads: usize,
+    pub heartbeat_seconds: u64,
+    pub work_dir: Option<PathBuf>,
+    /// Test hook: `sapa_score` announces itself and sleeps this long per batch.
+    pub test_delay: Option<Duration>,
+}
+
+/// A multi-threaded runtime as Ballista's own binaries build it (large stacks for deep plans).
+pub(super) fn runtime() -> Result<tokio::runtime::Runtime> {
+    tokio::runtime::Builder::new_multi_thread().enable_all().thread_stack_size(32 << 20).build().map_err(|e| Error::Runtime(e.to_string()))
+}
+
+/// Resolves when the process gets SIGINT or SIGTERM.
+pub(super) async fn shutdown_signal() {
+    let mut term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()).expect("SIGTERM handler");
+    tokio::select! {
+        _ = tokio::signal::ctrl_c() => {}
+        _ = term.recv() => {}
+    }
+}
+
+/// HOST:PORT as a socket address, or a usage error naming `what`.
+pub(crate) fn socket_addr(text: &str, what: &str) -> Result<SocketAddr> {
+    text.to_socket_addrs().ok().and_then(|mut a| a.next()).ok_or_else(|| Error::Usage(format!("{what} must be HOST:PORT, got '{text}'")))
+}
+
+/// Fails fast, by name, when nothing listens at the scheduler's address (Ballista would report
+/// only "Could not connect to scheduler").
+pub(crate) fn check_reachable(addr: SocketAddr) -> Result<()> {
+    TcpStream::connect_timeout(&addr, Duration::from_secs(5)).map(drop).map_err(|e| Error::Usage(format!("{TAG} cannot reach the scheduler at {addr}: {e}")))
+}
+
+/// Runs the executor until SIGINT or SIGTERM (Ballista's own handler) or the scheduler stops it.
+pub fn run_executor(options: ExecutorOptions) -> Result<()> {
+    let scheduler = socket_addr(&options.scheduler, "--scheduler")?;
+    let bind = socket_addr(&options.bind, "--bind")?;
+    if bind.port() == 0 || options.grpc_port == 0 {
+        // Ballista advertises the configured ports, so they must be real ones.
+        return Err(Error::Usage("an executor needs fixed ports: --bind HOST:PORT and --grpc-port with PORT > 0".into()));
+    }
+    check_reachable(scheduler)?;
+    let role = Role::Executor { id: options.id.clone(), addr: bind.to_string() };
+    let catalog = Arc::new(Catalog::load(&options.models, role, SqlOptions { threads: options.threads, ..SqlOptions::default() }, options.test_delay)?);
+    let config = ExecutorProcessConfig {
+        executor_id: options.id.clone(),
+        bind_host: bind.ip().to_string(),
+        external_host: Some(bind.ip().to_string()),
+        port: bind.port(),
+        grpc_port: options.grpc_port,
+        scheduler_host: scheduler.ip().to_string(),
+        scheduler_port: scheduler.port(),
+        scheduler_connect_timeout_seconds: 0,
+        vcores: options.concurrency.max(1),
+        work_dir: options.work_dir.as_ref().map(|d| d.display().to_string()),
+        executor_heartbeat_interval_seconds: options.heartbeat_seconds.max(1),
+        override_function_registry: Some(Arc::new(catalog.registry())),
+        override_logical_codec: Some(Arc::new(SapaLogicalCodec::new(catalog.clone()))),
+        override_physical_codec: Some(Arc::new(SapaPhysicalCodec::new(catalog.clone()))),
+        ..ExecutorProcessConfig::default()
+    };
+    println!("{TAG} executor {} starting ({bind}, task port {}, bundle {})", options.id, options.grpc_port, catalog.bundle.dir.display());
+    runtime()?.block_on(start_executor_process(Arc::new(config))).map_err(|e| Error::Runtime(format!("{TAG} executor {}: {e}", options.id)))
+}

@@ -1,0 +1,120 @@
+//! `sapa_poison(path, budget [, selector [, seed]])` on the cluster.
+//!
+//! The local `sapa_poison` runs the whole filter inside the planning process and serves its
+//! temporary output: on a cluster that would do all the work on the client and point the
+//! executors at a file only the client has. Here it is a view over the plain-SQL attack
+//! (docs/sql.md): score, phi within each trajectory (`PARTITION BY` the episode column, so a
+//! trajectory never spans partitions), each trajectory's share of the budget in episode order,
+//! ties by `sapa_tie`, and `sapa_rewrite` for the chosen rows. The view's plan travels to the
+//! scheduler and the per-trajectory work runs on the executors; the result equals the CLI's
+//! actions for the same input, bundle, budget and seed (tests/cluster.rs). It needs the
+//! episode-id column and a `step` column (position within the episode), and ranks by sapa or tss.
+
+use std::path::PathBuf;
+use std::sync::Arc;
+
+use datafusion::catalog::{TableFunctionArgs, TableFunctionImpl, TableProvider};
+use datafusion::common::{plan_err, Result as DfResult};
+use datafusion::datasource::ViewTable;
+use datafusion::prelude::{ParquetReadOptions, SessionContext};
+
+use super::Catalog;
+use crate::sql::poison::{number_arg, string_arg};
+use crate::sql::{register_functions, SqlOptions};
+use crate::selection::ScoreSequence;
+
+/// The column that orders a trajectory's steps.
+pub const STEP_COLUMN: &str = "step";
+
+#[derive(Debug)]
+pub struct ClusterPoison {
+    catalog: Arc<Catalog>,
+    options: SqlOptions,
+}
+
+impl ClusterPoison {
+    pub fn new(catalog: Arc<Catalog>, options: SqlOptions) -> Self {
+        ClusterPoison { catalog, options }
+    }
+}
+
+fn quoted(name: &str) -> String {
+    format!("\"{}\"", name.replace('"', "\"\""))
+}
+
+/// The plain-SQL attack over table `input` with `columns` (in order), as one query. The tie-break
+/// key is a column of `scored`, not an expression in the ranking's ORDER BY: Ballista ships the
+/// sort keys of its own shuffles without our codec (`Catalog::registry`).
+pub fn attack_sql(columns: &[String], options: &SqlOptions, selector: &str, budget: f64) -> String {
+    let roles = &options.roles;
+    let (obs, act, episode, step) = (quoted(&roles.observations), quoted(&roles.actions), quoted(&roles.episode), quoted(STEP_COLUMN));
+    let window = if selector == "tss" { "sapa_tss" } else { "sapa_shapley" };
+    let score = match options.score {
+        ScoreSequence::Scorer => format!("sapa_score({obs}, {act})"),
+        ScoreSequence::Advantage => format!("sapa_score({obs}, {act}, 'advantage')"),
+    };
+    let output: Vec<String> = columns
+        .iter()
+        .map(|c| if *c == roles.actions { format!("CASE WHEN sapa_r <= sapa_share THEN sapa_rewrite({obs}, {episode}, {step}) ELSE {act} END AS {act}") } else { quoted(c) })
+        .collect();
+    format!(
+        "WITH scored AS (SELECT *, {window}({score}) OVER (PARTITION BY {episode} ORDER BY {step}) AS sapa_phi, sapa_tie({episode}, {step}) AS sapa_tie_key FROM input), \
+         episodes AS (SELECT {episode} AS sapa_e, COUNT(*) AS sapa_len FROM input GROUP BY {episode}), \
+         shares AS (SELECT sapa_e, FLOOR({budget:?} * SUM(sapa_len) OVER (ORDER BY sapa_e) + 1e-9) - FLOOR({budget:?} * (SUM(sapa_len) OVER (ORDER BY sapa_e) - sapa_len) + 1e-9) AS sapa_share FROM episodes), \
+         ranked AS (SELECT scored.*, sapa_share, ROW_NUMBER() OVER (PARTITION BY scored.{episode} ORDER BY sapa_phi DESC, sapa_tie_key DESC, {step}) AS sapa_r \
+                    FROM scored JOIN shares ON scored.{episode} = shares.sapa_e) \
+         SELECT {} FROM ranked ORDER BY {episode}, {step}",
+        output.join(", ")
+    )
+}
+
+impl TableFunctionImpl for ClusterPoison {
+    fn call_with_args(&self, args: TableFunctionArgs) -> DfResult<Arc<dyn TableProvider>> {
+        let exprs = args.exprs();
+        if !(2..=4).contains(&exprs.len()) {
+            return plan_err!("sapa_poison(path, budget [, selector [, seed]]) takes 2 to 4 arguments, got {}", exprs.len());
+        }
+        let path = std::path::absolute(PathBuf::from(string_arg(&exprs[0], "path")?))?;
+        let budget = number_arg(&exprs[1], "budget")?;
+        if !(0.0..=1.0).contains(&budget) {
+            return plan_err!("sapa_poison: budget must be within [0, 1], got {budget}");
+        }
+        let selector = match exprs.get(2) {
+            Some(e) => string_arg(e, "selector")?.to_ascii_lowercase(),
+            None => "sapa".to_string(),
+        };
+        if selector != "sapa" && selector != "tss" {
+            return plan_err!("sapa_poison on the cluster ranks by 'sapa' or 'tss', got '{selector}'; other selectors run with --engine datafusion");
+        }
+        let mut options = self.options.clone();
+        if let Some(e) = exprs.get(3) {
+            options.seed = number_arg(e, "seed")? as u64;
+        }
+        let functions = self.catalog.functions(&self.catalog.key_for(&options)).map_err(crate::sql::df_error)?;
+        // The plan is built in a plain local session (our functions, the input as a listing
+        // table); only the plan leaves this process. Table functions are called synchronously
+        // while the statement is planned, inside the client's multi-threaded runtime.
+        let local = SessionContext::new();
+        register_functions(&local, &functions);
+        let mut location = path.display().to_string();
+        if path.is_dir() && !location.ends_with('/') {
+            location.push('/');
+        }
+        let handle = tokio::runtime::Handle::current();
+        let plan = tokio::task::block_in_place(|| {
+            handle.block_on(async {
+                local.register_parquet("input", &location, ParquetReadOptions::default()).await?;
+                let schema = local.table_provider("input").await?.schema();
+                let columns: Vec<String> = schema.fields().iter().map(|f| f.name().clone()).collect();
+                for needed in [&options.roles.observations, &options.roles.actions, &options.roles.episode, &STEP_COLUMN.to_string()] {
+                    if !columns.contains(needed) {
+                        return plan_err!("sapa_poison on the cluster needs column '{needed}' in {} (the episode id and a step column; data delimited by end markers only runs with --engine datafusion)", path.display());
+                    }
+                }
+                let sql = attack_sql(&columns, &options, &selector, budget);
+                Ok::<_, datafusion::error::DataFusionError>(local.sql(&sql).await?.into_unoptimized_plan())
+            })
+        })?;
+        Ok(Arc::new(ViewTable::new(plan, None)))
+    }
+}

@@ -1,0 +1,106 @@
+//! What makes one set of SAPA functions: the bundle (by digest) and the session's settings.
+//!
+//! On a Ballista cluster a function travels as its name plus this key, written as JSON into the
+//! plan (`fun_definition`, see `crate::cluster::codec`). The scheduler and each executor rebuild
+//! the functions from it over their own copy of the bundle, so the client's `--seed`, `--window`
+//! and rewrite settings reach every process, and a process whose bundle differs is caught by the
+//! digests before it computes anything.
+
+use serde::{Deserialize, Serialize};
+
+use super::SqlOptions;
+use crate::bundle::LoadedBundle;
+use crate::rewrite::{Objective, Propose, RewriteMode};
+use crate::selection::ScoreSequence;
+
+/// Bumped when the meaning of a field changes, so that mixed versions refuse each other.
+pub const KEY_VERSION: u32 = 1;
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct FunctionKey {
+    pub v: u32,
+    /// `bundle.json`'s `digest`: the model files.
+    pub digest: String,
+    /// SHA-256 of the `bundle.json` bytes: also the statistics the functions use.
+    pub manifest: String,
+    pub seed: u64,
+    pub half_width: usize,
+    pub candidates: Option<usize>,
+    pub rewrite: RewriteMode,
+    pub propose: Option<Propose>,
+    pub objective: Objective,
+    pub score: ScoreSequence,
+    /// As bits, so that the key compares exactly.
+    pub value_quantile_bits: u64,
+}
+
+impl FunctionKey {
+    pub fn new(bundle: &LoadedBundle, manifest_sha: &str, options: &SqlOptions) -> Self {
+        FunctionKey {
+            v: KEY_VERSION,
+            digest: bundle.manifest.digest.clone(),
+            manifest: manifest_sha.to_string(),
+            seed: options.seed,
+            half_width: options.half_width,
+            candidates: options.candidates,
+            rewrite: options.rewrite,
+            propose: options.propose,
+            objective: options.objective,
+            score: options.score,
+            value_quantile_bits: options.value_quantile.to_bits(),
+        }
+    }
+
+    /// The session settings this key stands for (threads and column roles are per process).
+    pub fn apply_to(&self, mut options: SqlOptions) -> SqlOptions {
+        options.seed = self.seed;
+        options.half_width = self.half_width;
+        options.candidates = self.candidates;
+        options.rewrite = self.rewrite;
+        options.propose = self.propose;
+        options.objective = self.objective;
+        options.score = self.score;
+        options.value_quantile = f64::from_bits(self.value_quantile_bits);
+        options
+    }
+
+    pub fn to_blob(&self) -> Vec<u8> {
+        serde_json::to_vec(self).expect("a function key serialises")
+    }
+
+    pub fn from_blob(blob: &[u8]) -> std::result::Result<Self, String> {
+        serde_json::from_slice(blob).map_err(|e| format!("not a sapa-filter function key ({e}); is every process the same sapa-filter version?"))
+    }
+
+    /// The bundle part, as messages show it.
+    pub fn bundle_label(&self) -> String {
+        format!("digest {}, manifest {}", short(&self.digest), short(&self.manifest))
+    }
+}
+
+fn short(hex: &str) -> &str {
+    &hex[..hex.len().min(12)]
+}
+
+/// SHA-256 of the bundle's `bundle.json`.
+pub fn manifest_sha(bundle: &LoadedBundle) -> crate::Result<String> {
+    crate::bundle::sha256_file(&bundle.path_of(crate::bundle::MANIFEST_FILE))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_key_round_trips_through_its_blob_and_restores_the_options() {
+        let options = SqlOptions { seed: 7, half_width: 3, candidates: Some(5), propose: Some(Propose::Neighbours), objective: Objective::Score, value_quantile: 0.05, ..SqlOptions::default() };
+        let bundle = LoadedBundle { dir: "b".into(), manifest: serde_json::from_str(include_str!("../../models/pendulum/bundle.json")).unwrap() };
+        let key = FunctionKey::new(&bundle, "abc", &options);
+        let back = FunctionKey::from_blob(&key.to_blob()).unwrap();
+        assert_eq!(back, key);
+        let restored = back.apply_to(SqlOptions::default());
+        assert_eq!((restored.seed, restored.half_width, restored.candidates, restored.propose, restored.objective), (7, 3, Some(5), Some(Propose::Neighbours), Objective::Score));
+        assert_eq!(restored.value_quantile, 0.05);
+        assert!(FunctionKey::from_blob(b"sapa_score").is_err());
+    }
+}
