@@ -176,11 +176,12 @@ fn with_steps(dir: &Path) -> PathBuf {
     path
 }
 
-/// The plain-SQL attack of docs/sql.md over table `steps`, budget 0.1.
-const PLAIN_ATTACK: &str = "WITH scored AS (SELECT *, sapa_shapley(sapa_score(observations, actions)) OVER (PARTITION BY episode_id ORDER BY step) AS phi, sapa_tie(episode_id, step) AS tie FROM steps), \
+/// The plain-SQL attack of docs/sql.md over table `steps`, budget 0.1, as written there (the
+/// cluster's `sapa_poison` computes the tie-break as a column instead).
+const PLAIN_ATTACK: &str = "WITH scored AS (SELECT *, sapa_shapley(sapa_score(observations, actions)) OVER (PARTITION BY episode_id ORDER BY step) AS phi FROM steps), \
      episodes AS (SELECT episode_id, COUNT(*) AS len FROM steps GROUP BY episode_id), \
      shares AS (SELECT episode_id, FLOOR(0.1 * SUM(len) OVER (ORDER BY episode_id) + 1e-9) - FLOOR(0.1 * (SUM(len) OVER (ORDER BY episode_id) - len) + 1e-9) AS share FROM episodes), \
-     ranked AS (SELECT scored.*, share, ROW_NUMBER() OVER (PARTITION BY scored.episode_id ORDER BY phi DESC, tie DESC, step) AS r FROM scored JOIN shares ON scored.episode_id = shares.episode_id) \
+     ranked AS (SELECT scored.*, share, ROW_NUMBER() OVER (PARTITION BY scored.episode_id ORDER BY phi DESC, sapa_tie(scored.episode_id, step) DESC, step) AS r FROM scored JOIN shares ON scored.episode_id = shares.episode_id) \
      SELECT episode_id, step, CASE WHEN r <= share THEN sapa_rewrite(observations, episode_id, step) ELSE actions END AS actions FROM ranked ORDER BY episode_id, step";
 
 /// `batch` sorted by (episode_id, step).
