@@ -81,4 +81,7 @@ report "cluster, 2 executors: COPY (plain-SQL attack)" "$t_cluster_plain"
 report "cluster, 2 executors: COPY (sapa_poison)" "$t_cluster_poison"
 printf 'ratio cluster / local, plain-SQL attack        %6.3f\n' "$(echo "$t_cluster_plain / $t_local_plain" | bc -l)"
 printf 'ratio cluster sapa_poison / local sapa_poison  %6.3f\n' "$(echo "$t_cluster_poison / $t_local_poison" | bc -l)"
-"$cli" sql "SELECT (SELECT COUNT(*) FROM '$out/cluster-plain.parquet') AS cluster_rows, (SELECT COUNT(*) FROM '$out/local-plain.parquet') AS local_rows"
+# The same job on both engines: rows, and rows whose action differs (expected 0).
+"$cli" sql "SELECT (SELECT COUNT(*) FROM '$out/cluster-plain.parquet') AS cluster_rows, (SELECT COUNT(*) FROM '$out/local-plain.parquet') AS local_rows,
+  (SELECT COUNT(*) FROM '$out/cluster-plain.parquet' c JOIN '$out/local-plain.parquet' l ON c.episode_id = l.episode_id AND c.step = l.step WHERE c.actions <> l.actions) AS plain_actions_differing,
+  (SELECT COUNT(*) FROM '$out/cluster-poison.parquet' c JOIN '$out/local-poison.parquet' l ON c.episode_id = l.episode_id AND c.step = l.step WHERE c.actions <> l.actions) AS poison_actions_differing"
