@@ -7,13 +7,13 @@ mod common;
 
 use std::io::{BufRead, BufReader};
 use std::net::TcpListener;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::process::{Child, Command, Stdio};
 use std::sync::mpsc::{channel, Receiver, RecvTimeoutError};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
-use arrow::array::{AsArray, Int64Array, RecordBatch};
+use arrow::array::RecordBatch;
 use common::*;
 
 const BIN: &str = env!("CARGO_BIN_EXE_sapa-filter");
@@ -159,23 +159,6 @@ impl Cluster {
     }
 }
 
-/// The example data with a `step` column (position within the episode).
-fn with_steps(dir: &Path) -> PathBuf {
-    let data = read(&example_data());
-    let ids = data.column_by_name("episode_id").unwrap().as_primitive::<arrow::datatypes::Int64Type>().clone();
-    let mut steps = Vec::with_capacity(data.num_rows());
-    for i in 0..data.num_rows() {
-        steps.push(if i > 0 && ids.value(i) == ids.value(i - 1) { steps[i - 1] + 1 } else { 0i64 });
-    }
-    let mut fields: Vec<arrow::datatypes::Field> = data.schema().fields().iter().map(|f| f.as_ref().clone()).collect();
-    fields.push(arrow::datatypes::Field::new("step", arrow::datatypes::DataType::Int64, false));
-    let mut cols = data.columns().to_vec();
-    cols.push(Arc::new(Int64Array::from(steps)));
-    let path = dir.join("steps.parquet");
-    write_batch(&path, RecordBatch::try_new(Arc::new(arrow::datatypes::Schema::new(fields)), cols).unwrap());
-    path
-}
-
 /// The plain-SQL attack of docs/sql.md over table `steps`, budget 0.1, as written there (the
 /// cluster's `sapa_poison` computes the tie-break as a column instead).
 const PLAIN_ATTACK: &str = "WITH scored AS (SELECT *, sapa_shapley(sapa_score(observations, actions)) OVER (PARTITION BY episode_id ORDER BY step) AS phi FROM steps), \
@@ -204,7 +187,7 @@ fn assert_only(dir: &Path, expected: &[&str]) {
 #[test]
 fn cluster_copy_gives_the_cli_actions() {
     let dir = tempfile::tempdir().unwrap();
-    let steps = with_steps(dir.path());
+    let steps = example_with_steps(dir.path());
     let cli = dir.path().join("cli.parquet");
     // The seed is given to the client only: it reaches the executors inside the plan.
     sapa().arg(&steps).arg(&cli).args(["--seed", "7"]).assert().success();
@@ -238,7 +221,7 @@ fn cluster_copy_gives_the_cli_actions() {
 #[test]
 fn cluster_refuses_an_executor_with_another_bundle() {
     let dir = tempfile::tempdir().unwrap();
-    let steps = with_steps(dir.path());
+    let steps = example_with_steps(dir.path());
     // Same model files, another manifest (what differs could be a statistic the functions use).
     let other = dir.path().join("other-bundle");
     copy_bundle(&other);
@@ -261,7 +244,7 @@ fn cluster_refuses_an_executor_with_another_bundle() {
 #[test]
 fn cluster_fails_a_query_when_an_executor_dies() {
     let dir = tempfile::tempdir().unwrap();
-    let steps = with_steps(dir.path());
+    let steps = example_with_steps(dir.path());
     let bundle = shipped_bundle();
     // Both executors stall in sapa_score, so the query is surely running when one is killed.
     let delay: &[&str] = &["--test-delay-ms", "600000"];

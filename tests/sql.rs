@@ -5,9 +5,8 @@
 mod common;
 
 use std::path::{Path, PathBuf};
-use std::sync::Arc;
 
-use arrow::array::{AsArray, Int64Array, RecordBatch};
+use arrow::array::AsArray;
 use common::*;
 use datafusion::prelude::SessionContext;
 use sapa_filter::sql::{session, SqlOptions};
@@ -17,34 +16,10 @@ fn runtime() -> tokio::runtime::Runtime {
     tokio::runtime::Builder::new_multi_thread().enable_all().build().unwrap()
 }
 
-/// The example data with a `step` column (position within the episode), for ORDER BY.
-fn with_steps(dir: &Path) -> PathBuf {
-    let data = read(&example_data());
-    let ids = data.column_by_name("episode_id").unwrap().as_primitive::<arrow::datatypes::Int64Type>().clone();
-    let mut steps = Vec::with_capacity(data.num_rows());
-    for i in 0..data.num_rows() {
-        steps.push(if i > 0 && ids.value(i) == ids.value(i - 1) { steps[i - 1] + 1 } else { 0i64 });
-    }
-    write_with_column(&data, "step", steps, &dir.join("steps.parquet"))
-}
-
-/// Writes `data` plus an int64 column `name` to `path`.
-fn write_with_column(data: &RecordBatch, name: &str, values: Vec<i64>, path: &Path) -> PathBuf {
-    let mut fields: Vec<arrow::datatypes::Field> = data.schema().fields().iter().map(|f| f.as_ref().clone()).collect();
-    fields.push(arrow::datatypes::Field::new(name, arrow::datatypes::DataType::Int64, false));
-    let mut cols = data.columns().to_vec();
-    cols.push(Arc::new(Int64Array::from(values)));
-    let batch = RecordBatch::try_new(Arc::new(arrow::datatypes::Schema::new(fields)), cols).unwrap();
-    let mut w = parquet::arrow::ArrowWriter::try_new(std::fs::File::create(path).unwrap(), batch.schema(), None).unwrap();
-    w.write(&batch).unwrap();
-    w.close().unwrap();
-    path.to_path_buf()
-}
-
 fn session_with_tables(dir: &Path) -> SessionContext {
     let bundle = sapa_filter::bundle::load(&shipped_bundle()).unwrap();
     let ctx = session::new_session(bundle, SqlOptions::default(), Some(1)).unwrap();
-    let steps = with_steps(dir);
+    let steps = example_with_steps(dir);
     futures_lite(session::register_table(&ctx, "steps", &steps));
     ctx
 }
@@ -176,7 +151,7 @@ fn sql_v2_modes_agree_with_the_cli() {
         ..SqlOptions::default()
     };
     let ctx = session::new_session(bundle, options, Some(1)).unwrap();
-    let steps = with_steps(dir.path());
+    let steps = example_with_steps(dir.path());
     futures_lite(session::register_table(&ctx, "steps", &steps));
     let (cli_out, audit) = (dir.path().join("cli.parquet"), dir.path().join("audit.parquet"));
     sapa().arg(&steps).arg(&cli_out).args(["--score", "advantage", "--propose", "neighbours", "--audit"]).arg(&audit).assert().success();

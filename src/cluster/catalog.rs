@@ -39,6 +39,9 @@ impl Role {
 pub struct Catalog {
     pub bundle: LoadedBundle,
     manifest: String,
+    /// This process's own key (its bundle with the base settings): what every decoded key is
+    /// checked against.
+    own: FunctionKey,
     role: Role,
     /// Model threads and column roles: per process, not part of a key.
     base: SqlOptions,
@@ -58,7 +61,8 @@ impl Catalog {
     pub fn load(models: &Path, role: Role, base: SqlOptions, test_delay: Option<Duration>) -> Result<Self> {
         let bundle = crate::bundle::load(models)?;
         let manifest = key::manifest_sha(&bundle)?;
-        Ok(Catalog { bundle, manifest, role, base, sets: Mutex::new(HashMap::new()), test_delay })
+        let own = FunctionKey::new(&bundle, &manifest, &base);
+        Ok(Catalog { bundle, manifest, own, role, base, sets: Mutex::new(HashMap::new()), test_delay })
     }
 
     /// The key of this process's bundle with the settings of `options`.
@@ -80,7 +84,7 @@ impl Catalog {
 
     /// Why this process cannot run functions of `key`, if it cannot.
     fn mismatch(&self, key: &FunctionKey) -> Option<String> {
-        let mine = self.key_for(&self.base);
+        let mine = &self.own;
         if key.v != mine.v {
             return Some(format!("{TAG} {} runs function key version {} but the query was planned with version {}; every process must run the same sapa-filter", self.role.describe(), mine.v, key.v));
         }

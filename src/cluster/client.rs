@@ -16,7 +16,7 @@ use datafusion::prelude::{SessionConfig, SessionContext};
 use datafusion::sql::parser::{DFParser, Statement};
 
 use super::codec::{SapaLogicalCodec, SapaPhysicalCodec};
-use super::executor::{check_reachable, socket_addr};
+use super::{check_reachable, socket_addr};
 use super::poison::ClusterPoison;
 use super::{Catalog, Role, TAG};
 use crate::error::{Error, Result};
@@ -131,22 +131,11 @@ pub fn run(url: &str, models: &Path, options: SqlOptions, job: crate::sql::promp
     let sql_error = |e: DataFusionError| Error::Usage(format!("SQL on the cluster: {}", super::explain(&e)));
     runtime.block_on(async {
         let ctx = connect(url, models, &options).await?;
-        for table in &job.tables {
-            let Some((name, path)) = table.split_once('=') else {
-                return Err(Error::Usage(format!("--table takes NAME=PATH, got '{table}'")));
-            };
-            let path = std::path::absolute(path).map_err(|e| Error::io(Path::new(path), e))?;
-            crate::sql::session::register_table(&ctx, name, &path).await.map_err(sql_error)?;
-        }
+        crate::sql::session::register_table_args(&ctx, &job.tables, true, sql_error).await?;
         let Some(text) = job.statements else {
             return Err(Error::Usage("--engine ballista runs the given statements (QUERY or --file); the interactive prompt is local only".into()));
         };
-        for batches in run_statements(&ctx, &text).await.map_err(sql_error)? {
-            let table = crate::sql::session::format(&batches).map_err(sql_error)?;
-            if !table.is_empty() {
-                println!("{table}");
-            }
-        }
-        Ok(())
+        let results = run_statements(&ctx, &text).await.map_err(sql_error)?;
+        crate::sql::session::print_results(&results).map_err(sql_error)
     })
 }

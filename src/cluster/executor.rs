@@ -1,7 +1,6 @@
 //! `sapa-filter cluster executor`: a Ballista executor with the SAPA codecs and this process's
 //! copy of the bundle.
 
-use std::net::{SocketAddr, TcpStream, ToSocketAddrs};
 use std::path::PathBuf;
 use std::sync::Arc;
 use std::time::Duration;
@@ -9,7 +8,7 @@ use std::time::Duration;
 use ballista_executor::executor_process::{start_executor_process, ExecutorProcessConfig};
 
 use super::codec::{SapaLogicalCodec, SapaPhysicalCodec};
-use super::{Catalog, Role, TAG};
+use super::{check_reachable, runtime, socket_addr, Catalog, Role, TAG};
 use crate::error::{Error, Result};
 use crate::sql::SqlOptions;
 
@@ -29,31 +28,6 @@ pub struct ExecutorOptions {
     pub work_dir: Option<PathBuf>,
     /// Test hook: `sapa_score` announces itself and sleeps this long per batch.
     pub test_delay: Option<Duration>,
-}
-
-/// A multi-threaded runtime as Ballista's own binaries build it (large stacks for deep plans).
-pub(super) fn runtime() -> Result<tokio::runtime::Runtime> {
-    tokio::runtime::Builder::new_multi_thread().enable_all().thread_stack_size(32 << 20).build().map_err(|e| Error::Runtime(e.to_string()))
-}
-
-/// Resolves when the process gets SIGINT or SIGTERM.
-pub(super) async fn shutdown_signal() {
-    let mut term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()).expect("SIGTERM handler");
-    tokio::select! {
-        _ = tokio::signal::ctrl_c() => {}
-        _ = term.recv() => {}
-    }
-}
-
-/// HOST:PORT as a socket address, or a usage error naming `what`.
-pub(crate) fn socket_addr(text: &str, what: &str) -> Result<SocketAddr> {
-    text.to_socket_addrs().ok().and_then(|mut a| a.next()).ok_or_else(|| Error::Usage(format!("{what} must be HOST:PORT, got '{text}'")))
-}
-
-/// Fails fast, by name, when nothing listens at the scheduler's address (Ballista would report
-/// only "Could not connect to scheduler").
-pub(crate) fn check_reachable(addr: SocketAddr) -> Result<()> {
-    TcpStream::connect_timeout(&addr, Duration::from_secs(5)).map(drop).map_err(|e| Error::Usage(format!("{TAG} cannot reach the scheduler at {addr}: {e}")))
 }
 
 /// Runs the executor until SIGINT or SIGTERM (Ballista's own handler) or the scheduler stops it.

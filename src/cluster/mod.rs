@@ -22,7 +22,12 @@ mod refused;
 pub mod scheduler;
 pub mod strict;
 
+use std::net::{SocketAddr, TcpStream, ToSocketAddrs};
+use std::time::Duration;
+
 pub use catalog::{Catalog, Role};
+
+use crate::error::{Error, Result};
 
 /// The prefix of every line and message this module prints, so that tests and users can find
 /// them among Ballista's own.
@@ -39,6 +44,33 @@ pub fn explain(error: &datafusion::error::DataFusionError) -> String {
     // The message ends where the quoting that wrapped it resumes (our messages hold no quotes).
     let end = rest.find("\\\"").or_else(|| rest.find('"')).unwrap_or(rest.len());
     rest[..end].replace("\\\\", "\\").trim_end().to_string()
+}
+
+// What the scheduler, executor and client processes share.
+
+/// A multi-threaded runtime as Ballista's own binaries build it (large stacks for deep plans).
+pub(crate) fn runtime() -> Result<tokio::runtime::Runtime> {
+    tokio::runtime::Builder::new_multi_thread().enable_all().thread_stack_size(32 << 20).build().map_err(|e| Error::Runtime(e.to_string()))
+}
+
+/// Resolves when the process gets SIGINT or SIGTERM.
+pub(crate) async fn shutdown_signal() {
+    let mut term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()).expect("SIGTERM handler");
+    tokio::select! {
+        _ = tokio::signal::ctrl_c() => {}
+        _ = term.recv() => {}
+    }
+}
+
+/// HOST:PORT as a socket address, or a usage error naming `what`.
+pub(crate) fn socket_addr(text: &str, what: &str) -> Result<SocketAddr> {
+    text.to_socket_addrs().ok().and_then(|mut a| a.next()).ok_or_else(|| Error::Usage(format!("{what} must be HOST:PORT, got '{text}'")))
+}
+
+/// Fails fast, by name, when nothing listens at the scheduler's address (Ballista would report
+/// only "Could not connect to scheduler").
+pub(crate) fn check_reachable(addr: SocketAddr) -> Result<()> {
+    TcpStream::connect_timeout(&addr, Duration::from_secs(5)).map(drop).map_err(|e| Error::Usage(format!("{TAG} cannot reach the scheduler at {addr}: {e}")))
 }
 
 #[cfg(test)]

@@ -33,7 +33,7 @@ pub struct SchedulerOptions {
 pub fn run_scheduler(options: SchedulerOptions) -> Result<()> {
     // The scheduler decodes and plans every query, so it needs the functions (not to run them).
     let catalog = Arc::new(Catalog::load(&options.models, Role::Scheduler, SqlOptions { threads: options.threads, ..SqlOptions::default() }, None)?);
-    let runtime = super::executor::runtime()?;
+    let runtime = super::runtime()?;
     let cluster_error = |e: ballista_core::error::BallistaError| Error::Runtime(format!("{TAG} scheduler: {e}"));
     runtime.block_on(async {
         let listener = tokio::net::TcpListener::bind(&options.bind).await.map_err(|e| Error::Usage(format!("cannot listen on {}: {e}", options.bind)))?;
@@ -62,7 +62,7 @@ pub fn run_scheduler(options: SchedulerOptions) -> Result<()> {
         tokio::select! {
             served = start_grpc_service_with_listener(listener, scheduler) => served.map_err(cluster_error)?,
             watched = watcher => watched.map_err(|e| Error::Runtime(e.to_string()))?.map_err(cluster_error)?,
-            _ = super::executor::shutdown_signal() => eprintln!("{TAG} scheduler stopping"),
+            _ = super::shutdown_signal() => eprintln!("{TAG} scheduler stopping"),
         }
         Ok(())
     })

@@ -1,7 +1,7 @@
 //! `sapa-filter sql`: register the tables, then run the given statements or an interactive
 //! prompt (rustyline) over a session with the SAPA functions.
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 
 use datafusion::prelude::SessionContext;
 
@@ -21,22 +21,12 @@ pub fn run(bundle: LoadedBundle, options: SqlOptions, job: SqlJob) -> Result<()>
     let runtime = tokio::runtime::Builder::new_multi_thread().enable_all().build().map_err(|e| Error::Runtime(e.to_string()))?;
     let sql_error = |e: datafusion::error::DataFusionError| Error::Usage(format!("SQL: {e}"));
     runtime.block_on(async {
-        for table in &job.tables {
-            let Some((name, path)) = table.split_once('=') else {
-                return Err(Error::Usage(format!("--table takes NAME=PATH, got '{table}'")));
-            };
-            session::register_table(&ctx, name, Path::new(path)).await.map_err(sql_error)?;
-        }
+        session::register_table_args(&ctx, &job.tables, false, sql_error).await?;
         let Some(text) = job.statements else {
             return repl(&ctx).await;
         };
-        for batches in session::run_statements(&ctx, &text).await.map_err(sql_error)? {
-            let table = session::format(&batches).map_err(sql_error)?;
-            if !table.is_empty() {
-                println!("{table}");
-            }
-        }
-        Ok(())
+        let results = session::run_statements(&ctx, &text).await.map_err(sql_error)?;
+        session::print_results(&results).map_err(sql_error)
     })
 }
 

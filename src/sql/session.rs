@@ -8,7 +8,7 @@ use datafusion::prelude::{ParquetReadOptions, SessionConfig, SessionContext};
 
 use super::{register, SqlOptions};
 use crate::bundle::LoadedBundle;
-use crate::error::Result;
+use crate::error::{Error, Result};
 
 /// A session with the SAPA functions of `bundle` and `'path.parquet'` usable as a table.
 pub fn new_session(bundle: LoadedBundle, options: SqlOptions, target_partitions: Option<usize>) -> Result<SessionContext> {
@@ -28,6 +28,36 @@ pub async fn register_table(ctx: &SessionContext, name: &str, path: &Path) -> Df
         location.push('/');
     }
     ctx.register_parquet(name, &location, ParquetReadOptions::default()).await
+}
+
+/// Registers each `--table NAME=PATH` argument. `absolutise` makes every path absolute first: on
+/// a cluster each process resolves it, from its own working directory. `sql_error` words a
+/// failure for the engine at hand.
+pub async fn register_table_args(
+    ctx: &SessionContext,
+    tables: &[String],
+    absolutise: bool,
+    sql_error: impl Fn(DataFusionError) -> Error,
+) -> Result<()> {
+    for table in tables {
+        let Some((name, path)) = table.split_once('=') else {
+            return Err(Error::Usage(format!("--table takes NAME=PATH, got '{table}'")));
+        };
+        let path = if absolutise { std::path::absolute(path).map_err(|e| Error::io(Path::new(path), e))? } else { path.into() };
+        register_table(ctx, name, &path).await.map_err(&sql_error)?;
+    }
+    Ok(())
+}
+
+/// Prints each statement's batches as a table (nothing for a statement without rows).
+pub fn print_results(results: &[Vec<RecordBatch>]) -> DfResult<()> {
+    for batches in results {
+        let table = format(batches)?;
+        if !table.is_empty() {
+            println!("{table}");
+        }
+    }
+    Ok(())
 }
 
 /// Runs every statement of `sql` in order; returns the batches of each.

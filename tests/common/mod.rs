@@ -187,6 +187,29 @@ pub fn write_batch(path: &Path, batch: RecordBatch) {
     w.close().unwrap();
 }
 
+/// `batch` plus an int64 column `name` (appended last), written to `path`.
+pub fn write_with_column(batch: &RecordBatch, name: &str, values: Vec<i64>, path: &Path) -> PathBuf {
+    let mut fields: Vec<Field> = batch.schema().fields().iter().map(|f| f.as_ref().clone()).collect();
+    fields.push(Field::new(name, DataType::Int64, false));
+    let mut cols = batch.columns().to_vec();
+    cols.push(Arc::new(Int64Array::from(values)));
+    write_batch(path, RecordBatch::try_new(Arc::new(Schema::new(fields)), cols).unwrap());
+    path.to_path_buf()
+}
+
+/// The example data with a `step` column (position within the episode, for ORDER BY in SQL),
+/// written to `dir/steps.parquet`.
+pub fn example_with_steps(dir: &Path) -> PathBuf {
+    use arrow::array::AsArray;
+    let data = read(&example_data());
+    let ids = data.column_by_name("episode_id").unwrap().as_primitive::<arrow::datatypes::Int64Type>().clone();
+    let mut steps = Vec::with_capacity(data.num_rows());
+    for i in 0..data.num_rows() {
+        steps.push(if i > 0 && ids.value(i) == ids.value(i - 1) { steps[i - 1] + 1 } else { 0i64 });
+    }
+    write_with_column(&data, "step", steps, &dir.join("steps.parquet"))
+}
+
 /// Replaces one column of a fixture batch.
 pub fn with_column(batch: &RecordBatch, name: &str, column: ArrayRef) -> RecordBatch {
     let schema = batch.schema();
