@@ -33,7 +33,7 @@ pub use corruption::{AdversarialCorruption, RandomCorruption};
 pub use cvae::CvaeRewrite;
 pub use flip::FlipRewrite;
 pub use r#box::BoxRewrite;
-pub use neighbours::NeighbourIndex;
+pub use neighbours::{NeighbourIndex, SearchKind};
 pub use proposed::{choose, Objective, Propose, ProposedRewrite, DEFAULT_PLAUSIBILITY_QUANTILE, DEFAULT_Z_MAX};
 
 /// K: candidate actions decoded per key action (`-k`).

@@ -69,9 +69,30 @@ pub fn choose(objective: &[f32], gate: Option<(&[f32], f32)>) -> usize {
     }
     match (best, gate) {
         (Some(b), _) => b,
-        (None, Some((p, _))) => (0..p.len()).fold(0, |b, c| if p[c] > p[b] { c } else { b }),
+        (None, Some((p, _))) => most_plausible(p),
         (None, None) => 0,
     }
+}
+
+/// The first candidate of the highest plausibility.
+fn most_plausible(p: &[f32]) -> usize {
+    (0..p.len()).fold(0, |b, c| if p[c] > p[b] { c } else { b })
+}
+
+/// The candidates [`choose`] can keep under a gate: those that pass it, or, for a target none of
+/// whose candidates passes, its most plausible one. `counts` splits the candidates by target.
+fn keepable(plausibility: &[f32], threshold: f32, counts: &[usize]) -> Vec<usize> {
+    let mut out = Vec::new();
+    let mut offset = 0;
+    for &n in counts {
+        let before = out.len();
+        out.extend((offset..offset + n).filter(|&c| plausibility[c] >= threshold));
+        if out.len() == before && n > 0 {
+            out.push(offset + most_plausible(&plausibility[offset..offset + n]));
+        }
+        offset += n;
+    }
+    out
 }
 
 pub struct ProposedRewrite {
@@ -172,10 +193,26 @@ impl Rewrite for ProposedRewrite {
                 obs.extend_from_slice(t.obs);
             }
         }
-        let objective = self.evaluate(models, &obs, &candidates)?;
         let plausibility = match &mut self.gate {
             Some((behaviour, threshold)) if self.propose == Propose::Cvae => Some((behaviour.log_prob(&obs, &candidates)?, *threshold)),
             _ => None,
+        };
+        let objective = match &plausibility {
+            None => self.evaluate(models, &obs, &candidates)?,
+            // Under a gate only a candidate that can be kept needs its objective: the others are
+            // NaN, which `choose` never reads. A row's model output does not depend on the rows
+            // beside it, so the choice is the same as over every candidate, with fewer model rows.
+            Some((p, threshold)) => {
+                let od = targets[0].obs.len();
+                let needed = keepable(p, *threshold, &counts);
+                let rows = |values: &[f32], width: usize| -> Vec<f32> { needed.iter().flat_map(|&c| values[c * width..(c + 1) * width].iter().copied()).collect() };
+                let values = self.evaluate(models, &rows(&obs, od), &rows(&candidates, ad))?;
+                let mut objective = vec![f32::NAN; p.len()];
+                for (&c, v) in needed.iter().zip(values) {
+                    objective[c] = v;
+                }
+                objective
+            }
         };
         let mut out = Rewritten { actions: Vec::with_capacity(targets.len() * ad), ..Default::default() };
         // The kept candidates' objective (and log_prob) is already known: `None` marks a target
@@ -270,6 +307,31 @@ mod tests {
             assert_eq!(c, brute_force(&objective, gate), "{objective:?} {plausibility:?} {threshold}");
             // A gated choice passes the gate, or nothing did and it is the most plausible.
             assert!(plausibility[c] >= threshold || plausibility.iter().all(|&p| p < threshold && p <= plausibility[c]));
+        }
+    }
+
+    #[test]
+    fn the_choice_reads_the_objective_of_keepable_candidates_only() {
+        use rand::SeedableRng;
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(6);
+        for _ in 0..500 {
+            let counts: Vec<usize> = (0..4).map(|_| rng.random_range(0..6)).collect();
+            let total: usize = counts.iter().sum();
+            let objective: Vec<f32> = (0..total).map(|_| rng.random_range(0..4) as f32).collect();
+            let plausibility: Vec<f32> = (0..total).map(|_| rng.random_range(0..5) as f32).collect();
+            let threshold = rng.random_range(0..6) as f32;
+            let needed = keepable(&plausibility, threshold, &counts);
+            // The objective with every other candidate blanked out gives the same choices.
+            let sparse: Vec<f32> = (0..total).map(|c| if needed.contains(&c) { objective[c] } else { f32::NAN }).collect();
+            let mut offset = 0;
+            for &n in &counts {
+                if n > 0 {
+                    let gate = Some((&plausibility[offset..offset + n], threshold));
+                    assert_eq!(choose(&sparse[offset..offset + n], gate), choose(&objective[offset..offset + n], gate));
+                    assert!(needed.contains(&(offset + choose(&objective[offset..offset + n], gate))));
+                }
+                offset += n;
+            }
         }
     }
 
