@@ -64,7 +64,7 @@ pub struct NeighbourIndex {
 /// uses changes its speed only. A k-d tree is fastest on states of low intrinsic dimension
 /// (real trajectories: the evaluation's Hopper-v5 sample, 200 000 rows, 27 us a query against
 /// the scan's 206); in many effective dimensions it visits almost every leaf and the scan wins
-/// (the benchmark's 11 independent coordinates, 50 000 rows: 190 us against 58). `load` times
+/// (the benchmark's 11 independent coordinates, 50 000 rows: 254 us against 56). `load` times
 /// both on a few of the sample's own states and keeps the faster.
 enum Search {
     Tree(Tree),
