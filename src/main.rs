@@ -7,8 +7,9 @@ use clap::Parser;
 fn main() {
     let cli = sapa_filter::cli::Cli::parse();
     // The streaming commands pin glibc's mmap threshold (flat memory over long runs); training
-    // does not: candle's 256 x 256 activations are just over the pinned 128 KiB, and fit's
-    // critic then spent a third of its time in mmap/munmap (89 ms a step instead of about 21).
+    // does not: with the threshold pinned at 128 KiB, candle's 256 x 256 activations were just
+    // over it and fit's critic spent a third of its time in mmap/munmap (89 ms a step instead of
+    // about 21); a larger --batch-size would cross any fixed threshold again.
     if !matches!(cli.command, Some(sapa_filter::cli::Command::Fit(_) | sapa_filter::cli::Command::Audit(_))) {
         sapa_filter::runtime::bound_heap_growth();
     }

@@ -75,17 +75,21 @@ pub fn locate_library() -> Option<PathBuf> {
 /// glibc serves large allocations with `mmap` and returns them on `free`, but after each such
 /// free it raises its mmap threshold (up to 32 MiB), so later large buffers (the Parquet
 /// writer's pages, model inputs) come from the heap, which fragments and seldom shrinks: peak
-/// RSS then crept up with the number of row groups written. Pinning the threshold at its
-/// 128 KiB default keeps it flat, at some cost in speed (both measured in docs/benchmarks.md,
-/// "Design figures"). It is what `MALLOC_MMAP_THRESHOLD_` does, which is left alone if the user
-/// set it (to trade memory back for speed). Hand-written: the knob is one libc call, and no
-/// allocator crate is needed for it.
+/// RSS then crept up with the number of row groups written. Pinning the threshold keeps it
+/// bounded. At 1 MiB, measured A/B on the 2M-row bench with the paper preset (docs/benchmarks.md,
+/// run 7): 6.31 / 6.39 s and 210-214 MiB at 2M rows, 226 MiB at 8M (+7 %), against 6.66 / 6.78 s
+/// and 196 / 199 MiB at glibc's 128 KiB default (512 KiB: 6.69 / 6.83 s). It is what
+/// `MALLOC_MMAP_THRESHOLD_` does, which is left alone if the user set it (to trade memory back
+/// for speed, or the other way). Hand-written: the knob is one libc call, and no allocator crate
+/// is needed for it.
+pub const PINNED_MMAP_THRESHOLD: i32 = 1024 * 1024;
+
 pub fn bound_heap_growth() {
     #[cfg(all(target_os = "linux", target_env = "gnu"))]
     if std::env::var_os("MALLOC_MMAP_THRESHOLD_").is_none() {
         // SAFETY: mallopt only sets an allocator parameter; called before other threads exist.
         unsafe {
-            libc::mallopt(libc::M_MMAP_THRESHOLD, 128 * 1024);
+            libc::mallopt(libc::M_MMAP_THRESHOLD, PINNED_MMAP_THRESHOLD);
         }
     }
 }
