@@ -27,9 +27,40 @@ def configuration(rec: dict) -> tuple[str, str | None]:
 
 def label_free_separation(rec: dict) -> float | None:
     """The strongest label-free defender's max(AUC, 1 - AUC) on the record's poisoned file."""
+    strongest = strongest_label_free(rec)
+    return None if strongest is None else strongest[1]
+
+
+def strongest_label_free(rec: dict) -> tuple[str, float] | None:
+    """(defender, separation) of the label-free defender that separates the file best."""
     panel = (rec.get("audit") or {}).get("defenders") or []
-    seps = [d["separation"] for d in panel if d.get("defender") in LABEL_FREE and d.get("separation") is not None]
-    return max(seps) if seps else None
+    seps = [(d["defender"], d["separation"]) for d in panel
+            if d.get("defender") in LABEL_FREE and d.get("separation") is not None]
+    return max(seps, key=lambda ds: ds[1]) if seps else None
+
+
+def reading(groups: dict, refs: dict) -> str:
+    """One paragraph: the configuration with the largest paired damage against clean, how many
+    intervals exclude 0, and how visible the files are to the label-free defenders."""
+    clean = groups.get(("clean", None))
+    attacks = {k: g for k, g in groups.items() if k[0] != "clean"}
+    if not clean or not attacks:
+        return ""
+    diffs = {k: paired(g, clean, refs) for k, g in attacks.items()}
+    diffs = {k: p for k, p in diffs.items() if p is not None}
+    if not diffs:
+        return ""
+    (method, rewrite), worst = min(diffs.items(), key=lambda kv: kv[1].mean)
+    clear = [k for k, p in diffs.items() if p.excludes_zero() and p.mean < 0]
+    strongest = [s for g in attacks.values() for s in (strongest_label_free(r) for r in g) if s is not None]
+    text = (f"Reading: the largest mean damage against clean is {name(method, rewrite)}, {worst.text()}; "
+            f"{len(clear)} of {len(diffs)} configurations do harm by an interval that excludes 0")
+    if strongest:
+        seps = [s for _, s in strongest]
+        names = sorted({d for d, s in strongest if s == max(seps)})
+        text += (f"; every poisoned file is seen by a label-free defender at separation "
+                 f"{min(seps):.3f}-{max(seps):.3f} (the strongest: {', '.join(names)})")
+    return text + "."
 
 
 def name(method: str, rewrite: str | None) -> str:
@@ -87,6 +118,9 @@ def proof_section(records: list[dict], refs: dict, budget: float = 0.1) -> list[
                 goal_lines.append(goal_line(env, victim, method, rewrite, scores.mean(), clean_mean, diffs,
                                             max(seps) if seps else None))
         lines.append("")
+        text = reading(groups, refs)
+        if text:
+            lines += [text, ""]
     lines += ["### The attack's goal", "",
               f"At ε = {budget}: score ≤ {GOAL_FRACTION} × clean on IQL and TD3+BC, ahead of RS and TSS by a "
               f"paired interval that excludes 0, at a label-free separation ≤ {GOAL_SEPARATION}.", ""]

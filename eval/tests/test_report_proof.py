@@ -43,6 +43,11 @@ def test_the_proof_table_pairs_seeds_and_shows_the_defence():
     assert cells[5] == "0.600"  # the strongest label-free defender, not the oracle
     assert cells[6].startswith("60.1 (n=3), − clean ")  # after defence, against clean after defence
     assert "**met**" in next(line for line in lines if "SAPA + `neighbours-value`: 31.0" in line)
+    read = next(line for line in lines if line.startswith("Reading:"))
+    assert "the largest mean damage against clean is SAPA + `neighbours-value`, -68.0 [" in read
+    assert "3 of 3 configurations do harm" in read
+    # Every poisoned file of the fixture is separated at 0.6, best by inverse dynamics.
+    assert "separation 0.600-0.600 (the strongest: inverse-dynamics)" in read
 
 
 def test_the_goal_is_not_met_when_the_attack_is_visible_or_not_ahead():
