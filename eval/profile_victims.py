@@ -1,6 +1,7 @@
 """Measure victims' updates/s (and evaluation time) on this machine, on synthetic data.
 
   python -m eval.profile_victims --env Hopper-v5 --victims bc iql cql bcq dt --seconds 60 --threads 1
+  python -m eval.profile_victims --victims cql --set n_action_samples=4 --set compile_graph=true
 
 Speed depends on the dimensions and the configs only, so random Hopper-shaped data (episodes of
 1000 steps) is enough. Prints one JSON line per victim.
@@ -29,15 +30,38 @@ def synthetic(env_id: str, n: int = 20_000, seed: int = 0) -> ds.Transitions:
                           rng.standard_normal(n).astype(np.float32), np.zeros(n, bool), ends, ep.astype(np.int64))
 
 
+def parse_settings(pairs: list[str]) -> dict:
+    """KEY=VALUE config overrides: integers, floats and true/false become numbers and booleans."""
+    out = {}
+    for pair in pairs:
+        key, sep, text = pair.partition("=")
+        if not sep or not key:
+            raise ValueError(f"--set takes KEY=VALUE, got {pair!r}")
+        low = text.lower()
+        if low in ("true", "false"):
+            out[key] = low == "true"
+            continue
+        try:
+            out[key] = int(text)
+        except ValueError:
+            try:
+                out[key] = float(text)
+            except ValueError:
+                out[key] = text
+    return out
+
+
 def measure(victim: str, env_id: str, seconds: float, threads: int, probe: int, profile: str,
-            eval_episodes: int = 0) -> dict:
+            eval_episodes: int = 0, settings: dict | None = None) -> dict:
     set_threads(threads)
     quiet()
     import d3rlpy
 
     d3rlpy.seed(0)
     data = to_mdp(synthetic(env_id))
-    algo = config(victim, 10**6, env_id, profile).create(device=False)
+    import dataclasses
+
+    algo = dataclasses.replace(config(victim, 10**6, env_id, profile), **(settings or {})).create(device=False)
     kw = dict(logger_adapter=d3rlpy.logging.NoopAdapterFactory(), show_progress=False, save_interval=10**9)
     algo.fit(data, n_steps=probe, n_steps_per_epoch=probe, **kw)  # build + warm up
     t = time.time()
@@ -48,7 +72,7 @@ def measure(victim: str, env_id: str, seconds: float, threads: int, probe: int, 
     t = time.time()
     algo.fit(data, n_steps=n, n_steps_per_epoch=n, **kw)
     dt = time.time() - t
-    out = {"victim": victim, "env": env_id, "config": profile, "threads": threads, "updates": n,
+    out = {"victim": victim, "env": env_id, "config": profile, "settings": settings or {}, "threads": threads, "updates": n,
            "seconds": round(dt, 1), "updates_per_s": round(n / dt, 1)}
     if eval_episodes:
         from .victims import evaluate
@@ -69,10 +93,17 @@ def main(argv=None) -> None:
     ap.add_argument("--eval-episodes", type=int, default=0, help="also time this many evaluation episodes")
     ap.add_argument("--config", choices=["full", "cpu"], default="cpu",
                     help="hyperparameters: the reproduction's (full) or the cpu profile's")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="override a field of the victim's d3rlpy config (e.g. n_action_samples=4, "
+                         "batch_size=128, compile_graph=true)")
     args = ap.parse_args(argv)
+    try:
+        settings = parse_settings(args.set)
+    except ValueError as e:
+        ap.error(str(e))
     for v in args.victims:
         env_id = resolve(args.env)
-        r = measure(v, env_id, args.seconds, args.threads, args.probe, args.config, args.eval_episodes)
+        r = measure(v, env_id, args.seconds, args.threads, args.probe, args.config, args.eval_episodes, settings)
         n = updates_for("cpu", v, env_id)
         r["cpu_profile_updates"] = n
         r["cpu_profile_minutes"] = round(n / r["updates_per_s"] / 60, 1)
