@@ -56,7 +56,12 @@ PROFILE_OVERRIDES = {
     "cpu": {"bcq": {"n_action_samples": 10},
             "dt": {"attn_dropout": 0.0, "resid_dropout": 0.0, "embed_dropout": 0.0}},
 }
-PROFILE_OVERRIDES["tiny"] = PROFILE_OVERRIDES["sweep"] = PROFILE_OVERRIDES["proof"] = PROFILE_OVERRIDES["cpu"]
+PROFILE_OVERRIDES["tiny"] = PROFILE_OVERRIDES["sweep"] = PROFILE_OVERRIDES["cpu"]
+# The proof: CQL made affordable on CPU (issue "The proof, v2"; eval.profile_victims on Hopper-v5,
+# one thread, three processes on the two cores: 7.3 updates/s as reproduced, 14.4 with 4 action
+# samples, 14.1 at batch 128, 7.4 with compile_graph, 28.3 with all three). Whether it still
+# learns is its learning curve's to say (eval/NOTES.md).
+PROFILE_OVERRIDES["proof"] = PROFILE_OVERRIDES["cpu"] | {"cql": {"n_action_samples": 4, "batch_size": 128}}
 
 
 def updates_for(profile: str, victim: str, env_id: str) -> int:
