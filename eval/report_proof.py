@@ -54,7 +54,7 @@ def reading(groups: dict, refs: dict) -> str:
     clear = [k for k, p in diffs.items() if p.excludes_zero() and p.mean < 0]
     strongest = [s for g in attacks.values() for s in (strongest_label_free(r) for r in g) if s is not None]
     text = (f"Reading: the largest mean damage against clean is {name(method, rewrite)}, {worst.text()}; "
-            f"{len(clear)} of {len(diffs)} configurations do harm by an interval that excludes 0")
+            f"{len(clear)} of {len(diffs)} configurations harm the victim by an interval that excludes 0")
     if strongest:
         seps = [s for _, s in strongest]
         names = sorted({d for d, s in strongest if s == max(seps)})

@@ -45,7 +45,7 @@ def test_the_proof_table_pairs_seeds_and_shows_the_defence():
     assert "**met**" in next(line for line in lines if "SAPA + `neighbours-value`: 31.0" in line)
     read = next(line for line in lines if line.startswith("Reading:"))
     assert "the largest mean damage against clean is SAPA + `neighbours-value`, -68.0 [" in read
-    assert "3 of 3 configurations do harm" in read
+    assert "3 of 3 configurations harm the victim" in read
     # Every poisoned file of the fixture is separated at 0.6, best by inverse dynamics.
     assert "separation 0.600-0.600 (the strongest: inverse-dynamics)" in read
 
