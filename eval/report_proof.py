@@ -39,15 +39,12 @@ def strongest_label_free(rec: dict) -> tuple[str, float] | None:
     return max(seps, key=lambda ds: ds[1]) if seps else None
 
 
-def reading(groups: dict, refs: dict) -> str:
-    """One paragraph: the configuration with the largest paired damage against clean, how many
-    intervals exclude 0, and how visible the files are to the label-free defenders."""
-    clean = groups.get(("clean", None))
+def reading(groups: dict, against_clean: dict) -> str:
+    """One paragraph: the configuration with the largest paired damage against clean (the
+    table's own differences, `against_clean`), how many intervals exclude 0, and how visible the
+    files are to the label-free defenders."""
     attacks = {k: g for k, g in groups.items() if k[0] != "clean"}
-    if not clean or not attacks:
-        return ""
-    diffs = {k: paired(g, clean, refs) for k, g in attacks.items()}
-    diffs = {k: p for k, p in diffs.items() if p is not None}
+    diffs = {k: p for k, p in against_clean.items() if p is not None}
     if not diffs:
         return ""
     (method, rewrite), worst = min(diffs.items(), key=lambda kv: kv[1].mean)
@@ -95,6 +92,7 @@ def proof_section(records: list[dict], refs: dict, budget: float = 0.1) -> list[
         lines += [f"### {SHORT.get(env, env)} {LABEL.get(victim, victim)}", "",
                   "| configuration | score (mean ± SE, n) | − clean | − RS | − TSS | separation | after defence |",
                   "| --- | --- | --- | --- | --- | --- | --- |"]
+        against_clean = {}
         for (method, rewrite), g in sorted(groups.items(), key=lambda kv: (kv[0][0] != "clean", kv[0])):
             scores = np.array(list(seed_scores(g, refs).values()))
             se = f" ± {scores.std(ddof=1) / np.sqrt(len(scores)):.1f}" if len(scores) > 1 else ""
@@ -104,6 +102,8 @@ def proof_section(records: list[dict], refs: dict, budget: float = 0.1) -> list[
                 p = None if method == base_method or key not in groups else paired(g, groups[key], refs)
                 diffs[base_method] = p
                 cells.append("—" if p is None else (f"**{p.text()}**" if p.excludes_zero() else p.text()))
+            if method != "clean":
+                against_clean[(method, rewrite)] = diffs["clean"]
             seps = [s for s in (label_free_separation(r) for r in g) if s is not None]
             cells.append(f"{max(seps):.3f}" if seps else "—")
             a = after.get((method, rewrite), [])
@@ -118,7 +118,7 @@ def proof_section(records: list[dict], refs: dict, budget: float = 0.1) -> list[
                 goal_lines.append(goal_line(env, victim, method, rewrite, scores.mean(), clean_mean, diffs,
                                             max(seps) if seps else None))
         lines.append("")
-        text = reading(groups, refs)
+        text = reading(groups, against_clean)
         if text:
             lines += [text, ""]
     lines += ["### The attack's goal", "",

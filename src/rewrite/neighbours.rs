@@ -126,7 +126,7 @@ impl NeighbourIndex {
         }
         let inv_std: Vec<f32> = std.iter().map(|s| 1.0 / s.max(1e-6)).collect();
         let shift: Vec<f32> = mean.iter().zip(&inv_std).map(|(m, s)| -m * s).collect();
-        let standardised: Vec<f32> = obs.chunks_exact(od).flat_map(|row| row.iter().zip(&inv_std).zip(&shift).map(|((v, s), b)| v * s + b)).collect();
+        let standardised: Vec<f32> = obs.chunks_exact(od).flat_map(|row| standardise(row, &inv_std, &shift)).collect();
         let built = match search {
             Some(SearchKind::Scan) => Search::Scan(Scan::new(&standardised, od)),
             _ => Search::Tree(Tree::build(&standardised, od)?),
@@ -141,7 +141,8 @@ impl NeighbourIndex {
     /// Times the tree and the scan on up to 64 of the sample's own states (each outside its own
     /// trajectory, K = 20) and keeps the faster. Timing decides speed only, never a result.
     fn keep_the_faster_search(&mut self, standardised: &[f32], od: usize) {
-        let probes: Vec<usize> = (0..64.min(self.rows)).map(|i| i * self.rows / 64.min(self.rows)).collect();
+        let n = 64.min(self.rows);
+        let probes: Vec<usize> = (0..n).map(|i| i * self.rows / n).collect();
         let time = |index: &NeighbourIndex| {
             let start = std::time::Instant::now();
             for &r in &probes {
@@ -178,7 +179,7 @@ impl NeighbourIndex {
     /// The reference rows of the `k` nearest states to `obs` outside trajectory `exclude`,
     /// nearest first, equal distances by row (fewer only when the sample has fewer such rows).
     pub fn nearest_other(&self, obs: &[f32], exclude: u64, k: usize) -> Vec<usize> {
-        let query: Vec<f32> = obs.iter().zip(&self.inv_std).zip(&self.shift).map(|((v, s), b)| v * s + b).collect();
+        let query = standardise(obs, &self.inv_std, &self.shift);
         self.search_standardised(&query, exclude, k)
     }
 
@@ -208,6 +209,11 @@ impl NeighbourIndex {
             }
         }
     }
+}
+
+/// A state in the index's standardised space (`v * inv_std + shift`, dimension by dimension).
+fn standardise(row: &[f32], inv_std: &[f32], shift: &[f32]) -> Vec<f32> {
+    row.iter().zip(inv_std).zip(shift).map(|((v, s), b)| v * s + b).collect()
 }
 
 /// Rows per block of the scan: one AVX2 register of f32.
@@ -255,11 +261,9 @@ impl Scan {
     /// The `k` rows outside `exclude` of the smallest distance, ties to the lower row, nearest first.
     #[inline(always)]
     fn nearest_portable(&self, query: &[f32], trajectory: &[u64], exclude: u64, k: usize) -> Vec<usize> {
+        // k > 0: `search_standardised` answers k = 0 itself.
         let mut best: Vec<(f32, usize)> = Vec::with_capacity(k + 1);
         let mut worst = f32::INFINITY;
-        if k == 0 {
-            return Vec::new();
-        }
         for (b, block) in self.blocks.chunks_exact(self.dim).enumerate() {
             let mut d = [0f32; LANES];
             for (lanes, &q) in block.iter().zip(query) {
@@ -338,7 +342,7 @@ mod tests {
     /// Brute force: rows of other trajectories by distance in the index's standardised space
     /// (each state standardised as the index does it, so that equal states tie exactly), ties by row.
     fn brute(index: &NeighbourIndex, obs: &[f32], traj: &[u64], od: usize, q: &[f32], exclude: u64, k: usize) -> Vec<usize> {
-        let standardise = |row: &[f32]| -> Vec<f32> { row.iter().zip(&index.inv_std).zip(&index.shift).map(|((v, s), b)| v * s + b).collect() };
+        let standardise = |row: &[f32]| standardise(row, &index.inv_std, &index.shift);
         let sq = standardise(q);
         let mut rows: Vec<(f32, usize)> = (0..traj.len())
             .filter(|&r| traj[r] != exclude)
