@@ -1,5 +1,6 @@
-//! Times the two exact neighbour searches of `--propose neighbours` on a bundle's reference
-//! sample (the k-d tree and the scan, src/rewrite/neighbours.rs) and checks that they agree.
+//! Times the three exact neighbour searches of `--propose neighbours` on a bundle's reference
+//! sample (the k-d tree, the direct and the filtered scan, src/rewrite/neighbours.rs) and checks
+//! that they agree.
 //!
 //!     cargo run --release --no-default-features --example neighbour_search -- BUNDLE [QUERIES] [K]
 //!
@@ -28,14 +29,18 @@ fn main() {
     let queries: Vec<usize> = (0..n.min(rows)).map(|i| i * rows / n.min(rows)).collect();
     println!("{rows} reference rows of {od} dimensions, {} queries, K = {k}", queries.len());
     let mut answers = Vec::new();
-    for kind in [SearchKind::Tree, SearchKind::Scan] {
+    for kind in SearchKind::ALL {
         let index = NeighbourIndex::load_using(&bundle, Some(kind)).unwrap();
         let start = Instant::now();
-        let found: Vec<Vec<usize>> = queries.iter().map(|&r| index.nearest_other(&obs[r * od..(r + 1) * od], trajectory[r], k)).collect();
-        println!("{:<9} {:>8.1} us a query", index.search_name(), start.elapsed().as_secs_f64() / queries.len() as f64 * 1e6);
+        // As the filter asks: a batch of targets at a time.
+        let asked: Vec<(&[f32], u64)> = queries.iter().map(|&r| (&obs[r * od..(r + 1) * od], trajectory[r])).collect();
+        let found: Vec<Vec<usize>> = asked.chunks(64).flat_map(|batch| index.nearest_other_each(batch, k)).collect();
+        println!("{:<13} {:>8.1} us a query", index.search_name(), start.elapsed().as_secs_f64() / queries.len() as f64 * 1e6);
         answers.push(found);
     }
-    let same = answers[0].iter().zip(&answers[1]).filter(|(a, b)| a == b).count();
-    println!("identical answers: {same} of {}", queries.len());
+    for (kind, other) in SearchKind::ALL.iter().zip(&answers).skip(1) {
+        let same = answers[0].iter().zip(other).filter(|(a, b)| a == b).count();
+        println!("identical to the tree's, {kind:?}: {same} of {}", queries.len());
+    }
     println!("load picks: {}", NeighbourIndex::load(&bundle).unwrap().search_name());
 }

@@ -140,9 +140,16 @@ impl ProposedRewrite {
             Propose::Neighbours => {
                 let index = self.index.as_ref().expect("neighbour proposals load the reference sample");
                 // Each target's search is independent, so spreading them over rayon's threads
-                // changes no result (collect keeps the targets' order).
+                // changes no result (collect keeps the targets' order); a few targets a task,
+                // because the scan reads its sample once for several.
                 use rayon::prelude::*;
-                let found: Vec<Vec<usize>> = targets.par_iter().map(|t| index.nearest_other(t.obs, t.trajectory, k)).collect();
+                let found: Vec<Vec<usize>> = targets
+                    .par_chunks(16)
+                    .flat_map_iter(|chunk| {
+                        let queries: Vec<(&[f32], u64)> = chunk.iter().map(|t| (t.obs, t.trajectory)).collect();
+                        index.nearest_other_each(&queries, k)
+                    })
+                    .collect();
                 let (mut actions, mut counts) = (Vec::new(), Vec::with_capacity(targets.len()));
                 for rows in found {
                     counts.push(rows.len());
