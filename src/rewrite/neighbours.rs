@@ -319,10 +319,19 @@ impl Filtered<'_> {
             if v.is_nan() || v > self.threshold() || row >= scan.rows || trajectory[row] == self.exclude {
                 continue;
             }
-            if self.smallest.len() < self.k || v < self.smallest[self.k - 1] {
-                let at = self.smallest.partition_point(|&s| s <= v);
-                self.smallest.insert(at, v);
-                self.smallest.truncate(self.k);
+            // Insertion from the end (K is small; most values land near it).
+            if self.smallest.len() < self.k {
+                self.smallest.push(v);
+            } else if v < self.smallest[self.k - 1] {
+                self.smallest[self.k - 1] = v;
+            } else {
+                self.passed.push((v, row));
+                continue;
+            }
+            let mut i = self.smallest.len() - 1;
+            while i > 0 && self.smallest[i - 1] > v {
+                self.smallest.swap(i - 1, i);
+                i -= 1;
             }
             self.passed.push((v, row));
         }
