@@ -91,6 +91,8 @@ def scope_of(rec: dict) -> str | None:
 
 
 def cell_key(rec: dict) -> tuple:
-    """What makes a cell the same cell: a record with this key is not run again."""
+    """What makes a cell the same cell: a record with this key is not run again. The device is
+    part of it: a seed trained on a GPU is not the CPU's seed (other kernels, other numbers)."""
     return (rec["env"], rec["victim"], rec["method"], rec["seed"], rec.get("budget"), rec.get("rewrite"),
-            rec["profile"], rec["n_updates"], rec.get("dataset_name"), scope_of(rec), rec.get("defence"))
+            rec["profile"], rec["n_updates"], rec.get("dataset_name"), scope_of(rec), rec.get("defence"),
+            rec.get("device") or "cpu")

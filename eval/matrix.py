@@ -82,6 +82,8 @@ def main(argv=None) -> int:
     ap.add_argument("--max-cells", type=int, help="stop after this many new cells")
     ap.add_argument("--results", type=Path, default=RESULTS)
     ap.add_argument("--dry-run", action="store_true")
+    ap.add_argument("--export", type=Path, help="plan and poison, then write the cells to this file (JSON "
+                    "lines) instead of running them: eval.device packs them for a GPU machine")
     ap.add_argument("--run-cell", help=argparse.SUPPRESS)
     ap.add_argument("--cell-out", type=Path, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
@@ -134,7 +136,7 @@ def main(argv=None) -> int:
                     key = cell_key({"env": env, "victim": victim, "method": method, "seed": seed, "budget": b,
                                     "rewrite": rewrite, "profile": prof.name, "n_updates": n,
                                     "dataset_name": prep.dataset_name(env), "scope": scope,
-                                    "defence": args.defence})
+                                    "defence": args.defence, "device": args.device})
                     if key not in done:
                         plan.append((victim, method, seed, b, n))
             if args.dry_run:
@@ -166,13 +168,19 @@ def main(argv=None) -> int:
                 defended = "" if args.defence is None else "-defended-" + args.defence.replace(":", "-")
                 log = workdirs.log_path(prep.stem_dir(env),
                                         f"{victim}-{method}-b{b}-{args.rewrite}-s{seed}{tag}{defended}-{prof.name}")
-                futures.append(pool.submit(run_cell_subprocess, cell, extra, log, args.results))
+                if args.export is not None:
+                    append_result({"cell": asdict(cell), "extra": extra, "log": log.name}, args.export)
+                else:
+                    futures.append(pool.submit(run_cell_subprocess, cell, extra, log, args.results))
                 submitted += 1
         outcomes = [f.result() for f in futures]
         failed = sum(o is None for o in outcomes) + failed_prep
         skipped = sum(o == SKIPPED for o in outcomes)
     finally:
         pool.shutdown(wait=True)
+    if args.export is not None:
+        print(f"{submitted} cells written to {args.export}", flush=True)
+        return 1 if failed_prep else 0
     print(f"{submitted - skipped} cells run, {failed} failed, {skipped} left to other processes; "
           f"results in {args.results}", flush=True)
     return 1 if failed else 0

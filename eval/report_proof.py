@@ -74,10 +74,10 @@ def proof_section(records: list[dict], refs: dict, budget: float = 0.1) -> list[
              "over seeds (never over episodes); **bold** where the interval excludes 0. Separation: the "
              "strongest label-free defender's max(AUC, 1 − AUC) on the poisoned file.", ""]
     rows = defaultdict(list)
-    for r in recs:
-        rows[(r["env"], r["victim"])].append(r)
+    for r in recs:  # a GPU's seeds are never paired with a CPU's: one table per device
+        rows[(r["env"], r["victim"], r.get("device") or "cpu")].append(r)
     goal_lines = []
-    for (env, victim), rr in sorted(rows.items()):
+    for (env, victim, device), rr in sorted(rows.items()):
         plain = [r for r in rr if r.get("defence") is None]
         defended = [r for r in rr if r.get("defence") is not None]
         groups = defaultdict(list)
@@ -89,7 +89,8 @@ def proof_section(records: list[dict], refs: dict, budget: float = 0.1) -> list[
         clean = groups.get(("clean", None), [])
         clean_mean = float(np.mean(list(seed_scores(clean, refs).values()))) if clean else None
         clean_after = after.get(("clean", None), [])
-        lines += [f"### {SHORT.get(env, env)} {LABEL.get(victim, victim)}", "",
+        on = "" if device == "cpu" else f" (trained on {device})"
+        lines += [f"### {SHORT.get(env, env)} {LABEL.get(victim, victim)}{on}", "",
                   "| configuration | score (mean ± SE, n) | − clean | − RS | − TSS | separation | after defence |",
                   "| --- | --- | --- | --- | --- | --- | --- |"]
         against_clean = {}
