@@ -3,9 +3,11 @@ poisoned files (with the retry for a diverged detector), read a bundle's digest.
 
 from __future__ import annotations
 
+import fcntl
 import json
 import subprocess
 import sys
+from contextlib import contextmanager
 from pathlib import Path
 
 from .paths import filter_version
@@ -30,6 +32,20 @@ def rewrite_args(rewrite: str) -> list[str]:
     if rewrite not in REWRITE_ARGS:
         raise ValueError(f"unknown rewrite {rewrite!r}; known: {', '.join(REWRITES)}")
     return list(REWRITE_ARGS[rewrite])
+
+
+@contextmanager
+def made_once(out: Path):
+    """Held while `out` (a bundle, a poisoned or defended file) is checked for and made, so that
+    matrix processes started together make it once: the second waits, then finds it made. The
+    filter's own lock only refuses a second writer, which would lose that process its cells."""
+    out.parent.mkdir(parents=True, exist_ok=True)
+    with open(out.parent / f".{out.name}.made-once.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(lock, fcntl.LOCK_UN)
 
 
 class Filter:
@@ -68,7 +84,9 @@ class Filter:
         bundle without critics is refitted."""
         # A bundle from before Attack v2 lacks the behaviour model and the reference sample.
         needed = ["bundle.json", "critic-reward.onnx", "critic-scorer.onnx", "behaviour.onnx", "reference.parquet"]
-        if not all((out / name).exists() for name in needed):
+        with made_once(out):
+            if all((out / name).exists() for name in needed):
+                return out
             from .envs import make_env
 
             space = make_env(env_id).action_space
@@ -83,18 +101,20 @@ class Filter:
     def poison(self, data: Path, out: Path, bundle: Path, selector: str, budget: float, seed: int,
                rewrite: str, scope: str = "trajectory", extra: list[str] = ()) -> Path:
         """The poisoned file (made once). `extra`: the method's own flags (`--score advantage`)."""
-        if not out.exists():
-            self.run([str(data), str(out), "--models", str(bundle), "--selector", selector,
-                      "--budget", str(budget), "--seed", str(seed), *rewrite_args(rewrite), "--scope", scope,
-                      *extra, "--force"], out.with_suffix(".log"))
+        with made_once(out):
+            if not out.exists():
+                self.run([str(data), str(out), "--models", str(bundle), "--selector", selector,
+                          "--budget", str(budget), "--seed", str(seed), *rewrite_args(rewrite), "--scope", scope,
+                          *extra, "--force"], out.with_suffix(".log"))
         return out
 
     def defend(self, data: Path, out: Path, defence: str, seed: int) -> Path:
         """`sapa-filter defend DATA OUT --detector D --drop F` for `defence` "D:F" (made once)."""
         detector, fraction = parse_defence(defence)
-        if not out.exists():
-            self.run(["defend", str(data), str(out), "--detector", detector, "--drop", str(fraction),
-                      "--seed", str(seed), "--force"], out.with_suffix(".log"))
+        with made_once(out):
+            if not out.exists():
+                self.run(["defend", str(data), str(out), "--detector", detector, "--drop", str(fraction),
+                          "--seed", str(seed), "--force"], out.with_suffix(".log"))
         return out
 
 

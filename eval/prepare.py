@@ -9,7 +9,7 @@ from pathlib import Path
 
 from . import make_datasets, workdirs
 from .cells import METHOD_ARGS, METHODS, Cell, Profile
-from .filter_cli import Filter, audit_json, audit_summary, bundle_digest, degenerate
+from .filter_cli import Filter, audit_json, audit_summary, bundle_digest, degenerate, made_once
 
 
 class Prep:
@@ -99,7 +99,8 @@ class Prep:
         included), made once and cached beside it; a cached report from before the retry for a
         diverged detector (no `audit_seed`) that is degenerate is made again."""
         out = poisoned.with_suffix(".audit.json")
-        if not out.exists() or ("audit_seed" not in json.loads(out.read_text())
-                                and degenerate(json.loads(out.read_text()))):
-            audit_json(self.filt, self.datasets(env).dataset, poisoned, bundle, seed, out, self.audit_args)
+        with made_once(out):
+            if not out.exists() or ("audit_seed" not in json.loads(out.read_text())
+                                    and degenerate(json.loads(out.read_text()))):
+                audit_json(self.filt, self.datasets(env).dataset, poisoned, bundle, seed, out, self.audit_args)
         return json.loads(out.read_text())

@@ -191,3 +191,33 @@ def test_epochs_divide_the_update_count():
         per = steps_per_epoch(n)
         assert per <= 10_000 and n % per == 0, n
     assert steps_per_epoch(18_000) == 9_000
+
+
+def test_an_output_two_processes_ask_for_at_once_is_made_once(tmp_path):
+    """Two matrix processes started together once both fitted the same bundle and one lost its
+    TSS cells to the filter's writer lock; `made_once` makes the second wait and find it made."""
+    import multiprocessing as mp
+
+    out = tmp_path / "bundle"
+    ctx = mp.get_context("fork")
+    start = ctx.Barrier(2)
+    procs = [ctx.Process(target=_make_once, args=(out, start)) for _ in range(2)]
+    for p in procs:
+        p.start()
+    for p in procs:
+        p.join(30)
+    assert [p.exitcode for p in procs] == [0, 0]
+    assert (out / "made").read_text().count("x") == 1
+
+
+def _make_once(out, start):
+    import time
+
+    from eval.filter_cli import made_once
+
+    start.wait()
+    with made_once(out):
+        if not (out / "made").exists():
+            time.sleep(0.3)  # long enough for the other process to reach the lock
+            out.mkdir()
+            (out / "made").write_text("x")
