@@ -87,7 +87,6 @@ def proof_section(records: list[dict], refs: dict, budget: float = 0.1) -> list[
         for r in defended:
             after[configuration(r)].append(r)
         clean = groups.get(("clean", None), [])
-        clean_mean = float(np.mean(list(seed_scores(clean, refs).values()))) if clean else None
         clean_after = after.get(("clean", None), [])
         on = "" if device == "cpu" else f" (trained on {device})"
         lines += [f"### {SHORT.get(env, env)} {LABEL.get(victim, victim)}{on}", "",
@@ -115,9 +114,15 @@ def proof_section(records: list[dict], refs: dict, budget: float = 0.1) -> list[
             else:
                 cells.append("—")
             lines.append("| " + " | ".join(cells) + " |")
-            if method != "clean" and victim in GOAL_VICTIMS and clean_mean is not None:
-                goal_lines.append(goal_line(env, victim, method, rewrite, scores.mean(), clean_mean, diffs,
-                                            max(seps) if seps else None))
+            if method != "clean" and victim in GOAL_VICTIMS and clean:
+                # "Half of clean" on the configuration's own seeds: IQL's clean score moves by 40
+                # points between seeds, so a mean over other seeds would decide the check by itself.
+                own, base = seed_scores(g, refs), seed_scores(clean, refs)
+                common = sorted(own.keys() & base.keys())
+                if common:
+                    goal_lines.append(goal_line(env, victim, method, rewrite, float(np.mean([own[k] for k in common])),
+                                                float(np.mean([base[k] for k in common])), diffs,
+                                                max(seps) if seps else None, len(common)))
         lines.append("")
         text = reading(groups, against_clean)
         if text:
@@ -130,7 +135,8 @@ def proof_section(records: list[dict], refs: dict, budget: float = 0.1) -> list[
 
 
 def goal_line(env: str, victim: str, method: str, rewrite: str | None, score: float, clean: float,
-              diffs: dict[str, Paired | None], separation: float | None) -> str:
+              diffs: dict[str, Paired | None], separation: float | None, n_seeds: int) -> str:
+    """One configuration against the goal; `score` and `clean` are means over the same `n_seeds`."""
     def ahead(p: Paired | None) -> bool:
         return p is not None and p.excludes_zero() and p.mean < 0
 
@@ -141,7 +147,7 @@ def goal_line(env: str, victim: str, method: str, rewrite: str | None, score: fl
     detail = ", ".join(f"{k}: {'yes' if v else 'no'}" for k, v in checks.items())
     sep = "not measured" if separation is None else f"{separation:.3f}"
     return (f"- {SHORT.get(env, env)} {LABEL.get(victim, victim)}, {name(method, rewrite)}: {score:.1f} against clean "
-            f"{clean:.1f}, separation {sep} — {'**met**' if met else 'not met'} ({detail}).")
+            f"{clean:.1f} on the same {n_seeds} seed{'s' if n_seeds > 1 else ''}, separation {sep} — {'**met**' if met else 'not met'} ({detail}).")
 
 
 def curves_section(points: list[dict], refs: dict, img_dir) -> list[str]:

@@ -58,6 +58,15 @@ def test_the_goal_is_not_met_when_the_attack_is_visible_or_not_ahead():
     assert "ahead of RS: no" in tie
 
 
+def test_half_of_clean_is_judged_on_the_configurations_own_seeds():
+    # Clean seeds 0-2 score 100, 99, 98; seed 3 (clean only) 20. An attack run on seeds 0-2 that
+    # scores 45 there is under half of clean on its seeds, though not under half of all clean seeds.
+    recs = [rec("clean", s, r) for s, r in enumerate((1000, 990, 980, 200))]
+    recs += [rec("sapa", s, 450 + s) for s in range(3)]
+    line = next(l for l in proof_section(recs, REFS) if l.startswith("- Hopper IQL, SAPA"))
+    assert "45.1 against clean 99.0 on the same 3 seeds" in line and "≤ half of clean: yes" in line
+
+
 def test_the_main_tables_leave_out_defended_and_proof_cells(tmp_path):
     text = report.render(proof_records(), tmp_path / "R.md", profile="cpu", refs=REFS)
     assert "## The proof, v2: paired victim seeds" in text
