@@ -47,7 +47,7 @@ from .results import RESULTS, append_result, read_results, to_cache_ref
 # it has no wheel, so `pack` builds one here). Everything else d3rlpy needs is there.
 WHEELS = ["d3rlpy==2.8.1", "gymnasium==1.0.0", "mujoco==4.0.1", "mujoco-core==4.0.1", "glfw==2.11.1",
           "pyopengl==4.0.0", "farama-notifications==0.0.6", "structlog==26.1.0", "dataclasses-json==0.6.7",
-          "marshmallow==3.26.2"]
+          "marshmallow==3.26.2", "gym-notices==0.1.0"]
 BUILT_WHEELS = ["gym==0.26.2"]
 DEVICE_PYTHON = "3.12"
 PLATFORMS = ["manylinux_2_28_x86_64", "manylinux_2_27_x86_64", "manylinux_2_17_x86_64", "manylinux2014_x86_64"]
