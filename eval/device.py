@@ -40,6 +40,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .dataset import sha256 as dataset_sha256
 from .paths import REPO_ROOT
 from .results import RESULTS, append_result, read_results, to_cache_ref
 
@@ -168,7 +169,7 @@ def pack(out: Path, matrix_args: list[str], wheels: bool = True) -> int:
                 else:
                     rel = f"data/{len(files):03d}-{src.stem}.patch.npz"
                     save_patch(out / rel, make_patch(pq.read_table(clean), pq.read_table(src)))
-                files[src] = (rel, to_cache_ref(src), _file_sha256(src))
+                files[src] = (rel, to_cache_ref(src), dataset_sha256(src))
             e["cell"][key], e[key + "_ref"], e[key + "_sha256"] = files[src]
         entries.append(e)
     (out / "cells.jsonl").write_text("".join(json.dumps(e, sort_keys=True) + "\n" for e in entries))
@@ -180,12 +181,6 @@ def pack(out: Path, matrix_args: list[str], wheels: bool = True) -> int:
     if size > 60 * 2**20:
         print("warning: over 60 MiB; the GPU machine takes at most 64 MiB with the repository", file=sys.stderr)
     return 0
-
-
-def _file_sha256(path: Path) -> str:
-    from . import dataset as ds
-
-    return ds.sha256(path)
 
 
 def download_wheels(dest: Path) -> None:
