@@ -39,6 +39,11 @@ ENVS: dict[str, EnvSpec] = {
     ]
 }
 MUJOCO_ENVS = ["Hopper-v5", "HalfCheetah-v5", "Walker2d-v5"]
+# D4RL's expert returns (its infos.REF_MAX_SCORE, the v2 tasks' 100-point mark): the grade our
+# own experts are held to before a task's medium-expert data stands in for D4RL's (issue "The proof, v2").
+D4RL_EXPERT_RETURN = {"HalfCheetah-v5": 12135.0, "Hopper-v5": 3234.3, "Walker2d-v5": 4592.3}
+# An expert of "D4RL grade" reaches this fraction of D4RL's expert return.
+D4RL_GRADE = 0.8
 ALIASES = {s.short: s.env_id for s in ENVS.values()} | {k.lower(): k for k in ENVS}
 
 

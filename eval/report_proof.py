@@ -10,7 +10,7 @@ from collections import defaultdict
 
 import numpy as np
 
-from .paired import Paired, paired, seed_scores
+from .paired import Paired, bundle_digests, paired, seed_scores
 from .report_tables import METHOD_LABEL, SHORT
 from .victims import LABEL
 
@@ -195,3 +195,79 @@ def curves_section(points: list[dict], refs: dict, img_dir) -> list[str]:
     except ImportError:
         pass
     return lines
+
+
+def table1_section(records: list[dict], curve_points: list[dict], refs: dict, budget: float = 0.1) -> list[str]:
+    """The paper's Table 1 layout under the proof protocol: each of its rows either measured (the
+    proof profile's CPU cells, mean ± SE over paired victim seeds, one entry per rewrite) or marked
+    with why not, the reason computed from what is recorded (the task's expert against D4RL's, the
+    victim's clean learning curve, the cells run)."""
+    from .cells import PAPER_CELLS, TABLE_METHODS
+    from .report_tables import PAPER
+
+    recs = [r for r in records if r.get("profile") == "proof" and r.get("defence") is None
+            and (r.get("device") or "cpu") == "cpu" and (r["method"] == "clean" or r.get("budget") == budget)]
+    lines = ["## Table 1 layout under the proof protocol", "",
+             f"The paper's rows (D4RL medium-expert v2; its numbers in italics) against ours on the `proof` profile "
+             f"(ε = {budget}, paired victim seeds, mean ± SE over seeds, the rewrite beside each entry). A row "
+             "not measured says why, from the records: the task's expert against D4RL's, the victim's clean "
+             "learning curve, the cells run.", "",
+             "| Environment | Victim | " + " | ".join(METHOD_LABEL[m] for m in TABLE_METHODS) + " |",
+             "|" + " --- |" * (len(TABLE_METHODS) + 2)]
+    for env, victim in PAPER_CELLS:
+        row = [r for r in recs if r["env"] == env and r["victim"] == victim]
+        head = f"| {SHORT.get(env, env)} | {LABEL.get(victim, victim)} | "
+        if not row:
+            lines.append(head + f"not measured: {why_not_measured(env, victim, refs, curve_points)} |"
+                         + " |" * (len(TABLE_METHODS) - 1))
+            continue
+        digests = bundle_digests(row)
+        if len(digests) > 1:  # one bundle per row, as in the proof's own tables
+            lines.append(head + f"refused: cells from {len(digests)} model bundles "
+                         f"({', '.join(d[:12] for d in sorted(digests))}) |" + " |" * (len(TABLE_METHODS) - 1))
+            continue
+        cells = []
+        for m in TABLE_METHODS:
+            groups = defaultdict(list)
+            for r in row:
+                if r["method"] == m:
+                    groups[r.get("rewrite")].append(r)
+            entries = []
+            for rewrite in sorted(groups, key=lambda w: (w != "cvae", w or "")):
+                scores = np.array(list(seed_scores(groups[rewrite], refs).values()))
+                se = f" ± {scores.std(ddof=1) / np.sqrt(len(scores)):.1f}" if len(scores) > 1 else ""
+                entries.append(f"{scores.mean():.1f}{se} (n={len(scores)}" + (f", `{rewrite}`)" if rewrite else ")"))
+            text = " <br>".join(entries) or "not run"
+            if m in PAPER.get((env, victim), {}):
+                pm, ps = PAPER[(env, victim)][m]
+                text += f" <br>*paper {pm:.1f} ± {ps:.1f}*"
+            cells.append(text)
+        lines.append(head + " | ".join(cells) + " |")
+    return lines + [""]
+
+
+def why_not_measured(env: str, victim: str, refs: dict, curve_points: list[dict]) -> str:
+    """Why a Table 1 row has no proof cells, from the records: an expert below D4RL grade (its data
+    would not be D4RL's medium-expert), a victim whose clean curve did not learn or was never
+    measured, or cells not yet run."""
+    from .curves import mean_curve, updates_at
+    from .envs import D4RL_EXPERT_RETURN, D4RL_GRADE
+
+    expert = refs.get(env, {}).get("expert", {}).get("mean")
+    d4rl = D4RL_EXPERT_RETURN.get(env)
+    if expert is not None and d4rl is not None and expert < D4RL_GRADE * d4rl:
+        return (f"the task's expert returns {expert:.0f}, {100 * expert / d4rl:.0f} % of D4RL's {d4rl:.0f} (under "
+                f"{100 * D4RL_GRADE:.0f} %), so its data is not D4RL-grade medium-expert; the row waits for a better expert")
+    pts = [p for p in curve_points if p["env"] == env and p["victim"] == victim and p.get("profile") == "proof"]
+    command = f"`python -m eval.curves --env {env} --victims {victim} --counts ...`"
+    if not pts:
+        return f"no clean learning curve yet ({command})"
+    curve = mean_curve(pts)
+    seeds = len({p["seed"] for p in pts})
+    shown = ", ".join(f"{n}: {s:.1f}" for n, s in curve.items())
+    n = updates_at(pts)
+    if n is None:
+        return (f"did not learn on CPU within the counts measured (clean curve, {seeds} seed{'s' if seeds > 1 else ''}: "
+                f"{shown}); a GPU machine would run it (docs/device.md)")
+    return (f"learns (80 % of its plateau at {n} updates; curve {shown}) but no proof cells yet "
+            f"(`python -m eval.matrix --profile proof --envs {env} --victims {victim} --cells all`)")

@@ -81,3 +81,29 @@ def test_the_curves_section_reads_the_plateau_and_draws(tmp_path):
     assert "1000: 10.0 (2), 2000: 85.0 (2), 4000: 100.0 (2)" in line
     assert line.endswith("| ≥ 2000 (still rising at the largest count) |")
     assert (tmp_path / "results" / "curves.png").stat().st_size > 5000
+
+
+def test_table1_under_the_protocol_measures_or_says_why_not():
+    from eval.report_proof import table1_section
+
+    # Hopper's expert at 93 % of D4RL's (scores: return / 30), Walker2d's at 19 %, HalfCheetah's at 91 %.
+    refs = {"Hopper-v5": {"random": {"mean": 0.0, "std": 1.0}, "expert": {"mean": 3000.0, "std": 5.0}},
+            "Walker2d-v5": {"random": {"mean": 0.0, "std": 1.0}, "expert": {"mean": 869.0, "std": 5.0}},
+                   "HalfCheetah-v5": {"random": {"mean": 0.0, "std": 1.0}, "expert": {"mean": 11000.0, "std": 5.0}}}
+    # Hopper CQL's curve never rises above 20 points: it did not learn.
+    curve = [{"env": "Hopper-v5", "victim": "cql", "profile": "proof", "seed": 0, "n_updates": n, "score": s}
+             for n, s in ((5000, 8.0), (10000, 12.0))]
+    lines = table1_section(proof_records(), curve, refs)
+    rows = {tuple(c.strip() for c in line.split("|")[1:3]): line for line in lines if line.startswith("| ")}
+    iql = [c.strip() for c in rows[("Hopper", "IQL")].split("|")[1:-1]]
+    assert iql[2].startswith("33.0 ± ") and "(n=3)" in iql[2] and "*paper 97.4" in iql[2]  # clean
+    assert iql[7].startswith("10.3 ± ") and "`neighbours-value`" in iql[7]  # SAPA
+    assert iql[4].startswith("not run")  # AS has no cell
+    # Walker2d's expert is under D4RL grade; HalfCheetah's passes and waits for its curve.
+    assert "19 % of D4RL's 4592" in rows[("Walker2d", "IQL")]
+    assert "no clean learning curve yet" in rows[("HalfCheetah", "BCQ")]
+    assert "did not learn on CPU" in rows[("Hopper", "CQL")] and "10000: 12.0" in rows[("Hopper", "CQL")]
+    # Cells of two bundles in one row are refused, never set side by side.
+    mixed = proof_records() + [dict(rec("as", 0, 500), bundle_digest="ef" * 32)]
+    mixed_rows = [line for line in table1_section(mixed, curve, refs) if line.startswith("| Hopper | IQL")]
+    assert "refused: cells from 2 model bundles" in mixed_rows[0]
