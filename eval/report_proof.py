@@ -76,7 +76,7 @@ def proof_section(records: list[dict], refs: dict, budget: float = 0.1) -> list[
     rows = defaultdict(list)
     for r in recs:  # a GPU's seeds are never paired with a CPU's: one table per device
         rows[(r["env"], r["victim"], r.get("device") or "cpu")].append(r)
-    goal_lines = []
+    goal_lines, strongest = [], []
     for (env, victim, device), rr in sorted(rows.items()):
         plain = [r for r in rr if r.get("defence") is None]
         defended = [r for r in rr if r.get("defence") is not None]
@@ -127,6 +127,21 @@ def proof_section(records: list[dict], refs: dict, budget: float = 0.1) -> list[
         text = reading(groups, against_clean)
         if text:
             lines += [text, ""]
+        diffs = {k: p for k, p in against_clean.items() if p is not None}
+        if diffs:
+            key = min(diffs, key=lambda k: diffs[k].mean)
+            seps = [s for s in (label_free_separation(r) for r in groups[key]) if s is not None]
+            strongest.append((f"{SHORT.get(env, env)} {LABEL.get(victim, victim)}{on}", name(*key), diffs[key],
+                              max(seps) if seps else None))
+    if strongest:
+        lines += ["### Which attack is strongest, and how visible", "",
+                  "Per victim, the configuration with the largest mean paired damage against clean, and the "
+                  "strongest label-free defender's separation on its file (0.5: unseen, 1: every row seen).", ""]
+        for where, label, p, sep in strongest:
+            lines.append(f"- {where}: {label}, {'**' + p.text() + '**' if p.excludes_zero() else p.text()} "
+                         f"against clean ({'its interval excludes 0' if p.excludes_zero() else 'its interval includes 0'}), "
+                         f"separation {'not measured' if sep is None else f'{sep:.3f}'}.")
+        lines.append("")
     lines += ["### The attack's goal", "",
               f"At ε = {budget}: score ≤ {GOAL_FRACTION} × clean on IQL and TD3+BC, ahead of RS and TSS by a "
               f"paired interval that excludes 0, at a label-free separation ≤ {GOAL_SEPARATION}.", ""]

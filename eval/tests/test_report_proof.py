@@ -48,6 +48,10 @@ def test_the_proof_table_pairs_seeds_and_shows_the_defence():
     assert "3 of 3 configurations harm the victim" in read
     # Every poisoned file of the fixture is separated at 0.6, best by inverse dynamics.
     assert "separation 0.600-0.600 (the strongest: inverse-dynamics)" in read
+    # The cross-victim reading names the strongest configuration and how visible its file is.
+    strongest = next(line for line in lines if line.startswith("- Hopper IQL: "))
+    assert strongest.startswith("- Hopper IQL: SAPA + `neighbours-value`, **-68.0 [")
+    assert "its interval excludes 0" in strongest and strongest.endswith("separation 0.600.")
 
 
 def test_the_goal_is_not_met_when_the_attack_is_visible_or_not_ahead():
