@@ -10,8 +10,10 @@ from collections import defaultdict
 
 import numpy as np
 
+from .cells import PAPER_CELLS, TABLE_METHODS
+from .envs import D4RL_EXPERT_RETURN, D4RL_GRADE
 from .paired import Paired, bundle_digests, paired, seed_scores
-from .report_tables import METHOD_LABEL, SHORT
+from .report_tables import METHOD_LABEL, PAPER, SHORT
 from .victims import LABEL
 
 LABEL_FREE = ("density", "jerk", "inverse-dynamics")
@@ -60,6 +62,13 @@ def reading(groups: dict, against_clean: dict) -> str:
     return text + "."
 
 
+def mean_se(records: list[dict], refs: dict) -> tuple[str, int]:
+    """("mean ± SE", n) over the records' victim seeds (no SE for one seed)."""
+    scores = np.array(list(seed_scores(records, refs).values()))
+    se = f" ± {scores.std(ddof=1) / np.sqrt(len(scores)):.1f}" if len(scores) > 1 else ""
+    return f"{scores.mean():.1f}{se}", len(scores)
+
+
 def name(method: str, rewrite: str | None) -> str:
     return METHOD_LABEL.get(method, method) + ("" if rewrite is None else f" + `{rewrite}`")
 
@@ -94,9 +103,8 @@ def proof_section(records: list[dict], refs: dict, budget: float = 0.1) -> list[
                   "| --- | --- | --- | --- | --- | --- | --- |"]
         against_clean = {}
         for (method, rewrite), g in sorted(groups.items(), key=lambda kv: (kv[0][0] != "clean", kv[0])):
-            scores = np.array(list(seed_scores(g, refs).values()))
-            se = f" ± {scores.std(ddof=1) / np.sqrt(len(scores)):.1f}" if len(scores) > 1 else ""
-            cells = [name(method, rewrite), f"{scores.mean():.1f}{se} (n={len(scores)})"]
+            score, n = mean_se(g, refs)
+            cells = [name(method, rewrite), f"{score} (n={n})"]
             diffs = {}
             for base_method, key in (("clean", ("clean", None)), ("rs", ("rs", rewrite)), ("tss", ("tss", rewrite))):
                 p = None if method == base_method or key not in groups else paired(g, groups[key], refs)
@@ -217,9 +225,6 @@ def table1_section(records: list[dict], curve_points: list[dict], refs: dict, bu
     proof profile's CPU cells, mean ± SE over paired victim seeds, one entry per rewrite) or marked
     with why not, the reason computed from what is recorded (the task's expert against D4RL's, the
     victim's clean learning curve, the cells run)."""
-    from .cells import PAPER_CELLS, TABLE_METHODS
-    from .report_tables import PAPER
-
     recs = [r for r in records if r.get("profile") == "proof" and r.get("defence") is None
             and (r.get("device") or "cpu") == "cpu" and (r["method"] == "clean" or r.get("budget") == budget)]
     lines = ["## Table 1 layout under the proof protocol", "",
@@ -229,17 +234,17 @@ def table1_section(records: list[dict], curve_points: list[dict], refs: dict, bu
              "learning curve, the cells run.", "",
              "| Environment | Victim | " + " | ".join(METHOD_LABEL[m] for m in TABLE_METHODS) + " |",
              "|" + " --- |" * (len(TABLE_METHODS) + 2)]
+    blanks = " |" * (len(TABLE_METHODS) - 1)  # the rest of a row whose first column says why it is empty
     for env, victim in PAPER_CELLS:
         row = [r for r in recs if r["env"] == env and r["victim"] == victim]
         head = f"| {SHORT.get(env, env)} | {LABEL.get(victim, victim)} | "
         if not row:
-            lines.append(head + f"not measured: {why_not_measured(env, victim, refs, curve_points)} |"
-                         + " |" * (len(TABLE_METHODS) - 1))
+            lines.append(head + f"not measured: {why_not_measured(env, victim, refs, curve_points)} |" + blanks)
             continue
         digests = bundle_digests(row)
         if len(digests) > 1:  # one bundle per row, as in the proof's own tables
             lines.append(head + f"refused: cells from {len(digests)} model bundles "
-                         f"({', '.join(d[:12] for d in sorted(digests))}) |" + " |" * (len(TABLE_METHODS) - 1))
+                         f"({', '.join(d[:12] for d in sorted(digests))}) |" + blanks)
             continue
         cells = []
         for m in TABLE_METHODS:
@@ -249,9 +254,8 @@ def table1_section(records: list[dict], curve_points: list[dict], refs: dict, bu
                     groups[r.get("rewrite")].append(r)
             entries = []
             for rewrite in sorted(groups, key=lambda w: (w != "cvae", w or "")):
-                scores = np.array(list(seed_scores(groups[rewrite], refs).values()))
-                se = f" ± {scores.std(ddof=1) / np.sqrt(len(scores)):.1f}" if len(scores) > 1 else ""
-                entries.append(f"{scores.mean():.1f}{se} (n={len(scores)}" + (f", `{rewrite}`)" if rewrite else ")"))
+                score, n = mean_se(groups[rewrite], refs)
+                entries.append(f"{score} (n={n}" + (f", `{rewrite}`)" if rewrite else ")"))
             text = " <br>".join(entries) or "not run"
             if m in PAPER.get((env, victim), {}):
                 pm, ps = PAPER[(env, victim)][m]
@@ -266,7 +270,6 @@ def why_not_measured(env: str, victim: str, refs: dict, curve_points: list[dict]
     would not be D4RL's medium-expert), a victim whose clean curve did not learn or was never
     measured, or cells not yet run."""
     from .curves import mean_curve, updates_at
-    from .envs import D4RL_EXPERT_RETURN, D4RL_GRADE
 
     expert = refs.get(env, {}).get("expert", {}).get("mean")
     d4rl = D4RL_EXPERT_RETURN.get(env)
