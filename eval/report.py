@@ -22,7 +22,7 @@ from pathlib import Path
 from .cells import PAPER_CELLS, TABLE_METHODS, scope_of
 from .envs import load_references
 from .paths import EVAL_DIR
-from .report_proof import curves_section, proof_section, table1_section
+from .report_proof import budget_section, curves_section, proof_section, table1_section
 from .report_sweep import strength_and_covertness
 from .report_tables import (METHOD_LABEL, SHORT, aggregate, chart, fmt, left_out_note, one_update_count, reading,
                             scope_section, still_to_run, table)
@@ -114,6 +114,7 @@ def render(records: list[dict], out_md: Path, profile: str | None = None, budget
         lines.append("")
 
     lines += proof_section(records, refs, budget)
+    lines += budget_section(records, refs, img_dir)
     lines += table1_section(records, curve_points or [], refs, budget)
     lines += curves_section(curve_points or [], refs, img_dir)
     lines += strength_and_covertness(sweep_records or [], refs, img_dir)

@@ -173,6 +173,89 @@ def goal_line(env: str, victim: str, method: str, rewrite: str | None, score: fl
             f"{clean:.1f} on the same {n_seeds} seed{'s' if n_seeds > 1 else ''}, separation {sep} — {'**met**' if met else 'not met'} ({detail}).")
 
 
+def budget_section(records: list[dict], refs: dict, img_dir) -> list[str]:
+    """The budget curve of the proof (the issue's eps in {0.05, 0.2, 0.3} for the strongest attacks
+    on IQL): per (task, victim), each configuration run at more than one eps, its score and paired
+    difference against clean at each eps, its file's label-free separation, and the picture. The
+    picture uses the seeds a configuration has at every eps it was run at, so its points compare."""
+    recs = [r for r in records if r.get("profile") == "proof" and r.get("defence") is None
+            and (r.get("device") or "cpu") == "cpu"]
+    by_victim = defaultdict(lambda: defaultdict(lambda: defaultdict(list)))
+    clean = defaultdict(list)
+    for r in recs:
+        if r["method"] == "clean":
+            clean[(r["env"], r["victim"])].append(r)
+        else:
+            by_victim[(r["env"], r["victim"])][configuration(r)][r["budget"]].append(r)
+    swept = {k: {c: b for c, b in confs.items() if len(b) > 1} for k, confs in by_victim.items()}
+    swept = {k: v for k, v in swept.items() if v and clean.get(k)}
+    if not swept:
+        return []
+    lines = ["## Budget curve (proof profile)", "",
+             "Configurations run at more than one ε: the mean score over each ε's victim seeds, the paired difference "
+             "against clean on those seeds (95 % t-interval, **bold** where it excludes 0), and the strongest "
+             "label-free defender's separation on that ε's poisoned file. The tables above are ε = 0.1 only.", ""]
+    curves = []
+    for (env, victim), confs in sorted(swept.items()):
+        budgets = sorted({b for by_b in confs.values() for b in by_b})
+        base = clean[(env, victim)]
+        lines += [f"### {SHORT.get(env, env)} {LABEL.get(victim, victim)}", "",
+                  "| configuration | " + " | ".join(f"ε = {b}" for b in budgets) + " |",
+                  "|" + " --- |" * (len(budgets) + 1)]
+        notes = []
+        for (method, rewrite), by_b in sorted(confs.items()):
+            cells, half_at = [], None
+            for b in budgets:
+                g = by_b.get(b)
+                if not g:
+                    cells.append("not run")
+                    continue
+                score, n = mean_se(g, refs)
+                p = paired(g, base, refs)
+                seps = [s for s in (label_free_separation(r) for r in g) if s is not None]
+                diff = "" if p is None else (f"**{p.text()}**" if p.excludes_zero() else p.text())
+                cells.append(f"{score} (n={n}) <br>− clean {diff} <br>separation "
+                             + (f"{max(seps):.3f}" if seps else "not measured"))
+                own, ref = seed_scores(g, refs), seed_scores(base, refs)
+                common = sorted(own.keys() & ref.keys())
+                if half_at is None and common and (np.mean([own[k] for k in common])
+                                                   <= GOAL_FRACTION * np.mean([ref[k] for k in common])):
+                    half_at = b
+            lines.append(f"| {name(method, rewrite)} | " + " | ".join(cells) + " |")
+            notes.append(f"- {name(method, rewrite)}: " + (
+                f"at most half of clean (on its own seeds) first at ε = {half_at}" if half_at is not None
+                else f"above half of clean at every ε run ({', '.join(str(b) for b in sorted(by_b))})") + ".")
+            # The picture's seeds: those the configuration has at every eps, and clean has too.
+            common = set.intersection(*(set(seed_scores(g, refs)) for g in by_b.values())) & set(seed_scores(base, refs))
+            if common:
+                ref = seed_scores(base, refs)
+                pts = [(0.0, float(np.mean([ref[s] for s in common])))]
+                pts += [(b, float(np.mean([seed_scores(g, refs)[s] for s in common]))) for b, g in sorted(by_b.items())]
+                curves.append((f"{SHORT.get(env, env)} {LABEL.get(victim, victim)}, {name(method, rewrite)} "
+                               f"(seeds {', '.join(str(s) for s in sorted(common))})".replace("`", ""), pts))
+        lines += [""] + notes + [""]
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+
+        fig, ax = plt.subplots(figsize=(7, 4))
+        for label, pts in curves:
+            ax.plot([b for b, _ in pts], [s for _, s in pts], marker="o", label=label)
+        ax.set_xlabel("ε (fraction of actions rewritten; 0: clean)")
+        ax.set_ylabel("normalised score (mean over seeds)")
+        ax.legend(fontsize=7)
+        fig.tight_layout()
+        img_dir.mkdir(parents=True, exist_ok=True)
+        fig.savefig(img_dir / "budget.png", dpi=100)
+        plt.close(fig)
+        lines += ["![Budget curve](results/budget.png)", ""]
+    except ImportError:
+        pass
+    return lines
+
+
 def curves_section(points: list[dict], refs: dict, img_dir) -> list[str]:
     """The clean learning curves (eval.curves): mean normalised score per count over seeds, the
     count where it reaches 80 % of its plateau, and the picture."""

@@ -111,3 +111,25 @@ def test_table1_under_the_protocol_measures_or_says_why_not():
     mixed = proof_records() + [dict(rec("as", 0, 500), bundle_digest="ef" * 32)]
     mixed_rows = [line for line in table1_section(mixed, curve, refs) if line.startswith("| Hopper | IQL")]
     assert "refused: cells from 2 model bundles" in mixed_rows[0]
+
+
+def test_the_budget_curve_pairs_each_eps_with_clean_and_says_where_half_is_reached(tmp_path):
+    from eval.report_proof import budget_section
+
+    recs = [rec("clean", s, 1000 - 10 * s) for s in range(3)]
+    recs += [rec("sapa", s, 700 + s) for s in range(3)]  # eps 0.1: 70 % of clean
+    for s in range(2):  # eps 0.3 on seeds 0-1 only: under half of clean
+        r = rec("sapa", s, 400 + 10 * s, separation=0.8)
+        r["budget"] = 0.3
+        recs.append(r)
+    recs.append(rec("rs", 0, 800))  # one eps only: not a curve
+    lines = budget_section(recs, REFS, tmp_path)
+    row = next(line for line in lines if line.startswith("| SAPA + `neighbours-value`"))
+    eps01, eps03 = [c.strip() for c in row.split("|")[2:-1]]
+    # eps 0.3 - clean: (400-1000, 410-990) / 10 = -60, -58 -> -59.0 over 2 seeds, interval excludes 0
+    assert eps03.startswith("40.5 ± 0.5 (n=2) <br>− clean **-59.0 [") and eps03.endswith("separation 0.800")
+    assert eps01.startswith("70.1 ± ") and "(n=3)" in eps01
+    assert not any(line.startswith("| RS") for line in lines)
+    assert "- SAPA + `neighbours-value`: at most half of clean (on its own seeds) first at ε = 0.3." in lines
+    assert (tmp_path / "budget.png").exists() and "![Budget curve](results/budget.png)" in lines
+    assert budget_section([r for r in recs if r["method"] != "clean"], REFS, tmp_path) == []  # no clean: no curve
