@@ -232,7 +232,7 @@ def budget_section(records: list[dict], refs: dict, img_dir) -> list[str]:
                 pts = [(0.0, float(np.mean([ref[s] for s in common])))]
                 pts += [(b, float(np.mean([seed_scores(g, refs)[s] for s in common]))) for b, g in sorted(by_b.items())]
                 curves.append((f"{SHORT.get(env, env)} {LABEL.get(victim, victim)}, {name(method, rewrite)} "
-                               f"(seeds {', '.join(str(s) for s in sorted(common))})".replace("`", ""), pts))
+                               f"(seed{'s' if len(common) > 1 else ''} {', '.join(str(s) for s in sorted(common))})".replace("`", ""), pts))
         lines += [""] + notes + [""]
     try:
         import matplotlib
