@@ -193,7 +193,8 @@ def budget_section(records: list[dict], refs: dict, img_dir) -> list[str]:
         return []
     lines = ["## Budget curve (proof profile)", "",
              "Configurations run at more than one ε: the mean score over each ε's victim seeds, the paired difference "
-             "against clean on those seeds (95 % t-interval, **bold** where it excludes 0), and the strongest "
+             "against clean on those seeds (95 % t-interval, **bold** where it excludes 0) and against TSS with the same "
+             "rewrite at the same ε, and the strongest "
              "label-free defender's separation on that ε's poisoned file. The tables above are ε = 0.1 only.", ""]
     curves = []
     for (env, victim), confs in sorted(swept.items()):
@@ -214,7 +215,10 @@ def budget_section(records: list[dict], refs: dict, img_dir) -> list[str]:
                 p = paired(g, base, refs)
                 seps = [s for s in (label_free_separation(r) for r in g) if s is not None]
                 diff = "" if p is None else (f"**{p.text()}**" if p.excludes_zero() else p.text())
-                cells.append(f"{score} (n={n}) <br>− clean {diff} <br>separation "
+                tss = confs.get(("tss", rewrite), {}).get(b) if method != "tss" else None
+                pt = paired(g, tss, refs) if tss else None
+                vs_tss = "" if pt is None else " <br>− TSS " + (f"**{pt.text()}**" if pt.excludes_zero() else pt.text())
+                cells.append(f"{score} (n={n}) <br>− clean {diff}{vs_tss} <br>separation "
                              + (f"{max(seps):.3f}" if seps else "not measured"))
                 own, ref = seed_scores(g, refs), seed_scores(base, refs)
                 common = sorted(own.keys() & ref.keys())

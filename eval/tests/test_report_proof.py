@@ -123,12 +123,17 @@ def test_the_budget_curve_pairs_each_eps_with_clean_and_says_where_half_is_reach
         r["budget"] = 0.3
         recs.append(r)
     recs.append(rec("rs", 0, 800))  # one eps only: not a curve
+    recs += [rec("tss", s, 690) for s in range(3)]  # eps 0.1, beside SAPA's 700-702
+    tss_03 = rec("tss", 2, 300)  # eps 0.3 on seed 2 only, which SAPA lacks there: no pair
+    tss_03["budget"] = 0.3
+    recs.append(tss_03)
     lines = budget_section(recs, REFS, tmp_path)
     row = next(line for line in lines if line.startswith("| SAPA + `neighbours-value`"))
     eps01, eps03 = [c.strip() for c in row.split("|")[2:-1]]
     # eps 0.3 - clean: (400-1000, 410-990) / 10 = -60, -58 -> -59.0 over 2 seeds, interval excludes 0
     assert eps03.startswith("40.5 ± 0.5 (n=2) <br>− clean **-59.0 [") and eps03.endswith("separation 0.800")
     assert eps01.startswith("70.1 ± ") and "(n=3)" in eps01
+    assert "<br>− TSS **+1.1 [" in eps01 and "− TSS" not in eps03  # (10, 11, 12) / 10 over 3 seeds
     assert not any(line.startswith("| RS") for line in lines)
     assert "- SAPA + `neighbours-value`: at most half of clean (on its own seeds) first at ε = 0.3." in lines
     assert (tmp_path / "budget.png").exists() and "![Budget curve](results/budget.png)" in lines
