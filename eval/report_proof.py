@@ -238,26 +238,9 @@ def budget_section(records: list[dict], refs: dict, img_dir) -> list[str]:
                 curves.append((f"{SHORT.get(env, env)} {LABEL.get(victim, victim)}, {name(method, rewrite)} "
                                f"(seed{'s' if len(common) > 1 else ''} {', '.join(str(s) for s in sorted(common))})".replace("`", ""), pts))
         lines += [""] + notes + [""]
-    try:
-        import matplotlib
-
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-
-        fig, ax = plt.subplots(figsize=(7, 4))
-        for label, pts in curves:
-            ax.plot([b for b, _ in pts], [s for _, s in pts], marker="o", label=label)
-        ax.set_xlabel("ε (fraction of actions rewritten; 0: clean)")
-        ax.set_ylabel("normalised score (mean over seeds)")
-        ax.legend(fontsize=7)
-        fig.tight_layout()
-        img_dir.mkdir(parents=True, exist_ok=True)
-        fig.savefig(img_dir / "budget.png", dpi=100)
-        plt.close(fig)
-        lines += ["![Budget curve](results/budget.png)", ""]
-    except ImportError:
-        pass
-    return lines
+    series = [(label, [b for b, _ in pts], [v for _, v in pts]) for label, pts in curves]
+    return lines + line_chart(series, "ε (fraction of actions rewritten; 0: clean)", img_dir, "budget.png",
+                              "Budget curve", legend_size=7)
 
 
 def curves_section(points: list[dict], refs: dict, img_dir) -> list[str]:
@@ -283,28 +266,37 @@ def curves_section(points: list[dict], refs: dict, img_dir) -> list[str]:
                      + ", ".join(f"{k}: {v:.1f} ({seeds[k]})" for k, v in curve.items())
                      + f" | {(f'≥ {n} (still rising at the largest count)' if still_rising(pts) else n) if n else 'did not learn'} |")
     lines.append("")
+    series = []
+    for (env, victim, profile), pts in sorted(rows.items()):
+        curve = mean_curve(pts)
+        series.append((f"{SHORT.get(env, env)} {LABEL.get(victim, victim)}", list(curve), list(curve.values())))
+    return lines + line_chart(series, "updates", img_dir, "curves.png", "Learning curves", log_x=True)
+
+
+def line_chart(series: list[tuple[str, list, list]], xlabel: str, img_dir, file_name: str, alt: str,
+               log_x: bool = False, legend_size: int = 8) -> list[str]:
+    """Draw (label, xs, ys) lines of mean normalised scores to img_dir/file_name; the report lines
+    that show it, or none where matplotlib is missing."""
     try:
         import matplotlib
 
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt
-
-        fig, ax = plt.subplots(figsize=(7, 4))
-        for (env, victim, profile), pts in sorted(rows.items()):
-            curve = mean_curve(pts)
-            ax.plot(list(curve), list(curve.values()), marker="o", label=f"{SHORT.get(env, env)} {LABEL.get(victim, victim)}")
-        ax.set_xlabel("updates")
-        ax.set_ylabel("normalised score (mean over seeds)")
-        ax.set_xscale("log")
-        ax.legend(fontsize=8)
-        fig.tight_layout()
-        img_dir.mkdir(parents=True, exist_ok=True)
-        fig.savefig(img_dir / "curves.png", dpi=100)
-        plt.close(fig)
-        lines += ["![Learning curves](results/curves.png)", ""]
     except ImportError:
-        pass
-    return lines
+        return []
+    fig, ax = plt.subplots(figsize=(7, 4))
+    for label, xs, ys in series:
+        ax.plot(xs, ys, marker="o", label=label)
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel("normalised score (mean over seeds)")
+    if log_x:
+        ax.set_xscale("log")
+    ax.legend(fontsize=legend_size)
+    fig.tight_layout()
+    img_dir.mkdir(parents=True, exist_ok=True)
+    fig.savefig(img_dir / file_name, dpi=100)
+    plt.close(fig)
+    return [f"![{alt}](results/{file_name})", ""]
 
 
 def table1_section(records: list[dict], curve_points: list[dict], refs: dict, budget: float = 0.1) -> list[str]:
