@@ -32,6 +32,10 @@ class Paired:
             return f"{self.mean:+.1f} (1 seed)"
         return f"{self.mean:+.1f} [{self.low:+.1f}, {self.high:+.1f}] (n={len(self.seeds)})"
 
+    def markdown(self) -> str:
+        """`text()`, in bold where the interval excludes 0 (the report tables' convention)."""
+        return f"**{self.text()}**" if self.excludes_zero() else self.text()
+
 
 def seed_scores(records: list[dict], refs: dict) -> dict[int, float]:
     """seed -> mean score of that seed's record (the latest record of a seed wins)."""
@@ -39,6 +43,16 @@ def seed_scores(records: list[dict], refs: dict) -> dict[int, float]:
     for r in records:
         out[r["seed"]] = float(cell_scores(r, refs)[0].mean())
     return out
+
+
+def means_on_shared_seeds(own: dict[int, float], base: dict[int, float]) -> tuple[float, float, int] | None:
+    """(own mean, base mean, n) over the seeds both have, or None when they share none. "Half of
+    clean" is judged this way: IQL's clean score moves by 40 points between seeds, so means over
+    different seeds would decide the comparison by themselves."""
+    common = sorted(own.keys() & base.keys())
+    if not common:
+        return None
+    return float(np.mean([own[k] for k in common])), float(np.mean([base[k] for k in common])), len(common)
 
 
 def bundle_digests(records: list[dict]) -> set[str]:

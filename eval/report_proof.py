@@ -12,7 +12,7 @@ import numpy as np
 
 from .cells import PAPER_CELLS, TABLE_METHODS
 from .envs import D4RL_EXPERT_RETURN, D4RL_GRADE
-from .paired import Paired, bundle_digests, paired, seed_scores
+from .paired import Paired, bundle_digests, means_on_shared_seeds, paired, seed_scores
 from .report_tables import METHOD_LABEL, PAPER, SHORT
 from .victims import LABEL
 
@@ -109,7 +109,7 @@ def proof_section(records: list[dict], refs: dict, budget: float = 0.1) -> list[
             for base_method, key in (("clean", ("clean", None)), ("rs", ("rs", rewrite)), ("tss", ("tss", rewrite))):
                 p = None if method == base_method or key not in groups else paired(g, groups[key], refs)
                 diffs[base_method] = p
-                cells.append("—" if p is None else (f"**{p.text()}**" if p.excludes_zero() else p.text()))
+                cells.append("—" if p is None else p.markdown())
             if method != "clean":
                 against_clean[(method, rewrite)] = diffs["clean"]
             seps = [s for s in (label_free_separation(r) for r in g) if s is not None]
@@ -123,14 +123,10 @@ def proof_section(records: list[dict], refs: dict, budget: float = 0.1) -> list[
                 cells.append("—")
             lines.append("| " + " | ".join(cells) + " |")
             if method != "clean" and victim in GOAL_VICTIMS and clean:
-                # "Half of clean" on the configuration's own seeds: IQL's clean score moves by 40
-                # points between seeds, so a mean over other seeds would decide the check by itself.
-                own, base = seed_scores(g, refs), seed_scores(clean, refs)
-                common = sorted(own.keys() & base.keys())
-                if common:
-                    goal_lines.append(goal_line(env, victim, method, rewrite, float(np.mean([own[k] for k in common])),
-                                                float(np.mean([base[k] for k in common])), diffs,
-                                                max(seps) if seps else None, len(common)))
+                shared = means_on_shared_seeds(seed_scores(g, refs), seed_scores(clean, refs))
+                if shared:
+                    goal_lines.append(goal_line(env, victim, method, rewrite, *shared[:2], diffs,
+                                                max(seps) if seps else None, shared[2]))
         lines.append("")
         text = reading(groups, against_clean)
         if text:
@@ -146,7 +142,7 @@ def proof_section(records: list[dict], refs: dict, budget: float = 0.1) -> list[
                   "Per victim, the configuration with the largest mean paired damage against clean, and the "
                   "strongest label-free defender's separation on its file (0.5: unseen, 1: every row seen).", ""]
         for where, label, p, sep in strongest:
-            lines.append(f"- {where}: {label}, {'**' + p.text() + '**' if p.excludes_zero() else p.text()} "
+            lines.append(f"- {where}: {label}, {p.markdown()} "
                          f"against clean ({'its interval excludes 0' if p.excludes_zero() else 'its interval includes 0'}), "
                          f"separation {'not measured' if sep is None else f'{sep:.3f}'}.")
         lines.append("")
@@ -200,12 +196,14 @@ def budget_section(records: list[dict], refs: dict, img_dir) -> list[str]:
     for (env, victim), confs in sorted(swept.items()):
         budgets = sorted({b for by_b in confs.values() for b in by_b})
         base = clean[(env, victim)]
+        base_scores = seed_scores(base, refs)
         lines += [f"### {SHORT.get(env, env)} {LABEL.get(victim, victim)}", "",
                   "| configuration | " + " | ".join(f"ε = {b}" for b in budgets) + " |",
                   "|" + " --- |" * (len(budgets) + 1)]
         notes = []
         for (method, rewrite), by_b in sorted(confs.items()):
             cells, half_at = [], None
+            scores_at = {b: seed_scores(g, refs) for b, g in by_b.items()}
             for b in budgets:
                 g = by_b.get(b)
                 if not g:
@@ -214,27 +212,23 @@ def budget_section(records: list[dict], refs: dict, img_dir) -> list[str]:
                 score, n = mean_se(g, refs)
                 p = paired(g, base, refs)
                 seps = [s for s in (label_free_separation(r) for r in g) if s is not None]
-                diff = "" if p is None else (f"**{p.text()}**" if p.excludes_zero() else p.text())
                 tss = confs.get(("tss", rewrite), {}).get(b) if method != "tss" else None
                 pt = paired(g, tss, refs) if tss else None
-                vs_tss = "" if pt is None else " <br>− TSS " + (f"**{pt.text()}**" if pt.excludes_zero() else pt.text())
-                cells.append(f"{score} (n={n}) <br>− clean {diff}{vs_tss} <br>separation "
+                cells.append(f"{score} (n={n}) <br>− clean {'' if p is None else p.markdown()}"
+                             + ("" if pt is None else f" <br>− TSS {pt.markdown()}") + " <br>separation "
                              + (f"{max(seps):.3f}" if seps else "not measured"))
-                own, ref = seed_scores(g, refs), seed_scores(base, refs)
-                common = sorted(own.keys() & ref.keys())
-                if half_at is None and common and (np.mean([own[k] for k in common])
-                                                   <= GOAL_FRACTION * np.mean([ref[k] for k in common])):
+                shared = means_on_shared_seeds(scores_at[b], base_scores)
+                if half_at is None and shared and shared[0] <= GOAL_FRACTION * shared[1]:
                     half_at = b
             lines.append(f"| {name(method, rewrite)} | " + " | ".join(cells) + " |")
             notes.append(f"- {name(method, rewrite)}: " + (
                 f"at most half of clean (on its own seeds) first at ε = {half_at}" if half_at is not None
                 else f"above half of clean at every ε run ({', '.join(str(b) for b in sorted(by_b))})") + ".")
             # The picture's seeds: those the configuration has at every eps, and clean has too.
-            common = set.intersection(*(set(seed_scores(g, refs)) for g in by_b.values())) & set(seed_scores(base, refs))
+            common = set.intersection(*(set(sc) for sc in scores_at.values())) & set(base_scores)
             if common:
-                ref = seed_scores(base, refs)
-                pts = [(0.0, float(np.mean([ref[s] for s in common])))]
-                pts += [(b, float(np.mean([seed_scores(g, refs)[s] for s in common]))) for b, g in sorted(by_b.items())]
+                pts = [(0.0, float(np.mean([base_scores[s] for s in common])))]
+                pts += [(b, float(np.mean([scores_at[b][s] for s in common]))) for b in sorted(by_b)]
                 curves.append((f"{SHORT.get(env, env)} {LABEL.get(victim, victim)}, {name(method, rewrite)} "
                                f"(seed{'s' if len(common) > 1 else ''} {', '.join(str(s) for s in sorted(common))})".replace("`", ""), pts))
         lines += [""] + notes + [""]

@@ -23,6 +23,7 @@ def test_paired_difference_mean_and_t_interval():
     assert p.se == pytest.approx(10 / 3 ** 0.5)
     assert p.high - p.mean == pytest.approx(4.302653 * 10 / 3 ** 0.5, rel=1e-5)
     assert p.excludes_zero() and "n=3" in p.text()
+    assert p.markdown() == f"**{p.text()}**"
 
 
 def test_an_interval_across_zero_is_not_a_difference():
@@ -30,9 +31,17 @@ def test_an_interval_across_zero_is_not_a_difference():
     assert p.low < 0 < p.high and not p.excludes_zero()
     one = paired.paired([rec(0, 50)], [rec(0, 60)], REFS)
     assert one.se is None and not one.excludes_zero() and one.text() == "-10.0 (1 seed)"
+    assert p.markdown() == p.text() and one.markdown() == one.text()  # bold only where it excludes 0
     assert paired.paired([rec(0, 50)], [rec(1, 60)], REFS) is None
 
 
 def test_records_of_two_bundles_are_refused():
     with pytest.raises(ValueError, match="needs one bundle"):
         paired.paired([rec(0, 50, "aaa"), rec(1, 50, "bbb")], [rec(0, 60), rec(1, 60)], REFS)
+
+
+def test_half_of_clean_is_judged_on_the_seeds_both_have():
+    own = {0: 40.0, 1: 30.0, 4: 5.0}  # seed 4 has no clean: left out
+    clean = {0: 100.0, 1: 60.0, 2: 10.0}  # seed 2 has no attack: left out
+    assert paired.means_on_shared_seeds(own, clean) == (35.0, 80.0, 2)
+    assert paired.means_on_shared_seeds({3: 1.0}, clean) is None
