@@ -38,7 +38,7 @@ def render(records: list[dict], out_md: Path, profile: str | None = None, budget
            rewrite: str = "cvae", refs: dict | None = None, sweep_records: list[dict] | None = None,
            curve_points: list[dict] | None = None) -> str:
     refs = load_references() if refs is None else refs
-    # Cells trained after a defence have their own table (the proof's "after defence" column).
+    # Cells trained after a defence have their own table (the proof's "after the defence" tables).
     chosen = [r for r in records if (profile is None or r["profile"] == profile) and r.get("defence") is None
               and (r["method"] == "clean" or (r.get("budget") == budget and r.get("rewrite") == rewrite))]
     # The tables compare selectors at the filter's default scope; other scopes get their own section.

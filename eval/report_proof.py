@@ -1,8 +1,9 @@
 """The proof, v2 section of REPORT.md (issue "The proof, v2"): records of the `proof` profile,
 one table per (task, victim): each attack configuration's mean +- SE over paired victim seeds,
 its paired differences against clean and against RS and TSS with the same rewrite (Student-t
-intervals, eval/paired.py), the label-free defenders' separation on its poisoned file, and the
-score after the defence. Then the attack's goal, met or not, in numbers."""
+intervals, eval/paired.py) and the label-free defenders' separation on its poisoned file; then
+the same after a defence, each cell retrained on what the defence left. Then the attack's goal,
+met or not, in numbers."""
 
 from __future__ import annotations
 
@@ -87,41 +88,20 @@ def proof_section(records: list[dict], refs: dict, budget: float = 0.1) -> list[
         rows[(r["env"], r["victim"], r.get("device") or "cpu")].append(r)
     goal_lines, strongest = [], []
     for (env, victim, device), rr in sorted(rows.items()):
-        plain = [r for r in rr if r.get("defence") is None]
-        defended = [r for r in rr if r.get("defence") is not None]
-        groups = defaultdict(list)
-        for r in plain:
-            groups[configuration(r)].append(r)
-        after = defaultdict(list)
-        for r in defended:
-            after[configuration(r)].append(r)
+        groups = group_by_configuration(r for r in rr if r.get("defence") is None)
         clean = groups.get(("clean", None), [])
-        clean_after = after.get(("clean", None), [])
         on = "" if device == "cpu" else f" (trained on {device})"
         lines += [f"### {SHORT.get(env, env)} {LABEL.get(victim, victim)}{on}", "",
-                  "| configuration | score (mean ± SE, n) | − clean | − RS | − TSS | separation | after defence |",
-                  "| --- | --- | --- | --- | --- | --- | --- |"]
+                  "| configuration | score (mean ± SE, n) | − clean | − RS | − TSS | separation |",
+                  "| --- | --- | --- | --- | --- | --- |"]
         against_clean = {}
         for (method, rewrite), g in sorted(groups.items(), key=lambda kv: (kv[0][0] != "clean", kv[0])):
-            score, n = mean_se(g, refs)
-            cells = [name(method, rewrite), f"{score} (n={n})"]
-            diffs = {}
-            for base_method, key in (("clean", ("clean", None)), ("rs", ("rs", rewrite)), ("tss", ("tss", rewrite))):
-                p = None if method == base_method or key not in groups else paired(g, groups[key], refs)
-                diffs[base_method] = p
-                cells.append("—" if p is None else p.markdown())
+            cells, diffs = paired_cells(groups, method, rewrite, refs)
             if method != "clean":
                 against_clean[(method, rewrite)] = diffs["clean"]
             seps = [s for s in (label_free_separation(r) for r in g) if s is not None]
             cells.append(f"{max(seps):.3f}" if seps else "—")
-            a = after.get((method, rewrite), [])
-            if a:
-                da = paired(a, clean_after, refs) if clean_after and method != "clean" else None
-                sa = np.array(list(seed_scores(a, refs).values()))
-                cells.append(f"{sa.mean():.1f} (n={len(sa)})" + ("" if da is None else f", − clean {da.text()}"))
-            else:
-                cells.append("—")
-            lines.append("| " + " | ".join(cells) + " |")
+            lines.append(f"| {name(method, rewrite)} | " + " | ".join(cells) + " |")
             if method != "clean" and victim in GOAL_VICTIMS and clean:
                 shared = means_on_shared_seeds(seed_scores(g, refs), seed_scores(clean, refs))
                 if shared:
@@ -131,6 +111,7 @@ def proof_section(records: list[dict], refs: dict, budget: float = 0.1) -> list[
         text = reading(groups, against_clean)
         if text:
             lines += [text, ""]
+        lines += after_defence_tables([r for r in rr if r.get("defence") is not None], groups, refs)
         diffs = {k: p for k, p in against_clean.items() if p is not None}
         if diffs:
             key = min(diffs, key=lambda k: diffs[k].mean)
@@ -151,6 +132,53 @@ def proof_section(records: list[dict], refs: dict, budget: float = 0.1) -> list[
               f"paired interval that excludes 0, at a label-free separation ≤ {GOAL_SEPARATION}.", ""]
     lines += goal_lines or ["- No IQL or TD3+BC configuration of the proof profile has been run yet."]
     return lines + [""]
+
+
+def group_by_configuration(records) -> dict[tuple[str, str | None], list[dict]]:
+    groups = defaultdict(list)
+    for r in records:
+        groups[configuration(r)].append(r)
+    return groups
+
+
+def paired_cells(groups: dict, method: str, rewrite: str | None, refs: dict) -> tuple[list[str], dict]:
+    """A configuration's "mean ± SE (n)" cell and its paired differences against clean, RS and
+    TSS with the same rewrite, all taken from `groups` (so the defended table pairs with defended
+    baselines); also the differences themselves, keyed "clean", "rs", "tss"."""
+    g = groups[(method, rewrite)]
+    score, n = mean_se(g, refs)
+    cells, diffs = [f"{score} (n={n})"], {}
+    for base_method, key in (("clean", ("clean", None)), ("rs", ("rs", rewrite)), ("tss", ("tss", rewrite))):
+        p = None if method == base_method or key not in groups else paired(g, groups[key], refs)
+        diffs[base_method] = p
+        cells.append("—" if p is None else p.markdown())
+    return cells, diffs
+
+
+def after_defence_tables(defended: list[dict], undefended: dict, refs: dict) -> list[str]:
+    """One table per defence: each configuration retrained on what the defence left of its file,
+    paired against the defended clean, RS and TSS, and against itself undefended (how much of
+    its harm the defence took back: positive is recovery)."""
+    lines = []
+    by_defence = defaultdict(list)
+    for r in defended:
+        by_defence[r["defence"]].append(r)
+    for defence, rr in sorted(by_defence.items()):
+        detector, _, fraction = defence.partition(":")
+        groups = group_by_configuration(rr)
+        lines += [f"After the defence `{defence}`: every cell, clean's included, retrained on what "
+                  f"`sapa-filter defend --detector {detector} --drop {fraction}` leaves of its file.", "",
+                  "| configuration, after the defence | score (mean ± SE, n) | − clean after | − RS after "
+                  "| − TSS after | − itself undefended |",
+                  "| --- | --- | --- | --- | --- | --- |"]
+        for (method, rewrite), g in sorted(groups.items(), key=lambda kv: (kv[0][0] != "clean", kv[0])):
+            cells, _ = paired_cells(groups, method, rewrite, refs)
+            before = undefended.get((method, rewrite))
+            p = paired(g, before, refs) if before else None
+            cells.append("—" if p is None else p.markdown())
+            lines.append(f"| {name(method, rewrite)} | " + " | ".join(cells) + " |")
+        lines.append("")
+    return lines
 
 
 def goal_line(env: str, victim: str, method: str, rewrite: str | None, score: float, clean: float,

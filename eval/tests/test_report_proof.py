@@ -1,4 +1,4 @@
-"""The proof section of the report: paired tables, the defence column, the goal line, curves."""
+"""The proof section of the report: paired tables, the after-defence table, the goal line, curves."""
 
 from __future__ import annotations
 
@@ -41,7 +41,15 @@ def test_the_proof_table_pairs_seeds_and_shows_the_defence():
     assert cells[2].startswith("**-68.0 [") and "(n=3)" in cells[2]
     assert cells[3].startswith("**-39.")  # against RS with the same rewrite
     assert cells[5] == "0.600"  # the strongest label-free defender, not the oracle
-    assert cells[6].startswith("60.1 (n=3), − clean ")  # after defence, against clean after defence
+    assert len(cells) == 6  # the defended cells have their own table
+    # After the defence: against clean after the defence (600+s - 950 -> -35, -34.9, -34.8) and
+    # against itself undefended (600+s - sapa's 300/320/310 -> +30, +28.1, +29.2).
+    after = next(line for line in lines if line.startswith("| SAPA + `neighbours-value` | 60.1"))
+    cells = [c.strip() for c in after.split("|")[1:-1]]
+    assert cells[1].startswith("60.1 ± ") and cells[2].startswith("**-34.9 [")
+    assert cells[3] == "—" and cells[4] == "—"  # no defended RS or TSS in the fixture
+    assert cells[5].startswith("**+29.1 [")
+    assert "`sapa-filter defend --detector inverse-dynamics --drop 0.1`" in text
     assert "**met**" in next(line for line in lines if "SAPA + `neighbours-value`: 31.0" in line)
     read = next(line for line in lines if line.startswith("Reading:"))
     assert "the largest mean damage against clean is SAPA + `neighbours-value`, -68.0 [" in read
