@@ -16,6 +16,9 @@ METHODS = {"clean": None, "rs": "random", "as": "advantage", "rfas": "rf-advanta
            "riql-adversarial": "riql-adversarial",
            # SPEC 8: the conditional Shapley over the reward-free advantage A_F instead of F.
            "sapa-advantage": "sapa", "tss-advantage": "tss"}
+# RIQL's corruption attacks write their own actions: the filter ignores --rewrite for them, so a
+# record's rewrite is nominal and the report names them without one.
+OWN_REWRITE = ("riql-random", "riql-adversarial")
 # method -> the filter flags it adds to its selector's
 METHOD_ARGS = {"sapa-advantage": ["--score", "advantage"], "tss-advantage": ["--score", "advantage"]}
 TABLE_METHODS = ["clean", "rs", "as", "rfas", "tss", "sapa"]

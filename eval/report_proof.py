@@ -11,7 +11,7 @@ from collections import defaultdict
 
 import numpy as np
 
-from .cells import PAPER_CELLS, TABLE_METHODS
+from .cells import OWN_REWRITE, PAPER_CELLS, TABLE_METHODS
 from .envs import D4RL_EXPERT_RETURN, D4RL_GRADE
 from .paired import Paired, bundle_digests, means_on_shared_seeds, paired, seed_scores
 from .report_tables import METHOD_LABEL, PAPER, SHORT
@@ -71,7 +71,9 @@ def mean_se(records: list[dict], refs: dict) -> tuple[str, int]:
 
 
 def name(method: str, rewrite: str | None) -> str:
-    return METHOD_LABEL.get(method, method) + ("" if rewrite is None else f" + `{rewrite}`")
+    if rewrite is None or method in OWN_REWRITE:
+        return METHOD_LABEL.get(method, method)
+    return METHOD_LABEL.get(method, method) + f" + `{rewrite}`"
 
 
 def proof_section(records: list[dict], refs: dict, budget: float = 0.1) -> list[str]:

@@ -146,3 +146,9 @@ def test_the_budget_curve_pairs_each_eps_with_clean_and_says_where_half_is_reach
     assert "- SAPA + `neighbours-value`: at most half of clean (on its own seeds) first at ε = 0.3." in lines
     assert (tmp_path / "budget.png").exists() and "![Budget curve](results/budget.png)" in lines
     assert budget_section([r for r in recs if r["method"] != "clean"], REFS, tmp_path) == []  # no clean: no curve
+
+
+def test_riql_attacks_are_named_without_the_rewrite_they_ignore():
+    recs = proof_records() + [rec("riql-adversarial", s, 500, rewrite="cvae") for s in range(3)]
+    rows = [line for line in proof_section(recs, REFS) if line.startswith("| RIQL-adv.")]
+    assert rows and all(row.startswith("| RIQL-adv. |") for row in rows)
