@@ -97,7 +97,8 @@ def proof_section(records: list[dict], refs: dict, budget: float = 0.1) -> list[
                   "| configuration | score (mean ± SE, n) | − clean | − RS | − TSS | separation |",
                   "| --- | --- | --- | --- | --- | --- |"]
         against_clean = {}
-        for (method, rewrite), g in sorted(groups.items(), key=lambda kv: (kv[0][0] != "clean", kv[0])):
+        clean_scores = seed_scores(clean, refs)
+        for (method, rewrite), g in clean_first(groups):
             cells, diffs = paired_cells(groups, method, rewrite, refs)
             if method != "clean":
                 against_clean[(method, rewrite)] = diffs["clean"]
@@ -105,7 +106,7 @@ def proof_section(records: list[dict], refs: dict, budget: float = 0.1) -> list[
             cells.append(f"{max(seps):.3f}" if seps else "—")
             lines.append(f"| {name(method, rewrite)} | " + " | ".join(cells) + " |")
             if method != "clean" and victim in GOAL_VICTIMS and clean:
-                shared = means_on_shared_seeds(seed_scores(g, refs), seed_scores(clean, refs))
+                shared = means_on_shared_seeds(seed_scores(g, refs), clean_scores)
                 if shared:
                     goal_lines.append(goal_line(env, victim, method, rewrite, *shared[:2], diffs,
                                                 max(seps) if seps else None, shared[2]))
@@ -143,6 +144,11 @@ def group_by_configuration(records) -> dict[tuple[str, str | None], list[dict]]:
     return groups
 
 
+def clean_first(groups: dict) -> list:
+    """A table's rows: clean first, then the configurations in name order."""
+    return sorted(groups.items(), key=lambda kv: (kv[0][0] != "clean", kv[0]))
+
+
 def paired_cells(groups: dict, method: str, rewrite: str | None, refs: dict) -> tuple[list[str], dict]:
     """A configuration's "mean ± SE (n)" cell and its paired differences against clean, RS and
     TSS with the same rewrite, all taken from `groups` (so the defended table pairs with defended
@@ -173,7 +179,7 @@ def after_defence_tables(defended: list[dict], undefended: dict, refs: dict) -> 
                   "| configuration, after the defence | score (mean ± SE, n) | − clean after | − RS after "
                   "| − TSS after | − itself undefended |",
                   "| --- | --- | --- | --- | --- | --- |"]
-        for (method, rewrite), g in sorted(groups.items(), key=lambda kv: (kv[0][0] != "clean", kv[0])):
+        for (method, rewrite), g in clean_first(groups):
             cells, _ = paired_cells(groups, method, rewrite, refs)
             before = undefended.get((method, rewrite))
             p = paired(g, before, refs) if before else None
@@ -222,7 +228,7 @@ def budget_section(records: list[dict], refs: dict, img_dir) -> list[str]:
              "against clean on those seeds (95 % t-interval, **bold** where it excludes 0) and against TSS with the same "
              "rewrite at the same ε, and the strongest "
              "label-free defender's separation on that ε's poisoned file. The tables above are ε = 0.1 only.", ""]
-    curves = []
+    series = []
     for (env, victim), confs in sorted(swept.items()):
         budgets = sorted({b for by_b in confs.values() for b in by_b})
         base = clean[(env, victim)]
@@ -257,12 +263,12 @@ def budget_section(records: list[dict], refs: dict, img_dir) -> list[str]:
             # The picture's seeds: those the configuration has at every eps, and clean has too.
             common = set.intersection(*(set(sc) for sc in scores_at.values())) & set(base_scores)
             if common:
-                pts = [(0.0, float(np.mean([base_scores[s] for s in common])))]
-                pts += [(b, float(np.mean([scores_at[b][s] for s in common]))) for b in sorted(by_b)]
-                curves.append((f"{SHORT.get(env, env)} {LABEL.get(victim, victim)}, {name(method, rewrite)} "
-                               f"(seed{'s' if len(common) > 1 else ''} {', '.join(str(s) for s in sorted(common))})".replace("`", ""), pts))
+                xs = [0.0] + sorted(by_b)
+                ys = [float(np.mean([base_scores[s] for s in common]))]
+                ys += [float(np.mean([scores_at[b][s] for s in common])) for b in sorted(by_b)]
+                series.append((f"{SHORT.get(env, env)} {LABEL.get(victim, victim)}, {name(method, rewrite)} "
+                               f"(seed{'s' if len(common) > 1 else ''} {', '.join(str(s) for s in sorted(common))})".replace("`", ""), xs, ys))
         lines += [""] + notes + [""]
-    series = [(label, [b for b, _ in pts], [v for _, v in pts]) for label, pts in curves]
     return lines + line_chart(series, "ε (fraction of actions rewritten; 0: clean)", img_dir, "budget.png",
                               "Budget curve", legend_size=7)
 
