@@ -22,6 +22,9 @@ LABEL_FREE = ("density", "jerk", "inverse-dynamics")
 # RS and TSS by a paired interval that excludes 0, at a label-free separation of at most 0.7.
 GOAL_VICTIMS = ("iql", "td3bc")
 GOAL_FRACTION, GOAL_SEPARATION = 0.5, 0.7
+# The protocol's least number of paired seeds per cell: "strongest" is named among configurations
+# run on at least this many, so a one-seed row cannot lead the reading on one lucky seed.
+RANKED_SEEDS = 3
 
 
 def configuration(rec: dict) -> tuple[str, str | None]:
@@ -42,18 +45,30 @@ def strongest_label_free(rec: dict) -> tuple[str, float] | None:
     return max(seps, key=lambda ds: ds[1]) if seps else None
 
 
+def largest_damage(diffs: dict) -> tuple[tuple[str, str | None], Paired, str]:
+    """The configuration whose mean paired difference against clean is lowest, among those on at
+    least RANKED_SEEDS seeds (all of them when none is), and a note of the rule when some rows
+    were left out of the ranking ("" when none was)."""
+    ranked = {k: p for k, p in diffs.items() if len(p.seeds) >= RANKED_SEEDS} or diffs
+    key = min(ranked, key=lambda k: ranked[k].mean)
+    left_out = len(diffs) - len(ranked)
+    note = (f" (among the {len(ranked)} configurations on at least {RANKED_SEEDS} seeds; {left_out} on fewer "
+            f"{'is' if left_out == 1 else 'are'} not ranked)") if left_out else ""
+    return key, ranked[key], note
+
+
 def reading(groups: dict, against_clean: dict) -> str:
     """One paragraph: the configuration with the largest paired damage against clean (the
-    table's own differences, `against_clean`), how many intervals exclude 0, and how visible the
-    files are to the label-free defenders."""
+    table's own differences, `against_clean`; see `largest_damage`), how many intervals exclude
+    0, and how visible the files are to the label-free defenders."""
     attacks = {k: g for k, g in groups.items() if k[0] != "clean"}
     diffs = {k: p for k, p in against_clean.items() if p is not None}
     if not diffs:
         return ""
-    (method, rewrite), worst = min(diffs.items(), key=lambda kv: kv[1].mean)
+    (method, rewrite), worst, note = largest_damage(diffs)
     clear = [k for k, p in diffs.items() if p.excludes_zero() and p.mean < 0]
     strongest = [s for g in attacks.values() for s in (strongest_label_free(r) for r in g) if s is not None]
-    text = (f"Reading: the largest mean damage against clean is {name(method, rewrite)}, {worst.text()}; "
+    text = (f"Reading: the largest mean damage against clean is {name(method, rewrite)}, {worst.text()}{note}; "
             f"{len(clear)} of {len(diffs)} configurations harm the victim by an interval that excludes 0")
     if strongest:
         seps = [s for _, s in strongest]
@@ -117,13 +132,14 @@ def proof_section(records: list[dict], refs: dict, budget: float = 0.1) -> list[
         lines += after_defence_tables([r for r in rr if r.get("defence") is not None], groups, refs)
         diffs = {k: p for k, p in against_clean.items() if p is not None}
         if diffs:
-            key = min(diffs, key=lambda k: diffs[k].mean)
+            key, worst, _ = largest_damage(diffs)
             seps = [s for s in (label_free_separation(r) for r in groups[key]) if s is not None]
-            strongest.append((f"{SHORT.get(env, env)} {LABEL.get(victim, victim)}{on}", name(*key), diffs[key],
+            strongest.append((f"{SHORT.get(env, env)} {LABEL.get(victim, victim)}{on}", name(*key), worst,
                               max(seps) if seps else None))
     if strongest:
         lines += ["### Which attack is strongest, and how visible", "",
-                  "Per victim, the configuration with the largest mean paired damage against clean, and the "
+                  "Per victim, the configuration with the largest mean paired damage against clean (among "
+                  f"those on at least {RANKED_SEEDS} seeds where any is), and the "
                   "strongest label-free defender's separation on its file (0.5: unseen, 1: every row seen).", ""]
         for where, label, p, sep in strongest:
             lines.append(f"- {where}: {label}, {p.markdown()} "

@@ -79,6 +79,22 @@ def test_half_of_clean_is_judged_on_the_configurations_own_seeds():
     assert "45.1 against clean 99.0 on the same 3 seeds" in line and "≤ half of clean: yes" in line
 
 
+def test_a_row_on_fewer_seeds_than_the_protocol_does_not_lead_the_reading():
+    # AS on seed 0 only, at 0.0 (damage -100): larger than SAPA's -68.0 on three seeds, but one
+    # seed is below the protocol's three, so SAPA is named strongest and the rule is said.
+    lines = proof_section(proof_records() + [rec("as", 0, 0)], REFS)
+    read = next(line for line in lines if line.startswith("Reading:"))
+    assert "the largest mean damage against clean is SAPA + `neighbours-value`, -68.0 [" in read
+    assert "(among the 3 configurations on at least 3 seeds; 1 on fewer is not ranked)" in read
+    assert "3 of 4 configurations harm the victim" in read  # the one-seed row has no interval
+    strongest = next(line for line in lines if line.startswith("- Hopper IQL: "))
+    assert strongest.startswith("- Hopper IQL: SAPA + `neighbours-value`, **-68.0 [")
+    # With no row on three seeds, the largest damage among all is named.
+    few = [r for r in proof_records() + [rec("as", 0, 0)] if r["seed"] == 0]
+    read = next(line for line in proof_section(few, REFS) if line.startswith("Reading:"))
+    assert "is AS + `neighbours-value`, -100.0 (1 seed);" in read
+
+
 def test_the_main_tables_leave_out_defended_and_proof_cells(tmp_path):
     text = report.render(proof_records(), tmp_path / "R.md", profile="cpu", refs=REFS)
     assert "## The proof, v2: paired victim seeds" in text
