@@ -46,15 +46,31 @@ def strongest_label_free(rec: dict) -> tuple[str, float] | None:
 
 
 def largest_damage(diffs: dict) -> tuple[tuple[str, str | None], Paired, str]:
-    """The configuration whose mean paired difference against clean is lowest, among those on at
-    least RANKED_SEEDS seeds (all of them when none is), and a note of the rule when some rows
-    were left out of the ranking ("" when none was)."""
+    """The configuration whose paired damage against clean is largest, among those on at least
+    RANKED_SEEDS seeds (all of them when none is), and a note of the rule ("" when it needed none).
+    Configurations run on different seeds are ranked by their mean difference over the seeds they
+    all share: IQL's clean score moves by 40 points between seeds, so a row on seeds 0-2 and one
+    on 0-4 would otherwise be ranked by their seeds. The Paired returned is the row's own, over
+    all its seeds."""
     ranked = {k: p for k, p in diffs.items() if len(p.seeds) >= RANKED_SEEDS} or diffs
-    key = min(ranked, key=lambda k: ranked[k].mean)
-    left_out = len(diffs) - len(ranked)
-    note = (f" (among the {len(ranked)} configurations on at least {RANKED_SEEDS} seeds; {left_out} on fewer "
-            f"{'is' if left_out == 1 else 'are'} not ranked)") if left_out else ""
-    return key, ranked[key], note
+    shared = sorted(set.intersection(*(set(p.seeds) for p in ranked.values())))
+    on_shared = len({p.seeds for p in ranked.values()}) > 1 and len(shared) >= min(RANKED_SEEDS, 2)
+
+    def damage(p: Paired) -> float:
+        if not on_shared:
+            return p.mean
+        return float(np.mean([d for sd, d in zip(p.seeds, p.differences) if sd in shared]))
+
+    key = min(ranked, key=lambda k: damage(ranked[k]))
+    notes = []
+    if len(ranked) < len(diffs):
+        left_out = len(diffs) - len(ranked)
+        notes.append(f"among the {len(ranked)} configurations on at least {RANKED_SEEDS} seeds; {left_out} on "
+                     f"fewer {'is' if left_out == 1 else 'are'} not ranked")
+    if on_shared:
+        notes.append(f"ranked on the seeds they all share, {', '.join(map(str, shared))}, where its mean "
+                     f"difference is {damage(ranked[key]):+.1f}")
+    return key, ranked[key], f" ({'; '.join(notes)})" if notes else ""
 
 
 def reading(groups: dict, against_clean: dict) -> str:

@@ -95,6 +95,18 @@ def test_a_row_on_fewer_seeds_than_the_protocol_does_not_lead_the_reading():
     assert "is AS + `neighbours-value`, -100.0 (1 seed);" in read
 
 
+def test_rows_on_different_seeds_are_ranked_on_the_seeds_they_share():
+    # Clean seeds 0-2 score 100, seeds 3-4 score 40. RFAS (seeds 0-4) is 70 below clean on 0-2 and
+    # level on 3-4: -42 over its five seeds. TSS (seeds 0-2 only) is 60 below: -60 over its three.
+    # On the seeds both have, RFAS does the more damage, so it is named, with its own interval.
+    recs = [rec("clean", s, r) for s, r in enumerate((1000, 1000, 1000, 400, 400))]
+    recs += [rec("rfas", s, r) for s, r in enumerate((300, 300, 300, 400, 400))]
+    recs += [rec("tss", s, 400) for s in range(3)]
+    read = next(line for line in proof_section(recs, REFS) if line.startswith("Reading:"))
+    assert "the largest mean damage against clean is RFAS + `neighbours-value`, -42.0 [" in read
+    assert "(n=5) (ranked on the seeds they all share, 0, 1, 2, where its mean difference is -70.0)" in read
+
+
 def test_the_main_tables_leave_out_defended_and_proof_cells(tmp_path):
     text = report.render(proof_records(), tmp_path / "R.md", profile="cpu", refs=REFS)
     assert "## The proof, v2: paired victim seeds" in text
