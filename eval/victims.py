@@ -36,8 +36,10 @@ UPDATES = {
     # measured, the cpu profile's count stands (eval/NOTES.md says which are measured).
     # td3bc 2000: Hopper-v5's curve, 5 seeds x 10 episodes (52.9 / 68.6 / 80.5 / 84.9 at 1k / 2k /
     # 3k / 5k, then 67.8 at 10k and 27.5 at 25k): 80 % of its plateau at 2k. iql 50k: its 3-seed
-    # curve peaks there (84.9; one seed fell to 39.8 at 100k).
-    "proof": {"bc": 50_000, "bcq": 20_000, "cql": 18_000, "iql": 50_000, "dt": 8_000, "td3bc": 2_000},
+    # curve peaks there (84.9; one seed fell to 39.8 at 100k). bc 10k: Hopper-v5's curve, 3 seeds x
+    # 10 episodes (21.2 / 27.4 / 52.8 / 49.4 / 24.9 at 2k / 5k / 10k / 25k / 50k; bimodal: a seed
+    # is at 98-100 or at 22-35, one seed high at 10k and another at 25k).
+    "proof": {"bc": 10_000, "bcq": 20_000, "cql": 18_000, "iql": 50_000, "dt": 8_000, "td3bc": 2_000},
     # eval.sweep's many small cells (budget x rewrite x selector): sized so that its core grid,
     # Pendulum-v1 BC + IQL x {RS, TSS, SAPA} x 4 budgets x 3 rewrites + clean (74 cells), runs in
     # about 100 minutes on one core (measured: eval/README.md, "Strength and covertness sweep").
