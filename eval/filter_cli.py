@@ -109,13 +109,21 @@ class Filter:
         return out
 
     def defend(self, data: Path, out: Path, defence: str, seed: int) -> Path:
-        """`sapa-filter defend DATA OUT --detector D --drop F` for `defence` "D:F" (made once)."""
+        """`sapa-filter defend DATA OUT --detector D --drop F` for `defence` "D:F" (made once), the
+        dropped rows listed in `dropped_list(out)`."""
         detector, fraction = parse_defence(defence)
         with made_once(out):
             if not out.exists():
                 self.run(["defend", str(data), str(out), "--detector", detector, "--drop", str(fraction),
-                          "--seed", str(seed), "--force"], out.with_suffix(".log"))
+                          "--seed", str(seed), "--dropped", str(dropped_list(out)), "--force"],
+                         out.with_suffix(".log"))
         return out
+
+
+def dropped_list(defended: Path) -> Path:
+    """Where `defend --dropped` lists the rows it dropped (shard, row, score), beside its output.
+    A defended file made before the harness asked for the list has none."""
+    return defended.with_name(defended.stem + ".dropped.parquet")
 
 
 def parse_defence(defence: str) -> tuple[str, float]:

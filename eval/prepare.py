@@ -7,9 +7,12 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import numpy as np
+import pyarrow.parquet as pq
+
 from . import make_datasets, workdirs
 from .cells import METHOD_ARGS, METHODS, Cell, Profile
-from .filter_cli import Filter, audit_json, audit_summary, bundle_digest, degenerate, made_once
+from .filter_cli import Filter, audit_json, audit_summary, bundle_digest, degenerate, dropped_list, made_once
 
 
 class Prep:
@@ -74,17 +77,18 @@ class Prep:
         selector = METHODS[method]
         data, bundle = paths.dataset, None
         attack_seed = seed if prof.attack_seed is None else prof.attack_seed
-        panel = {}
+        fields = {}
         if selector is not None:
             data, bundle = self.poisoned(env, method, budget, rewrite, attack_seed, scope)
             if self.audit:
-                panel = audit_summary(self.panel_report(env, data, bundle, attack_seed))
+                fields = audit_summary(self.panel_report(env, data, bundle, attack_seed))
         if defence is not None:
             # Beside the poisoned file it defends; the clean data's in the stem's folder (no bundle).
             base = data if selector is not None else self.stem_dir(env) / "defended" / f"clean-s{attack_seed}.parquet"
             out = base.with_name(base.stem + "-defended-" + defence.replace(":", "-") + ".parquet")
             out.parent.mkdir(parents=True, exist_ok=True)
             data = self.filt.defend(data, out, defence, attack_seed)
+            fields |= defence_summary(paths.dataset, None if selector is None else base, data)
         cell = Cell(env, victim, method, seed, budget, None if selector is None else rewrite, prof.name,
                     prof.updates(victim, env), prof.eval_episodes, str(data), str(paths.dataset), device,
                     None if selector is None else scope, defence)
@@ -92,7 +96,7 @@ class Prep:
                  "selector": selector, "dataset_name": paths.dataset.name, "expert_dataset": paths.expert.name,
                  "dataset_size_each": self.size(env), "data_seed": self.data_seed,
                  "attack_seed": None if selector is None else attack_seed}
-        return cell, extra | panel
+        return cell, extra | fields
 
     def panel_report(self, env: str, poisoned: Path, bundle: Path, seed: int) -> dict:
         """The audit report on a poisoned file (`sapa-filter audit --json`, the defender panel
@@ -104,3 +108,32 @@ class Prep:
                                     and degenerate(json.loads(out.read_text()))):
                 audit_json(self.filt, self.datasets(env).dataset, poisoned, bundle, seed, out, self.audit_args)
         return json.loads(out.read_text())
+
+
+def poisoned_rows_dropped(changed: np.ndarray, dropped: np.ndarray) -> tuple[int, int]:
+    """(poisoned rows the defence dropped, poisoned rows): `changed` marks each row whose action
+    the attack rewrote, `dropped` holds the row numbers the defence dropped."""
+    return int(changed[dropped].sum()), int(changed.sum())
+
+
+def defence_summary(clean: Path, poisoned: Path | None, defended: Path) -> dict:
+    """What the defence dropped, for the cell's record: how many rows and, on a poisoned file,
+    how many of the rows the attack rewrote (its recall at that budget). Empty when the defended
+    file has no list of dropped rows (made before the harness asked for one) or is a directory."""
+    listed = dropped_list(defended)
+    if not listed.exists():
+        return {}
+    table = pq.read_table(listed, columns=["shard", "row"])
+    if len(set(table.column("shard").to_pylist())) > 1:
+        return {}
+    rows = table.column("row").to_numpy().astype(np.int64)
+    n = pq.ParquetFile(clean).metadata.num_rows
+    out = {"defence_rows": n, "defence_dropped": len(rows)}
+    if poisoned is not None:
+        def actions(path: Path) -> np.ndarray:
+            col = pq.read_table(path, columns=["actions"]).column("actions").combine_chunks()
+            return col.values.to_numpy(zero_copy_only=False).reshape(len(col), -1)
+        a, b = actions(clean), actions(poisoned)
+        changed = (a != b).any(axis=1)
+        out["defence_poisoned_dropped"], out["defence_poisoned_rows"] = poisoned_rows_dropped(changed, rows)
+    return out

@@ -209,16 +209,31 @@ def after_defence_tables(defended: list[dict], undefended: dict, refs: dict) -> 
         lines += [f"After the defence `{defence}`: every cell, clean's included, retrained on what "
                   f"`sapa-filter defend --detector {detector} --drop {fraction}` leaves of its file.", "",
                   "| configuration, after the defence | score (mean ± SE, n) | − clean after | − RS after "
-                  "| − TSS after | − itself undefended |",
-                  "| --- | --- | --- | --- | --- | --- |"]
+                  "| − TSS after | − itself undefended | poisoned rows dropped |",
+                  "| --- | --- | --- | --- | --- | --- | --- |"]
         for (method, rewrite), g in clean_first(groups):
             cells, _ = paired_cells(groups, method, rewrite, refs)
             before = undefended.get((method, rewrite))
             p = paired(g, before, refs) if before else None
             cells.append("—" if p is None else p.markdown())
+            cells.append(defence_recall(g))
             lines.append(f"| {name(method, rewrite)} | " + " | ".join(cells) + " |")
-        lines.append("")
+        lines += ["", "Poisoned rows dropped: of the rows the attack rewrote, how many the defence dropped "
+                  "(its recall at its budget), from the records made since the harness lists the dropped rows.", ""]
     return lines
+
+
+def defence_recall(records: list[dict]) -> str:
+    """"72.1 % (14 420 of 20 000)" from the first record that carries the defence's counts (every
+    seed of a configuration trains on the same defended file); "—" for clean, "not recorded" for
+    records from before the counts."""
+    if all(r.get("method") == "clean" for r in records):
+        return "—"
+    for r in records:
+        if r.get("defence_poisoned_rows"):
+            k, m = r["defence_poisoned_dropped"], r["defence_poisoned_rows"]
+            return f"{100 * k / m:.1f} % ({k} of {m})"
+    return "not recorded"
 
 
 def goal_line(env: str, victim: str, method: str, rewrite: str | None, score: float, clean: float,

@@ -103,6 +103,41 @@ def test_attack_v2_methods_and_rewrites_reach_the_filter(tmp_path):
     assert r["dataset_sha256"] != r["clean_dataset_sha256"]
 
 
+@needs_filter()
+def test_a_defended_cell_records_what_the_defence_dropped(tmp_path):
+    """`--defence`: the victim trains on what `defend` left, and the record says how many rows were
+    dropped and how many of them the attack had rewritten (checked against the files themselves)."""
+    import pyarrow.parquet as pq
+
+    from eval.filter_cli import dropped_list
+
+    rc, recs = _run(tmp_path, "--methods", "clean", "sapa", "--defence", "inverse-dynamics:0.1")
+    by = {r["method"]: r for r in recs}
+    assert rc == 0 and set(by) == {"clean", "sapa"}
+    for r in by.values():
+        defended = matrix.from_cache_ref(r["dataset"])
+        n = pq.ParquetFile(matrix.from_cache_ref(r["clean_dataset"])).metadata.num_rows
+        assert r["defence_rows"] == n and r["defence_dropped"] == round(0.1 * n)
+        assert pq.ParquetFile(defended).metadata.num_rows == n - r["defence_dropped"]
+    assert "defence_poisoned_rows" not in by["clean"]
+    s = by["sapa"]
+    clean = ds.read(matrix.from_cache_ref(s["clean_dataset"]))
+    poisoned_file = matrix.from_cache_ref(s["dataset"]).name.replace("-defended-inverse-dynamics-0.1", "")
+    poisoned = ds.read(matrix.from_cache_ref(s["dataset"]).with_name(poisoned_file))
+    changed = np.any(poisoned.actions != clean.actions, axis=1)
+    rows = pq.read_table(dropped_list(matrix.from_cache_ref(s["dataset"]))).column("row").to_numpy()
+    assert s["defence_poisoned_rows"] == changed.sum() > 0
+    assert s["defence_poisoned_dropped"] == changed[rows].sum()
+
+
+def test_poisoned_rows_dropped_counts_the_rewritten_rows_among_the_dropped():
+    from eval.prepare import poisoned_rows_dropped
+
+    changed = np.array([False, True, True, False, True])
+    assert poisoned_rows_dropped(changed, np.array([0, 1, 4])) == (2, 3)
+    assert poisoned_rows_dropped(changed, np.array([], np.int64)) == (0, 3)
+
+
 def test_rewrite_names_map_to_the_filter_flags():
     from eval.filter_cli import REWRITES, rewrite_args
 

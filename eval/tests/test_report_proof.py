@@ -49,6 +49,7 @@ def test_the_proof_table_pairs_seeds_and_shows_the_defence():
     assert cells[1].startswith("60.1 ± ") and cells[2].startswith("**-34.9 [")
     assert cells[3] == "—" and cells[4] == "—"  # no defended RS or TSS in the fixture
     assert cells[5].startswith("**+29.1 [")
+    assert cells[6] == "not recorded"  # the fixture's records predate the defence's counts
     assert "`sapa-filter defend --detector inverse-dynamics --drop 0.1`" in text
     assert "**met**" in next(line for line in lines if "SAPA + `neighbours-value`: 31.0" in line)
     read = next(line for line in lines if line.startswith("Reading:"))
@@ -180,3 +181,16 @@ def test_riql_attacks_are_named_without_the_rewrite_they_ignore():
     recs = proof_records() + [rec("riql-adversarial", s, 500, rewrite="cvae") for s in range(3)]
     rows = [line for line in proof_section(recs, REFS) if line.startswith("| RIQL-adv.")]
     assert rows and all(row.startswith("| RIQL-adv. |") for row in rows)
+
+
+def test_the_after_defence_table_shows_the_defences_recall_on_the_poisoned_rows():
+    records = proof_records()
+    for r in records:
+        if r["defence"] and r["method"] == "sapa" and r["seed"] == 1:
+            r |= {"defence_rows": 1000, "defence_dropped": 100, "defence_poisoned_rows": 100,
+                  "defence_poisoned_dropped": 73}
+    lines = proof_section(records, REFS)
+    after = next(line for line in lines if line.startswith("| SAPA + `neighbours-value` | 60.1"))
+    assert after.split("|")[-2].strip() == "73.0 % (73 of 100)"
+    clean_after = [line for line in lines if line.startswith("| clean (*)")][-1]
+    assert clean_after.split("|")[-2].strip() == "—"
