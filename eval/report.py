@@ -27,7 +27,7 @@ from .report_sweep import strength_and_covertness
 from .report_tables import (METHOD_LABEL, SHORT, aggregate, chart, fmt, left_out_note, one_update_count, reading,
                             scope_section, still_to_run, table)
 from .curves import CURVES
-from .results import RESULTS, SWEEP_RESULTS, read_results
+from .results import DEFENCES, RESULTS, SWEEP_RESULTS, read_results
 from .victims import LABEL, VICTIMS
 
 # Re-exported: these lived here, and the tests use them from here.
@@ -36,7 +36,7 @@ from .report_tables import OPTIONAL_METHODS, REQUIRED_METHODS  # noqa: E402,F401
 
 def render(records: list[dict], out_md: Path, profile: str | None = None, budget: float = 0.1,
            rewrite: str = "cvae", refs: dict | None = None, sweep_records: list[dict] | None = None,
-           curve_points: list[dict] | None = None) -> str:
+           curve_points: list[dict] | None = None, defences: list[dict] | None = None) -> str:
     refs = load_references() if refs is None else refs
     # Cells trained after a defence have their own table (the proof's "after the defence" tables).
     chosen = [r for r in records if (profile is None or r["profile"] == profile) and r.get("defence") is None
@@ -113,7 +113,7 @@ def render(records: list[dict], out_md: Path, profile: str | None = None, budget
             lines.append(f"| {SHORT.get(env, env)} | {LABEL[victim]} | {METHOD_LABEL[m]} | " + " | ".join(cells) + " |")
         lines.append("")
 
-    lines += proof_section(records, refs, budget)
+    lines += proof_section(records, refs, budget, defences or [])
     lines += budget_section(records, refs, img_dir)
     lines += table1_section(records, curve_points or [], refs, budget)
     lines += curves_section(curve_points or [], refs, img_dir)
@@ -147,7 +147,7 @@ def main(argv=None) -> int:
     recs = read_results(args.results)
     sweep_recs = read_results(args.sweep_results)
     render(recs, args.out, None if args.profile == "all" else args.profile, args.budget, args.rewrite,
-           sweep_records=sweep_recs, curve_points=read_results(args.curves))
+           sweep_records=sweep_recs, curve_points=read_results(args.curves), defences=read_results(DEFENCES))
     print(f"wrote {args.out} from {len(recs)} records and {len(sweep_recs)} sweep records")
     return 0
 

@@ -107,7 +107,9 @@ def name(method: str, rewrite: str | None) -> str:
     return METHOD_LABEL.get(method, method) + f" + `{rewrite}`"
 
 
-def proof_section(records: list[dict], refs: dict, budget: float = 0.1) -> list[str]:
+def proof_section(records: list[dict], refs: dict, budget: float = 0.1, defences: list[dict] = ()) -> list[str]:
+    """`defences`: eval.defence_recall's records (what a defence dropped, by defended file), for
+    defended cells recorded before the harness counted it."""
     recs = [r for r in records if r.get("profile") == "proof" and (r["method"] == "clean" or r.get("budget") == budget)]
     if not recs:
         return []
@@ -145,7 +147,7 @@ def proof_section(records: list[dict], refs: dict, budget: float = 0.1) -> list[
         text = reading(groups, against_clean)
         if text:
             lines += [text, ""]
-        lines += after_defence_tables([r for r in rr if r.get("defence") is not None], groups, refs)
+        lines += after_defence_tables([r for r in rr if r.get("defence") is not None], groups, refs, defences)
         diffs = {k: p for k, p in against_clean.items() if p is not None}
         if diffs:
             key, worst, _ = largest_damage(diffs)
@@ -195,11 +197,12 @@ def paired_cells(groups: dict, method: str, rewrite: str | None, refs: dict) -> 
     return cells, diffs
 
 
-def after_defence_tables(defended: list[dict], undefended: dict, refs: dict) -> list[str]:
+def after_defence_tables(defended: list[dict], undefended: dict, refs: dict, defences: list[dict] = ()) -> list[str]:
     """One table per defence: each configuration retrained on what the defence left of its file,
     paired against the defended clean, RS and TSS, and against itself undefended (how much of
     its harm the defence took back: positive is recovery)."""
     lines = []
+    by_file = {d["defended_sha256"]: d for d in defences}
     by_defence = defaultdict(list)
     for r in defended:
         by_defence[r["defence"]].append(r)
@@ -216,22 +219,24 @@ def after_defence_tables(defended: list[dict], undefended: dict, refs: dict) -> 
             before = undefended.get((method, rewrite))
             p = paired(g, before, refs) if before else None
             cells.append("—" if p is None else p.markdown())
-            cells.append(defence_recall(g))
+            cells.append(defence_recall(g, by_file))
             lines.append(f"| {name(method, rewrite)} | " + " | ".join(cells) + " |")
         lines += ["", "Poisoned rows dropped: of the rows the attack rewrote, how many the defence dropped "
-                  "(its recall at its budget), from the records made since the harness lists the dropped rows.", ""]
+                  "(its recall at its budget): from the cell's record, else from `eval.defence_recall`'s "
+                  "record of the same defended file (its sha256).", ""]
     return lines
 
 
-def defence_recall(records: list[dict]) -> str:
-    """"72.1 % (14 420 of 20 000)" from the first record that carries the defence's counts (every
-    seed of a configuration trains on the same defended file); "—" for clean, "not recorded" for
-    records from before the counts."""
+def defence_recall(records: list[dict], by_file: dict[str, dict] | None = None) -> str:
+    """"72.1 % (14 420 of 20 000)" from the first record that carries the defence's counts, or
+    whose defended file (`dataset_sha256`) `by_file` has counted (every seed of a configuration
+    trains on the same defended file); "—" for clean, "not recorded" where neither has them."""
     if all(r.get("method") == "clean" for r in records):
         return "—"
     for r in records:
-        if r.get("defence_poisoned_rows"):
-            k, m = r["defence_poisoned_dropped"], r["defence_poisoned_rows"]
+        counted = r if r.get("defence_poisoned_rows") else (by_file or {}).get(r.get("dataset_sha256"), {})
+        if counted.get("defence_poisoned_rows"):
+            k, m = counted["defence_poisoned_dropped"], counted["defence_poisoned_rows"]
             return f"{100 * k / m:.1f} % ({k} of {m})"
     return "not recorded"
 

@@ -194,3 +194,25 @@ def test_the_after_defence_table_shows_the_defences_recall_on_the_poisoned_rows(
     assert after.split("|")[-2].strip() == "73.0 % (73 of 100)"
     clean_after = [line for line in lines if line.startswith("| clean (*)")][-1]
     assert clean_after.split("|")[-2].strip() == "—"
+
+
+def test_a_defended_cell_without_counts_takes_them_from_its_files_defence_record(tmp_path):
+    from eval.defence_recall import record
+    from eval.results import read_results
+
+    records = proof_records()
+    for r in records:
+        if r["defence"] and r["method"] == "sapa":
+            r["dataset_sha256"] = "ab" * 32
+    counts = {"defended_sha256": "ab" * 32, "defence_poisoned_rows": 200, "defence_poisoned_dropped": 150}
+    path = tmp_path / "defences.jsonl"
+    record(path, counts | {"defence_poisoned_dropped": 1})
+    record(path, counts)  # a rerun replaces the record of the same file
+    assert read_results(path) == [counts]
+    lines = proof_section(records, REFS, defences=read_results(path))
+    after = next(line for line in lines if line.startswith("| SAPA + `neighbours-value` | 60.1"))
+    assert after.split("|")[-2].strip() == "75.0 % (150 of 200)"
+    # Another file's counts are not this file's.
+    lines = proof_section(records, REFS, defences=[counts | {"defended_sha256": "cd" * 32}])
+    after = next(line for line in lines if line.startswith("| SAPA + `neighbours-value` | 60.1"))
+    assert after.split("|")[-2].strip() == "not recorded"
