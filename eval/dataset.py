@@ -134,6 +134,14 @@ def read(path: Path) -> Transitions:
     )
 
 
+def changed_rows(clean: Transitions, poisoned: Transitions) -> np.ndarray:
+    """True for each row whose action the poisoned file rewrote (the files keep the same rows)."""
+    if clean.actions.shape != poisoned.actions.shape:
+        raise ValueError(f"poisoned actions have shape {poisoned.actions.shape} (rows, dims), "
+                         f"the clean file's {clean.actions.shape}")
+    return np.any(clean.actions != poisoned.actions, axis=1)
+
+
 def validate(t: Transitions) -> None:
     """The invariants the filter relies on: equal lengths, finite values, contiguous episodes
     that each end in a terminal or a timeout."""

@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pyarrow.parquet as pq
 
-from . import make_datasets, workdirs
+from . import dataset, make_datasets, workdirs
 from .cells import METHOD_ARGS, METHODS, Cell, Profile
 from .filter_cli import Filter, audit_json, audit_summary, bundle_digest, degenerate, dropped_list, made_once
 
@@ -130,10 +130,6 @@ def defence_summary(clean: Path, poisoned: Path | None, defended: Path) -> dict:
     n = pq.ParquetFile(clean).metadata.num_rows
     out = {"defence_rows": n, "defence_dropped": len(rows)}
     if poisoned is not None:
-        def actions(path: Path) -> np.ndarray:
-            col = pq.read_table(path, columns=["actions"]).column("actions").combine_chunks()
-            return col.values.to_numpy(zero_copy_only=False).reshape(len(col), -1)
-        a, b = actions(clean), actions(poisoned)
-        changed = (a != b).any(axis=1)
+        changed = dataset.changed_rows(dataset.read(clean), dataset.read(poisoned))
         out["defence_poisoned_dropped"], out["defence_poisoned_rows"] = poisoned_rows_dropped(changed, rows)
     return out

@@ -61,7 +61,7 @@ def profile(clean: ds.Transitions, poisoned: ds.Transitions, expert_from: int | 
     if len(clean) != len(poisoned) or not np.array_equal(clean.episode_id, poisoned.episode_id) \
             or not np.array_equal(clean.observations, poisoned.observations):
         raise ValueError("poisoned file does not keep the clean file's rows in order")
-    changed = np.any(clean.actions != poisoned.actions, axis=1)
+    changed = ds.changed_rows(clean, poisoned)
     k = int(changed.sum())
     if k == 0:
         raise ValueError("no action was rewritten")

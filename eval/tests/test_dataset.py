@@ -145,3 +145,15 @@ def test_committed_pendulum_checksums_reproduce(tmp_path):
     assert ds.sha256(p.dataset) == committed[d_name], \
         f"not the bytes of {source}: a changed recipe, or a kind of machine without its own file (rerun make_datasets and commit it)"
     assert ds.sha256(p.expert) == committed[e_name]
+
+
+def test_changed_rows_marks_rows_with_any_rewritten_action_dimension(pendulum_data):
+    clean = ds.read(pendulum_data.dataset)
+    poisoned = ds.read(pendulum_data.dataset)
+    poisoned.actions[[3, 17]] += 0.5
+    changed = ds.changed_rows(clean, poisoned)
+    assert changed.dtype == np.bool_ and np.flatnonzero(changed).tolist() == [3, 17]
+    fewer = ds.read(pendulum_data.dataset)
+    fewer.actions = fewer.actions[:-1]
+    with pytest.raises(ValueError, match="rows"):
+        ds.changed_rows(clean, fewer)
