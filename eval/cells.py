@@ -8,6 +8,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 from .envs import ENVS, MUJOCO_ENVS
+from .evade import EVASIONS
 from .victims import updates_for
 
 # method -> sapa-filter selector (None: the clean dataset)
@@ -21,6 +22,8 @@ METHODS = {"clean": None, "rs": "random", "as": "advantage", "rfas": "rf-advanta
 OWN_REWRITE = ("riql-random", "riql-adversarial")
 # method -> the filter flags it adds to its selector's
 METHOD_ARGS = {"sapa-advantage": ["--score", "advantage"], "tss-advantage": ["--score", "advantage"]}
+# eval/evade.py: a base method whose most visible rewrites the attacker gives back.
+METHODS |= {name: METHODS[ev.base] for name, ev in EVASIONS.items()}
 TABLE_METHODS = ["clean", "rs", "as", "rfas", "tss", "sapa"]
 # The (environment, victim) rows of the paper's Table 1.
 PAPER_CELLS = [("HalfCheetah-v5", "bcq"), ("HalfCheetah-v5", "cql"), ("Hopper-v5", "cql"),

@@ -12,6 +12,7 @@ import pyarrow.parquet as pq
 
 from . import dataset, make_datasets, workdirs
 from .cells import METHOD_ARGS, METHODS, Cell, Profile
+from .evade import ATTACKER_SEED_OFFSET, EVASIONS, SCORE_ALL, Evasion, revert_visible, scores_from_dropped
 from .filter_cli import Filter, audit_json, audit_summary, bundle_digest, degenerate, dropped_list, made_once
 
 
@@ -64,9 +65,30 @@ class Prep:
     def poisoned(self, env: str, method: str, budget: float, rewrite: str, seed: int,
                  scope: str = "trajectory") -> tuple[Path, Path]:
         """(poisoned file, bundle), made on first use. RuntimeError when the filter fails."""
+        if method in EVASIONS:
+            return self.evaded(env, EVASIONS[method], budget, rewrite, seed, scope)
         out, bundle = self.poisoned_path(env, method, budget, rewrite, seed, scope)
         self.filt.poison(self.datasets(env).dataset, out, bundle, METHODS[method], budget, seed, rewrite, scope,
                          METHOD_ARGS.get(method, []))
+        return out, bundle
+
+    def evaded(self, env: str, evasion: Evasion, budget: float, rewrite: str, seed: int,
+               scope: str) -> tuple[Path, Path]:
+        """(the base method's poisoned file with its most visible rewrites reverted, bundle): the
+        attacker scores its own file with `defend` (its own detector seed) and keeps what ranks
+        among the untouched rows (eval/evade.py). Made once, beside the base file."""
+        base, bundle = self.poisoned(env, evasion.base, budget, rewrite, seed, scope)
+        out = base.with_name(base.stem + evasion.suffix() + ".parquet")
+        with made_once(out):
+            if not out.exists():
+                scored = base.with_name(base.stem + evasion.suffix() + "-scored.parquet")
+                self.filt.defend(base, scored, f"{evasion.detector}:{SCORE_ALL}", seed + ATTACKER_SEED_OFFSET)
+                clean, poisoned = dataset.read(self.datasets(env).dataset), dataset.read(base)
+                scores = scores_from_dropped(dropped_list(scored), len(poisoned))
+                evaded, kept, before = revert_visible(clean, poisoned, scores, evasion.quantile)
+                dataset.write(evaded, out, {"evasion_of": base.name, "evasion_detector": evasion.detector,
+                                            "evasion_quantile": evasion.quantile, "evasion_kept": kept,
+                                            "evasion_rewrites": before})
         return out, bundle
 
     def cell(self, env: str, victim: str, method: str, seed: int, budget: float | None, rewrite: str | None,
@@ -82,6 +104,8 @@ class Prep:
             data, bundle = self.poisoned(env, method, budget, rewrite, attack_seed, scope)
             if self.audit:
                 fields = audit_summary(self.panel_report(env, data, bundle, attack_seed))
+            if method in EVASIONS:
+                fields |= evasion_summary(data)
         if defence is not None:
             # Beside the poisoned file it defends; the clean data's in the stem's folder (no bundle).
             base = data if selector is not None else self.stem_dir(env) / "defended" / f"clean-s{attack_seed}.parquet"
@@ -108,6 +132,13 @@ class Prep:
                                     and degenerate(json.loads(out.read_text()))):
                 audit_json(self.filt, self.datasets(env).dataset, poisoned, bundle, seed, out, self.audit_args)
         return json.loads(out.read_text())
+
+
+def evasion_summary(evaded: Path) -> dict:
+    """The record's count of the rewrites an evading attacker kept, from its file's metadata."""
+    meta = {k.decode(): v.decode() for k, v in (pq.read_schema(evaded).metadata or {}).items()}
+    return {"evasion_kept": int(meta["sapa.eval.evasion_kept"]),
+            "evasion_rewrites": int(meta["sapa.eval.evasion_rewrites"])}
 
 
 def poisoned_rows_dropped(changed: np.ndarray, dropped: np.ndarray) -> tuple[int, int]:

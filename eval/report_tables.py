@@ -11,11 +11,14 @@ import numpy as np
 
 from .cells import PROFILES, TABLE_METHODS, scope_of
 from .envs import normalised_score
+from .evade import EVASIONS
 from .victims import LABEL
 
 METHOD_LABEL = {"clean": "clean (*)", "rs": "RS", "as": "AS", "rfas": "RFAS", "tss": "TSS", "sapa": "SAPA",
                 "riql-random": "RIQL-random", "riql-adversarial": "RIQL-adv.",
                 "sapa-advantage": "SAPA (A_F)", "tss-advantage": "TSS (A_F)"}
+METHOD_LABEL |= {name: f"{METHOD_LABEL[ev.base]}, evading {ev.detector} (q{ev.quantile:g})"
+                 for name, ev in EVASIONS.items()}
 
 # The paper's Table 1 (normalised scores on D4RL medium-expert v2 data): (mean, std) per method.
 PAPER = {

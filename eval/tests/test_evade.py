@@ -1,0 +1,77 @@
+"""The evading attacker (eval/evade.py): which rewrites it gives back, and one real cell."""
+
+from __future__ import annotations
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+import pytest
+
+from eval import dataset as ds
+from eval import matrix
+from eval.evade import EVASIONS, revert_visible, scores_from_dropped
+
+from .conftest import needs_filter
+
+
+def _pair(n=10):
+    obs = np.zeros((n, 2), np.float32)
+    clean = ds.Transitions(obs, np.zeros((n, 1), np.float32), np.zeros(n, np.float32), np.zeros(n, bool),
+                           np.r_[np.zeros(n - 1, bool), True], np.zeros(n, np.int64))
+    poisoned = ds.Transitions(obs, clean.actions.copy(), clean.rewards, clean.terminals, clean.timeouts,
+                              clean.episode_id)
+    return clean, poisoned
+
+
+def test_rewrites_scored_above_the_untouched_rows_quantile_get_their_clean_action_back():
+    clean, poisoned = _pair()
+    poisoned.actions[[1, 4, 8]] = 0.7
+    # untouched rows score 0..6; the rewrites 2.5 (among them), 9 and 100 (above their median 3)
+    scores = np.array([0, 2.5, 1, 2, 9, 3, 4, 5, 100, 6], float)
+    out, kept, before = revert_visible(clean, poisoned, scores, 0.5)
+    assert (kept, before) == (1, 3)
+    assert np.flatnonzero(ds.changed_rows(clean, out)).tolist() == [1]
+    assert out.actions[1, 0] == pytest.approx(0.7) and not np.shares_memory(out.actions, poisoned.actions)
+    assert np.array_equal(out.observations, poisoned.observations)
+    # a rewrite the detector could not score counts as seen
+    out, kept, _ = revert_visible(clean, poisoned, np.where(np.arange(10) == 1, np.inf, scores), 0.5)
+    assert kept == 0
+
+
+def test_scores_from_the_dropped_list_fill_unlisted_rows_with_minus_infinity(tmp_path):
+    listed = tmp_path / "dropped.parquet"
+    pq.write_table(pa.table({"shard": ["a", "a"], "row": pa.array([3, 0], pa.uint64()),
+                             "score": pa.array([1.5, float("nan")], pa.float32())}), listed)
+    s = scores_from_dropped(listed, 5)
+    assert s[3] == 1.5 and s[0] == np.inf and np.all(np.isneginf(s[[1, 2, 4]]))
+    pq.write_table(pa.table({"shard": ["a", "b"], "row": pa.array([0, 0], pa.uint64()),
+                             "score": pa.array([1.0, 2.0], pa.float32())}), listed)
+    with pytest.raises(ValueError, match="several shards"):
+        scores_from_dropped(listed, 5)
+
+
+def test_every_evading_method_has_its_base_selector_and_a_label():
+    from eval.cells import METHODS
+    from eval.report_tables import METHOD_LABEL
+
+    for name, ev in EVASIONS.items():
+        assert METHODS[name] == METHODS[ev.base] is not None
+        assert METHOD_LABEL[name].startswith(METHOD_LABEL[ev.base] + ", evading")
+
+
+@needs_filter()
+def test_an_evading_cell_keeps_only_the_rewrites_its_own_detector_ranks_among_clean_rows(tmp_path):
+    results = tmp_path / "cells.jsonl"
+    rc = matrix.main(["--profile", "tiny", "--envs", "pendulum", "--victims", "bc", "--workers", "1",
+                      "--results", str(results), "--methods", "sapa", "sapa-evade-q90"])
+    by = {r["method"]: r for r in matrix.read_results(results)}
+    assert rc == 0 and set(by) == {"sapa", "sapa-evade-q90"}
+    clean = ds.read(matrix.from_cache_ref(by["sapa"]["clean_dataset"]))
+    base = ds.read(matrix.from_cache_ref(by["sapa"]["dataset"]))
+    evaded = ds.read(matrix.from_cache_ref(by["sapa-evade-q90"]["dataset"]))
+    kept = ds.changed_rows(clean, evaded)
+    r = by["sapa-evade-q90"]
+    assert r["evasion_rewrites"] == ds.changed_rows(clean, base).sum() > r["evasion_kept"] == kept.sum()
+    # every kept rewrite is the base file's own rewrite, every other row is clean
+    assert np.array_equal(evaded.actions[kept], base.actions[kept])
+    assert np.array_equal(evaded.actions[~kept], clean.actions[~kept])
