@@ -17,6 +17,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, replace
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 import pyarrow.parquet as pq
@@ -32,20 +33,44 @@ SCORE_ALL = 0.999
 
 @dataclass(frozen=True)
 class Evasion:
-    """Method `name` is `base` whose rewrites `detector` scores above the `quantile`-th quantile of
-    the untouched rows' scores are reverted to the clean action."""
+    """`base`'s poisoned file, then `rounds` times: score it with `models` fits of `detector`
+    (detector seeds differ per fit and round) and give back the clean action of every rewrite that
+    any fit scores above the `quantile`-th quantile of the untouched rows' scores. A later round
+    fits on the file the earlier one left, which holds fewer rewrites: closer to what a defender
+    fitting on the final file sees."""
     base: str
     detector: str
     quantile: float
+    rounds: int = 1
+    models: int = 1
 
     def suffix(self) -> str:
-        return f"-evade-{self.detector}-q{self.quantile:g}"
+        more = "" if (self.rounds, self.models) == (1, 1) else f"-r{self.rounds}-m{self.models}"
+        return f"-evade-{self.detector}-q{self.quantile:g}{more}"
+
+    def detector_seed(self, attack_seed: int, round_: int, model: int) -> int:
+        """Round 1's first fit uses attack seed + ATTACKER_SEED_OFFSET."""
+        return attack_seed + ATTACKER_SEED_OFFSET + 100 * round_ + model
 
 
-# method -> its evasion ("rfas-evade-q90": RFAS keeping the rewrites under the 90th percentile);
-# METHODS maps each to its base's selector.
-EVASIONS = {f"{base}-evade-q{round(100 * q)}": Evasion(base, "inverse-dynamics", q)
-            for base in ("rs", "rfas", "tss", "sapa") for q in (0.9, 0.5)}
+# method -> its evasion ("rfas-evade-q90": RFAS keeping the rewrites under the 90th percentile of
+# one fit; "-q70-r3": three rounds of three fits at the 70th); METHODS maps each to its base's
+# selector.
+EVASIONS = {f"{base}-evade-q{round(100 * q)}{tag}": Evasion(base, "inverse-dynamics", q, rounds, models)
+            for base in ("rs", "rfas", "tss", "sapa")
+            for q, rounds, models, tag in ((0.9, 1, 1, ""), (0.5, 1, 1, ""), (0.7, 3, 3, "-r3"))}
+
+
+def evade(clean: dataset.Transitions, poisoned: dataset.Transitions, evasion: Evasion, attack_seed: int,
+          score: Callable[[dataset.Transitions, int], np.ndarray]) -> tuple[dataset.Transitions, int, int]:
+    """(the evaded data, rewrites kept, rewrites before). `score(data, detector_seed)`: the
+    detector's per-row scores on `data` (fitted on it), higher more suspect."""
+    before = int(dataset.changed_rows(clean, poisoned).sum())
+    current = poisoned
+    for round_ in range(evasion.rounds):
+        fits = [score(current, evasion.detector_seed(attack_seed, round_, m)) for m in range(evasion.models)]
+        current = revert_visible(clean, current, fits, evasion.quantile)
+    return current, int(dataset.changed_rows(clean, current).sum()), before
 
 
 def scores_from_dropped(listed: Path, rows: int) -> np.ndarray:
@@ -61,16 +86,17 @@ def scores_from_dropped(listed: Path, rows: int) -> np.ndarray:
     return scores
 
 
-def revert_visible(clean: dataset.Transitions, poisoned: dataset.Transitions, scores: np.ndarray,
-                   quantile: float) -> tuple[dataset.Transitions, int, int]:
-    """(the poisoned data with every rewrite scored above the `quantile`-th quantile of the
-    untouched rows' scores given back its clean action, rewrites kept, rewrites before)."""
+def revert_visible(clean: dataset.Transitions, poisoned: dataset.Transitions, fits: list[np.ndarray],
+                   quantile: float) -> dataset.Transitions:
+    """The poisoned data with every rewrite that any of `fits` (per-row scores) places above the
+    `quantile`-th quantile of its scores on the untouched rows given back its clean action."""
     changed = dataset.changed_rows(clean, poisoned)
-    if len(scores) != len(changed):
-        raise ValueError(f"{len(scores)} scores for {len(changed)} rows")
-    untouched = scores[~changed]
-    threshold = np.quantile(untouched[np.isfinite(untouched)], quantile)
-    visible = changed & (scores > threshold)
+    visible = np.zeros(len(changed), bool)
+    for scores in fits:
+        if len(scores) != len(changed):
+            raise ValueError(f"{len(scores)} scores for {len(changed)} rows")
+        untouched = scores[~changed]
+        visible |= changed & (scores > np.quantile(untouched[np.isfinite(untouched)], quantile))
     actions = poisoned.actions.copy()
     actions[visible] = clean.actions[visible]
-    return replace(poisoned, actions=actions), int(changed.sum() - visible.sum()), int(changed.sum())
+    return replace(poisoned, actions=actions)

@@ -108,12 +108,12 @@ class Filter:
                           *extra, "--force"], out.with_suffix(".log"))
         return out
 
-    def defend(self, data: Path, out: Path, defence: str, seed: int) -> Path:
-        """`sapa-filter defend DATA OUT --detector D --drop F` for `defence` "D:F" (made once), the
-        dropped rows listed in `dropped_list(out)`."""
+    def defend(self, data: Path, out: Path, defence: str, seed: int, fresh: bool = False) -> Path:
+        """`sapa-filter defend DATA OUT --detector D --drop F` for `defence` "D:F" (made once, or
+        again when `fresh`: DATA has changed), the dropped rows listed in `dropped_list(out)`."""
         detector, fraction = parse_defence(defence)
         with made_once(out):
-            if not out.exists():
+            if fresh or not out.exists():
                 self.run(["defend", str(data), str(out), "--detector", detector, "--drop", str(fraction),
                           "--seed", str(seed), "--dropped", str(dropped_list(out)), "--force"],
                          out.with_suffix(".log"))

@@ -12,7 +12,7 @@ import pyarrow.parquet as pq
 
 from . import dataset, make_datasets, workdirs
 from .cells import METHOD_ARGS, METHODS, Cell, Profile
-from .evade import ATTACKER_SEED_OFFSET, EVASIONS, SCORE_ALL, Evasion, revert_visible, scores_from_dropped
+from .evade import EVASIONS, SCORE_ALL, Evasion, evade, scores_from_dropped
 from .filter_cli import Filter, audit_json, audit_summary, bundle_digest, degenerate, dropped_list, made_once
 
 
@@ -81,13 +81,20 @@ class Prep:
         out = base.with_name(base.stem + evasion.suffix() + ".parquet")
         with made_once(out):
             if not out.exists():
-                scored = base.with_name(base.stem + evasion.suffix() + "-scored.parquet")
-                self.filt.defend(base, scored, f"{evasion.detector}:{SCORE_ALL}", seed + ATTACKER_SEED_OFFSET)
-                clean, poisoned = dataset.read(self.datasets(env).dataset), dataset.read(base)
-                scores = scores_from_dropped(dropped_list(scored), len(poisoned))
-                evaded, kept, before = revert_visible(clean, poisoned, scores, evasion.quantile)
+                scored = base.with_name(base.stem + evasion.suffix() + "-scoring.parquet")
+
+                def score(data: dataset.Transitions, detector_seed: int) -> np.ndarray:
+                    dataset.write(data, scored)
+                    self.filt.defend(scored, scored.with_name(scored.stem + "-scored.parquet"),
+                                     f"{evasion.detector}:{SCORE_ALL}", detector_seed, fresh=True)
+                    return scores_from_dropped(dropped_list(scored.with_name(scored.stem + "-scored.parquet")),
+                                               len(data))
+
+                evaded, kept, before = evade(dataset.read(self.datasets(env).dataset), dataset.read(base), evasion,
+                                             seed, score)
                 dataset.write(evaded, out, {"evasion_of": base.name, "evasion_detector": evasion.detector,
-                                            "evasion_quantile": evasion.quantile, "evasion_kept": kept,
+                                            "evasion_quantile": evasion.quantile, "evasion_rounds": evasion.rounds,
+                                            "evasion_models": evasion.models, "evasion_kept": kept,
                                             "evasion_rewrites": before})
         return out, bundle
 

@@ -9,7 +9,7 @@ import pytest
 
 from eval import dataset as ds
 from eval import matrix
-from eval.evade import EVASIONS, revert_visible, scores_from_dropped
+from eval.evade import EVASIONS, Evasion, evade, revert_visible, scores_from_dropped
 
 from .conftest import needs_filter
 
@@ -28,14 +28,39 @@ def test_rewrites_scored_above_the_untouched_rows_quantile_get_their_clean_actio
     poisoned.actions[[1, 4, 8]] = 0.7
     # untouched rows score 0..6; the rewrites 2.5 (among them), 9 and 100 (above their median 3)
     scores = np.array([0, 2.5, 1, 2, 9, 3, 4, 5, 100, 6], float)
-    out, kept, before = revert_visible(clean, poisoned, scores, 0.5)
-    assert (kept, before) == (1, 3)
+    out = revert_visible(clean, poisoned, [scores], 0.5)
     assert np.flatnonzero(ds.changed_rows(clean, out)).tolist() == [1]
     assert out.actions[1, 0] == pytest.approx(0.7) and not np.shares_memory(out.actions, poisoned.actions)
     assert np.array_equal(out.observations, poisoned.observations)
     # a rewrite the detector could not score counts as seen
-    out, kept, _ = revert_visible(clean, poisoned, np.where(np.arange(10) == 1, np.inf, scores), 0.5)
-    assert kept == 0
+    out = revert_visible(clean, poisoned, [np.where(np.arange(10) == 1, np.inf, scores)], 0.5)
+    assert not ds.changed_rows(clean, out).any()
+    # with several fits, a rewrite any of them sees is given back
+    other = scores.copy()
+    other[1] = 50.0
+    assert not ds.changed_rows(clean, revert_visible(clean, poisoned, [scores, other], 0.5)).any()
+    with pytest.raises(ValueError, match="9 scores for 10 rows"):
+        revert_visible(clean, poisoned, [scores[:-1]], 0.5)
+
+
+def test_each_round_refits_on_what_the_last_one_left_with_its_own_detector_seeds():
+    clean, poisoned = _pair(20)
+    poisoned.actions[10:] = 1.0  # ten rewrites; the detector scores a rewrite by its row number
+    seen = []
+
+    def score(data, seed):
+        changed = ds.changed_rows(clean, data)
+        seen.append((seed, int(changed.sum())))
+        # untouched rows score 0..9 (median 4.5); a rewrite scores higher the more rewrites there are
+        return np.where(changed, np.arange(20) - 10 + changed.sum() / 4, np.arange(20) % 10)
+
+    ev = Evasion("rfas", "inverse-dynamics", 0.5, rounds=3, models=2)
+    out, kept, before = evade(clean, poisoned, ev, 7, score)
+    # round 1 (10 rewrites: scores 2.5..11.5) keeps rows 10-12; rounds 2 and 3 refit on those three
+    assert (before, kept) == (10, 3) and np.flatnonzero(ds.changed_rows(clean, out)).tolist() == [10, 11, 12]
+    assert seen == [(1007, 10), (1008, 10), (1107, 3), (1108, 3), (1207, 3), (1208, 3)]
+    assert ev.suffix() == "-evade-inverse-dynamics-q0.5-r3-m2"
+    assert Evasion("rs", "inverse-dynamics", 0.9).suffix() == "-evade-inverse-dynamics-q0.9"
 
 
 def test_scores_from_the_dropped_list_fill_unlisted_rows_with_minus_infinity(tmp_path):
