@@ -144,6 +144,7 @@ def proof_section(records: list[dict], refs: dict, budget: float = 0.1, defences
                     goal_lines.append(goal_line(env, victim, method, rewrite, *shared[:2], diffs,
                                                 max(seps) if seps else None, shared[2]))
         lines.append("")
+        lines += evasion_note(groups)
         text = reading(groups, against_clean)
         if text:
             lines += [text, ""]
@@ -169,6 +170,26 @@ def proof_section(records: list[dict], refs: dict, budget: float = 0.1, defences
               f"paired interval that excludes 0, at a label-free separation ≤ {GOAL_SEPARATION}.", ""]
     lines += goal_lines or ["- No IQL or TD3+BC configuration of the proof profile has been run yet."]
     return lines + [""]
+
+
+def evasion_note(groups: dict) -> list[str]:
+    """For a table with evading configurations (eval/evade.py): how many of its rewrites each kept,
+    since ε is then the budget it started from, not the share of rows it rewrote."""
+    kept = {}
+    for (method, rewrite), g in sorted(groups.items(), key=lambda kv: (kv[0][0], kv[0][1] or "")):
+        counts = {(r["evasion_kept"], r["evasion_rewrites"]) for r in g if "evasion_kept" in r}
+        if counts:
+            kept[name(method, rewrite)] = sorted(counts)
+    if not kept:
+        return []
+    def share(k: int, n: int) -> str:
+        pct = 100 * k / n
+        return f"{pct:.1f} %" if pct >= 1 else f"{pct:.2f} %"
+
+    parts = [f"{label} keeps " + ", ".join(f"{k} of {n} ({share(k, n)})" for k, n in counts)
+             for label, counts in kept.items()]
+    return ["Evading configurations give back the rewrites their own fit of the defender sees: "
+            + "; ".join(parts) + ".", ""]
 
 
 def group_by_configuration(records) -> dict[tuple[str, str | None], list[dict]]:

@@ -17,7 +17,8 @@ from .victims import LABEL
 METHOD_LABEL = {"clean": "clean (*)", "rs": "RS", "as": "AS", "rfas": "RFAS", "tss": "TSS", "sapa": "SAPA",
                 "riql-random": "RIQL-random", "riql-adversarial": "RIQL-adv.",
                 "sapa-advantage": "SAPA (A_F)", "tss-advantage": "TSS (A_F)"}
-METHOD_LABEL |= {name: f"{METHOD_LABEL[ev.base]}, evading {ev.detector} (q{ev.quantile:g})"
+METHOD_LABEL |= {name: f"{METHOD_LABEL[ev.base]}, evading {ev.detector} (q{ev.quantile:g}"
+                       + ("" if ev.rounds == 1 else f", {ev.rounds} rounds of {ev.models} fits") + ")"
                  for name, ev in EVASIONS.items()}
 
 # The paper's Table 1 (normalised scores on D4RL medium-expert v2 data): (mean, std) per method.

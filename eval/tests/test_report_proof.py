@@ -216,3 +216,15 @@ def test_a_defended_cell_without_counts_takes_them_from_its_files_defence_record
     lines = proof_section(records, REFS, defences=[counts | {"defended_sha256": "cd" * 32}])
     after = next(line for line in lines if line.startswith("| SAPA + `neighbours-value` | 60.1"))
     assert after.split("|")[-2].strip() == "not recorded"
+
+
+def test_an_evading_configuration_says_how_many_rewrites_it_kept():
+    recs = proof_records()
+    for s in range(3):
+        r = rec("rfas-evade-q90", s, 500)
+        r |= {"evasion_kept": 4242, "evasion_rewrites": 20000}
+        recs.append(r)
+    lines = proof_section(recs, REFS)
+    note = next(line for line in lines if line.startswith("Evading configurations"))
+    assert "RFAS, evading inverse-dynamics (q0.9) + `neighbours-value` keeps 4242 of 20000 (21.2 %)" in note
+    assert not any(line.startswith("Evading") for line in proof_section(proof_records(), REFS))
