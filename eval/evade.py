@@ -54,11 +54,11 @@ class Evasion:
 
 
 # method -> its evasion ("rfas-evade-q90": RFAS keeping the rewrites under the 90th percentile of
-# one fit; "-q70-r3": three rounds of three fits at the 70th); METHODS maps each to its base's
-# selector.
+# one fit; "-q90-r3", "-q70-r3": three rounds of three fits at the 90th, 70th); METHODS maps
+# each to its base's selector.
 EVASIONS = {f"{base}-evade-q{round(100 * q)}{tag}": Evasion(base, "inverse-dynamics", q, rounds, models)
             for base in ("rs", "rfas", "tss", "sapa")
-            for q, rounds, models, tag in ((0.9, 1, 1, ""), (0.5, 1, 1, ""), (0.7, 3, 3, "-r3"))}
+            for q, rounds, models, tag in ((0.9, 1, 1, ""), (0.5, 1, 1, ""), (0.9, 3, 3, "-r3"), (0.7, 3, 3, "-r3"))}
 
 
 def evade(clean: dataset.Transitions, poisoned: dataset.Transitions, evasion: Evasion, attack_seed: int,
