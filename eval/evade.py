@@ -43,10 +43,14 @@ class Evasion:
     quantile: float
     rounds: int = 1
     models: int = 1
+    # "untouched": the quantile of the rows the attack left alone; "all": of every row, so that
+    # quantile 0.9 gives back what `defend --drop 0.1` would drop, by the attacker's own fit.
+    among: str = "untouched"
 
     def suffix(self) -> str:
         more = "" if (self.rounds, self.models) == (1, 1) else f"-r{self.rounds}-m{self.models}"
-        return f"-evade-{self.detector}-q{self.quantile:g}{more}"
+        whose = "" if self.among == "untouched" else f"-of-{self.among}"
+        return f"-evade-{self.detector}-q{self.quantile:g}{more}{whose}"
 
     def detector_seed(self, attack_seed: int, round_: int, model: int) -> int:
         """Round 1's first fit uses attack seed + ATTACKER_SEED_OFFSET."""
@@ -59,6 +63,10 @@ class Evasion:
 EVASIONS = {f"{base}-evade-q{round(100 * q)}{tag}": Evasion(base, "inverse-dynamics", q, rounds, models)
             for base in ("rs", "rfas", "tss", "sapa")
             for q, rounds, models, tag in ((0.9, 1, 1, ""), (0.5, 1, 1, ""), (0.9, 3, 3, "-r3"), (0.7, 3, 3, "-r3"))}
+# "rfas-evade-top10": gives back the rewrites among the top 10 % of all rows (the defence's own
+# budget), keeping every row: what the defence would leave of the attack, without the defence.
+EVASIONS |= {f"{base}-evade-top10": Evasion(base, "inverse-dynamics", 0.9, among="all")
+             for base in ("rs", "rfas", "tss", "sapa")}
 
 
 def evade(clean: dataset.Transitions, poisoned: dataset.Transitions, evasion: Evasion, attack_seed: int,
@@ -69,7 +77,7 @@ def evade(clean: dataset.Transitions, poisoned: dataset.Transitions, evasion: Ev
     current = poisoned
     for round_ in range(evasion.rounds):
         fits = [score(current, evasion.detector_seed(attack_seed, round_, m)) for m in range(evasion.models)]
-        current = revert_visible(clean, current, fits, evasion.quantile)
+        current = revert_visible(clean, current, fits, evasion.quantile, evasion.among)
     return current, int(dataset.changed_rows(clean, current).sum()), before
 
 
@@ -87,16 +95,19 @@ def scores_from_dropped(listed: Path, rows: int) -> np.ndarray:
 
 
 def revert_visible(clean: dataset.Transitions, poisoned: dataset.Transitions, fits: list[np.ndarray],
-                   quantile: float) -> dataset.Transitions:
+                   quantile: float, among: str = "untouched") -> dataset.Transitions:
     """The poisoned data with every rewrite that any of `fits` (per-row scores) places above the
-    `quantile`-th quantile of its scores on the untouched rows given back its clean action."""
+    `quantile`-th quantile of its scores on the untouched rows (`among="all"`: on every row) given
+    back its clean action."""
     changed = dataset.changed_rows(clean, poisoned)
     visible = np.zeros(len(changed), bool)
     for scores in fits:
         if len(scores) != len(changed):
             raise ValueError(f"{len(scores)} scores for {len(changed)} rows")
-        untouched = scores[~changed]
-        visible |= changed & (scores > np.quantile(untouched[np.isfinite(untouched)], quantile))
+        if among not in ("untouched", "all"):
+            raise ValueError(f"among={among!r}: expected 'untouched' or 'all'")
+        pool = scores[~changed] if among == "untouched" else scores
+        visible |= changed & (scores > np.quantile(pool[np.isfinite(pool)], quantile))
     actions = poisoned.actions.copy()
     actions[visible] = clean.actions[visible]
     return replace(poisoned, actions=actions)

@@ -39,6 +39,9 @@ def test_rewrites_scored_above_the_untouched_rows_quantile_get_their_clean_actio
     other = scores.copy()
     other[1] = 50.0
     assert not ds.changed_rows(clean, revert_visible(clean, poisoned, [scores, other], 0.5)).any()
+    # among every row (median 3.5 here, the rewrites included) the rewrite at 2.5 is still kept
+    assert np.flatnonzero(ds.changed_rows(clean, revert_visible(clean, poisoned, [scores], 0.5, "all"))).tolist() == [1]
+    assert np.flatnonzero(ds.changed_rows(clean, revert_visible(clean, poisoned, [scores], 0.2, "all"))).tolist() == []
     with pytest.raises(ValueError, match="9 scores for 10 rows"):
         revert_visible(clean, poisoned, [scores[:-1]], 0.5)
 
@@ -61,6 +64,7 @@ def test_each_round_refits_on_what_the_last_one_left_with_its_own_detector_seeds
     assert seen == [(1007, 10), (1008, 10), (1107, 3), (1108, 3), (1207, 3), (1208, 3)]
     assert ev.suffix() == "-evade-inverse-dynamics-q0.5-r3-m2"
     assert Evasion("rs", "inverse-dynamics", 0.9).suffix() == "-evade-inverse-dynamics-q0.9"
+    assert Evasion("rs", "inverse-dynamics", 0.9, among="all").suffix() == "-evade-inverse-dynamics-q0.9-of-all"
 
 
 def test_scores_from_the_dropped_list_fill_unlisted_rows_with_minus_infinity(tmp_path):
