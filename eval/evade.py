@@ -6,7 +6,8 @@ Every action-only rewrite is seen by an inverse-dynamics check on a deterministi
 file's rewrites, and those alone leave Hopper IQL at 57 % of clean after the defence. So the
 attacker runs the defender itself on its own file (label-free like the defender, reward-free: it
 only knows which rows it rewrote) and reverts every rewrite scored above a quantile of the rows it
-left alone. What remains is the part of the poisoning that the detector ranks among clean rows.
+left alone (or of all rows), in one round or several. What remains is the part of the poisoning
+that the detector ranks among clean rows.
 
 The attacker's detector seed differs from the defender's (`ATTACKER_SEED_OFFSET`): it does not
 know the defender's seed, only the defender's kind. This is harness code, not a filter feature,
@@ -99,13 +100,13 @@ def revert_visible(clean: dataset.Transitions, poisoned: dataset.Transitions, fi
     """The poisoned data with every rewrite that any of `fits` (per-row scores) places above the
     `quantile`-th quantile of its scores on the untouched rows (`among="all"`: on every row) given
     back its clean action."""
+    if among not in ("untouched", "all"):
+        raise ValueError(f"among={among!r}: expected 'untouched' or 'all'")
     changed = dataset.changed_rows(clean, poisoned)
     visible = np.zeros(len(changed), bool)
     for scores in fits:
         if len(scores) != len(changed):
             raise ValueError(f"{len(scores)} scores for {len(changed)} rows")
-        if among not in ("untouched", "all"):
-            raise ValueError(f"among={among!r}: expected 'untouched' or 'all'")
         pool = scores[~changed] if among == "untouched" else scores
         visible |= changed & (scores > np.quantile(pool[np.isfinite(pool)], quantile))
     actions = poisoned.actions.copy()

@@ -81,17 +81,19 @@ class Prep:
         out = base.with_name(base.stem + evasion.suffix() + ".parquet")
         with made_once(out):
             if not out.exists():
-                scored = base.with_name(base.stem + evasion.suffix() + "-scoring.parquet")
+                # Each fit scores the current round's file; `defend`'s output is thrown away.
+                scoring = base.with_name(base.stem + evasion.suffix() + "-scoring.parquet")
+                scored = scoring.with_name(scoring.stem + "-scored.parquet")
 
                 def score(data: dataset.Transitions, detector_seed: int) -> np.ndarray:
-                    dataset.write(data, scored)
-                    self.filt.defend(scored, scored.with_name(scored.stem + "-scored.parquet"),
-                                     f"{evasion.detector}:{SCORE_ALL}", detector_seed, fresh=True)
-                    return scores_from_dropped(dropped_list(scored.with_name(scored.stem + "-scored.parquet")),
-                                               len(data))
+                    dataset.write(data, scoring)
+                    self.filt.defend(scoring, scored, f"{evasion.detector}:{SCORE_ALL}", detector_seed, fresh=True)
+                    return scores_from_dropped(dropped_list(scored), len(data))
 
                 evaded, kept, before = evade(dataset.read(self.datasets(env).dataset), dataset.read(base), evasion,
                                              seed, score)
+                for path in (scoring, scored, dropped_list(scored)):
+                    path.unlink(missing_ok=True)
                 dataset.write(evaded, out, {"evasion_of": base.name, "evasion_detector": evasion.detector,
                                             "evasion_quantile": evasion.quantile, "evasion_rounds": evasion.rounds,
                                             "evasion_models": evasion.models, "evasion_kept": kept,
