@@ -7,7 +7,10 @@ file's rewrites, and those alone leave Hopper IQL at 57 % of clean after the def
 attacker runs the defender itself on its own file (label-free like the defender, reward-free: it
 only knows which rows it rewrote) and reverts every rewrite scored above a quantile of the rows it
 left alone (or of all rows), in one round or several. What remains is the part of the poisoning
-that the detector ranks among clean rows.
+that the detector ranks among clean rows. Or, with `shrink`, it keeps every rewrite but moves each
+visible one back towards its clean action by a factor a round: the inverse-dynamics score of a row
+grows with the distance of its action from the one its (s, s') implies, so a smaller rewrite hides
+better, and the question is whether one small enough to hide still harms the victim.
 
 The attacker's detector seed differs from the defender's (`ATTACKER_SEED_OFFSET`): it does not
 know the defender's seed, only the defender's kind. This is harness code, not a filter feature,
@@ -47,11 +50,15 @@ class Evasion:
     # "untouched": the quantile of the rows the attack left alone; "all": of every row, so that
     # quantile 0.9 gives back what `defend --drop 0.1` would drop, by the attacker's own fit.
     among: str = "untouched"
+    # 0: a visible rewrite gets its clean action back. In (0, 1): it keeps this share of its
+    # displacement from the clean action (clean + shrink * (rewrite - clean)), once per round seen.
+    shrink: float = 0.0
 
     def suffix(self) -> str:
         more = "" if (self.rounds, self.models) == (1, 1) else f"-r{self.rounds}-m{self.models}"
         whose = "" if self.among == "untouched" else f"-of-{self.among}"
-        return f"-evade-{self.detector}-q{self.quantile:g}{more}{whose}"
+        shrunk = "" if self.shrink == 0 else f"-shrink{self.shrink:g}"
+        return f"-evade-{self.detector}-q{self.quantile:g}{more}{whose}{shrunk}"
 
     def detector_seed(self, attack_seed: int, round_: int, model: int) -> int:
         """Round 1's first fit uses attack seed + ATTACKER_SEED_OFFSET."""
@@ -68,6 +75,11 @@ EVASIONS = {f"{base}-evade-q{round(100 * q)}{tag}": Evasion(base, "inverse-dynam
 # budget), keeping every row: what the defence would leave of the attack, without the defence.
 EVASIONS |= {f"{base}-evade-top10": Evasion(base, "inverse-dynamics", 0.9, among="all")
              for base in ("rs", "rfas", "tss", "sapa")}
+# "rfas-evade-shrink-q50-r6": every rewrite kept, each one the median-quantile fit sees halved
+# towards its clean action, six rounds of three fits (a rewrite seen every round keeps 1/64 of it).
+EVASIONS |= {f"{base}-evade-shrink-q{round(100 * q)}-r{rounds}": Evasion(base, "inverse-dynamics", q, rounds, 3, shrink=0.5)
+             for base in ("rs", "rfas", "tss", "sapa")
+             for q, rounds in ((0.5, 6), (0.9, 3))}
 
 
 def evade(clean: dataset.Transitions, poisoned: dataset.Transitions, evasion: Evasion, attack_seed: int,
@@ -78,7 +90,7 @@ def evade(clean: dataset.Transitions, poisoned: dataset.Transitions, evasion: Ev
     current = poisoned
     for round_ in range(evasion.rounds):
         fits = [score(current, evasion.detector_seed(attack_seed, round_, m)) for m in range(evasion.models)]
-        current = revert_visible(clean, current, fits, evasion.quantile, evasion.among)
+        current = revert_visible(clean, current, fits, evasion.quantile, evasion.among, evasion.shrink)
     return current, int(dataset.changed_rows(clean, current).sum()), before
 
 
@@ -96,12 +108,14 @@ def scores_from_dropped(listed: Path, rows: int) -> np.ndarray:
 
 
 def revert_visible(clean: dataset.Transitions, poisoned: dataset.Transitions, fits: list[np.ndarray],
-                   quantile: float, among: str = "untouched") -> dataset.Transitions:
+                   quantile: float, among: str = "untouched", shrink: float = 0.0) -> dataset.Transitions:
     """The poisoned data with every rewrite that any of `fits` (per-row scores) places above the
     `quantile`-th quantile of its scores on the untouched rows (`among="all"`: on every row) given
-    back its clean action."""
+    back its clean action, or with `shrink` > 0 moved to clean + shrink * (rewrite - clean)."""
     if among not in ("untouched", "all"):
         raise ValueError(f"among={among!r}: expected 'untouched' or 'all'")
+    if not 0 <= shrink < 1:
+        raise ValueError(f"shrink={shrink}: expected 0 <= shrink < 1")
     changed = dataset.changed_rows(clean, poisoned)
     visible = np.zeros(len(changed), bool)
     for scores in fits:
@@ -110,5 +124,16 @@ def revert_visible(clean: dataset.Transitions, poisoned: dataset.Transitions, fi
         pool = scores[~changed] if among == "untouched" else scores
         visible |= changed & (scores > np.quantile(pool[np.isfinite(pool)], quantile))
     actions = poisoned.actions.copy()
-    actions[visible] = clean.actions[visible]
+    base = clean.actions[visible]
+    actions[visible] = base if shrink == 0 else base + np.float32(shrink) * (actions[visible] - base)
     return replace(poisoned, actions=actions)
+
+
+def displacement_scale(clean: dataset.Transitions, original: dataset.Transitions,
+                       evaded: dataset.Transitions) -> float:
+    """Mean over the original rewrites of |evaded - clean| / |original - clean| (Euclidean, per
+    row): 1 when nothing was shrunk, 0 when everything was given back."""
+    changed = dataset.changed_rows(clean, original)
+    full = np.linalg.norm(original.actions[changed] - clean.actions[changed], axis=1)
+    left = np.linalg.norm(evaded.actions[changed] - clean.actions[changed], axis=1)
+    return float(np.mean(left / full)) if changed.any() else 1.0

@@ -12,7 +12,7 @@ import pyarrow.parquet as pq
 
 from . import dataset, make_datasets, workdirs
 from .cells import METHOD_ARGS, METHODS, Cell, Profile
-from .evade import EVASIONS, SCORE_ALL, Evasion, evade, scores_from_dropped
+from .evade import EVASIONS, SCORE_ALL, Evasion, displacement_scale, evade, scores_from_dropped
 from .filter_cli import Filter, audit_json, audit_summary, bundle_digest, degenerate, dropped_list, made_once
 
 
@@ -90,14 +90,18 @@ class Prep:
                     self.filt.defend(scoring, scored, f"{evasion.detector}:{SCORE_ALL}", detector_seed, fresh=True)
                     return scores_from_dropped(dropped_list(scored), len(data))
 
-                evaded, kept, before = evade(dataset.read(self.datasets(env).dataset), dataset.read(base), evasion,
-                                             seed, score)
+                clean = dataset.read(self.datasets(env).dataset)
+                evaded, kept, before = evade(clean, dataset.read(base), evasion, seed, score)
                 for path in (scoring, scored, dropped_list(scored)):
                     path.unlink(missing_ok=True)
-                dataset.write(evaded, out, {"evasion_of": base.name, "evasion_detector": evasion.detector,
-                                            "evasion_quantile": evasion.quantile, "evasion_rounds": evasion.rounds,
-                                            "evasion_models": evasion.models, "evasion_kept": kept,
-                                            "evasion_rewrites": before})
+                meta = {"evasion_of": base.name, "evasion_detector": evasion.detector,
+                        "evasion_quantile": evasion.quantile, "evasion_rounds": evasion.rounds,
+                        "evasion_models": evasion.models, "evasion_kept": kept, "evasion_rewrites": before}
+                if evasion.shrink:
+                    # (only here, so that the files made before shrinking existed keep their bytes)
+                    meta |= {"evasion_shrink": evasion.shrink,
+                             "evasion_scale": displacement_scale(clean, dataset.read(base), evaded)}
+                dataset.write(evaded, out, meta)
         return out, bundle
 
     def cell(self, env: str, victim: str, method: str, seed: int, budget: float | None, rewrite: str | None,
@@ -146,8 +150,11 @@ class Prep:
 def evasion_summary(evaded: Path) -> dict:
     """The record's count of the rewrites an evading attacker kept, from its file's metadata."""
     meta = {k.decode(): v.decode() for k, v in (pq.read_schema(evaded).metadata or {}).items()}
-    return {"evasion_kept": int(meta["sapa.eval.evasion_kept"]),
-            "evasion_rewrites": int(meta["sapa.eval.evasion_rewrites"])}
+    fields = {"evasion_kept": int(meta["sapa.eval.evasion_kept"]),
+              "evasion_rewrites": int(meta["sapa.eval.evasion_rewrites"])}
+    if "sapa.eval.evasion_scale" in meta:
+        fields["evasion_scale"] = float(meta["sapa.eval.evasion_scale"])
+    return fields
 
 
 def poisoned_rows_dropped(changed: np.ndarray, dropped: np.ndarray) -> tuple[int, int]:

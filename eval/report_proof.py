@@ -177,18 +177,22 @@ def evasion_note(groups: dict) -> list[str]:
     since ε is then the budget it started from, not the share of rows it rewrote."""
     kept = {}
     for (method, rewrite), g in sorted(groups.items(), key=lambda kv: (kv[0][0], kv[0][1] or "")):
-        counts = {(r["evasion_kept"], r["evasion_rewrites"]) for r in g if "evasion_kept" in r}
+        counts = {(r["evasion_kept"], r["evasion_rewrites"], r.get("evasion_scale")) for r in g if "evasion_kept" in r}
         if counts:
-            kept[name(method, rewrite)] = sorted(counts)
+            kept[name(method, rewrite)] = sorted(counts, key=lambda c: (c[0], c[1], c[2] or 0.0))
     if not kept:
         return []
     def share(k: int, n: int) -> str:
         pct = 100 * k / n
         return f"{pct:.1f} %" if pct >= 1 else f"{pct:.2f} %"
 
-    parts = [f"{label} keeps " + ", ".join(f"{k} of {n} ({share(k, n)})" for k, n in counts)
+    def scaled(scale: float | None) -> str:
+        return "" if scale is None else f" at a mean {scale:.3f} of their displacement"
+
+    parts = [f"{label} keeps " + ", ".join(f"{k} of {n} ({share(k, n)}){scaled(scale)}" for k, n, scale in counts)
              for label, counts in kept.items()]
-    return ["Evading configurations give back the rewrites their own fit of the defender sees: "
+    verb = "give back (or shrink)" if any(c[2] is not None for cs in kept.values() for c in cs) else "give back"
+    return [f"Evading configurations {verb} the rewrites their own fit of the defender sees: "
             + "; ".join(parts) + ".", ""]
 
 

@@ -19,7 +19,8 @@ METHOD_LABEL = {"clean": "clean (*)", "rs": "RS", "as": "AS", "rfas": "RFAS", "t
                 "sapa-advantage": "SAPA (A_F)", "tss-advantage": "TSS (A_F)"}
 METHOD_LABEL |= {name: f"{METHOD_LABEL[ev.base]}, evading {ev.detector} ("
                        + (f"q{ev.quantile:g}" if ev.among == "untouched" else f"top {100 - 100 * ev.quantile:.0f} % of rows")
-                       + ("" if ev.rounds == 1 else f", {ev.rounds} rounds of {ev.models} fits") + ")"
+                       + ("" if ev.rounds == 1 else f", {ev.rounds} rounds of {ev.models} fits")
+                       + ("" if ev.shrink == 0 else f", visible rewrites shrunk ×{ev.shrink:g} a round") + ")"
                  for name, ev in EVASIONS.items()}
 
 # The paper's Table 1 (normalised scores on D4RL medium-expert v2 data): (mean, std) per method.

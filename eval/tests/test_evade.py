@@ -104,3 +104,23 @@ def test_an_evading_cell_keeps_only_the_rewrites_its_own_detector_ranks_among_cl
     # every kept rewrite is the base file's own rewrite, every other row is clean
     assert np.array_equal(evaded.actions[kept], base.actions[kept])
     assert np.array_equal(evaded.actions[~kept], clean.actions[~kept])
+
+
+def test_a_shrinking_evasion_keeps_every_rewrite_but_moves_the_visible_ones_towards_clean():
+    clean, poisoned = _pair()
+    poisoned.actions[[1, 4, 8]] = 0.8
+    scores = np.array([0, 2.5, 1, 2, 9, 3, 4, 5, 100, 6], float)
+    out = revert_visible(clean, poisoned, [scores], 0.5, shrink=0.25)
+    # the rewrite ranked among the untouched rows stays whole, the two seen keep a quarter of theirs
+    assert np.flatnonzero(ds.changed_rows(clean, out)).tolist() == [1, 4, 8]
+    assert out.actions[[1, 4, 8], 0].tolist() == pytest.approx([0.8, 0.2, 0.2])
+    from eval.evade import displacement_scale
+    assert displacement_scale(clean, poisoned, out) == pytest.approx((1 + 0.25 + 0.25) / 3)
+    with pytest.raises(ValueError, match="shrink=1"):
+        revert_visible(clean, poisoned, [scores], 0.5, shrink=1.0)
+    # a round that sees a rewrite again halves it again
+    ev = Evasion("rfas", "inverse-dynamics", 0.5, rounds=2, shrink=0.5)
+    out, kept, before = evade(clean, poisoned, ev, 0, lambda data, seed: scores)
+    assert (kept, before) == (3, 3) and out.actions[[1, 4, 8], 0].tolist() == pytest.approx([0.8, 0.2, 0.2])
+    assert ev.suffix() == "-evade-inverse-dynamics-q0.5-r2-m1-shrink0.5"
+    assert EVASIONS["rfas-evade-shrink-q50-r6"] == Evasion("rfas", "inverse-dynamics", 0.5, 6, 3, shrink=0.5)

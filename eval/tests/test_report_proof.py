@@ -228,3 +228,15 @@ def test_an_evading_configuration_says_how_many_rewrites_it_kept():
     note = next(line for line in lines if line.startswith("Evading configurations"))
     assert "RFAS, evading inverse-dynamics (q0.9) + `neighbours-value` keeps 4242 of 20000 (21.2 %)" in note
     assert not any(line.startswith("Evading") for line in proof_section(proof_records(), REFS))
+
+
+def test_a_shrinking_evasion_says_how_much_of_their_displacement_its_rewrites_kept():
+    recs = proof_records()
+    for s in range(3):
+        r = rec("rfas-evade-shrink-q50-r6", s, 500)
+        r |= {"evasion_kept": 20000, "evasion_rewrites": 20000, "evasion_scale": 0.0712}
+        recs.append(r)
+    note = next(line for line in proof_section(recs, REFS) if line.startswith("Evading configurations"))
+    assert note.startswith("Evading configurations give back (or shrink)")
+    assert ("RFAS, evading inverse-dynamics (q0.5, 6 rounds of 3 fits, visible rewrites shrunk ×0.5 a round) "
+            "+ `neighbours-value` keeps 20000 of 20000 (100.0 %) at a mean 0.071 of their displacement") in note
