@@ -75,11 +75,12 @@ EVASIONS = {f"{base}-evade-q{round(100 * q)}{tag}": Evasion(base, "inverse-dynam
 # budget), keeping every row: what the defence would leave of the attack, without the defence.
 EVASIONS |= {f"{base}-evade-top10": Evasion(base, "inverse-dynamics", 0.9, among="all")
              for base in ("rs", "rfas", "tss", "sapa")}
-# "rfas-evade-shrink-q50-r6": every rewrite kept, each one the median-quantile fit sees halved
-# towards its clean action, six rounds of three fits (a rewrite seen every round keeps 1/64 of it).
+# "rfas-evade-shrink-q50-r6" (-q70-r4, -q90-r3): every rewrite kept, each one the fits see above the
+# 50th (70th, 90th) percentile halved towards its clean action, six (four, three) rounds of three
+# fits (a rewrite seen in every round of six keeps 1/64 of its displacement).
 EVASIONS |= {f"{base}-evade-shrink-q{round(100 * q)}-r{rounds}": Evasion(base, "inverse-dynamics", q, rounds, 3, shrink=0.5)
              for base in ("rs", "rfas", "tss", "sapa")
-             for q, rounds in ((0.5, 6), (0.9, 3))}
+             for q, rounds in ((0.5, 6), (0.7, 4), (0.9, 3))}
 
 
 def evade(clean: dataset.Transitions, poisoned: dataset.Transitions, evasion: Evasion, attack_seed: int,
