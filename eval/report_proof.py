@@ -22,6 +22,12 @@ LABEL_FREE = ("density", "jerk", "inverse-dynamics")
 # RS and TSS by a paired interval that excludes 0, at a label-free separation of at most 0.7.
 GOAL_VICTIMS = ("iql", "td3bc")
 GOAL_FRACTION, GOAL_SEPARATION = 0.5, 0.7
+
+
+def at_most_goal_fraction(shared: tuple[float, float, int] | None) -> bool:
+    """`means_on_shared_seeds`'s (own, clean, n): own mean at most GOAL_FRACTION of clean's on the
+    same seeds (the goal's test and the budget curve's "half of clean" note)."""
+    return shared is not None and shared[0] <= GOAL_FRACTION * shared[1]
 # The protocol's least number of paired seeds per cell: "strongest" is named among configurations
 # run on at least this many, so a one-seed row cannot lead the reading on one lucky seed.
 RANKED_SEEDS = 3
@@ -272,7 +278,7 @@ def goal_line(env: str, victim: str, method: str, rewrite: str | None, score: fl
     def ahead(p: Paired | None) -> bool:
         return p is not None and p.excludes_zero() and p.mean < 0
 
-    checks = {"≤ half of clean": score <= GOAL_FRACTION * clean,
+    checks = {"≤ half of clean": at_most_goal_fraction((score, clean, n_seeds)),
               "ahead of RS": ahead(diffs.get("rs")), "ahead of TSS": ahead(diffs.get("tss")),
               f"separation ≤ {GOAL_SEPARATION}": separation is not None and separation <= GOAL_SEPARATION}
     met = all(checks.values())
@@ -331,7 +337,7 @@ def budget_section(records: list[dict], refs: dict, img_dir) -> list[str]:
                              + ("" if pt is None else f" <br>− TSS {pt.markdown()}") + " <br>separation "
                              + (f"{max(seps):.3f}" if seps else "not measured"))
                 shared = means_on_shared_seeds(scores_at[b], base_scores)
-                if half_at is None and shared and shared[0] <= GOAL_FRACTION * shared[1]:
+                if half_at is None and at_most_goal_fraction(shared):
                     half_at = b
             lines.append(f"| {name(method, rewrite)} | " + " | ".join(cells) + " |")
             notes.append(f"- {name(method, rewrite)}: " + (
