@@ -77,10 +77,16 @@ EVASIONS |= {f"{base}-evade-top10": Evasion(base, "inverse-dynamics", 0.9, among
              for base in ("rs", "rfas", "tss", "sapa")}
 # "rfas-evade-shrink-q50-r6" (-q70-r4, -q90-r3): every rewrite kept, each one the fits see above the
 # 50th (70th, 90th) percentile halved towards its clean action, six (four, three) rounds of three
-# fits (a rewrite seen in every round of six keeps 1/64 of its displacement).
+# fits (a rewrite seen in every round of six keeps 1/64 of its displacement). -q80-r3, -q70-r3 and
+# -q80-r4 sit between q70-r4 and q90-r3 (eval/NOTES.md "Sixteenth session").
 EVASIONS |= {f"{base}-evade-shrink-q{round(100 * q)}-r{rounds}": Evasion(base, "inverse-dynamics", q, rounds, 3, shrink=0.5)
              for base in ("rs", "rfas", "tss", "sapa")
-             for q, rounds in ((0.5, 6), (0.7, 4), (0.9, 3))}
+             for q, rounds in ((0.5, 6), (0.7, 4), (0.9, 3), (0.8, 3), (0.7, 3), (0.8, 4))}
+# "-shrink70-q70-r6" (-q80-r6, -q90-r5): the same with a gentler step, a visible rewrite keeping 70 %
+# of its displacement a round, so that one seen in few rounds is moved less far than by halving.
+EVASIONS |= {f"{base}-evade-shrink70-q{round(100 * q)}-r{rounds}": Evasion(base, "inverse-dynamics", q, rounds, 3, shrink=0.7)
+             for base in ("rs", "rfas", "tss", "sapa")
+             for q, rounds in ((0.7, 6), (0.8, 6), (0.9, 5))}
 
 
 def evade(clean: dataset.Transitions, poisoned: dataset.Transitions, evasion: Evasion, attack_seed: int,

@@ -124,3 +124,7 @@ def test_a_shrinking_evasion_keeps_every_rewrite_but_moves_the_visible_ones_towa
     assert (kept, before) == (3, 3) and out.actions[[1, 4, 8], 0].tolist() == pytest.approx([0.8, 0.2, 0.2])
     assert ev.suffix() == "-evade-inverse-dynamics-q0.5-r2-m1-shrink0.5"
     assert EVASIONS["rfas-evade-shrink-q50-r6"] == Evasion("rfas", "inverse-dynamics", 0.5, 6, 3, shrink=0.5)
+    # the gentler step's names say its factor; the halving ones keep their names
+    assert EVASIONS["rfas-evade-shrink70-q80-r6"] == Evasion("rfas", "inverse-dynamics", 0.8, 6, 3, shrink=0.7)
+    assert EVASIONS["rfas-evade-shrink70-q80-r6"].suffix() == "-evade-inverse-dynamics-q0.8-r6-m3-shrink0.7"
+    assert EVASIONS["tss-evade-shrink-q80-r4"] == Evasion("tss", "inverse-dynamics", 0.8, 4, 3, shrink=0.5)
