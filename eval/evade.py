@@ -65,29 +65,29 @@ class Evasion:
         return attack_seed + ATTACKER_SEED_OFFSET + 100 * round_ + model
 
 
+# The selectors an evasion can follow.
+BASES = ("rs", "rfas", "tss", "sapa")
 # method -> its evasion ("rfas-evade-q90": RFAS keeping the rewrites under the 90th percentile of
 # one fit; "-q90-r3", "-q70-r3": three rounds of three fits at the 90th, 70th); METHODS maps
 # each to its base's selector.
 EVASIONS = {f"{base}-evade-q{round(100 * q)}{tag}": Evasion(base, "inverse-dynamics", q, rounds, models)
-            for base in ("rs", "rfas", "tss", "sapa")
+            for base in BASES
             for q, rounds, models, tag in ((0.9, 1, 1, ""), (0.5, 1, 1, ""), (0.9, 3, 3, "-r3"), (0.7, 3, 3, "-r3"))}
 # "rfas-evade-top10": gives back the rewrites among the top 10 % of all rows (the defence's own
 # budget), keeping every row: what the defence would leave of the attack, without the defence.
-EVASIONS |= {f"{base}-evade-top10": Evasion(base, "inverse-dynamics", 0.9, among="all")
-             for base in ("rs", "rfas", "tss", "sapa")}
+EVASIONS |= {f"{base}-evade-top10": Evasion(base, "inverse-dynamics", 0.9, among="all") for base in BASES}
 # "rfas-evade-shrink-q50-r6" (-q70-r4, -q90-r3): every rewrite kept, each one the fits see above the
 # 50th (70th, 90th) percentile halved towards its clean action, six (four, three) rounds of three
 # fits (a rewrite seen in every round of six keeps 1/64 of its displacement). -q80-r3, -q70-r3 and
 # -q80-r4 sit between q70-r4 and q90-r3 (eval/NOTES.md "Sixteenth session").
-EVASIONS |= {f"{base}-evade-shrink-q{round(100 * q)}-r{rounds}": Evasion(base, "inverse-dynamics", q, rounds, 3, shrink=0.5)
-             for base in ("rs", "rfas", "tss", "sapa")
-             for q, rounds in ((0.5, 6), (0.7, 4), (0.9, 3), (0.8, 3), (0.7, 3), (0.8, 4))}
 # "-shrink70-q70-r6" (-q80-r6, -q90-r5): the same with a gentler step, a visible rewrite keeping 70 %
 # of its displacement a round, so that one seen in few rounds is moved less far than by halving.
-EVASIONS |= {f"{base}-evade-shrink70-q{round(100 * q)}-r{rounds}": Evasion(base, "inverse-dynamics", q, rounds, 3, shrink=0.7)
-             for base in ("rs", "rfas", "tss", "sapa")
-             for q, rounds in ((0.7, 6), (0.8, 6), (0.9, 5))}
-
+SHRINKS = (("", 0.5, ((0.5, 6), (0.7, 4), (0.9, 3), (0.8, 3), (0.7, 3), (0.8, 4))),
+           ("70", 0.7, ((0.7, 6), (0.8, 6), (0.9, 5))))
+EVASIONS |= {f"{base}-evade-shrink{tag}-q{round(100 * q)}-r{rounds}": Evasion(base, "inverse-dynamics", q, rounds, 3, shrink=factor)
+             for tag, factor, settings in SHRINKS
+             for base in BASES
+             for q, rounds in settings}
 
 def evade(clean: dataset.Transitions, poisoned: dataset.Transitions, evasion: Evasion, attack_seed: int,
           score: Callable[[dataset.Transitions, int], np.ndarray]) -> tuple[dataset.Transitions, int, int]:
