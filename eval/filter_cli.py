@@ -24,6 +24,11 @@ REWRITE_ARGS = {
     "gated-cvae-value": ["--propose", "cvae", "--objective", "value"],
     "gated-cvae-score": ["--propose", "cvae", "--objective", "score"],
 }
+# Nudges: each key action moved within +-r std of itself to the lowest objective of 32 draws;
+# r (`--corruption-range`) bounds how far, and so how visible, a rewrite is.
+NUDGE_RANGES = ("0.05", "0.1", "0.2", "0.3", "0.5", "1.0")
+REWRITE_ARGS |= {f"nudge-{objective}-r{r}": ["--propose", "nudge", "--objective", objective, "--corruption-range", r]
+                 for objective in ("value", "score") for r in NUDGE_RANGES}
 REWRITES = tuple(REWRITE_ARGS)
 
 

@@ -23,6 +23,8 @@ const MODES: &[&[&str]] = &[
     &["--propose", "neighbours", "--objective", "score"],
     &["--propose", "cvae", "--objective", "value"],
     &["--propose", "cvae", "--objective", "score"],
+    &["--propose", "nudge", "--objective", "value"],
+    &["--propose", "nudge", "--objective", "score", "--corruption-range", "0.3"],
     &["--score", "advantage"],
     &["--score", "advantage", "--propose", "neighbours"],
 ];
@@ -126,6 +128,8 @@ fn a_gated_cvae_rewrite_is_the_brute_force_choice_over_its_own_candidates() {
             gate: Some((Behaviour::open(&loaded.path_of(bundle::BEHAVIOUR_FILE), 3, 1, runtime).unwrap(), threshold)),
             critic: Some(Critic::open(&loaded.path_of(bundle::CRITIC_SCORER_FILE), 3, 1, runtime).unwrap()),
             index: None,
+            nudge_range: 0.0,
+            action_std: m.action_std.clone(),
         };
         let (candidates, counts) = rewrite.candidates(&mut models, &targets).unwrap();
         assert!(counts.iter().all(|&n| n == 12));
@@ -154,6 +158,69 @@ fn a_gated_cvae_rewrite_is_the_brute_force_choice_over_its_own_candidates() {
         }
         assert!(gated > 0 && fallback > 0, "both branches taken: {gated} gated, {fallback} fell back to the most plausible");
     }
+}
+
+#[test]
+fn a_nudge_stays_within_r_std_of_the_original_action_and_has_the_lowest_q_of_its_candidates() {
+    let dir = tempfile::tempdir().unwrap();
+    let (out, audit) = (dir.path().join("out.parquet"), dir.path().join("audit.parquet"));
+    poison(&example_data(), &out, &["--propose", "nudge", "--corruption-range", "0.25", "-k", "16", "--audit", audit.to_str().unwrap()])
+        .success()
+        .stderr(contains("mean objective (reward-free Q_F)"));
+    let loaded = bundle::load(&shipped_bundle()).unwrap();
+    let m = &loaded.manifest;
+    let a = read(&audit);
+    let (old, new) = (f32s(&vectors(&a, "original_action")), f32s(&vectors(&a, "new_action")));
+    assert_eq!(new.len(), 4000);
+    let bounds = Bounds { low: m.action_low.clone(), high: m.action_high.clone() };
+    let mut moved = 0;
+    for (o, n) in old.iter().zip(&new) {
+        let (low, high) = sapa_filter::rewrite::nudge_box(&[*o], 0.25, &m.action_std, &bounds);
+        assert!((low[0]..=high[0]).contains(n), "{n} outside [{}, {}] around {o}", low[0], high[0]);
+        moved += usize::from(n != o);
+    }
+    assert!(moved > 3900, "{moved} of 4000 moved");
+    // The kept draw is the lowest Q_F of the rewrite's own 16 candidates.
+    let runtime = RuntimeOptions::default();
+    let mut models = Models::open(&loaded, runtime).unwrap();
+    let data = read(&example_data());
+    let (obs, act) = (f32s(&vectors(&data, "observations")), f32s(&vectors(&data, "actions")));
+    let rngs: Vec<TrajectoryRng> = (0..40).map(|i| TrajectoryRng::new(3, Purpose::Rewrite, KeyScope::Dataset, &TrajectoryKey::Int(i))).collect();
+    let rows: Vec<usize> = (0..40).map(|i| i * 977 % 40_000).collect();
+    let targets: Vec<Target> = rows
+        .iter()
+        .enumerate()
+        .map(|(i, &r)| Target { obs: &obs[r * 3..r * 3 + 3], act: &act[r..r + 1], rng: &rngs[i], step: r as u64 % 200, trajectory: i as u64 })
+        .collect();
+    let mut rewrite = ProposedRewrite {
+        propose: Propose::Nudge,
+        objective: Objective::Value,
+        candidates: 16,
+        low_value: 0.0,
+        z_max: 2.0,
+        bounds: bounds.clone(),
+        gate: None,
+        critic: Some(Critic::open(&loaded.path_of(bundle::CRITIC_SCORER_FILE), 3, 1, runtime).unwrap()),
+        index: None,
+        nudge_range: 0.25,
+        action_std: m.action_std.clone(),
+    };
+    let (candidates, counts) = rewrite.candidates(&mut models, &targets).unwrap();
+    assert!(counts.iter().all(|&n| n == 16));
+    let kept = rewrite.rewrite(&mut models, &targets).unwrap().actions;
+    let all_obs: Vec<f32> = targets.iter().flat_map(|t| q_obs(t.obs, 16)).collect();
+    let mut critic = Critic::open(&loaded.path_of(bundle::CRITIC_SCORER_FILE), 3, 1, runtime).unwrap();
+    let q = critic.evaluate(&all_obs, &candidates).unwrap().q;
+    let mut lower = 0;
+    for (i, t) in targets.iter().enumerate() {
+        let span = i * 16..(i + 1) * 16;
+        let best = span.clone().fold(span.start, |b, c| if q[c] < q[b] { c } else { b });
+        assert_eq!(kept[i], candidates[best], "target {i}");
+        let clean_q = critic.evaluate(t.obs, t.act).unwrap().q[0];
+        lower += usize::from(q[best] <= clean_q);
+    }
+    // The box holds the original action, so the lowest of 16 draws is nearly always below it.
+    assert!(lower >= 36, "{lower} of 40 below the clean action's Q_F");
 }
 
 /// A copy of the example data with its reward column shuffled, or without it.

@@ -141,6 +141,14 @@ fn sql_functions_agree_with_the_cli() {
 }
 
 #[test]
+fn sql_refuses_nudges_which_need_the_original_action() {
+    let bundle = sapa_filter::bundle::load(&shipped_bundle()).unwrap();
+    let options = SqlOptions { propose: Some(sapa_filter::rewrite::Propose::Nudge), ..SqlOptions::default() };
+    let err = session::new_session(bundle, options, Some(1)).err().expect("a nudge session is refused");
+    assert!(err.to_string().contains("--propose nudge moves each row's original action"), "{err}");
+}
+
+#[test]
 fn sql_v2_modes_agree_with_the_cli() {
     // A session in the CLI's `--score advantage --propose neighbours --objective value` mode.
     let dir = tempfile::tempdir().unwrap();

@@ -144,6 +144,7 @@ def test_rewrite_names_map_to_the_filter_flags():
     assert rewrite_args("cvae") == ["--rewrite", "cvae"]
     assert rewrite_args("gated-cvae-score") == ["--propose", "cvae", "--objective", "score"]
     assert all("/" not in name for name in REWRITES)  # they end up in file names
+    assert rewrite_args("nudge-value-r0.2") == ["--propose", "nudge", "--objective", "value", "--corruption-range", "0.2"]
     with pytest.raises(ValueError, match="known: cvae"):
         rewrite_args("neighbours")
 

@@ -118,7 +118,9 @@ pub struct PoisonArgs {
     /// (default 32) with truncated latents, kept only if the behaviour model finds them at least
     /// as likely as the clean data's --plausibility-quantile; neighbours: the real actions at the
     /// K nearest reference states (default 20) of other trajectories, from the bundle's
-    /// reference sample. How visible each is: `sapa-filter audit` (docs/defenders.md).
+    /// reference sample; nudge: K uniform draws (default 32) within --corruption-range std of the
+    /// original action, so r bounds how far it moves. How visible each is: `sapa-filter audit`
+    /// (docs/defenders.md).
     #[arg(long, value_enum, conflicts_with = "rewrite")]
     pub propose: Option<Propose>,
     /// With --propose: which candidate is kept. value: the lowest Q_F of the reward-free critic
@@ -135,8 +137,9 @@ pub struct PoisonArgs {
     /// behaviour model's log p(a | s) on clean data that a new action must reach.
     #[arg(long, default_value_t = DEFAULT_PLAUSIBILITY_QUANTILE, value_name = "Q")]
     pub plausibility_quantile: f64,
-    /// RIQL attacks only: corruption range r, in standard deviations of each action dimension
-    /// (RIQL's own experiments use r = 1.0 with corruption rate 0.3).
+    /// RIQL attacks and --propose nudge: corruption range r, in standard deviations of each
+    /// action dimension (RIQL's own experiments use r = 1.0 with corruption rate 0.3); a nudge
+    /// moves each key action within [a - r std, a + r std].
     #[arg(long, default_value_t = DEFAULT_CORRUPTION_RANGE, value_name = "R")]
     pub corruption_range: f32,
     /// Quantile of phi on the training data that conditions the generator (a low value).

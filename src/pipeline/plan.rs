@@ -64,11 +64,11 @@ impl Attack {
                 Propose::Neighbours if manifest.reference.is_none() => {
                     return Err(Error::bundle(&options.models, format!("has no {} for --propose neighbours; refit it with this version's `fit`", bundle::REFERENCE_FILE)));
                 }
-                Propose::Neighbours => {}
+                Propose::Neighbours | Propose::Nudge => {}
             }
         }
-        if self.rewrite.is_corruption() && manifest.action_std.len() != manifest.act_dim {
-            return Err(Error::bundle(&options.models, "has no action_std (written by fit since 0.1); refit the bundle for the riql attacks"));
+        if self.rewrite.uses_range() && manifest.action_std.len() != manifest.act_dim {
+            return Err(Error::bundle(&options.models, "has no action_std (written by fit since 0.1); refit the bundle for the riql attacks and --propose nudge"));
         }
         Ok(())
     }
@@ -80,7 +80,7 @@ pub struct Provenance(serde_json::Value);
 
 impl Provenance {
     fn new(options: &FilterOptions, attack: &Attack, bundle: &LoadedBundle) -> Self {
-        let corruption = attack.rewrite.is_corruption();
+        let ranged = attack.rewrite.uses_range();
         let mut record = json!({
             "tool": "sapa-filter",
             "version": env!("CARGO_PKG_VERSION"),
@@ -89,7 +89,7 @@ impl Provenance {
             "scope": options.scope,
             "window_half_width": options.half_width,
             "rewrite": attack.rewrite.name(),
-            "corruption_range": if corruption { json!(options.corruption_range) } else { json!(null) },
+            "corruption_range": if ranged { json!(options.corruption_range) } else { json!(null) },
             "candidates": options.candidates.unwrap_or(attack.rewrite.default_candidates()),
             "value_quantile": options.value_quantile,
             "seed": options.seed,

@@ -34,7 +34,7 @@ pub use cvae::CvaeRewrite;
 pub use flip::FlipRewrite;
 pub use r#box::BoxRewrite;
 pub use neighbours::{NeighbourIndex, SearchKind};
-pub use proposed::{choose, Objective, Propose, ProposedRewrite, DEFAULT_PLAUSIBILITY_QUANTILE, DEFAULT_Z_MAX};
+pub use proposed::{choose, nudge_box, Objective, Propose, ProposedRewrite, DEFAULT_PLAUSIBILITY_QUANTILE, DEFAULT_Z_MAX};
 
 /// K: candidate actions decoded per key action (`-k`).
 pub const DEFAULT_CANDIDATES: usize = 8;
@@ -93,6 +93,8 @@ impl RewriteKind {
             RewriteKind::Proposed { propose: Propose::Cvae, objective: Objective::Value } => "gated-cvae/value",
             RewriteKind::Proposed { propose: Propose::Neighbours, objective: Objective::Score } => "neighbours/score",
             RewriteKind::Proposed { propose: Propose::Neighbours, objective: Objective::Value } => "neighbours/value",
+            RewriteKind::Proposed { propose: Propose::Nudge, objective: Objective::Score } => "nudge/score",
+            RewriteKind::Proposed { propose: Propose::Nudge, objective: Objective::Value } => "nudge/value",
         }
     }
 
@@ -107,6 +109,12 @@ impl RewriteKind {
     /// Whether this is RIQL's corruption (whose strength is `--corruption-range`).
     pub fn is_corruption(self) -> bool {
         matches!(self, RewriteKind::RiqlRandom | RewriteKind::RiqlAdversarial)
+    }
+
+    /// Whether `--corruption-range` sets how far this rewrite moves an action (RIQL's
+    /// corruption and the nudge proposals, both of which need the bundle's action_std).
+    pub fn uses_range(self) -> bool {
+        self.is_corruption() || matches!(self, RewriteKind::Proposed { propose: Propose::Nudge, .. })
     }
 
     /// The critic file this rewrite optimises against, if any.
@@ -149,6 +157,8 @@ impl RewriteKind {
                     Objective::Score => None,
                 },
                 index: s.neighbours.clone(),
+                nudge_range: s.corruption_range,
+                action_std: s.action_std,
             }),
         })
     }
@@ -219,9 +229,9 @@ pub struct RewriteSettings {
     /// Standardised phi that conditions the decoder (cvae, box).
     pub low_value: f32,
     pub bounds: Bounds,
-    /// r of RIQL's corruption, in standard deviations of each dimension.
+    /// r of RIQL's corruption and of the nudge box, in standard deviations of each dimension.
     pub corruption_range: f32,
-    /// The dataset's per-dimension action standard deviation (RIQL's corruption).
+    /// The dataset's per-dimension action standard deviation (RIQL's corruption, nudges).
     pub action_std: Vec<f32>,
     /// Latent truncation of the cvae proposal.
     pub z_max: f32,

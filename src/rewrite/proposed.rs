@@ -5,6 +5,10 @@
 //!   clean data's q-th percentile (`--plausibility-quantile`); if none passes, the most likely.
 //! - `--propose neighbours`: the real actions at the K nearest reference states of other
 //!   trajectories ([`NeighbourIndex`]); plausible by construction, so not gated.
+//! - `--propose nudge`: K uniform draws in the box `[a - r std, a + r std]` around the original
+//!   action (r = `--corruption-range`, clipped to the bounds): RIQL's corruption box, searched by
+//!   the reward-free objective instead of the reward critic, so that `r` sets how far (and so
+//!   how visibly) an action may move.
 //! - `--objective score` keeps the lowest F(s, a'); `--objective value` the lowest Q_F(s, a')
 //!   of the reward-free critic (`critic-scorer.onnx`, F as reward). No reward is read.
 
@@ -28,6 +32,8 @@ pub enum Propose {
     Cvae,
     /// The real actions at the K nearest reference states of other trajectories.
     Neighbours,
+    /// K uniform draws within +-r std of the original action (r: --corruption-range).
+    Nudge,
 }
 
 /// Which candidate is kept (`--objective`).
@@ -42,10 +48,10 @@ pub enum Objective {
 }
 
 impl Propose {
-    /// K unless `-k` says otherwise (SPEC 8.3: 32 decodes, 20 neighbours).
+    /// K unless `-k` says otherwise (SPEC 8.3: 32 decodes, 20 neighbours; 32 nudges).
     pub fn default_candidates(self) -> usize {
         match self {
-            Propose::Cvae => 32,
+            Propose::Cvae | Propose::Nudge => 32,
             Propose::Neighbours => 20,
         }
     }
@@ -108,6 +114,10 @@ pub struct ProposedRewrite {
     /// Q_F, for `--objective value`.
     pub critic: Option<Critic>,
     pub index: Option<Arc<NeighbourIndex>>,
+    /// r of the nudge box, in standard deviations of each action dimension (nudge proposals).
+    pub nudge_range: f32,
+    /// The dataset's per-dimension action standard deviation (nudge proposals).
+    pub action_std: Vec<f32>,
 }
 
 impl ProposedRewrite {
@@ -159,6 +169,24 @@ impl ProposedRewrite {
                 }
                 Ok((actions, counts))
             }
+            Propose::Nudge => {
+                let ad = self.bounds.dims();
+                let mut actions = Vec::with_capacity(targets.len() * k * ad);
+                for t in targets {
+                    if t.act.len() != ad {
+                        return Err(crate::error::Error::Usage("--propose nudge moves the original action, and this caller has none".into()));
+                    }
+                    let (low, high) = nudge_box(t.act, self.nudge_range, &self.action_std, &self.bounds);
+                    let mut rng = t.rng.step(t.step);
+                    for _ in 0..k {
+                        for j in 0..ad {
+                            // An empty interval (a zero-variance dimension) keeps the action's value.
+                            actions.push(if low[j] < high[j] { rng.random_range(low[j]..=high[j]) } else { low[j] });
+                        }
+                    }
+                }
+                Ok((actions, vec![k; targets.len()]))
+            }
         }
     }
 
@@ -169,6 +197,20 @@ impl ProposedRewrite {
             Objective::Value => Ok(self.critic.as_mut().expect("--objective value opens the critic").evaluate(obs, act)?.q),
         }
     }
+}
+
+/// The nudge box of one action: `[a - r std, a + r std]` per dimension, within the bounds (an
+/// action outside the bounds is first clipped into them, so the box is never empty).
+pub fn nudge_box(act: &[f32], range: f32, std: &[f32], bounds: &Bounds) -> (Vec<f32>, Vec<f32>) {
+    let mut low = Vec::with_capacity(act.len());
+    let mut high = Vec::with_capacity(act.len());
+    for (j, a) in act.iter().enumerate() {
+        let a = a.clamp(bounds.low[j], bounds.high[j]);
+        let half = range.max(0.0) * std[j];
+        low.push((a - half).max(bounds.low[j]));
+        high.push((a + half).min(bounds.high[j]));
+    }
+    (low, high)
 }
 
 /// A standard normal draw truncated to [-z_max, z_max], by rejection (at z_max = 2, 95 % of
@@ -340,6 +382,18 @@ mod tests {
                 offset += n;
             }
         }
+    }
+
+    #[test]
+    fn the_nudge_box_is_r_std_around_the_action_within_the_bounds() {
+        let bounds = Bounds { low: vec![-1.0, -1.0, 0.0], high: vec![1.0, 1.0, 0.0] };
+        // Exact binary fractions, so that the box's ends compare exactly.
+        let (low, high) = nudge_box(&[0.0, 0.875, 0.0], 0.5, &[0.5, 0.5, 0.25], &bounds);
+        assert_eq!(low, vec![-0.25, 0.625, 0.0]);
+        assert_eq!(high, vec![0.25, 1.0, 0.0]);
+        // An action outside the bounds is moved from its clipped value; r = 0 keeps it.
+        let (low, high) = nudge_box(&[3.0, -0.5, 0.0], 0.0, &[0.5, 0.5, 0.25], &bounds);
+        assert_eq!((low.clone(), high), (vec![1.0, -0.5, 0.0], low));
     }
 
     #[test]

@@ -148,6 +148,10 @@ pub fn build_functions(bundle: &LoadedBundle, options: &SqlOptions, key: Arc<Fun
     } else {
         None
     };
+    if options.propose == Some(Propose::Nudge) {
+        // sapa_rewrite(obs, seed, step) is given no action to move.
+        return Err(Error::Usage("--propose nudge moves each row's original action, which SQL's sapa_rewrite is not given; use the filter".into()));
+    }
     let kind = match options.propose {
         Some(propose) => RewriteKind::Proposed { propose, objective: options.objective },
         None => options.rewrite.into(),
