@@ -171,3 +171,21 @@ fn riql_refuses_dataset_scope() {
         .code(2)
         .stderr(contains("--scope dataset does not apply"));
 }
+
+#[test]
+fn riql_adversarial_clips_an_action_outside_the_bounds_into_them() {
+    // Actions three times the example's (up to +-6 against the bundle's bounds of +-2): the
+    // corruption box of an action beyond a bound used to be empty (lower end above the upper),
+    // and the clamp inside the search panicked.
+    let dir = tempfile::tempdir().unwrap();
+    let data = read(&example_data());
+    let scaled: Vec<f32> = vectors(&data, "actions").iter().map(|&v| 3.0 * v as f32).collect();
+    let actions: ArrayRef = Arc::new(FixedSizeListArray::new(Arc::new(Field::new("item", DataType::Float32, false)), 1, Arc::new(Float32Array::from(scaled)), None));
+    let input = dir.path().join("wide.parquet");
+    write_batch(&input, with_column(&data, "actions", actions));
+    let (out, audit) = (dir.path().join("o.parquet"), dir.path().join("a.parquet"));
+    poison(&input, &out, &["--selector", "riql-adversarial", "--corruption-range", "0.5", "--audit", audit.to_str().unwrap()]).success();
+    let new = vectors(&read(&audit), "new_action");
+    assert!(!new.is_empty());
+    assert!(new.iter().all(|a| (-2.0..=2.0).contains(a)), "a corrupted action left the bounds: {new:?}");
+}

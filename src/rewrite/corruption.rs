@@ -5,7 +5,9 @@
 use rand::Rng;
 use rand_distr::StandardNormal;
 
-use super::{scored, Bounds, Rewrite, Rewritten, Target};
+// RIQL's corruption box is the nudge's box: one definition, which also clips an action outside
+// the bounds into them first (else its box would be empty and the clamp below would panic).
+use super::{nudge_box, scored, Bounds, Rewrite, Rewritten, Target};
 use crate::error::Result;
 use crate::scoring::{Critic, Models};
 
@@ -59,17 +61,10 @@ impl Rewrite for AdversarialCorruption {
 }
 
 impl AdversarialCorruption {
-    /// The corruption box of one action: `[a - r std, a + r std]` within the action bounds.
-    fn corruption_box(&self, act: &[f32]) -> (Vec<f32>, Vec<f32>) {
-        let lo = act.iter().enumerate().map(|(j, a)| (a - self.range * self.std[j]).max(self.bounds.low[j])).collect();
-        let hi = act.iter().enumerate().map(|(j, a)| (a + self.range * self.std[j]).min(self.bounds.high[j])).collect();
-        (lo, hi)
-    }
-
     fn minimise_q(&mut self, targets: &[Target]) -> Result<Vec<f32>> {
         let ad = self.bounds.dims();
         let od = targets[0].obs.len();
-        let boxes: Vec<(Vec<f32>, Vec<f32>)> = targets.iter().map(|t| self.corruption_box(t.act)).collect();
+        let boxes: Vec<(Vec<f32>, Vec<f32>)> = targets.iter().map(|t| nudge_box(t.act, self.range, &self.std, &self.bounds)).collect();
         let mut mean: Vec<f32> = targets.iter().flat_map(|t| t.act.iter().copied()).collect();
         let mut spread: Vec<f32> = boxes.iter().flat_map(|(lo, hi)| lo.iter().zip(hi).map(|(l, h)| (h - l) / 2.0)).collect();
         let mut best = mean.clone();
