@@ -473,11 +473,12 @@ def why_not_measured(env: str, victim: str, refs: dict, curve_points: list[dict]
     if not pts:
         return f"no clean learning curve yet ({command})"
     curve = mean_curve(pts)
-    seeds = len({p["seed"] for p in pts})
-    shown = ", ".join(f"{n}: {s:.1f}" for n, s in curve.items())
+    # Seeds per count: a run stopped early reaches fewer counts than the others.
+    reached = {n: len({p["seed"] for p in pts if p["n_updates"] == n and p.get("score") is not None}) for n in curve}
+    shown = ", ".join(f"{n}: {s:.1f} ({reached[n]})" for n, s in curve.items())
     n = updates_at(pts)
     if n is None:
-        return (f"did not learn on CPU within the counts measured (clean curve, {seeds} seed{'s' if seeds > 1 else ''}: "
+        return (f"did not learn on CPU within the counts measured (clean curve, mean score by updates (seeds): "
                 f"{shown}); a GPU machine would run it (docs/device.md)")
     return (f"learns (80 % of its plateau at {n} updates; curve {shown}) but no proof cells yet "
             f"(`python -m eval.matrix --profile proof --envs {env} --victims {victim} --cells all`)")

@@ -134,6 +134,7 @@ def test_table1_under_the_protocol_measures_or_says_why_not():
     # Hopper CQL's curve never rises above 20 points: it did not learn.
     curve = [{"env": "Hopper-v5", "victim": "cql", "profile": "proof", "seed": 0, "n_updates": n, "score": s}
              for n, s in ((5000, 8.0), (10000, 12.0))]
+    curve.append({"env": "Hopper-v5", "victim": "cql", "profile": "proof", "seed": 1, "n_updates": 5000, "score": 6.0})
     lines = table1_section(proof_records(), curve, refs)
     rows = {tuple(c.strip() for c in line.split("|")[1:3]): line for line in lines if line.startswith("| ")}
     iql = [c.strip() for c in rows[("Hopper", "IQL")].split("|")[1:-1]]
@@ -143,7 +144,7 @@ def test_table1_under_the_protocol_measures_or_says_why_not():
     # Walker2d's expert is under D4RL grade; HalfCheetah's passes and waits for its curve.
     assert "19 % of D4RL's 4592" in rows[("Walker2d", "IQL")]
     assert "no clean learning curve yet" in rows[("HalfCheetah", "BCQ")]
-    assert "did not learn on CPU" in rows[("Hopper", "CQL")] and "10000: 12.0" in rows[("Hopper", "CQL")]
+    assert "did not learn on CPU" in rows[("Hopper", "CQL")] and "5000: 7.0 (2), 10000: 12.0 (1)" in rows[("Hopper", "CQL")]
     # Cells of two bundles in one row are refused, never set side by side.
     mixed = proof_records() + [dict(rec("as", 0, 500), bundle_digest="ef" * 32)]
     mixed_rows = [line for line in table1_section(mixed, curve, refs) if line.startswith("| Hopper | IQL")]
