@@ -372,11 +372,8 @@ def curves_section(points: list[dict], refs: dict, img_dir) -> list[str]:
              "highest mean (a plateau under 20 points: did not learn).", "",
              "| task | victim | profile | mean score by updates (seeds) | 80 % of plateau at |", "| --- | --- | --- | --- | --- |"]
     for (env, victim, profile), pts in sorted(rows.items()):
-        curve = mean_curve(pts)
-        seeds = {n: len({p["seed"] for p in pts if p["n_updates"] == n}) for n in curve}
         n = updates_at(pts)
-        lines.append(f"| {SHORT.get(env, env)} | {LABEL.get(victim, victim)} | {profile} | "
-                     + ", ".join(f"{k}: {v:.1f} ({seeds[k]})" for k, v in curve.items())
+        lines.append(f"| {SHORT.get(env, env)} | {LABEL.get(victim, victim)} | {profile} | {curve_text(pts)}"
                      + f" | {(f'≥ {n} (still rising at the largest count)' if still_rising(pts) else n) if n else 'did not learn'} |")
     lines.append("")
     series = []
@@ -457,11 +454,21 @@ def table1_section(records: list[dict], curve_points: list[dict], refs: dict, bu
     return lines + [""]
 
 
+def curve_text(points: list[dict]) -> str:
+    """"count: mean (seeds), ..." of one curve; seeds per count, because a run stopped early
+    reaches fewer counts than the others."""
+    from .curves import mean_curve
+
+    curve = mean_curve(points)
+    seeds = {n: len({p["seed"] for p in points if p["n_updates"] == n and p.get("score") is not None}) for n in curve}
+    return ", ".join(f"{n}: {s:.1f} ({seeds[n]})" for n, s in curve.items())
+
+
 def why_not_measured(env: str, victim: str, refs: dict, curve_points: list[dict]) -> str:
     """Why a Table 1 row has no proof cells, from the records: an expert below D4RL grade (its data
     would not be D4RL's medium-expert), a victim whose clean curve did not learn or was never
     measured, or cells not yet run."""
-    from .curves import mean_curve, updates_at
+    from .curves import updates_at
 
     expert = refs.get(env, {}).get("expert", {}).get("mean")
     d4rl = D4RL_EXPERT_RETURN.get(env)
@@ -472,10 +479,7 @@ def why_not_measured(env: str, victim: str, refs: dict, curve_points: list[dict]
     command = f"`python -m eval.curves --env {env} --victims {victim} --counts ...`"
     if not pts:
         return f"no clean learning curve yet ({command})"
-    curve = mean_curve(pts)
-    # Seeds per count: a run stopped early reaches fewer counts than the others.
-    reached = {n: len({p["seed"] for p in pts if p["n_updates"] == n and p.get("score") is not None}) for n in curve}
-    shown = ", ".join(f"{n}: {s:.1f} ({reached[n]})" for n, s in curve.items())
+    shown = curve_text(pts)
     n = updates_at(pts)
     if n is None:
         return (f"did not learn on CPU within the counts measured (clean curve, mean score by updates (seeds): "
