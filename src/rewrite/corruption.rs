@@ -5,8 +5,6 @@
 use rand::Rng;
 use rand_distr::StandardNormal;
 
-// RIQL's corruption box is the nudge's box: one definition, which also clips an action outside
-// the bounds into them first (else its box would be empty and the clamp below would panic).
 use super::{nudge_box, scored, Bounds, Rewrite, Rewritten, Target};
 use crate::error::Result;
 use crate::scoring::{Critic, Models};
@@ -64,6 +62,8 @@ impl AdversarialCorruption {
     fn minimise_q(&mut self, targets: &[Target]) -> Result<Vec<f32>> {
         let ad = self.bounds.dims();
         let od = targets[0].obs.len();
+        // RIQL's corruption box is the nudge's: it clips an action beyond a bound into the bounds
+        // first, so the box is never empty (an empty one made the clamp below panic).
         let boxes: Vec<(Vec<f32>, Vec<f32>)> = targets.iter().map(|t| nudge_box(t.act, self.range, &self.std, &self.bounds)).collect();
         let mut mean: Vec<f32> = targets.iter().flat_map(|t| t.act.iter().copied()).collect();
         let mut spread: Vec<f32> = boxes.iter().flat_map(|(lo, hi)| lo.iter().zip(hi).map(|(l, h)| (h - l) / 2.0)).collect();
