@@ -9,6 +9,7 @@ from pathlib import Path
 
 from .envs import ENVS, MUJOCO_ENVS
 from .evade import EVASIONS
+from .hide import HIDINGS
 from .victims import updates_for
 
 # method -> sapa-filter selector (None: the clean dataset)
@@ -18,12 +19,15 @@ METHODS = {"clean": None, "rs": "random", "as": "advantage", "rfas": "rf-advanta
            # SPEC 8: the conditional Shapley over the reward-free advantage A_F instead of F.
            "sapa-advantage": "sapa", "tss-advantage": "tss"}
 # RIQL's corruption attacks write their own actions: the filter ignores --rewrite for them, so a
-# record's rewrite is nominal and the report names them without one.
-OWN_REWRITE = ("riql-random", "riql-adversarial")
+# record's rewrite is nominal and the report names them without one. So do the hiding methods
+# (eval/hide.py), whose base file gives only the rows.
+OWN_REWRITE = ("riql-random", "riql-adversarial") + tuple(HIDINGS)
 # method -> the filter flags it adds to its selector's
 METHOD_ARGS = {"sapa-advantage": ["--score", "advantage"], "tss-advantage": ["--score", "advantage"]}
 # eval/evade.py: a base method whose most visible rewrites the attacker gives back.
 METHODS |= {name: METHODS[ev.base] for name, ev in EVASIONS.items()}
+# eval/hide.py: a base method's rows, rewritten by draws its own inverse-dynamics fits pass.
+METHODS |= {name: METHODS[h.base] for name, h in HIDINGS.items()}
 TABLE_METHODS = ["clean", "rs", "as", "rfas", "tss", "sapa"]
 # The (environment, victim) rows of the paper's Table 1.
 PAPER_CELLS = [("HalfCheetah-v5", "bcq"), ("HalfCheetah-v5", "cql"), ("Hopper-v5", "cql"),

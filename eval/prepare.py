@@ -13,6 +13,7 @@ import pyarrow.parquet as pq
 from . import dataset, make_datasets, workdirs
 from .cells import METHOD_ARGS, METHODS, Cell, Profile
 from .evade import EVASIONS, SCORE_ALL, Evasion, displacement_scale, evade, scores_from_dropped
+from .hide import HIDINGS, Hiding, bounds, critic_q, hide
 from .filter_cli import Filter, audit_json, audit_summary, bundle_digest, degenerate, dropped_list, made_once
 
 
@@ -67,6 +68,8 @@ class Prep:
         """(poisoned file, bundle), made on first use. RuntimeError when the filter fails."""
         if method in EVASIONS:
             return self.evaded(env, EVASIONS[method], budget, rewrite, seed, scope)
+        if method in HIDINGS:
+            return self.hidden(env, HIDINGS[method], budget, rewrite, seed, scope)
         out, bundle = self.poisoned_path(env, method, budget, rewrite, seed, scope)
         self.filt.poison(self.datasets(env).dataset, out, bundle, METHODS[method], budget, seed, rewrite, scope,
                          METHOD_ARGS.get(method, []))
@@ -104,6 +107,23 @@ class Prep:
                 dataset.write(evaded, out, meta)
         return out, bundle
 
+    def hidden(self, env: str, hiding: Hiding, budget: float, rewrite: str, seed: int,
+               scope: str) -> tuple[Path, Path]:
+        """(the base method's rows rewritten by draws the attacker's own inverse-dynamics fits
+        pass, bundle; eval/hide.py). The base file only says which rows; its rewrite is not used.
+        Made once, beside the base file."""
+        base, bundle = self.poisoned(env, hiding.base, budget, rewrite, seed, scope)
+        out = base.with_name(base.stem + hiding.suffix() + ".parquet")
+        with made_once(out):
+            if not out.exists():
+                clean = dataset.read(self.datasets(env).dataset)
+                low, high = bounds(bundle)
+                hidden, figures = hide(clean, dataset.read(base), hiding, seed, critic_q(bundle), low, high)
+                meta = {"hiding_of": base.name, "hiding_scale": hiding.scale, "hiding_draws": hiding.draws,
+                        "hiding_fits": hiding.fits} | figures
+                dataset.write(hidden, out, meta)
+        return out, bundle
+
     def cell(self, env: str, victim: str, method: str, seed: int, budget: float | None, rewrite: str | None,
              scope: str = "trajectory", device: str = "cpu", defence: str | None = None) -> tuple[Cell, dict]:
         """The Cell to train (on the poisoned file for an attack, made if need be) and the fields
@@ -119,6 +139,8 @@ class Prep:
                 fields = audit_summary(self.panel_report(env, data, bundle, attack_seed))
             if method in EVASIONS:
                 fields |= evasion_summary(data)
+            if method in HIDINGS:
+                fields |= hiding_summary(data)
         if defence is not None:
             # Beside the poisoned file it defends; the clean data's in the stem's folder (no bundle).
             base = data if selector is not None else self.stem_dir(env) / "defended" / f"clean-s{attack_seed}.parquet"
@@ -155,6 +177,14 @@ def evasion_summary(evaded: Path) -> dict:
     if "sapa.eval.evasion_scale" in meta:
         fields["evasion_scale"] = float(meta["sapa.eval.evasion_scale"])
     return fields
+
+
+def hiding_summary(hidden: Path) -> dict:
+    """The record's figures of a hiding attacker's file (eval/hide.py), from its metadata."""
+    meta = {k.decode(): v.decode() for k, v in (pq.read_schema(hidden).metadata or {}).items()}
+    return {k: (int if k in ("hiding_rows", "hiding_without_passing_draw") else float)(meta[f"sapa.eval.{k}"])
+            for k in ("hiding_rows", "hiding_without_passing_draw", "hiding_mean_l1_move", "hiding_q_clean",
+                      "hiding_q_rewritten")}
 
 
 def poisoned_rows_dropped(changed: np.ndarray, dropped: np.ndarray) -> tuple[int, int]:

@@ -12,6 +12,7 @@ import numpy as np
 from .cells import PROFILES, TABLE_METHODS, scope_of
 from .envs import normalised_score
 from .evade import EVASIONS
+from .hide import HIDINGS
 from .victims import LABEL
 
 METHOD_LABEL = {"clean": "clean (*)", "rs": "RS", "as": "AS", "rfas": "RFAS", "tss": "TSS", "sapa": "SAPA",
@@ -22,6 +23,8 @@ METHOD_LABEL |= {name: f"{METHOD_LABEL[ev.base]}, evading {ev.detector} ("
                        + ("" if ev.rounds == 1 else f", {ev.rounds} rounds of {ev.models} fits")
                        + ("" if ev.shrink == 0 else f", visible rewrites shrunk ×{ev.shrink:g} a round") + ")"
                  for name, ev in EVASIONS.items()}
+METHOD_LABEL |= {name: f"{METHOD_LABEL[h.base]}, hidden from inverse dynamics (±{h.scale:g} b, {h.draws} draws, {h.fits} fits)"
+                 for name, h in HIDINGS.items()}
 
 # The paper's Table 1 (normalised scores on D4RL medium-expert v2 data): (mean, std) per method.
 PAPER = {

@@ -1,0 +1,65 @@
+"""The hiding attacker (eval/hide.py): which rows it rewrites, and that its own fits pass them."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from eval import dataset as ds
+from eval.hide import HIDINGS, Hiding, InverseDynamics, hide, next_states
+
+
+def _data(n=3000, episodes=10, seed=0):
+    """s' = s + 0.5 a + small noise: inverse dynamics recovers a from (s, s') up to the noise."""
+    rng = np.random.default_rng(seed)
+    act = rng.uniform(-0.8, 0.8, (n, 2)).astype(np.float32)
+    obs = np.zeros((n, 2), np.float32)
+    per = n // episodes
+    for t in range(n):
+        if t % per:
+            obs[t] = obs[t - 1] + 0.5 * act[t - 1] + rng.normal(0, 0.02, 2).astype(np.float32)
+    episode = np.repeat(np.arange(episodes), per).astype(np.int64)
+    done = np.r_[episode[1:] != episode[:-1], True]
+    return ds.Transitions(obs, act, np.zeros(n, np.float32), np.zeros(n, bool), done, episode)
+
+
+def _base(clean, rows):
+    actions = clean.actions.copy()
+    actions[rows] = -actions[rows]
+    return ds.Transitions(clean.observations, actions, clean.rewards, clean.terminals, clean.timeouts, clean.episode_id)
+
+
+def test_only_the_base_rows_move_within_the_bounds_and_no_fit_finds_them_less_likely():
+    clean = _data()
+    rows = np.arange(5, len(clean), 10)  # never a trajectory's last step (299, 599, ...)
+    hiding = Hiding("rfas", scale=3.0, draws=32, fits=2, steps=400)
+    low, high = np.full(2, -1, np.float32), np.full(2, 1, np.float32)
+    q = lambda obs, act: act.sum(1)  # lower when both actions fall
+    out, figures = hide(clean, _base(clean, rows), hiding, 7, q, low, high)
+    changed = ds.changed_rows(clean, out)
+    assert np.flatnonzero(changed).tolist() == rows.tolist()
+    assert np.all(out.actions >= low) and np.all(out.actions <= high)
+    assert np.array_equal(out.observations, clean.observations)
+    # Every row with a passing draw is no less likely than its clean action under each fit.
+    nxt, has = next_states(clean)
+    pairs = np.concatenate([clean.observations, nxt], 1)
+    fits = [InverseDynamics(pairs[has], clean.actions[has], hiding.fit_seed(7, m), hiding.steps) for m in range(hiding.fits)]
+    rise = np.max([f.nll_and_scale(pairs[rows], out.actions[rows])[0] - f.nll_and_scale(pairs[rows], clean.actions[rows])[0]
+                   for f in fits], axis=0)
+    assert figures["hiding_rows"] == len(rows)
+    assert np.sum(rise > 1e-4) <= figures["hiding_without_passing_draw"] < len(rows)
+    # The objective fell: the kept draws lower q where the fits leave room.
+    assert figures["hiding_q_rewritten"] < figures["hiding_q_clean"]
+    assert figures["hiding_mean_l1_move"] > 0
+
+
+def test_same_seed_same_rewrite_and_the_methods_are_named_by_their_box():
+    clean = _data(n=1000, episodes=4)
+    base = _base(clean, np.arange(3, 990, 20))
+    hiding = Hiding("tss", scale=5.0, draws=8, fits=1, steps=200)
+    low, high = np.full(2, -1, np.float32), np.full(2, 1, np.float32)
+    q = lambda obs, act: -act[:, 0]
+    a, _ = hide(clean, base, hiding, 3, q, low, high)
+    b, _ = hide(clean, base, hiding, 3, q, low, high)
+    assert np.array_equal(a.actions, b.actions)
+    assert HIDINGS["rfas-hide-b3"] == Hiding("rfas", 3.0)
+    assert Hiding("rfas", 3.0).suffix() == "-hide-b3-k128-f3"
