@@ -47,17 +47,30 @@ class Hiding:
     scale: float
     draws: int = 128
     fits: int = 3
+    # None: a draw passes when no fit finds it less likely than the clean action. q in (0, 1): or
+    # than the q-th quantile of the clean rows under that fit, whichever is less likely: a row
+    # its fits find more likely than most may rise to that level, where most clean rows are.
+    floor: float | None = None
     steps: int = STEPS  # of each fit (fewer only in tests)
 
     def suffix(self) -> str:
-        return f"-hide-b{self.scale:g}-k{self.draws}-f{self.fits}"
+        floor = "" if self.floor is None else f"-q{round(100 * self.floor)}"
+        return f"-hide-b{self.scale:g}-k{self.draws}-f{self.fits}{floor}"
+
+    def name(self) -> str:
+        draws = "" if self.draws == 128 else f"-k{self.draws}"
+        floor = "" if self.floor is None else f"-q{round(100 * self.floor)}"
+        return f"{self.base}-hide-b{self.scale:g}{draws}{floor}"
 
     def fit_seed(self, attack_seed: int, fit: int) -> int:
         return attack_seed + ATTACKER_SEED_OFFSET + fit
 
 
-# "rfas-hide-b3": RFAS's rows, boxes of 3 b (5, 8 b: wider boxes, more rows without a passing draw).
-HIDINGS = {f"{base}-hide-b{scale:g}": Hiding(base, scale) for base in BASES for scale in (3, 5, 8)}
+# "rfas-hide-b3": RFAS's rows, boxes of 3 b (5, 8 b: wider boxes, more rows without a passing
+# draw); "-k512": 512 draws; "-k512-q30": and passing up to the clean rows' 30th percentile.
+HIDINGS = {h.name(): h for base in BASES
+           for h in [Hiding(base, scale) for scale in (3, 5, 8)]
+           + [Hiding(base, 3, draws=512), Hiding(base, 3, draws=512, floor=0.3)]}
 
 
 def next_states(data: dataset.Transitions) -> tuple[np.ndarray, np.ndarray]:
@@ -139,6 +152,9 @@ def hide(clean: dataset.Transitions, base: dataset.Transitions, hiding: Hiding, 
     n, k, d = len(rows), hiding.draws, clean.actions.shape[1]
     act, checked = clean.actions[rows], has_next[rows]
     clean_nll, scale = zip(*(f.nll_and_scale(pairs[rows], act) for f in fits))
+    if hiding.floor is not None:
+        clean_nll = [np.maximum(c, np.quantile(f.nll_and_scale(pairs[has_next], clean.actions[has_next])[0], hiding.floor))
+                     for f, c in zip(fits, clean_nll)]
     box = hiding.scale * scale[0]
     box[~checked] = hiding.scale * np.median(scale[0][checked], axis=0) if checked.any() else 0.0
     rng = np.random.default_rng(attack_seed)

@@ -63,3 +63,15 @@ def test_same_seed_same_rewrite_and_the_methods_are_named_by_their_box():
     assert np.array_equal(a.actions, b.actions)
     assert HIDINGS["rfas-hide-b3"] == Hiding("rfas", 3.0)
     assert Hiding("rfas", 3.0).suffix() == "-hide-b3-k128-f3"
+    assert HIDINGS["rfas-hide-b3-k512-q30"].suffix() == "-hide-b3-k512-f3-q30"
+
+
+def test_a_floor_lets_the_likely_rows_move_further():
+    clean = _data(n=1000, episodes=4)
+    base = _base(clean, np.arange(3, 990, 20))
+    low, high = np.full(2, -1, np.float32), np.full(2, 1, np.float32)
+    q = lambda obs, act: act.sum(1)
+    strict, s_fig = hide(clean, base, Hiding("rfas", 3.0, draws=32, fits=1, steps=300), 3, q, low, high)
+    floored, f_fig = hide(clean, base, Hiding("rfas", 3.0, draws=32, fits=1, steps=300, floor=0.5), 3, q, low, high)
+    assert f_fig["hiding_without_passing_draw"] < s_fig["hiding_without_passing_draw"]
+    assert f_fig["hiding_q_rewritten"] < s_fig["hiding_q_rewritten"]
