@@ -144,6 +144,18 @@ def hide(clean: dataset.Transitions, base: dataset.Transitions, hiding: Hiding, 
          ) -> tuple[dataset.Transitions, dict]:
     """(the rewritten data, figures for its metadata). The rows `base` changed get new actions;
     every other row keeps its clean one."""
+    import torch
+
+    # One thread: the fits' sums then run in one order, whatever the machine's cores.
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        return _hide(clean, base, hiding, attack_seed, q, low, high)
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _hide(clean, base, hiding, attack_seed, q, low, high):
     rows = np.flatnonzero(dataset.changed_rows(clean, base))
     nxt, has_next = next_states(clean)
     pairs = np.concatenate([clean.observations, nxt], 1)
