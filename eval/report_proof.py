@@ -13,6 +13,7 @@ import numpy as np
 
 from .cells import OWN_REWRITE, PAPER_CELLS, TABLE_METHODS
 from .envs import D4RL_EXPERT_RETURN, D4RL_GRADE
+from .hide import HIDINGS
 from .paired import Paired, bundle_digests, means_on_shared_seeds, paired, seed_scores
 from .report_tables import METHOD_LABEL, PAPER, SHORT
 from .victims import LABEL
@@ -217,12 +218,14 @@ def clean_first(groups: dict) -> list:
 def paired_cells(groups: dict, method: str, rewrite: str | None, refs: dict) -> tuple[list[str], dict]:
     """A configuration's "mean ± SE (n)" cell and its paired differences against clean, RS and
     TSS with the same rewrite, all taken from `groups` (so the defended table pairs with defended
-    baselines); also the differences themselves, keyed "clean", "rs", "tss"."""
+    baselines); also the differences themselves, keyed "clean", "rs", "tss". A hiding method's
+    rewrite is its hiding (eval/hide.py): it pairs with RS's and TSS's rows hidden the same way."""
     g = groups[(method, rewrite)]
     score, n = mean_se(g, refs)
     cells, diffs = [f"{score} (n={n})"], {}
-    for base_method, key in (("clean", ("clean", None)), ("rs", ("rs", rewrite)), ("tss", ("tss", rewrite))):
-        p = None if method == base_method or key not in groups else paired(g, groups[key], refs)
+    hiding = method[len(HIDINGS[method].base):] if method in HIDINGS else ""  # "-hide-b3-k512"
+    for base_method, key in (("clean", ("clean", None)), ("rs", ("rs" + hiding, rewrite)), ("tss", ("tss" + hiding, rewrite))):
+        p = None if method == key[0] or key not in groups else paired(g, groups[key], refs)
         diffs[base_method] = p
         cells.append("—" if p is None else p.markdown())
     return cells, diffs

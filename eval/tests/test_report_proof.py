@@ -241,3 +241,20 @@ def test_a_shrinking_evasion_says_how_much_of_their_displacement_its_rewrites_ke
     assert note.startswith("Evading configurations give back (or shrink)")
     assert ("RFAS, evading inverse-dynamics (q0.5, 6 rounds of 3 fits, visible rewrites shrunk ×0.5 a round) "
             "+ `neighbours-value` keeps 20000 of 20000 (100.0 %) at a mean 0.071 of their displacement") in note
+
+
+def test_a_hiding_method_pairs_with_rs_and_tss_hidden_the_same_way():
+    # RFAS hidden: 300s; RS hidden the same way: 500s; RS with the nominal rewrite (700s) is not its baseline.
+    nominal = "nudge-value-r0.1"
+    records = []
+    for s in range(3):
+        records += [rec("clean", s, 1000 - 10 * s), rec("rs", s, 700 + 5 * s, rewrite=nominal),
+                    rec("rfas-hide-b3-k512", s, 300 + s, rewrite=nominal),
+                    rec("rs-hide-b3-k512", s, 500 - 3 * s, rewrite=nominal)]
+    lines = proof_section(records, REFS)
+    row = next(line for line in lines if line.startswith("| RFAS, hidden from inverse dynamics"))
+    cells = [c.strip() for c in row.split("|")[1:-1]]
+    # (301 - 497, ...) / 10 per seed: -20.0, -19.6, -19.2 -> -19.6
+    assert cells[3].startswith("**-19.6 [")
+    assert cells[4] == "—"  # no TSS hidden in the fixture
+    assert f"`{nominal}`" not in row  # named without its nominal rewrite
