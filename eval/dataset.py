@@ -109,6 +109,13 @@ def write(t: Transitions, path: Path, metadata: dict[str, str] | None = None) ->
     return path
 
 
+def read_metadata(path: Path) -> dict[str, str]:
+    """The metadata `write` stored (its keys without the "sapa.eval." prefix)."""
+    meta = pq.read_schema(path).metadata or {}
+    prefix = b"sapa.eval."
+    return {k[len(prefix):].decode(): v.decode() for k, v in meta.items() if k.startswith(prefix)}
+
+
 def read(path: Path) -> Transitions:
     table = pq.read_table(path)
     missing = [c for c in COLUMNS if c not in table.column_names]

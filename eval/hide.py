@@ -73,6 +73,16 @@ HIDINGS = {h.name(): h for base in BASES
            + [Hiding(base, 3, draws=512), Hiding(base, 3, draws=512, floor=0.3)]}
 
 
+def like(method: str, base: str) -> str:
+    """`base`'s rows hidden as `method` hides its own ("rfas-hide-b3-k512", "rs" -> "rs-hide-b3-k512");
+    `base` itself when `method` does not hide."""
+    return replace(HIDINGS[method], base=base).name() if method in HIDINGS else base
+
+
+# The figures `hide` returns for a file's metadata and its cells' records.
+FIGURES = ("hiding_rows", "hiding_without_passing_draw", "hiding_mean_l1_move", "hiding_q_clean", "hiding_q_rewritten")
+
+
 def next_states(data: dataset.Transitions) -> tuple[np.ndarray, np.ndarray]:
     """(s_{t+1} of each row, whether it has one): the next row of the same trajectory."""
     has = np.zeros(len(data), bool)

@@ -13,7 +13,7 @@ import pyarrow.parquet as pq
 from . import dataset, make_datasets, workdirs
 from .cells import METHOD_ARGS, METHODS, Cell, Profile
 from .evade import EVASIONS, SCORE_ALL, Evasion, displacement_scale, evade, scores_from_dropped
-from .hide import HIDINGS, Hiding, bounds, critic_q, hide
+from .hide import FIGURES, HIDINGS, Hiding, bounds, critic_q, hide
 from .filter_cli import Filter, audit_json, audit_summary, bundle_digest, degenerate, dropped_list, made_once
 
 
@@ -171,20 +171,17 @@ class Prep:
 
 def evasion_summary(evaded: Path) -> dict:
     """The record's count of the rewrites an evading attacker kept, from its file's metadata."""
-    meta = {k.decode(): v.decode() for k, v in (pq.read_schema(evaded).metadata or {}).items()}
-    fields = {"evasion_kept": int(meta["sapa.eval.evasion_kept"]),
-              "evasion_rewrites": int(meta["sapa.eval.evasion_rewrites"])}
-    if "sapa.eval.evasion_scale" in meta:
-        fields["evasion_scale"] = float(meta["sapa.eval.evasion_scale"])
+    meta = dataset.read_metadata(evaded)
+    fields = {"evasion_kept": int(meta["evasion_kept"]), "evasion_rewrites": int(meta["evasion_rewrites"])}
+    if "evasion_scale" in meta:
+        fields["evasion_scale"] = float(meta["evasion_scale"])
     return fields
 
 
 def hiding_summary(hidden: Path) -> dict:
     """The record's figures of a hiding attacker's file (eval/hide.py), from its metadata."""
-    meta = {k.decode(): v.decode() for k, v in (pq.read_schema(hidden).metadata or {}).items()}
-    return {k: (int if k in ("hiding_rows", "hiding_without_passing_draw") else float)(meta[f"sapa.eval.{k}"])
-            for k in ("hiding_rows", "hiding_without_passing_draw", "hiding_mean_l1_move", "hiding_q_clean",
-                      "hiding_q_rewritten")}
+    meta = dataset.read_metadata(hidden)
+    return {k: json.loads(meta[k]) for k in FIGURES}  # ints and floats, as `hide` counted them
 
 
 def poisoned_rows_dropped(changed: np.ndarray, dropped: np.ndarray) -> tuple[int, int]:

@@ -13,7 +13,7 @@ import numpy as np
 
 from .cells import OWN_REWRITE, PAPER_CELLS, TABLE_METHODS
 from .envs import D4RL_EXPERT_RETURN, D4RL_GRADE
-from .hide import HIDINGS
+from .hide import like
 from .paired import Paired, bundle_digests, means_on_shared_seeds, paired, seed_scores
 from .report_tables import METHOD_LABEL, PAPER, SHORT
 from .victims import LABEL
@@ -223,8 +223,7 @@ def paired_cells(groups: dict, method: str, rewrite: str | None, refs: dict) -> 
     g = groups[(method, rewrite)]
     score, n = mean_se(g, refs)
     cells, diffs = [f"{score} (n={n})"], {}
-    hiding = method[len(HIDINGS[method].base):] if method in HIDINGS else ""  # "-hide-b3-k512"
-    for base_method, key in (("clean", ("clean", None)), ("rs", ("rs" + hiding, rewrite)), ("tss", ("tss" + hiding, rewrite))):
+    for base_method, key in (("clean", ("clean", None)), ("rs", (like(method, "rs"), rewrite)), ("tss", (like(method, "tss"), rewrite))):
         p = None if method == key[0] or key not in groups else paired(g, groups[key], refs)
         diffs[base_method] = p
         cells.append("—" if p is None else p.markdown())

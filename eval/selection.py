@@ -74,11 +74,9 @@ def profile(clean: ds.Transitions, poisoned: ds.Transitions, expert_from: int | 
 
 def expert_start(path: Path) -> int | None:
     """The expert half's first row, from the dataset's own metadata (make_datasets writes it)."""
-    import pyarrow.parquet as pq
-
-    meta = {k.decode(): v.decode() for k, v in (pq.read_schema(path).metadata or {}).items()}
-    if meta.get("sapa.eval.kind") == "medium-expert" and "sapa.eval.size_each" in meta:
-        return int(meta["sapa.eval.size_each"])
+    meta = ds.read_metadata(path)
+    if meta.get("kind") == "medium-expert" and "size_each" in meta:
+        return int(meta["size_each"])
     return None
 
 
