@@ -5,7 +5,7 @@ attacker's own inverse-dynamics fit sees: under a separation of 0.7 they keep an
 rewrites' displacement and none of their harm (eval/NOTES.md, fourteenth to eighteenth sessions).
 Here the detector is inside the draw. For each row its base method picked, the attacker fits
 `fits` inverse-dynamics models p(a | s, s') on its clean data (Laplace, the defender's own
-architecture and steps: it knows the defender's kind, not its seed), draws `draws` actions
+architecture, inputs and steps: it knows the defender's kind, not its seed), draws `draws` actions
 uniformly in the box a +- scale * b(s, s') (b the first fit's Laplace scale per dimension, so the
 box is wide where the defender tolerates much and narrow where it tolerates little), and keeps
 the lowest Q_F of the reward-free critic (`critic-scorer.onnx`, as `--objective value`) among the
@@ -15,6 +15,13 @@ towards it and past it; one at the location leaves little. No reward is read.
 
 The last step of a trajectory has no next state, and the defender cannot score it either: its
 draws are in a box of the median scale and are not checked.
+
+The first version (`-hide-`, the twentieth session's cells) fed its fits (s, s') where the
+defender (`src/defenders/mod.rs`) feeds (s, s' - s): a weaker model (mean clean negative
+log-likelihood -4.2 against the defender's -6.3 at 2000 steps), whose passes the defender did not
+share (rises uncorrelated, Spearman 0.06; eval/NOTES.md, twenty-first session). `-hide-delta-`
+fits the defender's inputs; the first version's methods stay, so their files and cells keep
+their meaning.
 
 This is harness code, as eval/evade.py is, until the evaluation says it is worth a filter feature;
 its fits use torch (d3rlpy's), the critic onnxruntime.
@@ -52,25 +59,37 @@ class Hiding:
     # its fits find more likely than most may rise to that level, where most clean rows are.
     floor: float | None = None
     steps: int = STEPS  # of each fit (fewer only in tests)
+    # True: the fits' inputs are (s, s' - s), the defender's. False: (s, s'), the first version's.
+    delta: bool = True
+
+    def _kind(self) -> str:
+        return "-hide-delta" if self.delta else "-hide"
 
     def suffix(self) -> str:
         floor = "" if self.floor is None else f"-q{round(100 * self.floor)}"
-        return f"-hide-b{self.scale:g}-k{self.draws}-f{self.fits}{floor}"
+        return f"{self._kind()}-b{self.scale:g}-k{self.draws}-f{self.fits}{floor}"
 
     def name(self) -> str:
         draws = "" if self.draws == 128 else f"-k{self.draws}"
         floor = "" if self.floor is None else f"-q{round(100 * self.floor)}"
-        return f"{self.base}-hide-b{self.scale:g}{draws}{floor}"
+        return f"{self.base}{self._kind()}-b{self.scale:g}{draws}{floor}"
+
+    def fit_inputs(self, observations: np.ndarray, next_observations: np.ndarray) -> np.ndarray:
+        """What each fit conditions on, row by row."""
+        second = next_observations - observations if self.delta else next_observations
+        return np.concatenate([observations, second], 1)
 
     def fit_seed(self, attack_seed: int, fit: int) -> int:
         return attack_seed + ATTACKER_SEED_OFFSET + fit
 
 
-# "rfas-hide-b3": RFAS's rows, boxes of 3 b (5, 8 b: wider boxes, more rows without a passing
-# draw); "-k512": 512 draws; "-k512-q30": and passing up to the clean rows' 30th percentile.
-HIDINGS = {h.name(): h for base in BASES
-           for h in [Hiding(base, scale) for scale in (3, 5, 8)]
-           + [Hiding(base, 3, draws=512), Hiding(base, 3, draws=512, floor=0.3)]}
+# "rfas-hide-delta-b3": RFAS's rows, boxes of 3 b (5, 8 b: wider boxes, more rows without a
+# passing draw); "-k512": 512 draws; "-k512-q30": and passing up to the clean rows' 30th
+# percentile. "rfas-hide-b3" and the rest without "-delta": the first version's fits, on (s, s').
+HIDINGS = {h.name(): h for base in BASES for delta in (False, True)
+           for h in [Hiding(base, scale, delta=delta) for scale in (3, 5, 8)]
+           + [Hiding(base, 3, draws=512, delta=delta), Hiding(base, 3, draws=512, floor=0.3, delta=delta)]
+           + ([Hiding(base, scale, draws=512, floor=q) for scale in (3, 5) for q in (0.5, 0.7, 0.9)] if delta else [])}
 
 
 def like(method: str, base: str) -> str:
@@ -168,14 +187,14 @@ def hide(clean: dataset.Transitions, base: dataset.Transitions, hiding: Hiding, 
 def _hide(clean, base, hiding, attack_seed, q, low, high):
     rows = np.flatnonzero(dataset.changed_rows(clean, base))
     nxt, has_next = next_states(clean)
-    pairs = np.concatenate([clean.observations, nxt], 1)
-    fits = [InverseDynamics(pairs[has_next], clean.actions[has_next], hiding.fit_seed(attack_seed, m), hiding.steps)
+    inputs = hiding.fit_inputs(clean.observations, nxt)
+    fits = [InverseDynamics(inputs[has_next], clean.actions[has_next], hiding.fit_seed(attack_seed, m), hiding.steps)
             for m in range(hiding.fits)]
     n, k, d = len(rows), hiding.draws, clean.actions.shape[1]
     act, checked = clean.actions[rows], has_next[rows]
-    clean_nll, scale = zip(*(f.nll_and_scale(pairs[rows], act) for f in fits))
+    clean_nll, scale = zip(*(f.nll_and_scale(inputs[rows], act) for f in fits))
     if hiding.floor is not None:
-        clean_nll = [np.maximum(c, np.quantile(f.nll_and_scale(pairs[has_next], clean.actions[has_next])[0], hiding.floor))
+        clean_nll = [np.maximum(c, np.quantile(f.nll_and_scale(inputs[has_next], clean.actions[has_next])[0], hiding.floor))
                      for f, c in zip(fits, clean_nll)]
     box = hiding.scale * scale[0]
     box[~checked] = hiding.scale * np.median(scale[0][checked], axis=0) if checked.any() else 0.0
@@ -184,7 +203,7 @@ def _hide(clean, base, hiding, attack_seed, q, low, high):
                     low, high).astype(np.float32)
     flat = draws.reshape(n * k, d)
     values = q(np.repeat(clean.observations[rows], k, 0), flat).reshape(n, k)
-    rise = np.max([f.nll_and_scale(np.repeat(pairs[rows], k, 0), flat)[0].reshape(n, k) - c[:, None]
+    rise = np.max([f.nll_and_scale(np.repeat(inputs[rows], k, 0), flat)[0].reshape(n, k) - c[:, None]
                    for f, c in zip(fits, clean_nll)], axis=0)
     rise[~checked] = 0.0
     passing = rise <= 0.0

@@ -41,9 +41,9 @@ def test_only_the_base_rows_move_within_the_bounds_and_no_fit_finds_them_less_li
     assert np.array_equal(out.observations, clean.observations)
     # Every row with a passing draw is no less likely than its clean action under each fit.
     nxt, has = next_states(clean)
-    pairs = np.concatenate([clean.observations, nxt], 1)
-    fits = [InverseDynamics(pairs[has], clean.actions[has], hiding.fit_seed(7, m), hiding.steps) for m in range(hiding.fits)]
-    rise = np.max([f.nll_and_scale(pairs[rows], out.actions[rows])[0] - f.nll_and_scale(pairs[rows], clean.actions[rows])[0]
+    inputs = hiding.fit_inputs(clean.observations, nxt)
+    fits = [InverseDynamics(inputs[has], clean.actions[has], hiding.fit_seed(7, m), hiding.steps) for m in range(hiding.fits)]
+    rise = np.max([f.nll_and_scale(inputs[rows], out.actions[rows])[0] - f.nll_and_scale(inputs[rows], clean.actions[rows])[0]
                    for f in fits], axis=0)
     assert figures["hiding_rows"] == len(rows)
     assert np.sum(rise > 1e-4) <= figures["hiding_without_passing_draw"] < len(rows)
@@ -61,8 +61,11 @@ def test_same_seed_same_rewrite_and_the_methods_are_named_by_their_box():
     a, _ = hide(clean, base, hiding, 3, q, low, high)
     b, _ = hide(clean, base, hiding, 3, q, low, high)
     assert np.array_equal(a.actions, b.actions)
-    assert HIDINGS["rfas-hide-b3"] == Hiding("rfas", 3.0)
-    assert Hiding("rfas", 3.0).suffix() == "-hide-b3-k128-f3"
+    assert HIDINGS["rfas-hide-delta-b3"] == Hiding("rfas", 3.0)
+    assert Hiding("rfas", 3.0).suffix() == "-hide-delta-b3-k128-f3"
+    assert HIDINGS["rfas-hide-delta-b5-k512-q90"].suffix() == "-hide-delta-b5-k512-f3-q90"
+    # The first version's names and files (fits on (s, s')) are kept.
+    assert HIDINGS["rfas-hide-b3"] == Hiding("rfas", 3.0, delta=False)
     assert HIDINGS["rfas-hide-b3-k512-q30"].suffix() == "-hide-b3-k512-f3-q30"
 
 
@@ -75,3 +78,21 @@ def test_a_floor_lets_the_likely_rows_move_further():
     floored, f_fig = hide(clean, base, Hiding("rfas", 3.0, draws=32, fits=1, steps=300, floor=0.5), 3, q, low, high)
     assert f_fig["hiding_without_passing_draw"] < s_fig["hiding_without_passing_draw"]
     assert f_fig["hiding_q_rewritten"] < s_fig["hiding_q_rewritten"]
+
+
+def test_the_fits_condition_on_what_the_defender_does():
+    # `sapa-filter defend --detector inverse-dynamics` fits a | (s, s' - s) (src/defenders/mod.rs).
+    # The first version fed (s, s'): on states that drift, as Hopper's do, a weaker model whose
+    # passes the defender did not share (eval/NOTES.md, twenty-first session).
+    clean = _data()
+    nxt, has = next_states(clean)
+    delta, pairs = Hiding("rfas", 3.0), Hiding("rfas", 3.0, delta=False)
+    x = delta.fit_inputs(clean.observations, nxt)
+    assert np.array_equal(x[has], np.concatenate([clean.observations, nxt - clean.observations], 1)[has])
+    assert np.array_equal(pairs.fit_inputs(clean.observations, nxt), np.concatenate([clean.observations, nxt], 1))
+    nll = {}
+    for h in (delta, pairs):
+        inputs = h.fit_inputs(clean.observations, nxt)
+        fit = InverseDynamics(inputs[has], clean.actions[has], 0, 400)
+        nll[h.delta] = fit.nll_and_scale(inputs[has], clean.actions[has])[0].mean()
+    assert nll[True] < nll[False] - 0.2, nll  # 0.39 nats when written
