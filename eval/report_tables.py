@@ -23,7 +23,8 @@ METHOD_LABEL |= {name: f"{METHOD_LABEL[ev.base]}, evading {ev.detector} ("
                        + ("" if ev.rounds == 1 else f", {ev.rounds} rounds of {ev.models} fits")
                        + ("" if ev.shrink == 0 else f", visible rewrites shrunk ×{ev.shrink:g} a round") + ")"
                  for name, ev in EVASIONS.items()}
-METHOD_LABEL |= {name: f"{METHOD_LABEL[h.base]}, hidden from inverse dynamics (±{h.scale:g} b, {h.draws} draws, {h.fits} fits"
+METHOD_LABEL |= {name: f"{METHOD_LABEL[h.base]}, hidden from inverse dynamics ("
+                       + ("" if h.delta else "first version, fits on (s, s'), ") + f"±{h.scale:g} b, {h.draws} draws, {h.fits} fits"
                        + ("" if h.floor is None else f", up to the clean rows' {100 * h.floor:.0f}th percentile") + ")"
                  for name, h in HIDINGS.items()}
 
