@@ -62,17 +62,18 @@ class Hiding:
     # True: the fits' inputs are (s, s' - s), the defender's. False: (s, s'), the first version's.
     delta: bool = True
 
-    def _kind(self) -> str:
-        return "-hide-delta" if self.delta else "-hide"
+    def _tags(self) -> tuple[str, str]:
+        """(kind, floor): "-hide-delta" or "-hide", and "-q30" or ""."""
+        return "-hide-delta" if self.delta else "-hide", "" if self.floor is None else f"-q{round(100 * self.floor)}"
 
     def suffix(self) -> str:
-        floor = "" if self.floor is None else f"-q{round(100 * self.floor)}"
-        return f"{self._kind()}-b{self.scale:g}-k{self.draws}-f{self.fits}{floor}"
+        kind, floor = self._tags()
+        return f"{kind}-b{self.scale:g}-k{self.draws}-f{self.fits}{floor}"
 
     def name(self) -> str:
+        kind, floor = self._tags()
         draws = "" if self.draws == 128 else f"-k{self.draws}"
-        floor = "" if self.floor is None else f"-q{round(100 * self.floor)}"
-        return f"{self.base}{self._kind()}-b{self.scale:g}{draws}{floor}"
+        return f"{self.base}{kind}-b{self.scale:g}{draws}{floor}"
 
     def fit_inputs(self, observations: np.ndarray, next_observations: np.ndarray) -> np.ndarray:
         """What each fit conditions on, row by row."""
@@ -86,10 +87,11 @@ class Hiding:
 # "rfas-hide-delta-b3": RFAS's rows, boxes of 3 b (5, 8 b: wider boxes, more rows without a
 # passing draw); "-k512": 512 draws; "-k512-q30": and passing up to the clean rows' 30th
 # percentile. "rfas-hide-b3" and the rest without "-delta": the first version's fits, on (s, s').
-HIDINGS = {h.name(): h for base in BASES for delta in (False, True)
-           for h in [Hiding(base, scale, delta=delta) for scale in (3, 5, 8)]
-           + [Hiding(base, 3, draws=512, delta=delta), Hiding(base, 3, draws=512, floor=0.3, delta=delta)]
-           + ([Hiding(base, scale, draws=512, floor=q) for scale in (3, 5) for q in (0.5, 0.7, 0.9)] if delta else [])}
+# The floors q50-q90 came with the corrected fits, whose narrower boxes leave fewer passing draws.
+_BOTH = [dict(scale=s) for s in (3, 5, 8)] + [dict(scale=3, draws=512), dict(scale=3, draws=512, floor=0.3)]
+_DELTA_ONLY = [dict(scale=s, draws=512, floor=q) for s in (3, 5) for q in (0.5, 0.7, 0.9)]
+HIDINGS = {h.name(): h for base in BASES
+           for h in [Hiding(base, delta=False, **k) for k in _BOTH] + [Hiding(base, **k) for k in _BOTH + _DELTA_ONLY]}
 
 
 def like(method: str, base: str) -> str:
