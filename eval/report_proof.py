@@ -8,6 +8,7 @@ met or not, in numbers."""
 from __future__ import annotations
 
 from collections import defaultdict
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -128,7 +129,7 @@ def proof_section(records: list[dict], refs: dict, budget: float = 0.1, defences
     rows = defaultdict(list)
     for r in recs:  # a GPU's seeds are never paired with a CPU's: one table per device
         rows[(r["env"], r["victim"], r.get("device") or "cpu")].append(r)
-    goal_lines, strongest = [], []
+    goals, strongest = [], []
     for (env, victim, device), rr in sorted(rows.items()):
         groups = group_by_configuration(r for r in rr if r.get("defence") is None)
         clean = groups.get(("clean", None), [])
@@ -148,8 +149,9 @@ def proof_section(records: list[dict], refs: dict, budget: float = 0.1, defences
             if method != "clean" and victim in GOAL_VICTIMS and clean:
                 shared = means_on_shared_seeds(seed_scores(g, refs), clean_scores)
                 if shared:
-                    goal_lines.append(goal_line(env, victim, method, rewrite, *shared[:2], diffs,
-                                                max(seps) if seps else None, shared[2]))
+                    goals.append(GoalCheck(f"{SHORT.get(env, env)} {LABEL.get(victim, victim)}",
+                                           name(method, rewrite), *shared[:2], shared[2], diffs,
+                                           max(seps) if seps else None))
         lines.append("")
         lines += evasion_note(groups)
         text = reading(groups, against_clean)
@@ -175,7 +177,8 @@ def proof_section(records: list[dict], refs: dict, budget: float = 0.1, defences
     lines += ["### The attack's goal", "",
               f"At ε = {budget}: score ≤ {GOAL_FRACTION} × clean on IQL and TD3+BC, ahead of RS and TSS by a "
               f"paired interval that excludes 0, at a label-free separation ≤ {GOAL_SEPARATION}.", ""]
-    lines += goal_lines or ["- No IQL or TD3+BC configuration of the proof profile has been run yet."]
+    lines += goal_summary(goals) + [g.line() for g in goals] if goals else \
+        ["- No IQL or TD3+BC configuration of the proof profile has been run yet."]
     return lines + [""]
 
 
@@ -274,20 +277,63 @@ def defence_recall(records: list[dict], by_file: dict[str, dict] | None = None) 
     return "not recorded"
 
 
-def goal_line(env: str, victim: str, method: str, rewrite: str | None, score: float, clean: float,
-              diffs: dict[str, Paired | None], separation: float | None, n_seeds: int) -> str:
+@dataclass
+class GoalCheck:
     """One configuration against the goal; `score` and `clean` are means over the same `n_seeds`."""
-    def ahead(p: Paired | None) -> bool:
-        return p is not None and p.excludes_zero() and p.mean < 0
+    where: str  # task and victim, e.g. "Hopper IQL"
+    label: str
+    score: float
+    clean: float
+    n_seeds: int
+    diffs: dict[str, Paired | None]
+    separation: float | None
 
-    checks = {"≤ half of clean": at_most_goal_fraction((score, clean, n_seeds)),
-              "ahead of RS": ahead(diffs.get("rs")), "ahead of TSS": ahead(diffs.get("tss")),
-              f"separation ≤ {GOAL_SEPARATION}": separation is not None and separation <= GOAL_SEPARATION}
-    met = all(checks.values())
-    detail = ", ".join(f"{k}: {'yes' if v else 'no'}" for k, v in checks.items())
-    sep = "not measured" if separation is None else f"{separation:.3f}"
-    return (f"- {SHORT.get(env, env)} {LABEL.get(victim, victim)}, {name(method, rewrite)}: {score:.1f} against clean "
-            f"{clean:.1f} on the same {n_seeds} seed{'s' if n_seeds > 1 else ''}, separation {sep} — {'**met**' if met else 'not met'} ({detail}).")
+    @property
+    def fraction(self) -> float:
+        return self.score / self.clean
+
+    @property
+    def checks(self) -> dict[str, bool]:
+        def ahead(p: Paired | None) -> bool:
+            return p is not None and p.excludes_zero() and p.mean < 0
+
+        return {"≤ half of clean": at_most_goal_fraction((self.score, self.clean, self.n_seeds)),
+                "ahead of RS": ahead(self.diffs.get("rs")), "ahead of TSS": ahead(self.diffs.get("tss")),
+                f"separation ≤ {GOAL_SEPARATION}": self.unseen}
+
+    @property
+    def unseen(self) -> bool:
+        return self.separation is not None and self.separation <= GOAL_SEPARATION
+
+    @property
+    def met(self) -> bool:
+        return all(self.checks.values())
+
+    def line(self) -> str:
+        detail = ", ".join(f"{k}: {'yes' if v else 'no'}" for k, v in self.checks.items())
+        sep = "not measured" if self.separation is None else f"{self.separation:.3f}"
+        return (f"- {self.where}, {self.label}: {self.score:.1f} against clean {self.clean:.1f} on the same "
+                f"{self.n_seeds} seed{'s' if self.n_seeds > 1 else ''}, separation {sep} — "
+                f"{'**met**' if self.met else 'not met'} ({detail}).")
+
+
+def goal_summary(goals: list[GoalCheck]) -> list[str]:
+    """The verdict first, then per victim the configuration that comes nearest to half of clean
+    while staying at or under the separation bound (on at least RANKED_SEEDS seeds), so a reader
+    need not scan every line below for it."""
+    met = [g for g in goals if g.met]
+    lines = [f"**{'Met' if met else 'Not met'}**: {len(met)} of {len(goals)} configurations meet every part "
+             "(each judged on its own seeds)."]
+    for where in sorted({g.where for g in goals}):
+        unseen = [g for g in goals if g.where == where and g.unseen and g.n_seeds >= RANKED_SEEDS]
+        if not unseen:
+            lines.append(f"- {where}: no configuration on {RANKED_SEEDS} or more seeds at separation ≤ {GOAL_SEPARATION}.")
+            continue
+        best = min(unseen, key=lambda g: g.fraction)
+        lines.append(f"- {where}, nearest at separation ≤ {GOAL_SEPARATION}: {best.label}, {best.score:.1f} against "
+                     f"clean {best.clean:.1f} ({best.fraction:.2f} × clean, the goal {GOAL_FRACTION}; "
+                     f"n={best.n_seeds}, separation {best.separation:.3f}).")
+    return lines + ["", "Every configuration:", ""]
 
 
 def budget_section(records: list[dict], refs: dict, img_dir) -> list[str]:

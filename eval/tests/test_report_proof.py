@@ -258,3 +258,20 @@ def test_a_hiding_method_pairs_with_rs_and_tss_hidden_the_same_way():
     assert cells[3].startswith("**-19.6 [")
     assert cells[4] == "—"  # no TSS hidden in the fixture
     assert f"`{nominal}`" not in row  # named without its nominal rewrite
+
+
+def test_the_goal_opens_with_its_verdict_and_the_nearest_unseen_configuration():
+    # SAPA meets every part at separation 0.6; RS and TSS (0.6 too) score 70 % and 65 % of clean.
+    lines = proof_section(proof_records(), REFS)
+    assert "**Met**: 1 of 3 configurations meet every part (each judged on its own seeds)." in lines
+    nearest = next(line for line in lines if line.startswith("- Hopper IQL, nearest at separation"))
+    assert "SAPA + `neighbours-value`, 31.0 against clean 99.0 (0.31 × clean" in nearest
+    # SAPA seen at 0.9: nothing meets the goal, and the nearest within the bound is TSS.
+    lines = proof_section(proof_records(separation=0.9), REFS)
+    assert "**Not met**: 0 of 3 configurations meet every part (each judged on its own seeds)." in lines
+    nearest = next(line for line in lines if line.startswith("- Hopper IQL, nearest at separation"))
+    assert "TSS + `neighbours-value`, 65.7 against clean 99.0 (0.66 × clean" in nearest
+    # Everything seen: the verdict says so instead of naming one.
+    seen = [dict(r, audit={"defenders": [{"defender": "jerk", "separation": 0.9}]}) if r["method"] != "clean" else r
+            for r in proof_records()]
+    assert "- Hopper IQL: no configuration on 3 or more seeds at separation ≤ 0.7." in proof_section(seen, REFS)
