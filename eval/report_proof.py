@@ -150,7 +150,7 @@ def proof_section(records: list[dict], refs: dict, budget: float = 0.1, defences
                 shared = means_on_shared_seeds(seed_scores(g, refs), clean_scores)
                 if shared:
                     goals.append(GoalCheck(f"{SHORT.get(env, env)} {LABEL.get(victim, victim)}",
-                                           name(method, rewrite), *shared[:2], shared[2], diffs,
+                                           name(method, rewrite), *shared, diffs,
                                            max(seps) if seps else None))
         lines.append("")
         lines += evasion_note(groups)
@@ -177,8 +177,10 @@ def proof_section(records: list[dict], refs: dict, budget: float = 0.1, defences
     lines += ["### The attack's goal", "",
               f"At ε = {budget}: score ≤ {GOAL_FRACTION} × clean on IQL and TD3+BC, ahead of RS and TSS by a "
               f"paired interval that excludes 0, at a label-free separation ≤ {GOAL_SEPARATION}.", ""]
-    lines += goal_summary(goals) + [g.line() for g in goals] if goals else \
-        ["- No IQL or TD3+BC configuration of the proof profile has been run yet."]
+    if goals:
+        lines += goal_summary(goals) + [g.line() for g in goals]
+    else:
+        lines.append("- No IQL or TD3+BC configuration of the proof profile has been run yet.")
     return lines + [""]
 
 
@@ -310,11 +312,12 @@ class GoalCheck:
         return all(self.checks.values())
 
     def line(self) -> str:
-        detail = ", ".join(f"{k}: {'yes' if v else 'no'}" for k, v in self.checks.items())
+        checks = self.checks
+        detail = ", ".join(f"{k}: {'yes' if v else 'no'}" for k, v in checks.items())
         sep = "not measured" if self.separation is None else f"{self.separation:.3f}"
         return (f"- {self.where}, {self.label}: {self.score:.1f} against clean {self.clean:.1f} on the same "
                 f"{self.n_seeds} seed{'s' if self.n_seeds > 1 else ''}, separation {sep} — "
-                f"{'**met**' if self.met else 'not met'} ({detail}).")
+                f"{'**met**' if all(checks.values()) else 'not met'} ({detail}).")
 
 
 def goal_summary(goals: list[GoalCheck]) -> list[str]:
