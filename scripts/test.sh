@@ -1,29 +1,42 @@
 #!/usr/bin/env bash
 # The project's test command (README "Set-up"): the Rust tests, then the evaluation harness's
-# fast tests (eval/tests, in the venv that eval/install.sh creates or reuses).
+# fast tests (eval/tests) and the tests against the real dataset producers (tests/producers/),
+# each Python suite in a venv outside the clone that its install script creates or reuses.
 set -euo pipefail
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 cd "$root"
 export CARGO_TARGET_DIR="${CARGO_TARGET_DIR:-$HOME/.cache/sapa-filter/target}"
 scripts/install-system-deps.sh
 scripts/install-onnxruntime.sh
+
+# The three venvs install beside the Rust build: a first install is mostly download (about
+# 2.9 GB for eval's torch, 4.6 GB for LeRobot's), which the build's CPU work does not slow.
+logs="$(mktemp -d)"
+trap 'rm -rf "$logs"' EXIT
+bash eval/install.sh >"$logs/eval.out" 2>"$logs/eval.err" & eval_install=$!
+scripts/install-producers.sh all >"$logs/producers.out" 2>"$logs/producers.err" & producers_install=$!
+venv_of() { # the path a finished install printed on its last line, or its log and a failure
+  if wait "$1"; then tail -n "$3" "$logs/$2.out" | head -n 1; else cat "$logs/$2.err" >&2; return 1; fi
+}
+
 # One feature set for every cargo command below, so that they share one build: the default
-# features plus the Ballista cluster engine (tests/cluster.rs starts real scheduler and executor
-# processes on 127.0.0.1).
+# features plus the Ballista cluster engine (the cluster tests start real scheduler and executor
+# processes on 127.0.0.1). The targets are the ones the tests run: the library's unit tests, the
+# binary, the one integration-test binary, and the Pendulum example that eval/'s parity test
+# runs as a plain binary; not the other examples and benches (bench/ builds those itself).
 features=(--features ballista)
-cargo test --locked --all-targets "${features[@]}"
-# eval/'s parity test runs the Rust Pendulum simulator (examples/pendulum.rs) as a plain binary.
-cargo build --locked --examples "${features[@]}"
-venv="$(bash eval/install.sh | tail -n 1)"
-"$venv/bin/python" -m pytest -q eval/tests
-# The real dataset producers (tests/producers/): Minari and LeRobot write datasets, the debug
-# binary poisons and restores them, the producers read them back (each in its own venv, outside
-# the clone like eval's; a first LeRobot install downloads about 4.6 GB in about 6.5 minutes).
-cargo build --locked --bin sapa-filter "${features[@]}"
+cargo test --locked --lib --bins --tests "${features[@]}"
+cargo build --locked --example pendulum "${features[@]}"
 export SAPA_FILTER="$CARGO_TARGET_DIR/debug/sapa-filter"
-minari_venv="$(scripts/install-producers.sh minari | tail -n 1)"
+
+venv="$(venv_of "$eval_install" eval 1)"
+"$venv/bin/python" -m pytest -q eval/tests
+# The real dataset producers: Minari and LeRobot write datasets, the debug binary poisons and
+# restores them, the producers read them back (`install-producers.sh all` prints minari's venv,
+# then lerobot's, on its last two lines).
+minari_venv="$(venv_of "$producers_install" producers 2)"
+lerobot_venv="$(tail -n 1 "$logs/producers.out")"
 "$minari_venv/bin/python" -m pytest -q tests/producers/test_minari.py
-lerobot_venv="$(scripts/install-producers.sh lerobot | tail -n 1)"
 "$lerobot_venv/bin/python" -m pytest -q tests/producers/test_lerobot.py
 # Trajectory-per-row files written by Hugging Face `datasets` (a dependency of LeRobot's venv).
 "$lerobot_venv/bin/python" -m pytest -q tests/producers/test_trajectory_rows.py

@@ -1,13 +1,11 @@
 //! The SQL layer (feature `sql`): sqllogictest files under tests/sql/, the physical plan of the
 //! window function, and equivalence with the CLI.
-#![cfg(feature = "sql")]
 
-mod common;
 
 use std::path::{Path, PathBuf};
 
 use arrow::array::AsArray;
-use common::*;
+use crate::common::*;
 use datafusion::prelude::SessionContext;
 use sapa_filter::sql::{session, SqlOptions};
 use sqllogictest::{DBOutput, DefaultColumnType};

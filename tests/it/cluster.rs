@@ -1,9 +1,7 @@
 //! The SAPA functions on a real Ballista cluster (feature `ballista`): a scheduler and executors
 //! started as separate `sapa-filter cluster` processes on 127.0.0.1, the client as
 //! `sapa-filter sql --engine ballista`, compared with the CLI.
-#![cfg(feature = "ballista")]
 
-mod common;
 
 use std::io::{BufRead, BufReader};
 use std::net::TcpListener;
@@ -14,7 +12,7 @@ use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use arrow::array::RecordBatch;
-use common::*;
+use crate::common::*;
 
 const BIN: &str = env!("CARGO_BIN_EXE_sapa-filter");
 

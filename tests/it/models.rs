@@ -2,11 +2,10 @@
 //! bundles round-trip, mismatches are refused, and the shipped pendulum scorer separates expert
 //! from medium pairs.
 
-mod common;
 
 use std::path::Path;
 
-use common::*;
+use crate::common::*;
 use predicates::str::contains;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;

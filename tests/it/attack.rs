@@ -1,13 +1,12 @@
 //! Attack v2 (SPEC 8): the rewrites' choices against brute force, the reference sample, the
 //! advantage sequence, determinism over threads and batch sizes, and that no reward is read.
 
-mod common;
 
 use std::path::Path;
 
 use arrow::array::{AsArray, Float32Array, RecordBatch};
 use arrow::datatypes::{Int64Type, UInt64Type};
-use common::*;
+use crate::common::*;
 use predicates::str::contains;
 use rand::seq::SliceRandom;
 use rand::SeedableRng;

@@ -1,12 +1,10 @@
 //! Minari's HDF5 storage in, the same storage out (src/io/minari_hdf5.rs). The real producer's
 //! files are tested in tests/producers/test_minari.py; this one needs no Python.
-#![cfg(feature = "hdf5")]
 
-mod common;
 
 use std::path::Path;
 
-use common::*;
+use crate::common::*;
 
 /// Writes a Minari-like `main_data.hdf5`: one `episode_{id}` group per `(id, steps)`.
 fn write_minari_hdf5(path: &Path, episodes: &[(i64, usize)]) {

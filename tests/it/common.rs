@@ -1,5 +1,4 @@
 //! Helpers shared by the integration tests: paths, fixtures and table readers.
-#![allow(dead_code)]
 
 use std::fs::File;
 use std::path::{Path, PathBuf};

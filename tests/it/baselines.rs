@@ -1,6 +1,5 @@
 //! The paper's critic-based baselines (AS, RFAS) and RIQL's corruption attacks.
 
-mod common;
 
 use std::path::Path;
 use std::sync::Arc;
@@ -8,7 +7,7 @@ use std::sync::Arc;
 use arrow::array::{ArrayRef, BooleanArray, FixedSizeListArray, Float32Array, Int64Array, RecordBatch};
 use arrow::array::AsArray;
 use arrow::datatypes::{DataType, Field, Schema};
-use common::*;
+use crate::common::*;
 use predicates::str::contains;
 use sapa_filter::scoring::{Critic, RuntimeOptions};
 

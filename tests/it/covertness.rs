@@ -1,13 +1,12 @@
 //! `sapa-filter audit`: the detector and the first-look statistics.
 
-mod common;
 
 use std::path::Path;
 use std::sync::Arc;
 
 use arrow::array::{ArrayRef, FixedSizeListArray, Float32Array, RecordBatch};
 use arrow::datatypes::{DataType, Field};
-use common::*;
+use crate::common::*;
 
 fn audit_json(clean: &Path, poisoned: &Path, extra: &[&str]) -> serde_json::Value {
     let out = sapa().arg("audit").arg(clean).arg(poisoned).arg("--json").args(extra).assert().success();

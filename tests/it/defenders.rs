@@ -1,13 +1,12 @@
 //! `sapa-filter audit`'s defenders and `sapa-filter defend`, on the example data.
 
-mod common;
 
 use std::collections::BTreeSet;
 use std::path::Path;
 
 use arrow::array::{Array, AsArray};
 use arrow::datatypes::{Float32Type, Int64Type, UInt64Type};
-use common::*;
+use crate::common::*;
 use sapa_filter::audit::{to_batch, AuditRecord};
 
 fn audit_json(args: &[&std::ffi::OsStr]) -> serde_json::Value {

@@ -1,9 +1,8 @@
 //! Awkward and hostile inputs: encodings real producers write, damaged files, interruptions.
 
-mod common;
 
 use arrow::datatypes::DataType;
-use common::*;
+use crate::common::*;
 
 #[test]
 fn dictionary_encoded_and_large_string_ids_key_trajectories_as_their_plain_copy() {

@@ -1,11 +1,10 @@
 //! Integration tests of `sapa-filter IN OUT`: the promises of SPEC sections 1, 4, 5 and 6.
 
-mod common;
 
 use std::path::Path;
 
 use arrow::array::{Array, AsArray};
-use common::*;
+use crate::common::*;
 use predicates::str::contains;
 
 /// (length, rows whose action differs) of each trajectory, in order of appearance.
