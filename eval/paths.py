@@ -71,6 +71,16 @@ def checkpoint_dir(env_id: str) -> Path:
     return _cache_subdir("checkpoints", env_id)
 
 
+def expert_dir(env_id: str) -> Path:
+    """The experts' committed state (resume checkpoints, evaluation history, actor snapshots):
+    eval/experts/ENV in the repository, so that a run survives a new machine; $SAPA_EXPERT_DIR
+    replaces eval/experts (tests)."""
+    env = os.environ.get("SAPA_EXPERT_DIR")
+    d = (Path(env) if env else EVAL_DIR / "experts") / env_id
+    d.mkdir(parents=True, exist_ok=True)
+    return d
+
+
 def work_dir() -> Path:
     """Poisoned datasets, model bundles and victim logs of the attack matrix."""
     return _cache_subdir("work")

@@ -3,16 +3,24 @@
   python -m eval.train_expert --env Hopper-v5 --steps 1000000          # train / resume
   python -m eval.train_expert --env Hopper-v5 --export                 # pick + export + measure
 
-Training saves a checkpoint (policy + optimiser state) every --checkpoint-every steps into
-$SAPA_EVAL_DATA/checkpoints/ENV/ALGO-sSEED/ (default ~/.cache/sapa-filter/eval-data/...), with the
-replay buffer of the latest checkpoint beside it, and evaluates each checkpoint (deterministic,
---eval-episodes episodes) into progress.jsonl. A killed run resumes from its latest checkpoint
-(the episode in progress at the kill is dropped; everything else continues as it was).
+Two kinds of state, because a machine's cache rarely survives to the next session:
+- In the repository, eval/experts/ENV/ALGO-sSEED/ (commit it as it grows): `resume.zip`, what a
+  run needs to go on (actor, critics and their targets, the optimisers, the entropy coefficient,
+  the step count; not the replay buffer), replaced every --commit-every steps and when the run is
+  stopped by SIGTERM or SIGINT; `progress.jsonl`, the evaluation history; `actors/step_N.pt`, the
+  actor at every evaluated step, from which --export picks the medium policy.
+- In the cache, $SAPA_EVAL_DATA/checkpoints/ENV/ALGO-sSEED/ (default ~/.cache/sapa-filter/...):
+  a checkpoint every --checkpoint-every steps with the replay buffer of the latest beside it.
 
---export follows D4RL's recipe: the expert is the final checkpoint (or --expert-step N), the
-"medium" policy the earlier checkpoint whose evaluated return is nearest one third of the way from
-the random policy's return to the expert's. Both go to eval/policies/ENV-{expert,medium}.onnx, and their returns
-(10 episodes, deterministic ONNX policy), with the random policy's, to references.json.
+A run resumes from the newer of the two. From the cache it goes on as it was (the episode in
+progress at the kill is dropped). From the repository the replay buffer is empty, so the run
+first refills it with --refill steps of the current (stochastic) policy, without learning, and
+then learns again; the refill steps count as environment steps.
+
+--export follows D4RL's recipe: the expert is the final evaluated step (or --expert-step N), the
+"medium" policy the earlier evaluated step whose return is nearest one third of the way from
+the random policy's return to the expert's. Both go to eval/policies/ENV-{expert,medium}.onnx, and
+their returns (10 episodes, deterministic ONNX policy), with the random policy's, to references.json.
 """
 
 from __future__ import annotations
@@ -26,7 +34,7 @@ from pathlib import Path
 import numpy as np
 
 from .envs import MUJOCO_ENVS, episode_stats, make_env, measure_random, resolve, save_reference
-from .paths import POLICY_DIR, checkpoint_dir
+from .paths import POLICY_DIR, checkpoint_dir, expert_dir
 
 SB3_KW = {  # rl-zoo's MuJoCo settings where they differ from SB3's defaults
     "sac": {"learning_starts": 10_000},
@@ -35,8 +43,16 @@ SB3_KW = {  # rl-zoo's MuJoCo settings where they differ from SB3's defaults
 
 
 def run_dir(env_id: str, algo: str, seed: int) -> Path:
+    """The cache's checkpoints (with the replay buffer)."""
     d = checkpoint_dir(env_id) / f"{algo}-s{seed}"
     d.mkdir(parents=True, exist_ok=True)
+    return d
+
+
+def committed_dir(env_id: str, algo: str, seed: int) -> Path:
+    """The repository's resume checkpoint, evaluation history and actor snapshots."""
+    d = expert_dir(env_id) / f"{algo}-s{seed}"
+    (d / "actors").mkdir(parents=True, exist_ok=True)
     return d
 
 
@@ -45,6 +61,12 @@ def checkpoints(d: Path) -> list[tuple[int, Path]]:
     for p in d.glob("step_*.zip"):
         out.append((int(p.stem.split("_")[1]), p))
     return sorted(out)
+
+
+def committed_step(repo: Path) -> int:
+    """The step of the repository's resume checkpoint, 0 when there is none."""
+    meta = repo / "resume.json"
+    return json.loads(meta.read_text())["step"] if (repo / "resume.zip").exists() and meta.exists() else 0
 
 
 def _algo_class(algo: str):
@@ -60,64 +82,119 @@ def eval_sb3(model, env_id: str, episodes: int, seed: int) -> list[float]:
                            seed=seed, stream=7)
 
 
-def train(env_id: str, algo: str, steps: int, every: int, seed: int, threads: int, eval_episodes: int) -> None:
+def _write_atomically(path: Path, write) -> None:
+    tmp = path.with_name(path.stem + ".tmp" + path.suffix)
+    write(tmp)
+    tmp.replace(path)
+
+
+def load_or_create(env_id: str, algo: str, seed: int, env, refill: int, learning_starts: int | None):
+    """The model to train: resumed from the newer of the cache and the repository, or new.
+
+    Returns (model, refill_until): the step before which the run only collects (a resume from
+    the repository, whose replay buffer is empty), 0 when it learns at once."""
+    cache, repo = run_dir(env_id, algo, seed), committed_dir(env_id, algo, seed)
+    cls = _algo_class(algo)
+    done, in_repo = checkpoints(cache), committed_step(repo)
+    if done and done[-1][0] >= in_repo:
+        step, path = done[-1]
+        model = cls.load(path, env=env, device="cpu")
+        buf = cache / "replay_buffer.pkl"
+        if buf.exists():
+            model.load_replay_buffer(buf)
+        print(f"resuming {env_id} {algo} from the cache at step {step} ({path.name})", flush=True)
+        return model, 0
+    if in_repo:
+        model = cls.load(repo / "resume.zip", env=env, device="cpu")
+        print(f"resuming {env_id} {algo} from the repository at step {in_repo}: refilling the replay "
+              f"buffer with {refill} steps of the current policy before learning", flush=True)
+        return model, model.num_timesteps + refill
+    kw = dict(SB3_KW[algo])
+    if learning_starts is not None:
+        kw["learning_starts"] = learning_starts
+    if algo == "td3":
+        from stable_baselines3.common.noise import NormalActionNoise
+
+        n = env.action_space.shape[0]
+        kw["action_noise"] = NormalActionNoise(np.zeros(n), 0.1 * np.ones(n))
+    model = cls("MlpPolicy", env, seed=seed, device="cpu", verbose=0, **kw)
+    config = {"env": env_id, "algo": algo, "seed": seed, "kwargs": {k: str(v) for k, v in kw.items()}}
+    for d in (cache, repo):
+        (d / "config.json").write_text(json.dumps(config, indent=2) + "\n")
+    return model, 0
+
+
+def train(env_id: str, algo: str, steps: int, every: int, seed: int, threads: int, eval_episodes: int,
+          commit_every: int = 100_000, refill: int = 10_000, learning_starts: int | None = None) -> None:
+    import signal
+
     import torch
     from stable_baselines3.common.callbacks import BaseCallback
 
     torch.set_num_threads(threads)
-    d = run_dir(env_id, algo, seed)
-    cls = _algo_class(algo)
+    cache, repo = run_dir(env_id, algo, seed), committed_dir(env_id, algo, seed)
     env = make_env(env_id)
-    done = checkpoints(d)
-    if done:
-        step, path = done[-1]
-        model = cls.load(path, env=env, device="cpu")
-        buf = d / "replay_buffer.pkl"
-        if buf.exists():
-            model.load_replay_buffer(buf)
-        print(f"resuming {env_id} {algo} from step {step} ({path.name})", flush=True)
-    else:
-        kw = dict(SB3_KW[algo])
-        if algo == "td3":
-            from stable_baselines3.common.noise import NormalActionNoise
-
-            n = env.action_space.shape[0]
-            kw["action_noise"] = NormalActionNoise(np.zeros(n), 0.1 * np.ones(n))
-        model = cls("MlpPolicy", env, seed=seed, device="cpu", verbose=0, **kw)
-        (d / "config.json").write_text(json.dumps({"env": env_id, "algo": algo, "seed": seed,
-                                                   "kwargs": {k: str(v) for k, v in kw.items()}}, indent=2))
+    model, refill_until = load_or_create(env_id, algo, seed, env, refill, learning_starts)
     start, start_step = time.time(), model.num_timesteps
+
+    stop = {"signal": None}
+
+    def on_signal(signum, _frame) -> None:  # the callback ends learn() at the next step
+        stop["signal"] = signum
+
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, on_signal)
 
     class Checkpoint(BaseCallback):
         def _on_step(self) -> bool:
             n = self.model.num_timesteps
+            if refilling["on"]:  # nothing to save yet: the buffer is being refilled
+                return stop["signal"] is None
             if n % every == 0 or n >= steps:
                 save(self.model, n)
-            return True
+            if n % commit_every == 0:
+                commit(self.model, n)
+            return stop["signal"] is None
+
+    def commit(m, n: int) -> None:
+        """The repository's resume checkpoint: what a new machine resumes from."""
+        _write_atomically(repo / "resume.zip", m.save)
+        meta = {"step": n, "algo": algo, "seed": seed, "n_updates": int(m._n_updates)}
+        (repo / "resume.json").write_text(json.dumps(meta) + "\n")
 
     def save(m, n: int) -> None:
-        final = d / f"step_{n:08d}.zip"
+        final = cache / f"step_{n:08d}.zip"
         if final.exists():
             return
-        tmp = d / "tmp_checkpoint.zip"
+        tmp = cache / "tmp_checkpoint.zip"
         m.save(tmp)
-        tmpb = d / "replay_buffer.tmp.pkl"
-        m.save_replay_buffer(tmpb)
-        tmpb.replace(d / "replay_buffer.pkl")
+        _write_atomically(cache / "replay_buffer.pkl", m.save_replay_buffer)
         train_wall = time.time() - start  # before the evaluation below
         rets = eval_sb3(m, env_id, eval_episodes, seed)
         tmp.replace(final)
+        _write_atomically(repo / "actors" / f"step_{n:08d}.pt", lambda p: torch.save(m.actor.state_dict(), p))
         rec = {"step": n, "return_mean": float(np.mean(rets)), "return_std": float(np.std(rets)),
                "episodes": len(rets), "wall_s_this_run": round(train_wall, 1),
                "steps_per_s_this_run": round((n - start_step) / max(train_wall, 1e-9), 1)}
-        with open(d / "progress.jsonl", "a") as f:
+        with open(repo / "progress.jsonl", "a") as f:
             f.write(json.dumps(rec) + "\n")
         print(json.dumps(rec), flush=True)
 
+    refilling = {"on": bool(refill_until)}
+    if refill_until:  # collect with the current policy, without learning (no gradient steps)
+        gradient_steps, model.gradient_steps = model.gradient_steps, 0
+        model.learn(total_timesteps=min(refill_until, steps) - model.num_timesteps, reset_num_timesteps=False,
+                    callback=Checkpoint())
+        model.gradient_steps, refilling["on"] = gradient_steps, False
     remaining = steps - model.num_timesteps
-    if remaining > 0:
+    if remaining > 0 and stop["signal"] is None:
         model.learn(total_timesteps=remaining, reset_num_timesteps=False, callback=Checkpoint())
-    save(model, model.num_timesteps)
+    if stop["signal"] is None:
+        save(model, model.num_timesteps)
+    commit(model, model.num_timesteps)
+    if stop["signal"] is not None:
+        print(f"stopped by signal {stop['signal']} at step {model.num_timesteps}: committed state saved",
+              flush=True)
 
 
 def progress(d: Path) -> list[dict]:
@@ -141,24 +218,29 @@ def export(env_id: str, algo: str, seed: int, episodes: int = 10, expert_step: i
     from .policy import OnnxPolicy, export_sb3
     from .rollout import evaluate_policy
 
-    d = run_dir(env_id, algo, seed)
-    cps = dict(checkpoints(d))
-    recs = [r for r in progress(d) if r["step"] in cps]
-    if not recs:
-        raise SystemExit(f"no checkpoints in {d}: train first")
+    import torch
+
+    repo = committed_dir(env_id, algo, seed)
+    actors = {int(p.stem.split("_")[1]): p for p in (repo / "actors").glob("step_*.pt")}
+    recs = [r for r in progress(repo) if r["step"] in actors]
+    if not recs or not (repo / "resume.zip").exists():
+        raise SystemExit(f"no evaluated actors or resume checkpoint in {repo}: train first")
     if expert_step is None:
         expert_rec = recs[-1]
     else:  # when the final checkpoint is unstable (e.g. it falls over in some episodes)
         expert_rec = next((r for r in recs if r["step"] == expert_step), None)
         if expert_rec is None:  # before anything is measured or written
-            raise SystemExit(f"no evaluated checkpoint at step {expert_step} in {d}")
+            raise SystemExit(f"no evaluated checkpoint at step {expert_step} in {repo}")
     cls = _algo_class(algo)
     rand = measure_random(env_id, episodes, seed)
     save_reference(env_id, "random", rand)
     earlier = [r for r in recs if r["step"] < expert_rec["step"]] or [expert_rec]
     roles = {"expert": expert_rec, "medium": pick_medium(earlier, rand["mean"], expert_rec["return_mean"])}
     for role, rec in roles.items():
-        model = cls.load(cps[rec["step"]], device="cpu")
+        # The resume checkpoint gives the network shapes and action bounds; the evaluated step's
+        # actor replaces its weights.
+        model = cls.load(repo / "resume.zip", device="cpu")
+        model.actor.load_state_dict(torch.load(actors[rec["step"]], map_location="cpu"))
         out = POLICY_DIR / f"{env_id}-{role}.onnx"
         export_sb3(model, out, {"env_id": env_id, "role": role, "train_step": rec["step"], "seed": seed})
         pol = OnnxPolicy(out)
@@ -185,6 +267,12 @@ def main(argv=None) -> int:
     ap.add_argument("--eval-episodes", type=int, default=5)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--commit-every", type=int, default=100_000,
+                    help="steps between the repository's resume checkpoints (also written on SIGTERM/SIGINT)")
+    ap.add_argument("--refill", type=int, default=10_000,
+                    help="after a resume from the repository: steps collected before learning again")
+    ap.add_argument("--learning-starts", type=int,
+                    help="a new run's random-action warm-up (default rl-zoo's 10000)")
     ap.add_argument("--export", action="store_true", help="pick expert/medium, export ONNX, measure references")
     ap.add_argument("--expert-step", type=int,
                     help="with --export: this checkpoint is the expert instead of the final one")
@@ -193,8 +281,10 @@ def main(argv=None) -> int:
     if args.export:
         export(env_id, args.algo, args.seed, expert_step=args.expert_step)
     else:
-        print(f"checkpoints: {run_dir(env_id, args.algo, args.seed)}", flush=True)
-        train(env_id, args.algo, args.steps, args.checkpoint_every, args.seed, args.threads, args.eval_episodes)
+        print(f"checkpoints: {run_dir(env_id, args.algo, args.seed)} (cache), "
+              f"{committed_dir(env_id, args.algo, args.seed)} (repository)", flush=True)
+        train(env_id, args.algo, args.steps, args.checkpoint_every, args.seed, args.threads, args.eval_episodes,
+              commit_every=args.commit_every, refill=args.refill, learning_starts=args.learning_starts)
     return 0
 
 
