@@ -5,6 +5,8 @@
 # producer has a venv of its own, installed from a fully pinned requirements file:
 #   minari:  tests/producers/requirements-minari.txt   venv $SAPA_MINARI_VENV,  default $HOME/.cache/sapa-filter/minari-venv
 #   lerobot: tests/producers/requirements-lerobot.txt  venv $SAPA_LEROBOT_VENV, default $HOME/.cache/sapa-filter/lerobot-venv
+#   writers: tests/producers/requirements-writers.txt  venv $SAPA_WRITERS_VENV, default $HOME/.cache/sapa-filter/writers-venv
+#            (pyarrow, polars and DuckDB: the Parquet writer-settings matrix, tests/producers/test_writers.py)
 # Modelled on eval/install.sh: the venvs live outside the clone so that CI and later sessions can
 # reuse them, and a stamp file in each holds the sha256 of its requirements file: a venv whose
 # stamp matches (and whose key modules are all there) is reused in about a second. After an
@@ -22,7 +24,7 @@
 #
 # Usage: scripts/install-producers.sh minari    # prints the minari venv's path on its last line
 #        scripts/install-producers.sh lerobot   # prints the lerobot venv's path on its last line
-#        scripts/install-producers.sh all       # both; the last two lines are minari's path, then lerobot's
+#        scripts/install-producers.sh all       # all three; the last three lines are minari's, lerobot's and writers' paths
 #        "$(scripts/install-producers.sh minari | tail -n 1)/bin/python" -m pytest tests/producers/test_minari.py
 set -euo pipefail
 here="$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)"
@@ -32,6 +34,7 @@ python="${PYTHON:-python3}"
 # The modules each venv must have: checked by location on reuse (fast), imported after an install.
 modules_minari="minari gymnasium jax jaxlib numpy pyarrow h5py PIL pytest"
 modules_lerobot="lerobot torch datasets huggingface_hub numpy pyarrow pytest"
+modules_writers="pyarrow polars duckdb numpy pytest"
 # What a real import must do after an install: what the tests use.
 import_minari='import minari, gymnasium, jax.tree_util, numpy, pyarrow.parquet, h5py, PIL.Image, pytest
 from minari import DataCollector
@@ -41,12 +44,14 @@ import_lerobot='import lerobot, torch, datasets, numpy, pyarrow.parquet, pytest
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 from importlib.metadata import version
 assert version("lerobot") == "0.4.4", version("lerobot")'
+import_writers='import pyarrow.parquet, polars, duckdb, numpy, pytest'
 
 install_one() {
   local name="$1" venv req want stamp modules imports
   case "$name" in
     minari) venv="${SAPA_MINARI_VENV:-$HOME/.cache/sapa-filter/minari-venv}"; modules="$modules_minari"; imports="$import_minari" ;;
     lerobot) venv="${SAPA_LEROBOT_VENV:-$HOME/.cache/sapa-filter/lerobot-venv}"; modules="$modules_lerobot"; imports="$import_lerobot" ;;
+    writers) venv="${SAPA_WRITERS_VENV:-$HOME/.cache/sapa-filter/writers-venv}"; modules="$modules_writers"; imports="$import_writers" ;;
   esac
   req="$reqdir/requirements-$name.txt"
   want="$(sha256sum "$req" | cut -d' ' -f1)"
@@ -80,7 +85,7 @@ install_one() {
 }
 
 case "${1:-}" in
-  minari | lerobot) install_one "$1" ;;
-  all) m="$(install_one minari)"; l="$(install_one lerobot)"; echo "$m"; echo "$l" ;;
-  *) echo "usage: $0 minari|lerobot|all" >&2; exit 64 ;;
+  minari | lerobot | writers) install_one "$1" ;;
+  all) m="$(install_one minari)"; l="$(install_one lerobot)"; w="$(install_one writers)"; echo "$m"; echo "$l"; echo "$w" ;;
+  *) echo "usage: $0 minari|lerobot|writers|all" >&2; exit 64 ;;
 esac

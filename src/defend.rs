@@ -9,7 +9,7 @@
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
-use arrow::array::{ArrayRef, BooleanArray, RecordBatch, StringArray, UInt64Array, Float32Array};
+use arrow::array::{ArrayRef, BooleanArray, Float32Array, RecordBatch, StringArray, UInt64Array};
 use arrow::datatypes::{DataType, Field, Schema};
 use parquet::arrow::ArrowWriter;
 use parquet::file::metadata::KeyValue;
@@ -18,8 +18,8 @@ use serde_json::json;
 use crate::defenders::{self, Defender, PanelOptions};
 use crate::error::{Error, Result};
 use crate::io::layout::{ColumnRoles, TrajectoryBoundaries};
-use crate::io::reader::{list_shards, read_dataset, ShardReader, DEFAULT_BATCH_ROWS};
-use crate::output::{self, StagedOutput, PROVENANCE_KEY};
+use crate::io::reader::{DEFAULT_BATCH_ROWS, ShardReader, list_shards, read_dataset};
+use crate::output::{self, PROVENANCE_KEY, StagedOutput};
 
 #[derive(Clone, Debug)]
 pub struct DefendOptions {
@@ -63,7 +63,10 @@ pub fn defend(options: &DefendOptions) -> Result<Defended> {
         return Err(Error::Usage(format!("--drop {} is not a fraction in [0, 1)", options.drop)));
     }
     if let Some(h5) = crate::io::minari_hdf5_file(&options.input) {
-        return Err(Error::file(&h5, "is Minari's HDF5 storage, which defend does not write (its episodes' lengths are fixed in the file); convert the dataset to Minari's Parquet storage"));
+        return Err(Error::file(
+            &h5,
+            "is Minari's HDF5 storage, which defend does not write (its episodes' lengths are fixed in the file); convert the dataset to Minari's Parquet storage",
+        ));
     }
     if options.roles.trajectory_rows {
         return Err(Error::Usage("defend does not write --layout trajectory-rows (a dropped step would change its episode's lists); export the episodes to transitions first".into()));
@@ -75,8 +78,15 @@ pub fn defend(options: &DefendOptions) -> Result<Defended> {
     let mut protected = vec![false; data.rows()];
     for (shard, span) in shards.iter().zip(&data.shards) {
         let reader = ShardReader::open(&shard.path, DEFAULT_BATCH_ROWS)?;
-        if matches!(options.roles.boundaries(&reader.schema, &shard.path, reader.total_rows()), Some(TrajectoryBoundaries::EndMarkers(_))) {
-            for &(start, len) in data.trajectories.iter().filter(|(s, _)| (span.first..span.first + span.rows).contains(s)) {
+        if matches!(
+            options.roles.boundaries(&reader.schema, &shard.path, reader.total_rows()),
+            Some(TrajectoryBoundaries::EndMarkers(_))
+        ) {
+            for &(start, len) in data
+                .trajectories
+                .iter()
+                .filter(|(s, _)| (span.first..span.first + span.rows).contains(s))
+            {
                 protected[start + len - 1] = true;
             }
         }
@@ -91,7 +101,11 @@ pub fn defend(options: &DefendOptions) -> Result<Defended> {
         let mut drop_here = Vec::new();
         while next < dropped.len() && dropped[next] < span.first + span.rows {
             drop_here.push((dropped[next] - span.first) as u64);
-            listed.push((span.name.clone(), (dropped[next] - span.first) as u64, scores[dropped[next]]));
+            listed.push((
+                span.name.clone(),
+                (dropped[next] - span.first) as u64,
+                scores[dropped[next]],
+            ));
             next += 1;
         }
         let provenance = json!({
@@ -120,22 +134,44 @@ pub fn defend(options: &DefendOptions) -> Result<Defended> {
 
 /// Writes `input` without the rows `drop` (ascending) into a temporary file beside `dest`.
 /// `provenance` is ours; the input's own (a poisoning run's) is nested in it as `input_provenance`.
-fn write_without(input: &Path, dest: &Path, drop: &[u64], mut provenance: serde_json::Value) -> Result<tempfile::NamedTempFile> {
+fn write_without(
+    input: &Path,
+    dest: &Path,
+    drop: &[u64],
+    mut provenance: serde_json::Value,
+) -> Result<tempfile::NamedTempFile> {
     let mut reader = ShardReader::open(input, DEFAULT_BATCH_ROWS)?;
-    let earlier = reader.metadata.file_metadata().key_value_metadata().into_iter().flatten().find(|kv| kv.key == PROVENANCE_KEY).and_then(|kv| kv.value.as_deref());
+    let earlier = reader
+        .metadata
+        .file_metadata()
+        .key_value_metadata()
+        .into_iter()
+        .flatten()
+        .find(|kv| kv.key == PROVENANCE_KEY)
+        .and_then(|kv| kv.value.as_deref());
     if let Some(earlier) = earlier.and_then(|v| serde_json::from_str::<serde_json::Value>(v).ok()) {
         provenance["input_provenance"] = earlier;
     }
     let temp = output::temp_file_for(dest)?;
     output::copy_permissions(input, temp.path())?;
     let file = temp.reopen().map_err(|e| Error::io(temp.path(), e))?;
-    let group_rows = reader.metadata.row_groups().first().map(|g| g.num_rows() as usize).filter(|&n| n > 0).unwrap_or(1 << 20);
-    let properties = output::shard_writer::properties_like(&reader.metadata).into_builder().set_max_row_group_row_count(Some(group_rows)).build();
+    let group_rows = reader
+        .metadata
+        .row_groups()
+        .first()
+        .map(|g| g.num_rows() as usize)
+        .filter(|&n| n > 0)
+        .unwrap_or(1 << 20);
+    let properties = output::shard_writer::properties_like(&reader.metadata)
+        .into_builder()
+        .set_max_row_group_row_count(Some(group_rows))
+        .build();
     // The input's own provenance (a filter run's) is nested in ours, not kept beside it.
     let mut schema_metadata = reader.schema.metadata().clone();
     schema_metadata.remove(PROVENANCE_KEY);
     let schema = Arc::new(reader.schema.as_ref().clone().with_metadata(schema_metadata));
-    let mut writer = ArrowWriter::try_new(file, schema, Some(properties)).map_err(|e| Error::parquet(dest, e))?;
+    let mut writer = ArrowWriter::try_new(file, schema, Some(properties))
+        .map_err(|e| Error::parquet(dest, e))?;
     // The input's key-value metadata travels on (ArrowWriter writes its own ARROW:schema).
     for kv in reader.metadata.file_metadata().key_value_metadata().into_iter().flatten() {
         if kv.key != PROVENANCE_KEY && kv.key != "ARROW:schema" {
@@ -150,11 +186,17 @@ fn write_without(input: &Path, dest: &Path, drop: &[u64], mut provenance: serde_
             keep[(drop[next] - first_row) as usize] = false;
             next += 1;
         }
-        let kept = arrow::compute::filter_record_batch(&batch, &BooleanArray::from(keep)).map_err(|e| Error::arrow("dropping rows", e))?;
+        let kept = arrow::compute::filter_record_batch(&batch, &BooleanArray::from(keep))
+            .map_err(|e| Error::arrow("dropping rows", e))?;
         writer.write(&kept).map_err(|e| Error::parquet(dest, e))?;
     }
-    writer.append_key_value_metadata(KeyValue::new(PROVENANCE_KEY.to_string(), provenance.to_string()));
+    writer.append_key_value_metadata(KeyValue::new(
+        PROVENANCE_KEY.to_string(),
+        provenance.to_string(),
+    ));
     writer.close().map_err(|e| Error::parquet(dest, e))?;
+    let rows = reader.metadata.file_metadata().num_rows() - drop.len() as i64;
+    output::check_written(temp.path(), output::ExpectedRows::Total(rows))?;
     Ok(temp)
 }
 
@@ -170,7 +212,8 @@ fn write_dropped(path: &Path, rows: &[(String, u64, f32)], force: bool) -> Resul
         Arc::new(UInt64Array::from_iter_values(rows.iter().map(|r| r.1))),
         Arc::new(Float32Array::from_iter_values(rows.iter().map(|r| r.2))),
     ];
-    let batch = RecordBatch::try_new(schema, columns).map_err(|e| Error::arrow("listing dropped rows", e))?;
+    let batch = RecordBatch::try_new(schema, columns)
+        .map_err(|e| Error::arrow("listing dropped rows", e))?;
     output::write_table(path, &batch, force)
 }
 

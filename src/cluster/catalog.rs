@@ -6,16 +6,16 @@ use std::path::Path;
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
-use datafusion::common::{plan_err, Result as DfResult};
 use arrow::datatypes::{DataType, Field};
 use ballista_core::registry::BallistaFunctionRegistry;
+use datafusion::common::{Result as DfResult, plan_err};
 use datafusion::logical_expr::{ScalarUDF, WindowUDF};
 
-use super::refused::{DelayedUdf, RefusedUdf, RefusedUdwf};
 use super::TAG;
+use super::refused::{DelayedUdf, RefusedUdf, RefusedUdwf};
 use crate::bundle::LoadedBundle;
 use crate::error::Result;
-use crate::sql::{build_functions, key, FunctionKey, Functions, SqlOptions};
+use crate::sql::{FunctionKey, Functions, SqlOptions, build_functions, key};
 
 /// Which part a process plays: it decides how a refused key is reported.
 #[derive(Clone, Debug)]
@@ -23,7 +23,10 @@ pub enum Role {
     Client,
     Scheduler,
     /// Its id and the address it is reached at, for messages.
-    Executor { id: String, addr: String },
+    Executor {
+        id: String,
+        addr: String,
+    },
 }
 
 impl Role {
@@ -53,16 +56,32 @@ pub struct Catalog {
 
 impl std::fmt::Debug for Catalog {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("Catalog").field("bundle", &self.bundle.dir).field("role", &self.role).finish()
+        f.debug_struct("Catalog")
+            .field("bundle", &self.bundle.dir)
+            .field("role", &self.role)
+            .finish()
     }
 }
 
 impl Catalog {
-    pub fn load(models: &Path, role: Role, base: SqlOptions, test_delay: Option<Duration>) -> Result<Self> {
+    pub fn load(
+        models: &Path,
+        role: Role,
+        base: SqlOptions,
+        test_delay: Option<Duration>,
+    ) -> Result<Self> {
         let bundle = crate::bundle::load(models)?;
         let manifest = key::manifest_sha(&bundle)?;
         let own = FunctionKey::new(&bundle, &manifest, &base);
-        Ok(Catalog { bundle, manifest, own, role, base, sets: Mutex::new(HashMap::new()), test_delay })
+        Ok(Catalog {
+            bundle,
+            manifest,
+            own,
+            role,
+            base,
+            sets: Mutex::new(HashMap::new()),
+            test_delay,
+        })
     }
 
     /// The key of this process's bundle with the settings of `options`.
@@ -86,7 +105,12 @@ impl Catalog {
     fn mismatch(&self, key: &FunctionKey) -> Option<String> {
         let mine = &self.own;
         if key.v != mine.v {
-            return Some(format!("{TAG} {} runs function key version {} but the query was planned with version {}; every process must run the same sapa-filter", self.role.describe(), mine.v, key.v));
+            return Some(format!(
+                "{TAG} {} runs function key version {} but the query was planned with version {}; every process must run the same sapa-filter",
+                self.role.describe(),
+                mine.v,
+                key.v
+            ));
         }
         (key.digest != mine.digest || key.manifest != mine.manifest).then(|| {
             format!(
@@ -102,7 +126,10 @@ impl Catalog {
     fn key_of(&self, name: &str, blob: &[u8]) -> DfResult<FunctionKey> {
         if blob.is_empty() {
             // Arrived by name only (not through our codec): never fall back to a default.
-            return plan_err!("{TAG} {name} reached {} without its bundle key; the plan was not encoded by sapa-filter", self.role.describe());
+            return plan_err!(
+                "{TAG} {name} reached {} without its bundle key; the plan was not encoded by sapa-filter",
+                self.role.describe()
+            );
         }
         FunctionKey::from_blob(blob).or_else(|e| plan_err!("{TAG} {name}: {e}"))
     }
@@ -114,7 +141,11 @@ impl Catalog {
             return match self.role {
                 // An executor's decoding error loses its text on the way to the client; a
                 // function that fails when run carries it whole (docs/cluster-design.md, 5).
-                Role::Executor { .. } => Ok(Arc::new(ScalarUDF::from(RefusedUdf::new(name, message, self.return_type_of(name))))),
+                Role::Executor { .. } => Ok(Arc::new(ScalarUDF::from(RefusedUdf::new(
+                    name,
+                    message,
+                    self.return_type_of(name),
+                )))),
                 _ => plan_err!("{message}"),
             };
         }
@@ -123,7 +154,9 @@ impl Catalog {
             return plan_err!("{TAG} no SAPA scalar function named {name}");
         };
         match (&self.role, self.test_delay) {
-            (Role::Executor { id, .. }, Some(delay)) if name == "sapa_score" => Ok(Arc::new(ScalarUDF::from(DelayedUdf::new(udf.clone(), id.clone(), delay)))),
+            (Role::Executor { id, .. }, Some(delay)) if name == "sapa_score" => {
+                Ok(Arc::new(ScalarUDF::from(DelayedUdf::new(udf.clone(), id.clone(), delay))))
+            }
             _ => Ok(Arc::new(udf.clone())),
         }
     }
@@ -132,7 +165,10 @@ impl Catalog {
     fn return_type_of(&self, name: &str) -> DataType {
         match name {
             "sapa_tie" => DataType::UInt64,
-            "sapa_rewrite" => DataType::FixedSizeList(Arc::new(Field::new("item", DataType::Float32, true)), self.bundle.manifest.act_dim as i32),
+            "sapa_rewrite" => DataType::FixedSizeList(
+                Arc::new(Field::new("item", DataType::Float32, true)),
+                self.bundle.manifest.act_dim as i32,
+            ),
             _ => DataType::Float32,
         }
     }
@@ -151,10 +187,20 @@ impl Catalog {
             )
         };
         for name in ["sapa_score", "sapa_rewrite", "sapa_tie"] {
-            registry.scalar_functions.insert(name.into(), Arc::new(ScalarUDF::from(RefusedUdf::new(name, message(name), self.return_type_of(name)))));
+            registry.scalar_functions.insert(
+                name.into(),
+                Arc::new(ScalarUDF::from(RefusedUdf::new(
+                    name,
+                    message(name),
+                    self.return_type_of(name),
+                ))),
+            );
         }
         for name in ["sapa_shapley", "sapa_tss"] {
-            registry.window_functions.insert(name.into(), Arc::new(WindowUDF::from(RefusedUdwf::new(name, message(name)))));
+            registry.window_functions.insert(
+                name.into(),
+                Arc::new(WindowUDF::from(RefusedUdwf::new(name, message(name)))),
+            );
         }
         registry
     }
@@ -164,7 +210,9 @@ impl Catalog {
         let key = self.key_of(name, blob)?;
         if let Some(message) = self.mismatch(&key) {
             return match self.role {
-                Role::Executor { .. } => Ok(Arc::new(WindowUDF::from(RefusedUdwf::new(name, message)))),
+                Role::Executor { .. } => {
+                    Ok(Arc::new(WindowUDF::from(RefusedUdwf::new(name, message))))
+                }
                 _ => plan_err!("{message}"),
             };
         }

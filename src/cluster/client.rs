@@ -5,8 +5,8 @@
 //! defaults, so the codec is set before and the SAPA functions are registered after.
 
 use std::path::{Path, PathBuf};
-use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::Arc;
+use std::sync::atomic::{AtomicUsize, Ordering};
 
 use arrow::array::RecordBatch;
 use ballista::prelude::{SessionConfigExt, SessionContextExt};
@@ -16,11 +16,11 @@ use datafusion::prelude::{SessionConfig, SessionContext};
 use datafusion::sql::parser::{DFParser, Statement};
 
 use super::codec::{SapaLogicalCodec, SapaPhysicalCodec};
-use super::{check_reachable, socket_addr};
 use super::poison::ClusterPoison;
 use super::{Catalog, Role, TAG};
+use super::{check_reachable, socket_addr};
 use crate::error::{Error, Result};
-use crate::sql::{register_functions, SqlOptions};
+use crate::sql::{SqlOptions, register_functions};
 
 /// Connects to the scheduler at `url` (`df://HOST:PORT` or `HOST:PORT`) with the SAPA functions
 /// of `models` for `options`.
@@ -38,7 +38,10 @@ pub async fn connect(url: &str, models: &Path, options: &SqlOptions) -> Result<S
         .with_ballista_logical_extension_codec(Arc::new(SapaLogicalCodec::new(catalog.clone())))
         .with_ballista_physical_extension_codec(Arc::new(SapaPhysicalCodec::new(catalog.clone())));
     let state = SessionStateBuilder::new().with_default_features().with_config(config).build();
-    let ctx = SessionContext::remote_with_state(&format!("df://{addr}"), state).await.map_err(|e| Error::Runtime(format!("{TAG} cannot connect to the scheduler at {addr}: {e}")))?;
+    let ctx =
+        SessionContext::remote_with_state(&format!("df://{addr}"), state).await.map_err(|e| {
+            Error::Runtime(format!("{TAG} cannot connect to the scheduler at {addr}: {e}"))
+        })?;
     let ctx = ctx.enable_url_table();
     let functions = catalog.functions(&catalog.key_for(options))?;
     register_functions(&ctx, &functions);
@@ -59,7 +62,8 @@ pub async fn run_statements(ctx: &SessionContext, sql: &str) -> DfResult<Vec<Vec
     for mut statement in statements {
         let staging = match &mut statement {
             Statement::CopyTo(copy) if !copy.target.contains("://") => {
-                let staging = Staging::new(Path::new(&copy.target)).map_err(|e| DataFusionError::External(Box::new(e)))?;
+                let staging = Staging::new(Path::new(&copy.target))
+                    .map_err(|e| DataFusionError::External(Box::new(e)))?;
                 copy.target = staging.staged_target().display().to_string();
                 Some(staging)
             }
@@ -100,7 +104,11 @@ impl Staging {
             return Err(Error::Usage(format!("COPY target {} has no file name", target.display())));
         };
         let n = STAGINGS.fetch_add(1, Ordering::Relaxed);
-        let dir = parent.join(format!(".{}.sapa-staging-{}-{n}", name.to_string_lossy(), std::process::id()));
+        let dir = parent.join(format!(
+            ".{}.sapa-staging-{}-{n}",
+            name.to_string_lossy(),
+            std::process::id()
+        ));
         std::fs::create_dir_all(&dir).map_err(|e| Error::io(&dir, e))?;
         Ok(Staging { dir, target })
     }
@@ -112,7 +120,10 @@ impl Staging {
     fn commit(self) -> Result<()> {
         let staged = self.staged_target();
         if !staged.exists() {
-            return Err(Error::Runtime(format!("{TAG} the cluster reported COPY done but {} is missing: is the target on storage that the executors and the client share?", staged.display())));
+            return Err(Error::Runtime(format!(
+                "{TAG} the cluster reported COPY done but {} is missing: is the target on storage that the executors and the client share?",
+                staged.display()
+            )));
         }
         std::fs::rename(&staged, &self.target).map_err(|e| Error::io(&self.target, e))
     }
@@ -126,9 +137,18 @@ impl Drop for Staging {
 
 /// The `sql --engine ballista` command: tables (absolutised, as every process resolves them),
 /// then the statements or the prompt.
-pub fn run(url: &str, models: &Path, options: SqlOptions, job: crate::sql::prompt::SqlJob) -> Result<()> {
-    let runtime = tokio::runtime::Builder::new_multi_thread().enable_all().build().map_err(|e| Error::Runtime(e.to_string()))?;
-    let sql_error = |e: DataFusionError| Error::Usage(format!("SQL on the cluster: {}", super::explain(&e)));
+pub fn run(
+    url: &str,
+    models: &Path,
+    options: SqlOptions,
+    job: crate::sql::prompt::SqlJob,
+) -> Result<()> {
+    let runtime = tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .build()
+        .map_err(|e| Error::Runtime(e.to_string()))?;
+    let sql_error =
+        |e: DataFusionError| Error::Usage(format!("SQL on the cluster: {}", super::explain(&e)));
     runtime.block_on(async {
         let ctx = connect(url, models, &options).await?;
         crate::sql::session::register_table_args(&ctx, &job.tables, true, sql_error).await?;

@@ -5,10 +5,10 @@ use std::path::PathBuf;
 use std::sync::Arc;
 use std::time::Duration;
 
-use ballista_executor::executor_process::{start_executor_process, ExecutorProcessConfig};
+use ballista_executor::executor_process::{ExecutorProcessConfig, start_executor_process};
 
 use super::codec::{SapaLogicalCodec, SapaPhysicalCodec};
-use super::{check_reachable, runtime, socket_addr, Catalog, Role, TAG};
+use super::{Catalog, Role, TAG, check_reachable, runtime, socket_addr};
 use crate::error::{Error, Result};
 use crate::sql::SqlOptions;
 
@@ -36,11 +36,18 @@ pub fn run_executor(options: ExecutorOptions) -> Result<()> {
     let bind = socket_addr(&options.bind, "--bind")?;
     if bind.port() == 0 || options.grpc_port == 0 {
         // Ballista advertises the configured ports, so they must be real ones.
-        return Err(Error::Usage("an executor needs fixed ports: --bind HOST:PORT and --grpc-port with PORT > 0".into()));
+        return Err(Error::Usage(
+            "an executor needs fixed ports: --bind HOST:PORT and --grpc-port with PORT > 0".into(),
+        ));
     }
     check_reachable(scheduler)?;
     let role = Role::Executor { id: options.id.clone(), addr: bind.to_string() };
-    let catalog = Arc::new(Catalog::load(&options.models, role, SqlOptions { threads: options.threads, ..SqlOptions::default() }, options.test_delay)?);
+    let catalog = Arc::new(Catalog::load(
+        &options.models,
+        role,
+        SqlOptions { threads: options.threads, ..SqlOptions::default() },
+        options.test_delay,
+    )?);
     let config = ExecutorProcessConfig {
         executor_id: options.id.clone(),
         bind_host: bind.ip().to_string(),
@@ -58,6 +65,13 @@ pub fn run_executor(options: ExecutorOptions) -> Result<()> {
         override_physical_codec: Some(Arc::new(SapaPhysicalCodec::new(catalog.clone()))),
         ..ExecutorProcessConfig::default()
     };
-    println!("{TAG} executor {} starting ({bind}, task port {}, bundle {})", options.id, options.grpc_port, catalog.bundle.dir.display());
-    runtime()?.block_on(start_executor_process(Arc::new(config))).map_err(|e| Error::Runtime(format!("{TAG} executor {}: {e}", options.id)))
+    println!(
+        "{TAG} executor {} starting ({bind}, task port {}, bundle {})",
+        options.id,
+        options.grpc_port,
+        catalog.bundle.dir.display()
+    );
+    runtime()?
+        .block_on(start_executor_process(Arc::new(config)))
+        .map_err(|e| Error::Runtime(format!("{TAG} executor {}: {e}", options.id)))
 }

@@ -1,4 +1,4 @@
-//! The SAPA functions on an Apache DataFusion Ballista cluster (feature `ballista`, SPEC 10,
+//! The SAPA functions on an Apache DataFusion Ballista cluster (feature `ballista`,
 //! docs/cluster.md).
 //!
 //! One binary plays the three parts: `sapa-filter cluster scheduler`, `sapa-filter cluster
@@ -18,6 +18,7 @@ pub mod client;
 pub mod codec;
 pub mod executor;
 pub mod poison;
+pub mod positioned;
 mod refused;
 pub mod scheduler;
 pub mod strict;
@@ -50,12 +51,17 @@ pub fn explain(error: &datafusion::error::DataFusionError) -> String {
 
 /// A multi-threaded runtime as Ballista's own binaries build it (large stacks for deep plans).
 pub(crate) fn runtime() -> Result<tokio::runtime::Runtime> {
-    tokio::runtime::Builder::new_multi_thread().enable_all().thread_stack_size(32 << 20).build().map_err(|e| Error::Runtime(e.to_string()))
+    tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .thread_stack_size(32 << 20)
+        .build()
+        .map_err(|e| Error::Runtime(e.to_string()))
 }
 
 /// Resolves when the process gets SIGINT or SIGTERM.
 pub(crate) async fn shutdown_signal() {
-    let mut term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()).expect("SIGTERM handler");
+    let mut term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())
+        .expect("SIGTERM handler");
     tokio::select! {
         _ = tokio::signal::ctrl_c() => {}
         _ = term.recv() => {}
@@ -64,13 +70,18 @@ pub(crate) async fn shutdown_signal() {
 
 /// HOST:PORT as a socket address, or a usage error naming `what`.
 pub(crate) fn socket_addr(text: &str, what: &str) -> Result<SocketAddr> {
-    text.to_socket_addrs().ok().and_then(|mut a| a.next()).ok_or_else(|| Error::Usage(format!("{what} must be HOST:PORT, got '{text}'")))
+    text.to_socket_addrs()
+        .ok()
+        .and_then(|mut a| a.next())
+        .ok_or_else(|| Error::Usage(format!("{what} must be HOST:PORT, got '{text}'")))
 }
 
 /// Fails fast, by name, when nothing listens at the scheduler's address (Ballista would report
 /// only "Could not connect to scheduler").
 pub(crate) fn check_reachable(addr: SocketAddr) -> Result<()> {
-    TcpStream::connect_timeout(&addr, Duration::from_secs(5)).map(drop).map_err(|e| Error::Usage(format!("{TAG} cannot reach the scheduler at {addr}: {e}")))
+    TcpStream::connect_timeout(&addr, Duration::from_secs(5))
+        .map(drop)
+        .map_err(|e| Error::Usage(format!("{TAG} cannot reach the scheduler at {addr}: {e}")))
 }
 
 #[cfg(test)]

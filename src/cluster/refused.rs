@@ -5,15 +5,18 @@
 //! log). An error raised while a function *runs* travels whole. So an executor that cannot run a
 //! function (another bundle) decodes it into one of these, which fail with the reason when run.
 
-use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Duration;
 
 use arrow::array::ArrayRef;
 use arrow::datatypes::{DataType, Field, FieldRef};
-use datafusion::common::{exec_err, Result as DfResult, ScalarValue};
+use datafusion::common::{Result as DfResult, ScalarValue, exec_err};
 use datafusion::logical_expr::function::{PartitionEvaluatorArgs, WindowUDFFieldArgs};
-use datafusion::logical_expr::{ColumnarValue, PartitionEvaluator, ScalarFunctionArgs, ScalarUDF, ScalarUDFImpl, Signature, Volatility, WindowUDFImpl};
+use datafusion::logical_expr::{
+    ColumnarValue, PartitionEvaluator, ScalarFunctionArgs, ScalarUDF, ScalarUDFImpl, Signature,
+    Volatility, WindowUDFImpl,
+};
 
 #[derive(Debug, PartialEq, Eq, Hash)]
 pub(super) struct RefusedUdf {
@@ -26,7 +29,12 @@ pub(super) struct RefusedUdf {
 
 impl RefusedUdf {
     pub(super) fn new(name: &str, message: String, return_type: DataType) -> Self {
-        RefusedUdf { name: name.to_string(), message, return_type, signature: Signature::variadic_any(Volatility::Immutable) }
+        RefusedUdf {
+            name: name.to_string(),
+            message,
+            return_type,
+            signature: Signature::variadic_any(Volatility::Immutable),
+        }
     }
 }
 
@@ -57,7 +65,11 @@ pub(super) struct RefusedUdwf {
 
 impl RefusedUdwf {
     pub(super) fn new(name: &str, message: String) -> Self {
-        RefusedUdwf { name: name.to_string(), message, signature: Signature::variadic_any(Volatility::Immutable) }
+        RefusedUdwf {
+            name: name.to_string(),
+            message,
+            signature: Signature::variadic_any(Volatility::Immutable),
+        }
     }
 }
 
@@ -72,7 +84,10 @@ impl WindowUDFImpl for RefusedUdwf {
 
     // Building the window expression asks for an evaluator and the field while decoding: both
     // must succeed (the SAPA window functions' own shape) and only evaluating fails.
-    fn partition_evaluator(&self, _args: PartitionEvaluatorArgs) -> DfResult<Box<dyn PartitionEvaluator>> {
+    fn partition_evaluator(
+        &self,
+        _args: PartitionEvaluatorArgs,
+    ) -> DfResult<Box<dyn PartitionEvaluator>> {
         Ok(Box::new(RefusedEvaluator { message: self.message.clone() }))
     }
 
@@ -95,7 +110,11 @@ impl PartitionEvaluator for RefusedEvaluator {
         false
     }
 
-    fn evaluate(&mut self, _values: &[ArrayRef], _range: &std::ops::Range<usize>) -> DfResult<ScalarValue> {
+    fn evaluate(
+        &mut self,
+        _values: &[ArrayRef],
+        _range: &std::ops::Range<usize>,
+    ) -> DfResult<ScalarValue> {
         exec_err!("{}", self.message)
     }
 

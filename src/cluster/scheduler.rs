@@ -5,15 +5,15 @@ use std::path::PathBuf;
 use std::sync::Arc;
 
 use ballista_core::utils::{default_config_producer, default_session_builder};
-use ballista_scheduler::cluster::memory::{InMemoryClusterState, InMemoryJobState};
 use ballista_scheduler::cluster::BallistaCluster;
+use ballista_scheduler::cluster::memory::{InMemoryClusterState, InMemoryJobState};
 use ballista_scheduler::config::{SchedulerConfig, TaskDistributionPolicy};
 use ballista_scheduler::scheduler_process::{create_scheduler, start_grpc_service_with_listener};
 use ballista_scheduler::state::session_manager::share_file_statistics_cache;
 use datafusion_proto::protobuf::{LogicalPlanNode, PhysicalPlanNode};
 
 use super::codec::{SapaLogicalCodec, SapaPhysicalCodec};
-use super::strict::{watch_losses, LossLedger, StrictJobState};
+use super::strict::{LossLedger, StrictJobState, watch_losses};
 use super::{Catalog, Role, TAG};
 use crate::error::{Error, Result};
 use crate::sql::SqlOptions;
@@ -32,9 +32,15 @@ pub struct SchedulerOptions {
 /// Runs the scheduler until SIGINT or SIGTERM.
 pub fn run_scheduler(options: SchedulerOptions) -> Result<()> {
     // The scheduler decodes and plans every query, so it needs the functions (not to run them).
-    let catalog = Arc::new(Catalog::load(&options.models, Role::Scheduler, SqlOptions { threads: options.threads, ..SqlOptions::default() }, None)?);
+    let catalog = Arc::new(Catalog::load(
+        &options.models,
+        Role::Scheduler,
+        SqlOptions { threads: options.threads, ..SqlOptions::default() },
+        None,
+    )?);
     let runtime = super::runtime()?;
-    let cluster_error = |e: ballista_core::error::BallistaError| Error::Runtime(format!("{TAG} scheduler: {e}"));
+    let cluster_error =
+        |e: ballista_core::error::BallistaError| Error::Runtime(format!("{TAG} scheduler: {e}"));
     runtime.block_on(async {
         let listener = tokio::net::TcpListener::bind(&options.bind).await.map_err(|e| Error::Usage(format!("cannot listen on {}: {e}", options.bind)))?;
         let addr = listener.local_addr().map_err(|e| Error::Runtime(e.to_string()))?;

@@ -15,7 +15,7 @@ use std::collections::{HashMap, HashSet};
 use std::sync::{Arc, Mutex};
 
 use ballista_core::error::Result;
-use ballista_core::serde::protobuf::{job_status, JobStatus};
+use ballista_core::serde::protobuf::{JobStatus, job_status};
 use ballista_core::{JobId, JobStatusSubscriber};
 use ballista_scheduler::cluster::{ClusterStateEvent, JobState, JobStateEventStream};
 use ballista_scheduler::scheduler_server::SchedulerServer;
@@ -68,7 +68,12 @@ impl JobState for StrictJobState {
         self.inner.pending_job_number()
     }
 
-    async fn submit_job(&self, job_id: JobId, graph: &ExecutionGraphBox, subscriber: Option<JobStatusSubscriber>) -> Result<()> {
+    async fn submit_job(
+        &self,
+        job_id: JobId,
+        graph: &ExecutionGraphBox,
+        subscriber: Option<JobStatusSubscriber>,
+    ) -> Result<()> {
         self.inner.submit_job(job_id, graph, subscriber).await
     }
 
@@ -121,7 +126,11 @@ impl JobState for StrictJobState {
         self.inner.job_state_events().await
     }
 
-    async fn create_or_update_session(&self, session_id: &str, config: &SessionConfig) -> Result<Arc<SessionContext>> {
+    async fn create_or_update_session(
+        &self,
+        session_id: &str,
+        config: &SessionConfig,
+    ) -> Result<Arc<SessionContext>> {
         self.inner.create_or_update_session(session_id, config).await
     }
 
@@ -136,13 +145,22 @@ impl JobState for StrictJobState {
 
 /// Prints executors joining and leaving (the lines tests and operators wait for) and, unless
 /// `recover`, stops the running jobs of an executor that left.
-pub async fn watch_losses(scheduler: SchedulerServer<LogicalPlanNode, PhysicalPlanNode>, ledger: Arc<LossLedger>, recover: bool) -> Result<()> {
+pub async fn watch_losses(
+    scheduler: SchedulerServer<LogicalPlanNode, PhysicalPlanNode>,
+    ledger: Arc<LossLedger>,
+    recover: bool,
+) -> Result<()> {
     let mut events = scheduler.cluster_state_events().await?;
     let mut addresses: HashMap<String, String> = HashMap::new();
     while let Some(event) = events.next().await {
         match event {
             ClusterStateEvent::RegisteredExecutor { executor_id } => {
-                let addr = match scheduler.state.executor_manager.get_executor_metadata(&executor_id).await {
+                let addr = match scheduler
+                    .state
+                    .executor_manager
+                    .get_executor_metadata(&executor_id)
+                    .await
+                {
                     Ok(m) => format!("{}:{}", m.host, m.port),
                     Err(_) => "address unknown".into(),
                 };
@@ -150,14 +168,18 @@ pub async fn watch_losses(scheduler: SchedulerServer<LogicalPlanNode, PhysicalPl
                 addresses.insert(executor_id, addr);
             }
             ClusterStateEvent::RemovedExecutor { executor_id } => {
-                let addr = addresses.remove(&executor_id).unwrap_or_else(|| "address unknown".into());
+                let addr =
+                    addresses.remove(&executor_id).unwrap_or_else(|| "address unknown".into());
                 println!("{TAG} executor {executor_id} lost ({addr})");
                 if recover {
                     continue;
                 }
-                let running: Vec<JobId> = scheduler.state.task_manager.get_running_job_cache().keys().cloned().collect();
+                let running: Vec<JobId> =
+                    scheduler.state.task_manager.get_running_job_cache().keys().cloned().collect();
                 for job_id in running {
-                    let message = format!("{TAG} executor {executor_id} ({addr}) left the cluster while this query ran; the query was stopped (start the scheduler with --recover to re-run lost work instead)");
+                    let message = format!(
+                        "{TAG} executor {executor_id} ({addr}) left the cluster while this query ran; the query was stopped (start the scheduler with --recover to re-run lost work instead)"
+                    );
                     eprintln!("{TAG} stopping job {job_id}: executor {executor_id} left");
                     ledger.record(job_id.clone(), message);
                     scheduler.cancel_job(job_id).await?;

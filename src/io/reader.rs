@@ -29,7 +29,8 @@ struct ShardFiles {
 
 impl ShardFiles {
     fn of(input: &Path, roles: &ColumnRoles) -> Self {
-        let under = roles.shard_directory.as_ref().map(PathBuf::from).filter(|d| input.join(d).is_dir());
+        let under =
+            roles.shard_directory.as_ref().map(PathBuf::from).filter(|d| input.join(d).is_dir());
         ShardFiles { under }
     }
 
@@ -63,14 +64,18 @@ pub fn list_shards(input: &Path, roles: &ColumnRoles) -> Result<Vec<Shard>> {
     if !pattern.contains(['*', '?', '[']) {
         return Err(Error::file(input, "no such file or directory"));
     }
-    let paths = glob::glob(&pattern).map_err(|e| Error::file(input, format!("bad glob pattern: {e}")))?;
+    let paths =
+        glob::glob(&pattern).map_err(|e| Error::file(input, format!("bad glob pattern: {e}")))?;
     let mut shards: Vec<Shard> = Vec::new();
     for entry in paths {
         let path = entry.map_err(|e| Error::file(input, format!("glob: {e}")))?;
         if path.is_file() {
             let relative = PathBuf::from(path.file_name().expect("a file has a name"));
             if shards.iter().any(|s| s.relative == relative) {
-                return Err(Error::file(&path, "two files matched by the glob share this file name; use a directory as input"));
+                return Err(Error::file(
+                    &path,
+                    "two files matched by the glob share this file name; use a directory as input",
+                ));
             }
             shards.push(Shard { path, relative });
         }
@@ -134,26 +139,71 @@ pub struct ShardReader {
     next_row: u64,
 }
 
+thread_local! {
+    /// Whether this thread is inside [`guarded`], whose panics become errors.
+    static GUARDING: std::cell::Cell<bool> = const { std::cell::Cell::new(false) };
+}
+
+/// The default panic hook prints a panic and its backtrace before `catch_unwind` can turn it into
+/// an error, so a user would read a crash above the error. This hook, installed once, stays
+/// silent for panics inside [`guarded`] and hands every other one to the hook it replaced.
+fn quiet_inside_guarded() {
+    static INSTALL: std::sync::Once = std::sync::Once::new();
+    INSTALL.call_once(|| {
+        let previous = std::panic::take_hook();
+        std::panic::set_hook(Box::new(move |info| {
+            if !GUARDING.with(|g| g.get()) {
+                previous(info)
+            }
+        }));
+    });
+}
+
 /// Runs a call into the Parquet reader, turning a panic on damaged data into an error that names
 /// the file. The parquet crate asserts on some impossible footers (a negative column offset, found
-/// by the fuzz test in tests/reliability.rs) instead of returning an error.
-fn guarded<T>(path: &Path, what: impl FnOnce() -> String, call: impl FnOnce() -> Result<T>) -> Result<T> {
-    std::panic::catch_unwind(std::panic::AssertUnwindSafe(call)).unwrap_or_else(|panic| {
-        let message = panic.downcast_ref::<&str>().map(|s| s.to_string()).or_else(|| panic.downcast_ref::<String>().cloned()).unwrap_or_default();
-        Err(Error::file(path, format!("{} (damaged file?): the Parquet reader failed: {message}", what())))
+/// by the fuzz test in tests/it/reliability.rs) and on some damaged pages (a dictionary page
+/// whose header was overwritten: "Decoder for dict should have been set") instead of returning
+/// an error.
+fn guarded<T>(
+    path: &Path,
+    what: impl FnOnce() -> String,
+    call: impl FnOnce() -> Result<T>,
+) -> Result<T> {
+    quiet_inside_guarded();
+    let outer = GUARDING.with(|g| g.replace(true));
+    let outcome = std::panic::catch_unwind(std::panic::AssertUnwindSafe(call));
+    GUARDING.with(|g| g.set(outer));
+    outcome.unwrap_or_else(|panic| {
+        let message = panic
+            .downcast_ref::<&str>()
+            .map(|s| s.to_string())
+            .or_else(|| panic.downcast_ref::<String>().cloned())
+            .unwrap_or_default();
+        Err(Error::file(
+            path,
+            format!("{} (damaged file?): the Parquet reader failed: {message}", what()),
+        ))
     })
 }
 
 impl ShardReader {
     pub fn open(path: &Path, batch_size: usize) -> Result<Self> {
         let file = File::open(path).map_err(|e| Error::io(path, e))?;
-        guarded(path, || "not a readable Parquet file".into(), || {
-            let builder = ParquetRecordBatchReaderBuilder::try_new(file).map_err(|e| Error::file(path, format!("not a readable Parquet file: {e}")))?;
-            let metadata = builder.metadata().clone();
-            let schema = builder.schema().clone();
-            let reader = builder.with_batch_size(batch_size.max(1)).build().map_err(|e| Error::parquet(path, e))?;
-            Ok(ShardReader { path: path.to_path_buf(), metadata, schema, reader, next_row: 0 })
-        })
+        guarded(
+            path,
+            || "not a readable Parquet file".into(),
+            || {
+                let builder = ParquetRecordBatchReaderBuilder::try_new(file)
+                    .map_err(|e| Error::file(path, format!("not a readable Parquet file: {e}")))?;
+                let metadata = builder.metadata().clone();
+                let schema = builder.schema().clone();
+                let reader = builder
+                    .with_batch_size(batch_size.max(1))
+                    .build()
+                    .map_err(|e| Error::parquet(path, e))?;
+                Ok(ShardReader { path: path.to_path_buf(), metadata, schema, reader, next_row: 0 })
+            },
+        )
     }
 
     pub fn total_rows(&self) -> u64 {
@@ -163,10 +213,17 @@ impl ShardReader {
     /// The next batch and the file row number of its first row.
     pub fn next_batch(&mut self) -> Result<Option<(RecordBatch, u64)>> {
         let (reader, row) = (&mut self.reader, self.next_row);
-        let next = guarded(&self.path, || format!("cannot read row {row} onwards"), || Ok(reader.next()))?;
+        let next =
+            guarded(&self.path, || format!("cannot read row {row} onwards"), || Ok(reader.next()))?;
         match next {
             None => Ok(None),
-            Some(Err(e)) => Err(Error::file(&self.path, format!("cannot read row {} onwards (truncated or corrupt file?): {e}", self.next_row))),
+            Some(Err(e)) => Err(Error::file(
+                &self.path,
+                format!(
+                    "cannot read row {} onwards (truncated or corrupt file?): {e}",
+                    self.next_row
+                ),
+            )),
             Some(Ok(batch)) => {
                 let first = self.next_row;
                 self.next_row += batch.num_rows() as u64;
@@ -216,7 +273,13 @@ impl Segments {
 
 impl Segmenter {
     pub fn new(boundaries: TrajectoryBoundaries) -> Self {
-        Segmenter { boundaries, current: None, finished: HashSet::new(), next_ordinal: 0, previous_ended: true }
+        Segmenter {
+            boundaries,
+            current: None,
+            finished: HashSet::new(),
+            next_ordinal: 0,
+            previous_ended: true,
+        }
     }
 
     pub fn boundaries(&self) -> &TrajectoryBoundaries {
@@ -239,7 +302,9 @@ impl Segmenter {
             }
             TrajectoryBoundaries::EpisodeColumn(column) => {
                 let array = column_of(batch, &column, place)?;
-                for (row, key) in columns::trajectory_keys(array, &column, place)?.into_iter().enumerate() {
+                for (row, key) in
+                    columns::trajectory_keys(array, &column, place)?.into_iter().enumerate()
+                {
                     let start = self.current.as_ref() != Some(&key);
                     if start {
                         if let Some(previous) = self.current.take() {
@@ -281,8 +346,14 @@ impl Segmenter {
     }
 }
 
-pub fn column_of<'b>(batch: &'b RecordBatch, column: &str, place: BatchPlace) -> Result<&'b arrow::array::ArrayRef> {
-    batch.column_by_name(column).ok_or_else(|| Error::file(place.path, format!("has no column '{column}'")))
+pub fn column_of<'b>(
+    batch: &'b RecordBatch,
+    column: &str,
+    place: BatchPlace,
+) -> Result<&'b arrow::array::ArrayRef> {
+    batch
+        .column_by_name(column)
+        .ok_or_else(|| Error::file(place.path, format!("has no column '{column}'")))
 }
 
 /// A whole dataset in memory, for training (`fit`); the filter streams instead.
@@ -327,21 +398,38 @@ pub fn read_dataset(input: &Path, roles: &ColumnRoles, want_rewards: bool) -> Re
         // Read through its Parquet export, as the filter does (see io::minari_hdf5).
         let scratch = tempfile::tempdir().map_err(|e| Error::io(Path::new("."), e))?;
         super::minari_hdf5::export(&h5, scratch.path())?;
-        return read_dataset(scratch.path(), &super::layout::LayoutPreset::Minari.roles(), want_rewards);
+        return read_dataset(
+            scratch.path(),
+            &super::layout::LayoutPreset::Minari.roles(),
+            want_rewards,
+        );
     }
     if roles.trajectory_rows {
         // Read through each file's transitions, as the filter does (see io::trajectory_rows).
         let scratch = tempfile::tempdir().map_err(|e| Error::io(Path::new("."), e))?;
-        let (_, inner) = crate::pipeline::trajectory_rows::export_all(input, roles, scratch.path())?;
-        return read_dataset(&inner, &crate::pipeline::trajectory_rows::exported_roles(), want_rewards);
+        let (_, inner) =
+            crate::pipeline::trajectory_rows::export_all(input, roles, scratch.path())?;
+        return read_dataset(
+            &inner,
+            &crate::pipeline::trajectory_rows::exported_roles(),
+            want_rewards,
+        );
     }
     let mut data = Dataset::default();
     for shard in list_shards(input, roles)? {
         let mut reader = ShardReader::open(&shard.path, DEFAULT_BATCH_ROWS)?;
-        let boundaries = roles.boundaries(&reader.schema, &shard.path, reader.total_rows()).ok_or_else(|| super::decode::missing_boundaries(&shard.path, roles))?;
+        let boundaries = roles
+            .boundaries(&reader.schema, &shard.path, reader.total_rows())
+            .ok_or_else(|| super::decode::missing_boundaries(&shard.path, roles))?;
         let has_rewards = reader.schema.column_with_name(&roles.rewards).is_some();
         if want_rewards && !has_rewards {
-            return Err(Error::file(&shard.path, format!("has no reward column '{}' (needed by --critic reward, the baseline AS)", roles.rewards)));
+            return Err(Error::file(
+                &shard.path,
+                format!(
+                    "has no reward column '{}' (needed by --critic reward, the baseline AS)",
+                    roles.rewards
+                ),
+            ));
         }
         let name = shard.relative.to_string_lossy().into_owned();
         let scope = crate::randomness::KeyScope::of(&boundaries, &name);
@@ -351,30 +439,52 @@ pub fn read_dataset(input: &Path, roles: &ColumnRoles, want_rewards: bool) -> Re
             let place = BatchPlace { path: &shard.path, first_row };
             let obs_dim = (data.obs_dim > 0).then_some(data.obs_dim);
             let act_dim = (data.act_dim > 0).then_some(data.act_dim);
-            let (obs, od) = columns::vectors(column_of(&batch, &roles.observations, place)?, &roles.observations, obs_dim, place)?;
-            let (act, ad) = columns::vectors(column_of(&batch, &roles.actions, place)?, &roles.actions, act_dim, place)?;
+            let (obs, od) = columns::vectors(
+                column_of(&batch, &roles.observations, place)?,
+                &roles.observations,
+                obs_dim,
+                place,
+            )?;
+            let (act, ad) = columns::vectors(
+                column_of(&batch, &roles.actions, place)?,
+                &roles.actions,
+                act_dim,
+                place,
+            )?;
             data.obs_dim = od;
             data.act_dim = ad;
             let segments = segmenter.assign(&batch, place)?;
             // Padding rows (Minari's final observations) are no transitions: left out entirely.
-            let kept: Vec<usize> = (0..batch.num_rows()).filter(|&i| !segments.padding[i]).collect();
+            let kept: Vec<usize> =
+                (0..batch.num_rows()).filter(|&i| !segments.padding[i]).collect();
             let all_kept = kept.len() == batch.num_rows();
             let base = data.rows();
             for (k, &i) in kept.iter().enumerate() {
                 // Padding only ends a file, so every trajectory is still contiguous without it.
                 if segments.starts[i] {
                     data.trajectories.push((base + k, 0));
-                    data.trajectory_ids.push(crate::randomness::trajectory_id(scope, &segments.keys[i]));
+                    data.trajectory_ids
+                        .push(crate::randomness::trajectory_id(scope, &segments.keys[i]));
                 }
                 data.trajectories.last_mut().expect("first row starts a trajectory").1 += 1;
             }
             let pick = |values: &[f32], dim: usize| -> Vec<f32> {
-                if all_kept { values.to_vec() } else { kept.iter().flat_map(|&i| values[i * dim..(i + 1) * dim].iter().copied()).collect() }
+                if all_kept {
+                    values.to_vec()
+                } else {
+                    kept.iter()
+                        .flat_map(|&i| values[i * dim..(i + 1) * dim].iter().copied())
+                        .collect()
+                }
             };
             data.obs.extend_from_slice(&pick(&obs, od));
             data.act.extend_from_slice(&pick(&act, ad));
             if want_rewards {
-                let r = columns::scalars(column_of(&batch, &roles.rewards, place)?, &roles.rewards, place)?;
+                let r = columns::scalars(
+                    column_of(&batch, &roles.rewards, place)?,
+                    &roles.rewards,
+                    place,
+                )?;
                 data.rewards.get_or_insert_with(Vec::new).extend(kept.iter().map(|&i| r[i]));
             }
             if let Some(column) = batch.column_by_name(&roles.terminal) {
@@ -382,7 +492,8 @@ pub fn read_dataset(input: &Path, roles: &ColumnRoles, want_rewards: bool) -> Re
                 data.terminals.get_or_insert_with(Vec::new).extend(kept.iter().map(|&i| flags[i]));
             }
             if let Some(column) = batch.column_by_name(&roles.next_observations) {
-                let (next, _) = columns::vectors(column, &roles.next_observations, Some(od), place)?;
+                let (next, _) =
+                    columns::vectors(column, &roles.next_observations, Some(od), place)?;
                 data.next_obs.get_or_insert_with(Vec::new).extend_from_slice(&pick(&next, od));
             }
         }

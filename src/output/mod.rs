@@ -10,10 +10,12 @@ use tempfile::{NamedTempFile, TempDir};
 use crate::error::{Error, Result};
 use crate::io::reader::Shard;
 
+mod check;
 pub mod originals;
 pub(crate) mod shard_writer;
 
-pub use shard_writer::{leaves_of, LayoutWriter};
+pub use check::{ExpectedRows, check_written};
+pub use shard_writer::{LayoutWriter, leaves_of};
 
 /// Key of the provenance entry in the Parquet key-value metadata.
 pub const PROVENANCE_KEY: &str = "sapa.provenance";
@@ -68,13 +70,19 @@ pub fn remove_stale_temporaries(dir: &Path) {
         }
         let path = entry.path();
         let result = match aside_of {
-            Some(original) if !dir.join(original).exists() => std::fs::rename(&path, dir.join(original)),
+            Some(original) if !dir.join(original).exists() => {
+                std::fs::rename(&path, dir.join(original))
+            }
             _ if path.is_dir() => std::fs::remove_dir_all(&path),
             _ => std::fs::remove_file(&path),
         };
         match result {
-            Ok(()) => tracing::info!(path = %path.display(), pid, "removed what a run that is gone left behind"),
-            Err(e) => tracing::warn!(path = %path.display(), "cannot remove a dead run's temporary: {e}"),
+            Ok(()) => {
+                tracing::info!(path = %path.display(), pid, "removed what a run that is gone left behind")
+            }
+            Err(e) => {
+                tracing::warn!(path = %path.display(), "cannot remove a dead run's temporary: {e}")
+            }
         }
     }
 }
@@ -84,11 +92,22 @@ pub fn check_destination(input: &Path, output: &Path, force: bool) -> Result<()>
     let canonical_in = std::fs::canonicalize(input).ok();
     let canonical_out = std::fs::canonicalize(output).ok();
     if canonical_in.is_some() && canonical_in == canonical_out {
-        return Err(Error::file(output, "is the input; choose a different output path (inputs are never modified)"));
+        return Err(Error::file(
+            output,
+            "is the input; choose a different output path (inputs are never modified)",
+        ));
     }
-    if let (Some(i), Some(parent)) = (&canonical_in, output.parent().and_then(|p| std::fs::canonicalize(if p.as_os_str().is_empty() { Path::new(".") } else { p }).ok())) {
+    if let (Some(i), Some(parent)) = (
+        &canonical_in,
+        output.parent().and_then(|p| {
+            std::fs::canonicalize(if p.as_os_str().is_empty() { Path::new(".") } else { p }).ok()
+        }),
+    ) {
         if i.is_dir() && parent.starts_with(i) {
-            return Err(Error::file(output, "lies inside the input directory; choose a path outside it"));
+            return Err(Error::file(
+                output,
+                "lies inside the input directory; choose a path outside it",
+            ));
         }
     }
     if output.exists() && !force {
@@ -122,9 +141,22 @@ impl StagedOutput {
         std::fs::create_dir_all(parent).map_err(|e| Error::io(parent, e))?;
         let lock = DestinationLock::acquire(out)?;
         let prefix = format!(".sapa-staging-{}-", std::process::id());
-        let staging = tempfile::Builder::new().prefix(&prefix).tempdir_in(parent).map_err(|e| Error::io(parent, e))?;
-        let input_permissions = input.is_dir().then(|| std::fs::metadata(input).map(|m| m.permissions()).ok()).flatten();
-        Ok(StagedOutput { out: out.to_path_buf(), input_permissions, single_file: input.is_file(), staging, force, _lock: lock })
+        let staging = tempfile::Builder::new()
+            .prefix(&prefix)
+            .tempdir_in(parent)
+            .map_err(|e| Error::io(parent, e))?;
+        let input_permissions = input
+            .is_dir()
+            .then(|| std::fs::metadata(input).map(|m| m.permissions()).ok())
+            .flatten();
+        Ok(StagedOutput {
+            out: out.to_path_buf(),
+            input_permissions,
+            single_file: input.is_file(),
+            staging,
+            force,
+            _lock: lock,
+        })
     }
 
     /// Where a shard's output is written ([`LayoutWriter::create`] puts its temporary beside it).
@@ -140,7 +172,11 @@ impl StagedOutput {
     /// Finishes one written shard: into the staging directory at once (so a dataset of many
     /// shards never holds many files open), or, for a file input, hands it back to be put onto
     /// OUT itself by [`StagedOutput::commit_file`] when the whole run has succeeded.
-    pub fn finish_shard(&self, writer: LayoutWriter, shard: &Shard) -> Result<Option<LayoutWriter>> {
+    pub fn finish_shard(
+        &self,
+        writer: LayoutWriter,
+        shard: &Shard,
+    ) -> Result<Option<LayoutWriter>> {
         if self.single_file {
             return Ok(Some(writer));
         }
@@ -177,7 +213,11 @@ impl StagedOutput {
     /// Copies the files of a dataset directory that are not shards (its metadata, videos, ...)
     /// into the staged output, unchanged. A copy, not a hard link: editing OUT's copy must never
     /// change IN.
-    pub fn carry_other_files(&self, input: &Path, roles: &crate::io::layout::ColumnRoles) -> Result<u64> {
+    pub fn carry_other_files(
+        &self,
+        input: &Path,
+        roles: &crate::io::layout::ColumnRoles,
+    ) -> Result<u64> {
         let files = crate::io::reader::list_carried_files(input, roles)?;
         for relative in &files {
             let (from, to) = (input.join(relative), self.staging.path().join(relative));
@@ -192,15 +232,28 @@ impl StagedOutput {
     /// A copy of `file`, one file of IN, to be changed in place (Minari's HDF5 file) and put into
     /// OUT by [`StagedOutput::finish_in_place`]: for a file input a temporary beside OUT, else its
     /// place in the staging directory, where IN's other files are carried with it.
-    pub fn copy_to_change_in_place(&self, input: &Path, file: &Path, roles: &crate::io::layout::ColumnRoles) -> Result<InPlaceCopy> {
+    pub fn copy_to_change_in_place(
+        &self,
+        input: &Path,
+        file: &Path,
+        roles: &crate::io::layout::ColumnRoles,
+    ) -> Result<InPlaceCopy> {
         if self.single_file {
             let temp = temp_file_for(&self.out)?;
             std::fs::copy(file, temp.path()).map_err(|e| Error::io(file, e))?;
-            return Ok(InPlaceCopy { path: temp.path().to_path_buf(), temp: Some(temp), source: file.to_path_buf() });
+            return Ok(InPlaceCopy {
+                path: temp.path().to_path_buf(),
+                temp: Some(temp),
+                source: file.to_path_buf(),
+            });
         }
         self.carry_other_files(input, roles)?;
         let relative = file.strip_prefix(input).expect("the file is in IN");
-        Ok(InPlaceCopy { path: self.scratch(&relative.to_string_lossy()), temp: None, source: file.to_path_buf() })
+        Ok(InPlaceCopy {
+            path: self.scratch(&relative.to_string_lossy()),
+            temp: None,
+            source: file.to_path_buf(),
+        })
     }
 
     /// Puts a changed [`InPlaceCopy`] where it belongs (a directory's is in staging already).
@@ -221,7 +274,8 @@ impl StagedOutput {
         }
         // The staging directory was created private (0700); OUT gets IN's permissions.
         if let Some(permissions) = self.input_permissions {
-            std::fs::set_permissions(self.staging.path(), permissions).map_err(|e| Error::io(self.staging.path(), e))?;
+            std::fs::set_permissions(self.staging.path(), permissions)
+                .map_err(|e| Error::io(self.staging.path(), e))?;
         }
         replace_dir(self.staging, &self.out, self.force)
     }
@@ -258,19 +312,30 @@ impl DestinationLock {
                     write!(file, "{}", std::process::id()).map_err(|e| Error::io(&path, e))?;
                     return Ok(DestinationLock { path });
                 }
-                Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => match lock_holder(&path) {
+                Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => match lock_holder(&path)
+                {
                     Some(pid) if !is_alive(pid) => {
                         let _ = std::fs::remove_file(&path);
                     }
                     holder => {
-                        let who = holder.map_or_else(String::new, |pid| format!(" (process {pid})"));
-                        return Err(Error::file(out, format!("is being written by another run{who}; nothing written (lock {})", path.display())));
+                        let who =
+                            holder.map_or_else(String::new, |pid| format!(" (process {pid})"));
+                        return Err(Error::file(
+                            out,
+                            format!(
+                                "is being written by another run{who}; nothing written (lock {})",
+                                path.display()
+                            ),
+                        ));
                     }
                 },
                 Err(e) => return Err(Error::io(&path, e)),
             }
         }
-        Err(Error::file(out, format!("is being written by another run; nothing written (lock {})", path.display())))
+        Err(Error::file(
+            out,
+            format!("is being written by another run; nothing written (lock {})", path.display()),
+        ))
     }
 }
 
@@ -310,7 +375,11 @@ pub fn replace_path(from: &Path, to: &Path, force: bool) -> Result<()> {
             let _ = std::fs::rename(&aside, to);
             Error::io(to, e)
         })?;
-        let removed = if aside.is_dir() { std::fs::remove_dir_all(&aside) } else { std::fs::remove_file(&aside) };
+        let removed = if aside.is_dir() {
+            std::fs::remove_dir_all(&aside)
+        } else {
+            std::fs::remove_file(&aside)
+        };
         removed.map_err(|e| Error::io(&aside, e))
     } else {
         std::fs::rename(from, to).map_err(|e| Error::io(to, e))
@@ -334,14 +403,19 @@ pub fn temp_file_for(dest: &Path) -> Result<NamedTempFile> {
     let dir = parent_of(dest);
     std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
     let prefix = format!(".sapa-{}-", std::process::id());
-    tempfile::Builder::new().prefix(&prefix).suffix(".tmp").tempfile_in(dir).map_err(|e| Error::io(dir, e))
+    tempfile::Builder::new()
+        .prefix(&prefix)
+        .suffix(".tmp")
+        .tempfile_in(dir)
+        .map_err(|e| Error::io(dir, e))
 }
 
 /// Writes a small table (a report's side file) to `path` as one Parquet file, atomically.
 pub fn write_table(path: &Path, batch: &arrow::array::RecordBatch, force: bool) -> Result<()> {
     let temp = temp_file_for(path)?;
     let file = temp.reopen().map_err(|e| Error::io(temp.path(), e))?;
-    let mut writer = parquet::arrow::ArrowWriter::try_new(file, batch.schema(), None).map_err(|e| Error::parquet(path, e))?;
+    let mut writer = parquet::arrow::ArrowWriter::try_new(file, batch.schema(), None)
+        .map_err(|e| Error::parquet(path, e))?;
     writer.write(batch).map_err(|e| Error::parquet(path, e))?;
     writer.close().map_err(|e| Error::parquet(path, e))?;
     let (_, kept) = temp.keep().map_err(|e| Error::io(path, e.error))?;

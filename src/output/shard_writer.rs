@@ -12,9 +12,9 @@ use std::ops::Range;
 use std::path::Path;
 use std::sync::Arc;
 
-use arrow::array::{new_empty_array, ArrayRef, RecordBatch};
+use arrow::array::{ArrayRef, RecordBatch, new_empty_array};
 use arrow::datatypes::{FieldRef, SchemaRef};
-use parquet::arrow::arrow_writer::{compute_leaves, ArrowRowGroupWriterFactory};
+use parquet::arrow::arrow_writer::{ArrowRowGroupWriterFactory, compute_leaves};
 use parquet::column::writer::ColumnCloseResult;
 use parquet::file::metadata::{ColumnChunkMetaData, KeyValue, ParquetMetaData};
 use parquet::file::properties::{EnabledStatistics, WriterProperties};
@@ -22,7 +22,7 @@ use parquet::file::writer::SerializedFileWriter;
 use parquet::schema::types::ColumnPath;
 use tempfile::NamedTempFile;
 
-use super::{replace_path, temp_file_for, PROVENANCE_KEY};
+use super::{PROVENANCE_KEY, replace_path, temp_file_for};
 use crate::error::{Error, Result};
 
 /// The leaf columns (in the Parquet schema's order) that hold the top-level field `column`.
@@ -39,22 +39,42 @@ pub(crate) fn properties_like(metadata: &ParquetMetaData) -> WriterProperties {
     let mut builder = WriterProperties::builder().set_statistics_enabled(EnabledStatistics::Chunk);
     if let Some(first) = metadata.row_groups().first() {
         for column in first.columns() {
-            builder = builder.set_column_compression(ColumnPath::new(column.column_path().parts().to_vec()), column.compression());
+            builder = builder.set_column_compression(
+                ColumnPath::new(column.column_path().parts().to_vec()),
+                column.compression(),
+            );
         }
     }
     builder.build()
 }
 
 /// What `append_column` needs to splice an input chunk in unchanged.
-fn copied_chunk(chunk: &ColumnChunkMetaData, rows: i64) -> ColumnCloseResult {
-    ColumnCloseResult {
+///
+/// The splice moves every offset by the chunk's new place, which is right only for offsets
+/// inside the chunk. A chunk without data pages (an empty row group's: pyarrow writes a
+/// dictionary page, or nothing, and 0 as the data page offset) would come out with an offset
+/// far before its chunk, negative when the output is shorter up to there, and pyarrow refuses
+/// such a file. So such a chunk's data page offset is its start, as it is for a chunk whose
+/// first page holds data.
+fn copied_chunk(
+    chunk: &ColumnChunkMetaData,
+    rows: i64,
+) -> parquet::errors::Result<ColumnCloseResult> {
+    let start = chunk.dictionary_page_offset().unwrap_or_else(|| chunk.data_page_offset());
+    let inside = (start..=start + chunk.compressed_size()).contains(&chunk.data_page_offset());
+    let metadata = if inside {
+        chunk.clone()
+    } else {
+        chunk.clone().into_builder().set_data_page_offset(start).build()?
+    };
+    Ok(ColumnCloseResult {
         bytes_written: chunk.compressed_size() as u64,
         rows_written: rows as u64,
-        metadata: chunk.clone(),
+        metadata,
         bloom_filter: None,
         column_index: None,
         offset_index: None,
-    }
+    })
 }
 
 /// Writes a shard into a temporary file beside its destination, splicing the input's chunks.
@@ -76,15 +96,28 @@ pub struct LayoutWriter {
 impl LayoutWriter {
     /// A writer for the output of `input_path` (whose Arrow schema and metadata are given) at
     /// `dest`; `action_column` is the one column whose values the written batches may change.
-    pub fn create(dest: &Path, input_path: &Path, schema: SchemaRef, input_metadata: &Arc<ParquetMetaData>, action_column: &str) -> Result<Self> {
-        let (action_index, action_field) = schema.column_with_name(action_column).ok_or_else(|| Error::file(input_path, format!("has no column '{action_column}'")))?;
+    pub fn create(
+        dest: &Path,
+        input_path: &Path,
+        schema: SchemaRef,
+        input_metadata: &Arc<ParquetMetaData>,
+        action_column: &str,
+    ) -> Result<Self> {
+        let (action_index, action_field) = schema
+            .column_with_name(action_column)
+            .ok_or_else(|| Error::file(input_path, format!("has no column '{action_column}'")))?;
         let action_field = Arc::new(action_field.clone());
         let input = File::open(input_path).map_err(|e| Error::io(input_path, e))?;
         let temp = temp_file_for(dest)?;
         let file = temp.reopen().map_err(|e| Error::io(temp.path(), e))?;
         super::copy_permissions(input_path, temp.path())?;
         let parquet_schema = input_metadata.file_metadata().schema_descr().root_schema_ptr();
-        let mut writer = SerializedFileWriter::new(file, parquet_schema, Arc::new(properties_like(input_metadata))).map_err(|e| Error::parquet(dest, e))?;
+        let mut writer = SerializedFileWriter::new(
+            file,
+            parquet_schema,
+            Arc::new(properties_like(input_metadata)),
+        )
+        .map_err(|e| Error::parquet(dest, e))?;
         // The input's key-value metadata travels on as it was (its embedded Arrow schema too: the
         // columns are the same); only an earlier run's provenance is replaced.
         for kv in input_metadata.file_metadata().key_value_metadata().into_iter().flatten() {
@@ -120,7 +153,10 @@ impl LayoutWriter {
             self.write_group()?;
         }
         if self.next_group == self.input_metadata.num_row_groups() && self.pending_rows > 0 {
-            return Err(Error::file(self.temp.path(), "more rows written than the input shard holds"));
+            return Err(Error::file(
+                self.temp.path(),
+                "more rows written than the input shard holds",
+            ));
         }
         Ok(())
     }
@@ -135,7 +171,10 @@ impl LayoutWriter {
         let all = match self.pending.len() {
             0 => new_empty_array(self.action_field.data_type()),
             1 => self.pending[0].clone(),
-            _ => arrow::compute::concat(&self.pending.iter().map(|a| a.as_ref()).collect::<Vec<_>>()).map_err(|e| Error::arrow("joining action values", e))?,
+            _ => {
+                arrow::compute::concat(&self.pending.iter().map(|a| a.as_ref()).collect::<Vec<_>>())
+                    .map_err(|e| Error::arrow("joining action values", e))?
+            }
         };
         let (values, rest) = (all.slice(0, rows), all.slice(rows, all.len() - rows));
         self.pending = if rest.is_empty() { Vec::new() } else { vec![rest] };
@@ -159,7 +198,8 @@ impl LayoutWriter {
             if self.action_leaves.contains(&c) {
                 chunks.next().expect("one chunk per action leaf").append_to_row_group(&mut out)
             } else {
-                out.append_column(&self.input, copied_chunk(chunk, group.num_rows()))
+                copied_chunk(chunk, group.num_rows())
+                    .and_then(|copied| out.append_column(&self.input, copied))
             }
             .map_err(err)?;
         }
@@ -175,12 +215,20 @@ impl LayoutWriter {
     /// Writes any remaining (empty) row groups and the footer.
     fn close(mut self) -> Result<NamedTempFile> {
         while self.next_group < self.input_metadata.num_row_groups() {
-            if self.pending_rows < self.input_metadata.row_group(self.next_group).num_rows() as usize {
-                return Err(Error::file(self.temp.path(), "fewer rows written than the input shard holds"));
+            if self.pending_rows
+                < self.input_metadata.row_group(self.next_group).num_rows() as usize
+            {
+                return Err(Error::file(
+                    self.temp.path(),
+                    "fewer rows written than the input shard holds",
+                ));
             }
             self.write_group()?;
         }
         self.writer.close().map_err(|e| Error::parquet(self.temp.path(), e))?;
+        let input_rows: Vec<i64> =
+            self.input_metadata.row_groups().iter().map(|g| g.num_rows()).collect();
+        super::check_written(self.temp.path(), super::ExpectedRows::PerRowGroup(&input_rows))?;
         Ok(self.temp)
     }
 
