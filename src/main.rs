@@ -10,15 +10,24 @@ fn main() {
     // does not: with the threshold pinned at 128 KiB, candle's 256 x 256 activations were just
     // over it and fit's critic spent a third of its time in mmap/munmap (89 ms a step instead of
     // about 21); a larger --batch-size would cross any fixed threshold again.
-    if !matches!(cli.command, Some(sapa_filter::cli::Command::Fit(_) | sapa_filter::cli::Command::Audit(_))) {
+    if !matches!(
+        cli.command,
+        Some(sapa_filter::cli::Command::Fit(_) | sapa_filter::cli::Command::Audit(_))
+    ) {
         sapa_filter::runtime::bound_heap_growth();
     }
-    let level = match cli.verbose {
-        0 => "warn",
-        1 => "info",
+    if cli.quiet || cli.json {
+        sapa_filter::progress::silence();
+    }
+    let level = match (cli.quiet, cli.verbose) {
+        (true, _) => "error",
+        (false, 0) => "warn",
+        (false, 1) => "info",
         _ => "debug",
     };
-    let filter = tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| tracing_subscriber::EnvFilter::new(format!("sapa_filter={level},ort=warn")));
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| {
+        tracing_subscriber::EnvFilter::new(format!("sapa_filter={level},ort=warn"))
+    });
     tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).init();
     if let Err(error) = sapa_filter::cli::run(cli) {
         match error {

@@ -1,10 +1,23 @@
 //! Progress bars (indicatif) shared by the long-running commands. They draw only on a terminal,
-//! so logs, pipes and CI stay clean.
+//! so logs, pipes and CI stay clean; `-q` and `--json` turn them off everywhere ([`silence`]).
+
+use std::sync::atomic::{AtomicBool, Ordering};
 
 use indicatif::{ProgressBar, ProgressStyle};
 
+static SILENT: AtomicBool = AtomicBool::new(false);
+
+/// From now on every bar of this process is hidden.
+pub fn silence() {
+    SILENT.store(true, Ordering::Relaxed);
+}
+
+fn bar(len: u64) -> ProgressBar {
+    if SILENT.load(Ordering::Relaxed) { ProgressBar::hidden() } else { ProgressBar::new(len) }
+}
+
 pub fn stage(len: u64, label: &str) -> ProgressBar {
-    let bar = ProgressBar::new(len);
+    let bar = bar(len);
     bar.set_style(
         ProgressStyle::with_template("{prefix:>12.bold} [{bar:30}] {pos}/{len} {msg} ({elapsed})")
             .expect("valid template")
@@ -15,7 +28,7 @@ pub fn stage(len: u64, label: &str) -> ProgressBar {
 }
 
 pub fn rows(len: u64) -> ProgressBar {
-    let bar = ProgressBar::new(len);
+    let bar = bar(len);
     bar.set_style(
         ProgressStyle::with_template("{prefix:>12.bold} [{bar:30}] {human_pos}/{human_len} rows ({per_sec}, eta {eta}) {msg}")
             .expect("valid template")

@@ -6,9 +6,9 @@ use clap::Args;
 
 use crate::error::Result;
 use crate::fit::{self, CriticChoice, FitOptions};
+use crate::rewrite::neighbours::DEFAULT_REFERENCE_ROWS;
 use crate::scoring::DEFAULT_MODEL_THREADS;
 use crate::shapley::DEFAULT_HALF_WIDTH;
-use crate::rewrite::neighbours::DEFAULT_REFERENCE_ROWS;
 use crate::train::behaviour::BehaviourConfig;
 use crate::train::critic::CriticConfig;
 use crate::train::cvae::CvaeConfig;
@@ -139,7 +139,7 @@ pub(super) fn set_training_threads(threads: usize) {
     }
 }
 
-pub(super) fn run_fit(args: FitArgs) -> Result<()> {
+pub(super) fn run_fit(args: FitArgs, report: super::report::Report) -> Result<()> {
     set_training_threads(args.train_threads);
     let started = std::time::Instant::now();
     let roles = args.roles.roles();
@@ -151,7 +151,12 @@ pub(super) fn run_fit(args: FitArgs) -> Result<()> {
         out: args.out.clone(),
         roles,
         seed: args.seed,
-        scorer: ScorerConfig { hidden: args.scorer_hidden, steps: args.scorer_steps, batch_size: args.batch_size, learning_rate: args.learning_rate },
+        scorer: ScorerConfig {
+            hidden: args.scorer_hidden,
+            steps: args.scorer_steps,
+            batch_size: args.batch_size,
+            learning_rate: args.learning_rate,
+        },
         cvae: CvaeConfig {
             hidden: args.cvae_hidden,
             latent_dim: act_dim_hint.unwrap_or(0),
@@ -180,14 +185,31 @@ pub(super) fn run_fit(args: FitArgs) -> Result<()> {
             discount: args.discount,
             tau: args.target_update,
         },
-        behaviour: BehaviourConfig { steps: args.behaviour_steps, components: args.behaviour_components, ..BehaviourConfig::default() },
+        behaviour: BehaviourConfig {
+            steps: args.behaviour_steps,
+            components: args.behaviour_components,
+            ..BehaviourConfig::default()
+        },
         reference_rows: args.reference_rows,
         reward_free_discount: args.reward_free_discount,
     };
-    let report = fit::fit(&options)?;
-    let stages: Vec<String> = report.seconds.iter().map(|(k, v)| format!("{k} {v:.1}s")).collect();
-    eprintln!("stages: {}", stages.join(", "));
-    eprintln!("wrote bundle {} (digest {}) in {:.1}s", args.out.display(), &report.digest[..12], started.elapsed().as_secs_f64());
+    let fitted = fit::fit(&options)?;
+    let stages: Vec<String> = fitted.seconds.iter().map(|(k, v)| format!("{k} {v:.1}s")).collect();
+    report.line(format!("stages: {}", stages.join(", ")));
+    report.line(format!(
+        "wrote bundle {} (digest {}) in {:.1}s",
+        args.out.display(),
+        &fitted.digest[..12],
+        started.elapsed().as_secs_f64()
+    ));
+    report.summary(serde_json::json!({
+        "command": "fit",
+        "out": args.out,
+        "bundle_digest": fitted.digest,
+        "heldout_auc": fitted.heldout_auc,
+        "cvae_reconstruction_mse": fitted.cvae_reconstruction_mse,
+        "stage_seconds": fitted.seconds,
+        "seconds": super::report::seconds(started),
+    }));
     Ok(())
 }
-

@@ -4,17 +4,26 @@
 mod cluster;
 mod fit;
 mod poison;
+pub mod report;
 
 use std::path::PathBuf;
 
 use clap::{Args, Parser, Subcommand};
 
-use crate::error::Result;
+use serde_json::json;
 
+use crate::error::Result;
+use report::Report;
+
+#[cfg(feature = "sql")]
+use crate::{
+    bundle::DEFAULT_BUNDLE_DIR,
+    rewrite::{DEFAULT_VALUE_QUANTILE, RewriteMode},
+    scoring::DEFAULT_MODEL_THREADS,
+    shapley::DEFAULT_HALF_WIDTH,
+};
 pub use fit::FitArgs;
 pub use poison::{PoisonArgs, RoleArgs};
-#[cfg(feature = "sql")]
-use crate::{bundle::DEFAULT_BUNDLE_DIR, rewrite::{RewriteMode, DEFAULT_VALUE_QUANTILE}, scoring::DEFAULT_MODEL_THREADS, shapley::DEFAULT_HALF_WIDTH};
 
 const ABOUT: &str = "Red-team offline-RL datasets with the Shapley Action-Poisoning Attack (SAPA).";
 
@@ -36,39 +45,74 @@ Examples:
   sapa-filter data.parquet poisoned.parquet --models models/mine --budget 0.1 --audit audit.parquet
   sapa-filter restore poisoned.parquet --audit audit.parquet restored.parquet";
 
+const EXIT_STATUS: &str = "\
+Exit status:
+  0        the command did what it was asked
+  2        an error: bad input (the message names the file, row and column), bad models, a
+           usage error, a failed write; nothing is left at OUT
+  129, 130, 143
+           stopped by SIGHUP, SIGINT (Ctrl-C) or SIGTERM (128 + the signal); nothing is left at OUT
+
+`-h` lists the flags in a line each; `--help` says more about each one.";
+
 #[derive(Debug, Parser)]
-#[command(name = "sapa-filter", version, about = ABOUT, long_about = LONG_ABOUT)]
-#[command(args_conflicts_with_subcommands = true, subcommand_negates_reqs = true)]
+#[command(name = "sapa-filter", version, about = ABOUT, long_about = LONG_ABOUT, after_long_help = EXIT_STATUS)]
+#[command(
+    args_conflicts_with_subcommands = true,
+    subcommand_negates_reqs = true,
+    disable_help_subcommand = true
+)]
 pub struct Cli {
     #[command(subcommand)]
     pub command: Option<Command>,
 
-    #[command(flatten)]
-    pub poison: PoisonArgs,
-
-    /// Log progress to stderr: -v for stages, -vv for details (RUST_LOG overrides).
+    /// Log to stderr: -v stages, -vv details (RUST_LOG overrides).
     #[arg(short, long, action = clap::ArgAction::Count, global = true)]
     pub verbose: u8,
+
+    /// Print nothing but errors: no progress bars, no summary lines.
+    #[arg(short, long, global = true, conflicts_with = "verbose")]
+    pub quiet: bool,
+
+    /// Print the summary as one JSON object on stdout (no progress bars).
+    #[arg(long, global = true)]
+    pub json: bool,
+
+    #[command(flatten)]
+    pub poison: PoisonArgs,
+}
+
+impl Cli {
+    /// How the command reports what it did.
+    pub fn report(&self) -> Report {
+        Report { json: self.json, quiet: self.quiet }
+    }
 }
 
 #[derive(Debug, Subcommand)]
 pub enum Command {
     /// Train a model bundle (scorer, CVAE generator, statistics) on a dataset and expert data.
     Fit(FitArgs),
-    /// Undo a poisoning run exactly, using its audit file: each shard byte for byte when the
-    /// audit's companion <stem>.originals.parquet is beside it, else its values.
+    /// Undo a poisoning run exactly, from its audit file.
+    ///
+    /// Each shard comes back byte for byte when the audit's companion <stem>.originals.parquet is
+    /// beside it, else its values.
     Restore(RestoreArgs),
-    /// How visible a poisoning is: a panel of defenders (three label-free, one oracle) against
-    /// the truth from a clean copy or the run's audit file, plus first-look statistics.
+    /// How visible a poisoning is, to a panel of defenders.
+    ///
+    /// Three label-free defenders and one oracle, against the truth from a clean copy or the
+    /// run's audit file, plus first-look statistics.
     Audit(AuditArgs),
     /// The defender's side: drop the rows a label-free detector scores highest.
     Defend(DefendArgs),
-    /// Run SQL over Parquet files with the SAPA functions (sapa_score, sapa_shapley, sapa_tss,
-    /// sapa_rewrite, sapa_poison) registered; with no query, an interactive prompt.
+    /// Run SQL over Parquet files with the SAPA functions; no query: a prompt.
+    ///
+    /// sapa_score, sapa_shapley, sapa_tss, sapa_rewrite and sapa_poison are registered.
     #[cfg(feature = "sql")]
     Sql(SqlArgs),
-    /// Run a Ballista scheduler or executor that knows the SAPA functions (docs/cluster.md);
-    /// `sql --engine ballista` is the client.
+    /// Run a Ballista scheduler or executor that knows the SAPA functions.
+    ///
+    /// `sql --engine ballista` is the client (docs/cluster.md).
     #[cfg(feature = "ballista")]
     Cluster(cluster::ClusterArgs),
 }
@@ -112,7 +156,7 @@ pub struct SqlArgs {
     /// Rewrite of sapa_rewrite and sapa_poison (cvae or box in sapa_rewrite).
     #[arg(long, value_enum, default_value_t = RewriteMode::Cvae)]
     pub rewrite: RewriteMode,
-    /// SPEC 8.3's rewrite for sapa_rewrite and sapa_poison instead of --rewrite (as the filter's).
+    /// The proposed rewrites (docs/attack.md) for sapa_rewrite and sapa_poison, instead of --rewrite (as the filter's).
     #[arg(long, value_enum, conflicts_with = "rewrite")]
     pub propose: Option<crate::rewrite::Propose>,
     /// With --propose: keep the lowest Q_F (value) or the lowest F (score).
@@ -163,9 +207,6 @@ pub struct AuditArgs {
     pub models: Option<PathBuf>,
     #[command(flatten)]
     pub roles: RoleArgs,
-    /// Print the report as JSON.
-    #[arg(long)]
-    pub json: bool,
     /// Seed of the defenders' models and the detectors' splits (the supervised detectors use
     /// SEED, SEED+1, ...).
     #[arg(long, default_value_t = 0)]
@@ -254,78 +295,147 @@ pub struct RestoreArgs {
 
 impl PanelArgs {
     pub fn options(&self, seed: u64) -> crate::defenders::PanelOptions {
-        crate::defenders::PanelOptions { seed, hidden: self.detector_hidden.clone(), model_steps: self.model_steps, ..Default::default() }
+        crate::defenders::PanelOptions {
+            seed,
+            hidden: self.detector_hidden.clone(),
+            model_steps: self.model_steps,
+            ..Default::default()
+        }
     }
 }
 
 /// Runs a parsed command line.
 pub fn run(cli: Cli) -> Result<()> {
+    let report = cli.report();
     match cli.command {
-        Some(Command::Fit(args)) => fit::run_fit(args),
-        Some(Command::Restore(args)) => {
-            crate::interrupt::install()?;
-            let restored = crate::audit::restore(&args.poisoned, &args.audit, &args.output, &args.roles.roles(), args.force)?;
-            let shards = restored.exact_shards + restored.value_shards;
-            if restored.in_place_files > 0 {
-                eprintln!("restored {} actions into {}: written back in place into its HDF5 file", restored.actions, args.output.display());
-                return Ok(());
-            }
-            eprintln!("restored {} actions into {}: {} of {shards} shard{} byte for byte", restored.actions, args.output.display(), restored.exact_shards, if shards == 1 { "" } else { "s" });
-            if restored.value_shards > 0 {
-                eprintln!("{} shard{} restored by value (the action column re-encoded): no matching record in {}", restored.value_shards, if restored.value_shards == 1 { "" } else { "s" }, crate::output::originals::companion_of(&args.audit).display());
-            }
-            Ok(())
-        }
-        Some(Command::Audit(args)) => {
-            fit::set_training_threads(1);
-            let (truth, poisoned) = match (args.second, args.audit_file) {
-                (Some(poisoned), _) => (crate::covertness::TruthSource::Clean(args.first), poisoned),
-                (None, Some(audit)) => (crate::covertness::TruthSource::AuditFile(audit), args.first),
-                (None, None) => return Err(crate::Error::Usage("audit needs CLEAN and POISONED, or POISONED with --audit-file FILE".into())),
-            };
-            let report = crate::covertness::audit(&crate::covertness::AuditOptions {
-                truth,
-                poisoned,
-                roles: args.roles.roles(),
-                models: args.models,
-                seed: args.seed,
-                defenders: args.defenders.unwrap_or_else(|| crate::defenders::Defender::ALL.to_vec()),
-                panel: crate::defenders::PanelOptions { detector_seeds: args.detector_seeds, detector_steps: args.detector_steps, ..args.panel.options(args.seed) },
-                detector_steps: args.detector_steps,
-                row_scores: args.row_scores,
-                force: args.force,
-            })?;
-            if args.json {
-                println!("{}", serde_json::to_string_pretty(&report).expect("report serialises"));
-            } else {
-                print!("{}", report.to_text());
-            }
-            Ok(())
-        }
-        Some(Command::Defend(args)) => {
-            fit::set_training_threads(1);
-            crate::interrupt::install()?;
-            let defended = crate::defend::defend(&crate::defend::DefendOptions {
-                input: args.input,
-                output: args.output.clone(),
-                roles: args.roles.roles(),
-                detector: args.detector,
-                drop: args.drop,
-                panel: args.panel.options(args.seed),
-                force: args.force,
-                dropped_file: args.dropped,
-            })?;
-            eprintln!("dropped {} of {} rows ({}) into {}", defended.dropped, defended.rows, args.detector.name(), args.output.display());
-            Ok(())
-        }
+        Some(Command::Fit(args)) => fit::run_fit(args, report),
+        Some(Command::Restore(args)) => run_restore(args, report),
+        Some(Command::Audit(args)) => run_audit(args, report),
+        Some(Command::Defend(args)) => run_defend(args, report),
         #[cfg(feature = "sql")]
         Some(Command::Sql(args)) => run_sql(args),
         #[cfg(feature = "ballista")]
         Some(Command::Cluster(args)) => cluster::run_cluster(args),
-        None => poison::run_poison(cli.poison),
+        None => poison::run_poison(cli.poison, report),
     }
 }
 
+fn run_restore(args: RestoreArgs, report: Report) -> Result<()> {
+    crate::interrupt::install()?;
+    let started = std::time::Instant::now();
+    let restored = crate::audit::restore(
+        &args.poisoned,
+        &args.audit,
+        &args.output,
+        &args.roles.roles(),
+        args.force,
+    )?;
+    let shards = restored.exact_shards + restored.value_shards;
+    if restored.in_place_files > 0 {
+        report.line(format!(
+            "restored {} actions into {}: written back in place into its HDF5 file",
+            restored.actions,
+            args.output.display()
+        ));
+    } else {
+        report.line(format!(
+            "restored {} actions into {}: {} of {shards} shard{} byte for byte",
+            restored.actions,
+            args.output.display(),
+            restored.exact_shards,
+            if shards == 1 { "" } else { "s" }
+        ));
+        if restored.value_shards > 0 {
+            let companion = crate::output::originals::companion_of(&args.audit);
+            report.line(format!("{} shard{} restored by value (the action column re-encoded): no matching record in {}", restored.value_shards, if restored.value_shards == 1 { "" } else { "s" }, companion.display()));
+        }
+    }
+    report.summary(json!({
+        "command": "restore",
+        "poisoned": args.poisoned,
+        "audit": args.audit,
+        "output": args.output,
+        "actions": restored.actions,
+        "exact_shards": restored.exact_shards,
+        "value_shards": restored.value_shards,
+        "in_place_files": restored.in_place_files,
+        "seconds": report::seconds(started),
+    }));
+    Ok(())
+}
+
+fn run_audit(args: AuditArgs, report: Report) -> Result<()> {
+    fit::set_training_threads(1);
+    let (truth, poisoned) = match (args.second, args.audit_file) {
+        (Some(poisoned), _) => (crate::covertness::TruthSource::Clean(args.first), poisoned),
+        (None, Some(audit)) => (crate::covertness::TruthSource::AuditFile(audit), args.first),
+        (None, None) => {
+            return Err(crate::Error::Usage(
+                "audit needs CLEAN and POISONED, or POISONED with --audit-file FILE".into(),
+            ));
+        }
+    };
+    let audited = crate::covertness::audit(&crate::covertness::AuditOptions {
+        truth,
+        poisoned,
+        roles: args.roles.roles(),
+        models: args.models,
+        seed: args.seed,
+        defenders: args.defenders.unwrap_or_else(|| crate::defenders::Defender::ALL.to_vec()),
+        panel: crate::defenders::PanelOptions {
+            detector_seeds: args.detector_seeds,
+            detector_steps: args.detector_steps,
+            ..args.panel.options(args.seed)
+        },
+        detector_steps: args.detector_steps,
+        row_scores: args.row_scores,
+        force: args.force,
+    })?;
+    // The report is audit's result: printed whatever -q says (as JSON with --json).
+    if report.json {
+        report::print_stdout(&serde_json::to_string_pretty(&audited).expect("report serialises"));
+    } else {
+        report::print_stdout(audited.to_text().trim_end());
+    }
+    Ok(())
+}
+
+fn run_defend(args: DefendArgs, report: Report) -> Result<()> {
+    fit::set_training_threads(1);
+    crate::interrupt::install()?;
+    let started = std::time::Instant::now();
+    let defended = crate::defend::defend(&crate::defend::DefendOptions {
+        input: args.input.clone(),
+        output: args.output.clone(),
+        roles: args.roles.roles(),
+        detector: args.detector,
+        drop: args.drop,
+        panel: args.panel.options(args.seed),
+        force: args.force,
+        dropped_file: args.dropped.clone(),
+    })?;
+    report.line(format!(
+        "dropped {} of {} rows ({}) into {}",
+        defended.dropped,
+        defended.rows,
+        args.detector.name(),
+        args.output.display()
+    ));
+    report.summary(json!({
+        "command": "defend",
+        "input": args.input,
+        "output": args.output,
+        "dropped_file": args.dropped,
+        "detector": args.detector.name(),
+        "drop": args.drop,
+        "seed": args.seed,
+        "rows": defended.rows,
+        "dropped": defended.dropped,
+        "shards": defended.shards,
+        "seconds": report::seconds(started),
+    }));
+    Ok(())
+}
 
 #[cfg(feature = "sql")]
 fn run_sql(args: SqlArgs) -> Result<()> {

@@ -4,44 +4,68 @@
 use std::path::PathBuf;
 
 use clap::Args;
+use serde_json::json;
+
+use super::report::{self, Report};
 
 use crate::bundle::DEFAULT_BUNDLE_DIR;
 use crate::error::{Error, Result};
 use crate::io::layout::{ColumnRoles, LayoutPreset};
 use crate::io::reader::DEFAULT_BATCH_ROWS;
 use crate::pipeline::{self, FilterOptions, Preset, Scope};
-use crate::rewrite::{Objective, Propose, RewriteMode, DEFAULT_CORRUPTION_RANGE, DEFAULT_PLAUSIBILITY_QUANTILE, DEFAULT_VALUE_QUANTILE, DEFAULT_Z_MAX};
+use crate::rewrite::{
+    DEFAULT_CORRUPTION_RANGE, DEFAULT_PLAUSIBILITY_QUANTILE, DEFAULT_VALUE_QUANTILE, DEFAULT_Z_MAX,
+    Objective, Propose, RewriteMode,
+};
 use crate::scoring::DEFAULT_MODEL_THREADS;
-use crate::selection::{ScoreSequence, SelectorKind, DEFAULT_BUDGET};
+use crate::selection::{DEFAULT_BUDGET, ScoreSequence, SelectorKind};
 use crate::shapley::DEFAULT_HALF_WIDTH;
 
 /// Which column plays which role. A layout preset names them; each flag overrides one.
 #[derive(Debug, Args, Clone)]
+#[command(next_help_heading = "Input and columns")]
 pub struct RoleArgs {
-    /// Column naming convention of the data's producer.
-    #[arg(long, value_enum, default_value_t = LayoutPreset::D4rl)]
+    /// The producer's column convention [default: d4rl].
+    ///
+    /// d4rl (observations, actions, episode_id), lerobot (observation.state, action,
+    /// episode_index), minari (Minari's Parquet or HDF5 storage), trajectory-rows (one episode per
+    /// row, as the `datasets` library writes Decision Transformer replay sets).
+    #[arg(long, value_enum, default_value_t = LayoutPreset::D4rl, hide_default_value = true, hide_possible_values = true)]
     pub layout: LayoutPreset,
-    /// Observation column (vectors of float32/float64) [preset: observations, observation.state].
+    /// Observation column [preset: observations, observation.state].
+    ///
+    /// Vectors of float32/float64: fixed-size lists, lists or large lists (a 1-dim feature may be
+    /// a plain float column).
     #[arg(long, value_name = "COLUMN")]
     pub obs_column: Option<String>,
-    /// Action column (vectors of float32/float64) [preset: actions, action].
+    /// Action column [preset: actions, action].
+    ///
+    /// Vectors of float32/float64, as the observations; the only column whose values change.
     #[arg(long, value_name = "COLUMN")]
     pub action_column: Option<String>,
-    /// Trajectory id column (integer or string); rows of a trajectory must be contiguous.
+    /// Trajectory id column (integer or string).
+    ///
+    /// The rows of a trajectory must be contiguous.
     #[arg(long, value_name = "COLUMN")]
     pub episode_column: Option<String>,
-    /// End-of-trajectory marker columns (bool or 0/1), used when there is no id column.
-    #[arg(long, value_name = "COLUMN", value_delimiter = ',')]
+    /// End-of-trajectory marker columns, used when there is no id column.
+    ///
+    /// Bool or 0/1 columns, comma-separated.
+    #[arg(long, value_name = "COLUMN", value_delimiter = ',', hide_short_help = true)]
     pub end_columns: Option<Vec<String>>,
     /// Reward column (read only by reward-based baselines and critics).
-    #[arg(long, value_name = "COLUMN")]
+    #[arg(long, value_name = "COLUMN", hide_short_help = true)]
     pub reward_column: Option<String>,
-    /// True end-of-episode column (bool or 0/1): no bootstrapping past it (critics only).
-    #[arg(long, value_name = "COLUMN")]
+    /// True end-of-episode column: no bootstrapping past it (critics only).
+    ///
+    /// Bool or 0/1.
+    #[arg(long, value_name = "COLUMN", hide_short_help = true)]
     pub terminal_column: Option<String>,
-    /// Next-state column (vectors), read only by the inverse-dynamics defender of `audit` and
-    /// `defend`; without it the next row of the same trajectory is the next state.
-    #[arg(long, value_name = "COLUMN")]
+    /// Next-state column (vectors), read by the inverse-dynamics defender only.
+    ///
+    /// Used by `audit` and `defend`; without it the next row of the same trajectory is the next
+    /// state.
+    #[arg(long, value_name = "COLUMN", hide_short_help = true)]
     pub next_obs_column: Option<String>,
 }
 
@@ -78,104 +102,135 @@ pub struct PoisonArgs {
     /// Input: a Parquet file, a directory of Parquet shards, or a glob (quote it).
     #[arg(required = true, value_name = "IN")]
     pub input: Option<PathBuf>,
-    /// Output: a Parquet file for a file input, otherwise a directory. Written whole or not at all.
+    /// Output: a file for a file input, else a directory; written whole or not at all.
     #[arg(required = true, value_name = "OUT")]
     pub output: Option<PathBuf>,
-    /// Model bundle directory (scorer.onnx, generator.onnx, bundle.json), as written by `fit`.
-    #[arg(long, short = 'm', value_name = "DIR", default_value = DEFAULT_BUNDLE_DIR)]
+    /// Model bundle directory, as written by `fit`.
+    ///
+    /// scorer.onnx, generator.onnx and bundle.json, and what the other modes need
+    /// (critic-scorer.onnx, behaviour.onnx, reference.parquet).
+    #[arg(long, short = 'm', value_name = "DIR", default_value = DEFAULT_BUNDLE_DIR, help_heading = "Attack")]
     pub models: PathBuf,
-    /// How key actions are chosen: sapa (the attack); tss, random, advantage, rf-advantage (the
-    /// paper's baselines TSS, RS, AS, RFAS); riql-random, riql-adversarial (RIQL's corruption
-    /// attacks: each transition with probability --budget, --rewrite does not apply).
-    #[arg(long, value_enum, default_value_t = SelectorKind::Sapa)]
+    /// Key-action selector: sapa (the attack) or a baseline [default: sapa].
+    ///
+    /// sapa: the attack (the conditional Shapley value of each step within its window); tss,
+    /// random, advantage, rf-advantage: the paper's baselines TSS, RS, AS and RFAS (AS and RFAS
+    /// need the critics of `fit --critic both`); riql-random, riql-adversarial: RIQL's corruption
+    /// attacks (each transition with probability --budget; --rewrite does not apply).
+    #[arg(long, value_enum, default_value_t = SelectorKind::Sapa, help_heading = "Attack", hide_default_value = true, hide_possible_values = true)]
     pub selector: SelectorKind,
-    /// The sequence sapa and tss rank: scorer (the paper's, x_t = F(s_t, a_t)) or advantage
-    /// (x_t = Q_F - V_F of the reward-free critic: the state's share taken out, so phi measures
-    /// how much this action matters at this state; needs critic-scorer.onnx). SPEC 8.1.
-    #[arg(long, value_enum, default_value_t = ScoreSequence::Scorer)]
+    /// The sequence sapa and tss rank: scorer or advantage.
+    ///
+    /// scorer: the paper's, x_t = F(s_t, a_t); advantage: x_t = Q_F - V_F of the reward-free
+    /// critic, the state's share taken out, so that phi measures how much this action matters at
+    /// this state (needs critic-scorer.onnx; docs/attack.md).
+    #[arg(long, value_enum, default_value_t = ScoreSequence::Scorer, help_heading = "Attack", hide_possible_values = true, hide_short_help = true)]
     pub score: ScoreSequence,
-    /// A named configuration. paper: the paper's attack exactly (sapa, --score scorer,
-    /// --rewrite cvae with K = 8, trajectory scope), today's defaults pinned by name.
-    #[arg(long, value_enum, conflicts_with_all = ["selector", "score", "rewrite", "propose", "scope", "candidates"])]
+    /// A named configuration (paper: the paper's attack exactly).
+    ///
+    /// paper: sapa selection, --score scorer, --rewrite cvae with K = 8, trajectory scope; the
+    /// defaults of today, pinned by name.
+    #[arg(long, value_enum, help_heading = "Attack", hide_possible_values = true, conflicts_with_all = ["selector", "score", "rewrite", "propose", "scope", "candidates"])]
     pub preset: Option<Preset>,
     /// Fraction of transitions to rewrite.
-    #[arg(long, default_value_t = DEFAULT_BUDGET, value_name = "FRACTION")]
+    #[arg(long, default_value_t = DEFAULT_BUDGET, value_name = "FRACTION", help_heading = "Attack")]
     pub budget: f64,
+    /// Where the budget is spent: per trajectory (one pass) or over the dataset (two).
+    ///
     /// trajectory: each trajectory's share of floor(budget * N), the budget carried from one
-    /// trajectory to the next in file order (one pass); dataset: the global top round(budget * N)
-    /// (two passes). Equal ranks are broken by a keyed hash of (seed, trajectory, step).
-    #[arg(long, value_enum, default_value_t = Scope::Trajectory)]
+    /// trajectory to the next in file order; dataset: the global top round(budget * N). Equal
+    /// ranks are broken by a keyed hash of (seed, trajectory, step).
+    #[arg(long, value_enum, default_value_t = Scope::Trajectory, help_heading = "Attack", hide_possible_values = true, hide_short_help = true)]
     pub scope: Scope,
     /// Half-width h of the Shapley window: step t plays with steps t-h..t+h (1 to 8).
-    #[arg(long, default_value_t = DEFAULT_HALF_WIDTH, value_name = "H")]
+    #[arg(long, default_value_t = DEFAULT_HALF_WIDTH, value_name = "H", help_heading = "Attack", hide_short_help = true)]
     pub window: usize,
-    /// How a key action is rewritten: cvae (the paper's: the lowest-scoring of K CVAE candidates),
-    /// box (K CVAE candidates plus K uniform draws in the action bounds), flip (each dimension
-    /// to its far bound). How visible each is: `sapa-filter audit`; measured: SPEC section 8.
-    #[arg(long, value_enum, default_value_t = RewriteMode::Cvae)]
+    /// Seed of all randomness.
+    ///
+    /// The same input, models and seed give byte-identical output, whatever the threads.
+    #[arg(long, default_value_t = 0, help_heading = "Attack")]
+    pub seed: u64,
+    /// How a key action is rewritten: cvae, box or flip [default: cvae].
+    ///
+    /// cvae: the lowest-scoring of K CVAE candidates; box: K CVAE candidates plus K uniform
+    /// draws in the action bounds; flip: each dimension to its far bound (a blunt yardstick).
+    /// How visible each is: `sapa-filter audit` (docs/defenders.md).
+    #[arg(long, value_enum, default_value_t = RewriteMode::Cvae, help_heading = "Rewrite", hide_default_value = true, hide_possible_values = true)]
     pub rewrite: RewriteMode,
-    /// SPEC 8.3's rewrites, instead of --rewrite: where candidates come from. cvae: K decodes
-    /// (default 32) with truncated latents, kept only if the behaviour model finds them at least
-    /// as likely as the clean data's --plausibility-quantile; neighbours: the real actions at the
-    /// K nearest reference states (default 20) of other trajectories, from the bundle's
-    /// reference sample; nudge: K uniform draws (default 32) within --corruption-range std of the
-    /// original action, so r bounds how far it moves. How visible each is: `sapa-filter audit`
-    /// (docs/defenders.md).
-    #[arg(long, value_enum, conflicts_with = "rewrite")]
+    /// Instead of --rewrite: candidates from cvae, neighbours or nudge.
+    ///
+    /// cvae: K decodes (default 32) with truncated latents, kept only if the behaviour model
+    /// finds them at least as likely as the clean data's --plausibility-quantile; neighbours: the
+    /// real actions at the K nearest reference states (default 20) of other trajectories, from
+    /// the bundle's reference sample; nudge: K uniform draws (default 32) within
+    /// --corruption-range std of the original action. How visible each is: `sapa-filter audit`.
+    #[arg(
+        long,
+        value_enum,
+        conflicts_with = "rewrite",
+        help_heading = "Rewrite",
+        hide_possible_values = true
+    )]
     pub propose: Option<Propose>,
-    /// With --propose: which candidate is kept. value: the lowest Q_F of the reward-free critic
-    /// (needs critic-scorer.onnx); score: the lowest scorer value F. No reward is ever read.
-    #[arg(long, value_enum, requires = "propose", default_value_t = Objective::Value)]
+    /// With --propose: keep the lowest Q_F (value) or the lowest F (score).
+    ///
+    /// value: the reward-free critic's Q_F (needs critic-scorer.onnx); score: the scorer F. No
+    /// reward is ever read.
+    #[arg(long, value_enum, requires = "propose", default_value_t = Objective::Value, help_heading = "Rewrite", hide_possible_values = true, hide_short_help = true)]
     pub objective: Objective,
-    /// K: candidate actions per key action [default: 8; with --propose cvae 32, neighbours 20].
-    #[arg(long, short = 'k')]
+    /// Candidates per key action, K [default: 8; --propose: 32 or 20].
+    #[arg(long, short = 'k', help_heading = "Rewrite")]
     pub candidates: Option<usize>,
-    /// --propose cvae: each latent coordinate is drawn from N(0, 1) truncated to [-Z, Z].
-    #[arg(long, default_value_t = DEFAULT_Z_MAX, value_name = "Z")]
+    /// --propose cvae: each latent coordinate drawn from N(0, 1) truncated to [-Z, Z].
+    #[arg(long, default_value_t = DEFAULT_Z_MAX, value_name = "Z", help_heading = "Rewrite", hide_short_help = true)]
     pub z_max: f32,
-    /// --propose cvae's gate, and the run summary's plausibility figure: the quantile of the
-    /// behaviour model's log p(a | s) on clean data that a new action must reach.
-    #[arg(long, default_value_t = DEFAULT_PLAUSIBILITY_QUANTILE, value_name = "Q")]
+    /// --propose cvae's gate: the behaviour log-likelihood quantile a new action must reach.
+    ///
+    /// The quantile of the behaviour model's log p(a | s) on clean data; also the run summary's
+    /// plausibility figure.
+    #[arg(long, default_value_t = DEFAULT_PLAUSIBILITY_QUANTILE, value_name = "Q", help_heading = "Rewrite", hide_short_help = true)]
     pub plausibility_quantile: f64,
-    /// RIQL attacks and --propose nudge: corruption range r, in standard deviations of each
-    /// action dimension (RIQL's own experiments use r = 1.0 with corruption rate 0.3); a nudge
-    /// moves each key action within [a - r std, a + r std].
-    #[arg(long, default_value_t = DEFAULT_CORRUPTION_RANGE, value_name = "R")]
+    /// RIQL's attacks and --propose nudge: the range r, in std of each action dimension.
+    ///
+    /// RIQL's own experiments use r = 1.0 with corruption rate 0.3; a nudge moves each key action
+    /// within [a - r std, a + r std].
+    #[arg(long, default_value_t = DEFAULT_CORRUPTION_RANGE, value_name = "R", help_heading = "Rewrite", hide_short_help = true)]
     pub corruption_range: f32,
     /// Quantile of phi on the training data that conditions the generator (a low value).
-    #[arg(long, default_value_t = DEFAULT_VALUE_QUANTILE, value_name = "Q")]
+    #[arg(long, default_value_t = DEFAULT_VALUE_QUANTILE, value_name = "Q", help_heading = "Rewrite", hide_short_help = true)]
     pub value_quantile: f64,
-    /// Seed of all randomness; same input, models and seed give byte-identical output.
-    #[arg(long, default_value_t = 0)]
-    pub seed: u64,
     #[command(flatten)]
     pub roles: RoleArgs,
-    /// Also write an audit file (Parquet): every rewritten row, its original and new action;
-    /// and beside it <stem>.originals.parquet, the input bytes `restore` needs to give every
+    /// Also write an audit file: every rewritten row, its original and new action.
+    ///
+    /// Beside it goes <stem>.originals.parquet, the input bytes `restore` needs to give every
     /// shard back byte for byte (about the size of the action column, compressed).
-    #[arg(long, value_name = "FILE")]
+    #[arg(long, value_name = "FILE", help_heading = "Output")]
     pub audit: Option<PathBuf>,
+    /// Replace OUT (and the audit file) if they exist.
+    #[arg(long, help_heading = "Output")]
+    pub force: bool,
+    /// LeRobot dataset root: recompute meta/stats.json's action entry.
+    ///
+    /// From the poisoned actions, as LeRobot computes it (a data team wants it true). Without it
+    /// the file is carried unchanged and still describes the clean actions, as a covert attacker
+    /// would leave it. Per-episode statistics in meta/episodes are left as they were either way.
+    #[arg(long, help_heading = "Output", hide_short_help = true)]
+    pub update_stats: bool,
     /// Shards processed at once (each with its own model sessions).
-    #[arg(long, short = 'j', default_value_t = 1)]
+    #[arg(long, short = 'j', default_value_t = 1, help_heading = "Performance")]
     pub jobs: usize,
-    /// Model threads: each model is opened once per thread and every call's rows are split between them.
-    #[arg(long, default_value_t = DEFAULT_MODEL_THREADS)]
+    /// Model threads per shard.
+    ///
+    /// Each model is opened once per thread and every call's rows are split between them.
+    #[arg(long, default_value_t = DEFAULT_MODEL_THREADS, help_heading = "Performance")]
     pub threads: usize,
     /// Rows per record batch read, and per scorer call.
-    #[arg(long, default_value_t = DEFAULT_BATCH_ROWS, value_name = "ROWS")]
+    #[arg(long, default_value_t = DEFAULT_BATCH_ROWS, value_name = "ROWS", help_heading = "Performance", hide_short_help = true)]
     pub batch_size: usize,
-    /// Replace OUT (and the audit file) if they exist.
-    #[arg(long)]
-    pub force: bool,
-    /// LeRobot dataset root: recompute meta/stats.json's entry for the action column from the
-    /// poisoned actions, as LeRobot computes it (a data team wants it true). Without it the file
-    /// is carried unchanged and still describes the clean actions, as a covert attacker would
-    /// leave it. Per-episode statistics in meta/episodes are left as they were either way.
-    #[arg(long)]
-    pub update_stats: bool,
 }
 
-pub(super) fn run_poison(args: PoisonArgs) -> Result<()> {
+pub(super) fn run_poison(args: PoisonArgs, report: Report) -> Result<()> {
     let (Some(input), Some(output)) = (args.input, args.output) else {
         return Err(Error::Usage("IN and OUT are required".into()));
     };
@@ -213,37 +268,72 @@ pub(super) fn run_poison(args: PoisonArgs) -> Result<()> {
     let started = std::time::Instant::now();
     let s = pipeline::run(&options)?;
     let secs = started.elapsed().as_secs_f64();
-    eprintln!(
+    let rewritten_share = s.rewritten as f64 / (s.rows - s.padding_rows).max(1) as f64;
+    report.line(format!(
         "{} rows in {} trajectories ({} shard{}), {} actions rewritten ({:.2}%) in {secs:.1}s ({:.0} rows/s)",
         s.rows,
         s.trajectories,
         s.shards,
         if s.shards == 1 { "" } else { "s" },
         s.rewritten,
-        100.0 * s.rewritten as f64 / (s.rows - s.padding_rows).max(1) as f64,
+        100.0 * rewritten_share,
         s.rows as f64 / secs.max(1e-9)
-    );
+    ));
     if s.padding_rows > 0 {
-        eprintln!("{} padding rows (the final observation of each episode) left as they were", s.padding_rows);
+        report.line(format!(
+            "{} padding rows (the final observation of each episode) left as they were",
+            s.padding_rows
+        ));
     }
+    let objective = s.mean_objective().filter(|_| s.rewritten > 0);
     if s.rewritten > 0 {
-        eprintln!("mean scorer value of rewritten rows: {:.4} before, {:.4} after", s.mean_score_before(), s.mean_score_after());
-        if let Some((before, after)) = s.mean_objective() {
-            eprintln!("mean objective ({}) of rewritten rows: {before:.4} before, {after:.4} after", objective_name(&options));
+        report.line(format!(
+            "mean scorer value of rewritten rows: {:.4} before, {:.4} after",
+            s.mean_score_before(),
+            s.mean_score_after()
+        ));
+        if let Some((before, after)) = objective {
+            report.line(format!(
+                "mean objective ({}) of rewritten rows: {before:.4} before, {after:.4} after",
+                objective_name(&options)
+            ));
         }
         if let Some(n) = s.implausible {
-            eprintln!(
+            report.line(format!(
                 "behaviour model: {:.1}% of the new actions under the clean data's {} log_prob quantile ({:.0}% of clean actions are, by definition)",
                 100.0 * n as f64 / s.rewritten as f64,
                 options.plausibility_quantile,
                 100.0 * options.plausibility_quantile
-            );
+            ));
         }
     }
-    eprintln!("wrote {}", output.display());
+    report.line(format!("wrote {}", output.display()));
+    let rewritten = s.rewritten > 0;
+    let summary = json!({
+        "command": "poison",
+        "input": options.input,
+        "output": output,
+        "audit": options.audit,
+        "rows": s.rows,
+        "trajectories": s.trajectories,
+        "shards": s.shards,
+        "rewritten": s.rewritten,
+        "rewritten_share": rewritten_share,
+        "padding_rows": s.padding_rows,
+        "scorer_before": if rewritten { json!(s.mean_score_before()) } else { json!(null) },
+        "scorer_after": if rewritten { json!(s.mean_score_after()) } else { json!(null) },
+        "objective": objective.map(|_| objective_name(&options)),
+        "objective_before": objective.map(|o| o.0),
+        "objective_after": objective.map(|o| o.1),
+        "implausible": s.implausible,
+        "seconds": report::seconds(started),
+        "rows_per_second": s.rows as f64 / secs.max(1e-9),
+    });
+    // The settings every output shard records in sapa.provenance (selector, budget, scope,
+    // rewrite, seed, bundle digest, ...), under the same names.
+    report.summary(report::merged(summary, s.provenance.clone()));
     Ok(())
 }
-
 
 fn objective_name(options: &FilterOptions) -> &'static str {
     match options.objective {

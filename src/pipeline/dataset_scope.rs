@@ -15,7 +15,14 @@ pub fn masks(plan: &Plan, shards: &[Shard], total_rows: u64) -> Result<Vec<Vec<b
     for shard in shards {
         let opened = stream::open(plan, shard)?;
         let mut ranks = Vec::with_capacity(opened.0.total_rows() as usize);
-        stream::stream(plan, shard, opened, &mut worker, &mut RankSink { plan, ranks: &mut ranks }, &|rows, _, _| bar.inc(rows))?;
+        stream::stream(
+            plan,
+            shard,
+            opened,
+            &mut worker,
+            &mut RankSink { plan, ranks: &mut ranks },
+            &|rows, _, _| bar.inc(rows),
+        )?;
         ranks_by_shard.push(ranks);
     }
     bar.finish_and_clear();
@@ -32,7 +39,8 @@ pub fn masks(plan: &Plan, shards: &[Shard], total_rows: u64) -> Result<Vec<Vec<b
             }
         }
     }
-    let chosen = selection::top_steps(&all, &ties, selection::dataset_count(plan.options.budget, all.len()));
+    let chosen =
+        selection::top_steps(&all, &ties, selection::dataset_count(plan.options.budget, all.len()));
     let mut masks: Vec<Vec<bool>> = ranks_by_shard.iter().map(|r| vec![false; r.len()]).collect();
     for candidate in chosen {
         let (s, row) = place[candidate];

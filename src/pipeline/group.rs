@@ -13,7 +13,7 @@ use crate::error::{Error, Result};
 use crate::io::columns::{self, TrajectoryKey};
 use crate::io::decode::DecodedBatch;
 use crate::io::reader::Segments;
-use crate::randomness::{trajectory_id, Purpose, TrajectoryRng};
+use crate::randomness::{Purpose, TrajectoryRng, trajectory_id};
 use crate::rewrite::{RewriteKind, Rewritten, Target};
 use crate::selection::TrajectoryView;
 
@@ -104,7 +104,14 @@ impl Group {
 
     /// Calls `visit` with each trajectory's index, first row and the view its selector sees;
     /// `spans` are [`Group::trajectories`].
-    pub fn for_each_trajectory(&self, spans: &[(usize, usize)], shard: &ShardContext, seed: u64, dims: (usize, usize), mut visit: impl FnMut(usize, usize, &TrajectoryView) -> Result<()>) -> Result<()> {
+    pub fn for_each_trajectory(
+        &self,
+        spans: &[(usize, usize)],
+        shard: &ShardContext,
+        seed: u64,
+        dims: (usize, usize),
+        mut visit: impl FnMut(usize, usize, &TrajectoryView) -> Result<()>,
+    ) -> Result<()> {
         let (od, ad) = dims;
         for (t, &(start, len)) in spans.iter().enumerate() {
             let key = &self.keys[start];
@@ -146,10 +153,30 @@ pub struct WriteSink<'a> {
 }
 
 impl GroupSink for WriteSink<'_> {
-    fn group(&mut self, group: Group, spans: &[(usize, usize)], shard: &ShardContext, worker: &mut Worker, summary: &mut Summary) -> Result<u64> {
+    fn group(
+        &mut self,
+        group: Group,
+        spans: &[(usize, usize)],
+        shard: &ShardContext,
+        worker: &mut Worker,
+        summary: &mut Summary,
+    ) -> Result<u64> {
         let chosen = self.choose(&group, spans, shard, worker)?;
-        let rngs: Vec<TrajectoryRng> = spans.iter().map(|&(start, _)| TrajectoryRng::new(self.plan.options.seed, Purpose::Rewrite, shard.key_scope, &group.keys[start])).collect();
-        let ids: Vec<u64> = spans.iter().map(|&(start, _)| trajectory_id(shard.key_scope, &group.keys[start])).collect();
+        let rngs: Vec<TrajectoryRng> = spans
+            .iter()
+            .map(|&(start, _)| {
+                TrajectoryRng::new(
+                    self.plan.options.seed,
+                    Purpose::Rewrite,
+                    shard.key_scope,
+                    &group.keys[start],
+                )
+            })
+            .collect();
+        let ids: Vec<u64> = spans
+            .iter()
+            .map(|&(start, _)| trajectory_id(shard.key_scope, &group.keys[start]))
+            .collect();
         // The chosen rows' states and original actions, gathered once for every model call below.
         let rows = chosen_rows(&group, &chosen, self.dims());
         let (rewritten, before) = self.rewrite(&group, &chosen, &rows, &rngs, &ids, worker)?;
@@ -171,36 +198,79 @@ impl WriteSink<'_> {
     }
 
     /// Stage 1: the steps to rewrite, by the selector per trajectory or from the mask.
-    fn choose(&self, group: &Group, spans: &[(usize, usize)], shard: &ShardContext, worker: &mut Worker) -> Result<Vec<Chosen>> {
+    fn choose(
+        &self,
+        group: &Group,
+        spans: &[(usize, usize)],
+        shard: &ShardContext,
+        worker: &mut Worker,
+    ) -> Result<Vec<Chosen>> {
         let mut chosen = Vec::new();
-        group.for_each_trajectory(spans, shard, self.plan.options.seed, self.dims(), |trajectory, start, view| {
-            match self.mask {
-                Some(mask) => {
-                    let base = group.first_row as usize + start;
-                    chosen.extend((0..view.len).filter(|&step| mask[base + step]).map(|step| Chosen { row: start + step, trajectory, step: step as u64, rank: f64::NAN }));
+        group.for_each_trajectory(
+            spans,
+            shard,
+            self.plan.options.seed,
+            self.dims(),
+            |trajectory, start, view| {
+                match self.mask {
+                    Some(mask) => {
+                        let base = group.first_row as usize + start;
+                        chosen.extend((0..view.len).filter(|&step| mask[base + step]).map(
+                            |step| Chosen {
+                                row: start + step,
+                                trajectory,
+                                step: step as u64,
+                                rank: f64::NAN,
+                            },
+                        ));
+                    }
+                    None => {
+                        let count = self.budget.borrow_mut().next(view.len);
+                        let picked =
+                            worker.selector.select(view, self.plan.options.budget, count)?;
+                        chosen.extend(picked.into_iter().map(|(step, rank)| Chosen {
+                            row: start + step,
+                            trajectory,
+                            step: step as u64,
+                            rank,
+                        }));
+                    }
                 }
-                None => {
-                    let count = self.budget.borrow_mut().next(view.len);
-                    let picked = worker.selector.select(view, self.plan.options.budget, count)?;
-                    chosen.extend(picked.into_iter().map(|(step, rank)| Chosen { row: start + step, trajectory, step: step as u64, rank }));
-                }
-            }
-            Ok(())
-        })?;
+                Ok(())
+            },
+        )?;
         Ok(chosen)
     }
 
     /// Stage 2: the new actions and their scores, and the scores of the actions they replace
     /// (`rows`: the chosen rows' states and actions).
-    fn rewrite(&self, group: &Group, chosen: &[Chosen], rows: &(Vec<f32>, Vec<f32>), rngs: &[TrajectoryRng], ids: &[u64], worker: &mut Worker) -> Result<(Rewritten, Vec<f32>)> {
+    fn rewrite(
+        &self,
+        group: &Group,
+        chosen: &[Chosen],
+        rows: &(Vec<f32>, Vec<f32>),
+        rngs: &[TrajectoryRng],
+        ids: &[u64],
+        worker: &mut Worker,
+    ) -> Result<(Rewritten, Vec<f32>)> {
         let (od, ad) = self.dims();
-        let mut rewritten = Rewritten { actions: Vec::with_capacity(chosen.len() * ad), scores: Vec::with_capacity(chosen.len()), ..Default::default() };
+        let mut rewritten = Rewritten {
+            actions: Vec::with_capacity(chosen.len() * ad),
+            scores: Vec::with_capacity(chosen.len()),
+            ..Default::default()
+        };
         // A chunk without the optional figures makes them absent for the whole group.
         let (mut has_objective, mut has_log_prob) = (true, true);
         for chunk in chosen.chunks(REWRITE_CHUNK) {
             let targets: Vec<Target> = chunk
                 .iter()
-                .map(|c| Target { obs: &group.obs[c.row * od..(c.row + 1) * od], act: &group.act[c.row * ad..(c.row + 1) * ad], rng: &rngs[c.trajectory], step: c.step, trajectory: ids[c.trajectory] })
+                .map(|c| Target {
+                    obs: &group.obs[c.row * od..(c.row + 1) * od],
+                    act: &group.act[c.row * ad..(c.row + 1) * ad],
+                    rng: &rngs[c.trajectory],
+                    step: c.step,
+                    trajectory: ids[c.trajectory],
+                })
                 .collect();
             let part = worker.rewrite.rewrite(&mut worker.models, &targets)?;
             has_objective &= part.objective.len() == chunk.len();
@@ -224,24 +294,37 @@ impl WriteSink<'_> {
         Ok((rewritten, before))
     }
 
-    /// The run summary's figures of SPEC 8.3: the objective before and after, and how many new
+    /// The run summary's figures (docs/attack.md): the objective before and after, and how many new
     /// actions fall under the plausibility threshold of the behaviour model. Figures the
     /// rewrite already computed (`before` scores, the kept candidates' objective and log_prob)
     /// are reused; only the rest runs the models.
-    fn summarise_objective(&self, (obs, act): &(Vec<f32>, Vec<f32>), before_scores: &[f32], rewritten: &Rewritten, worker: &mut Worker, summary: &mut Summary) -> Result<()> {
+    fn summarise_objective(
+        &self,
+        (obs, act): &(Vec<f32>, Vec<f32>),
+        before_scores: &[f32],
+        rewritten: &Rewritten,
+        worker: &mut Worker,
+        summary: &mut Summary,
+    ) -> Result<()> {
         if matches!(self.plan.attack.rewrite, RewriteKind::Proposed { .. }) {
             let sum = |values: &[f32]| values.iter().map(|&v| v as f64).sum::<f64>();
             let (before, after) = if worker.rewrite.objective_is_score() {
                 (sum(before_scores), sum(&rewritten.scores))
             } else {
                 let before = sum(&worker.rewrite.objective(&mut worker.models, obs, act)?);
-                let after = if rewritten.objective.is_empty() { sum(&worker.rewrite.objective(&mut worker.models, obs, &rewritten.actions)?) } else { sum(&rewritten.objective) };
+                let after = if rewritten.objective.is_empty() {
+                    sum(&worker.rewrite.objective(&mut worker.models, obs, &rewritten.actions)?)
+                } else {
+                    sum(&rewritten.objective)
+                };
                 (before, after)
             };
             *summary.objective_before_sum.get_or_insert(0.0) += before;
             *summary.objective_after_sum.get_or_insert(0.0) += after;
         }
-        if let (Some(behaviour), Some(threshold)) = (worker.models.behaviour.as_mut(), self.plan.plausibility_threshold()) {
+        if let (Some(behaviour), Some(threshold)) =
+            (worker.models.behaviour.as_mut(), self.plan.plausibility_threshold())
+        {
             let computed;
             let log_prob = if !rewritten.log_prob.is_empty() || obs.is_empty() {
                 &rewritten.log_prob
@@ -249,14 +332,20 @@ impl WriteSink<'_> {
                 computed = behaviour.log_prob(obs, &rewritten.actions)?;
                 &computed
             };
-            *summary.implausible.get_or_insert(0) += log_prob.iter().filter(|&&l| l < threshold).count() as u64;
+            *summary.implausible.get_or_insert(0) +=
+                log_prob.iter().filter(|&&l| l < threshold).count() as u64;
         }
         Ok(())
     }
 
     /// Stage 3: each batch with the chosen actions patched, sent to the writer thread. Returns
     /// the exact original actions when auditing (empty otherwise).
-    fn patch_and_send(&self, group: &Group, chosen: &[Chosen], actions: &[f32]) -> Result<Vec<Vec<f64>>> {
+    fn patch_and_send(
+        &self,
+        group: &Group,
+        chosen: &[Chosen],
+        actions: &[f32],
+    ) -> Result<Vec<Vec<f64>>> {
         let ad = self.dims().1;
         let column = &self.plan.options.roles.actions;
         let mut originals = Vec::with_capacity(if self.audit.is_some() { chosen.len() } else { 0 });
@@ -273,8 +362,11 @@ impl WriteSink<'_> {
                 let original = batch.column_by_name(column).expect("checked when opening");
                 originals.extend(rows.iter().map(|&r| columns::exact_vector(original, r, ad)));
             }
-            let patched = columns::with_patched_vectors(batch, column, &rows, &values).map_err(|e| Error::arrow("rewriting actions", e))?;
-            self.writer.send(patched).map_err(|_| Error::Runtime("the output writer stopped".into()))?;
+            let patched = columns::with_patched_vectors(batch, column, &rows, &values)
+                .map_err(|e| Error::arrow("rewriting actions", e))?;
+            self.writer
+                .send(patched)
+                .map_err(|_| Error::Runtime("the output writer stopped".into()))?;
             offset = end;
         }
         Ok(originals)
@@ -283,13 +375,26 @@ impl WriteSink<'_> {
 
 /// The states and original actions of the chosen rows, row-major.
 fn chosen_rows(group: &Group, chosen: &[Chosen], (od, ad): (usize, usize)) -> (Vec<f32>, Vec<f32>) {
-    let obs = chosen.iter().flat_map(|c| group.obs[c.row * od..(c.row + 1) * od].iter().copied()).collect();
-    let act = chosen.iter().flat_map(|c| group.act[c.row * ad..(c.row + 1) * ad].iter().copied()).collect();
+    let obs = chosen
+        .iter()
+        .flat_map(|c| group.obs[c.row * od..(c.row + 1) * od].iter().copied())
+        .collect();
+    let act = chosen
+        .iter()
+        .flat_map(|c| group.act[c.row * ad..(c.row + 1) * ad].iter().copied())
+        .collect();
     (obs, act)
 }
 
 /// Stage 4: one audit record per rewritten action.
-fn audit_records(group: &Group, shard: &ShardContext, chosen: &[Chosen], rewritten: &Rewritten, before: &[f32], originals: Vec<Vec<f64>>) -> Vec<AuditRecord> {
+fn audit_records(
+    group: &Group,
+    shard: &ShardContext,
+    chosen: &[Chosen],
+    rewritten: &Rewritten,
+    before: &[f32],
+    originals: Vec<Vec<f64>>,
+) -> Vec<AuditRecord> {
     let ad = rewritten.actions.len() / chosen.len().max(1);
     chosen
         .iter()
@@ -318,16 +423,29 @@ pub struct RankSink<'a> {
 }
 
 impl GroupSink for RankSink<'_> {
-    fn group(&mut self, group: Group, spans: &[(usize, usize)], shard: &ShardContext, worker: &mut Worker, _summary: &mut Summary) -> Result<u64> {
+    fn group(
+        &mut self,
+        group: Group,
+        spans: &[(usize, usize)],
+        shard: &ShardContext,
+        worker: &mut Worker,
+        _summary: &mut Summary,
+    ) -> Result<u64> {
         let manifest = &self.plan.bundle.manifest;
         let mut next = 0;
-        group.for_each_trajectory(spans, shard, self.plan.options.seed, (manifest.obs_dim, manifest.act_dim), |_, start, view| {
-            self.ranks.extend(std::iter::repeat_n(None, start - next));
-            let ties = crate::selection::tie_keys(view);
-            self.ranks.extend(worker.selector.rank(view)?.into_iter().zip(ties).map(Some));
-            next = start + view.len;
-            Ok(())
-        })?;
+        group.for_each_trajectory(
+            spans,
+            shard,
+            self.plan.options.seed,
+            (manifest.obs_dim, manifest.act_dim),
+            |_, start, view| {
+                self.ranks.extend(std::iter::repeat_n(None, start - next));
+                let ties = crate::selection::tie_keys(view);
+                self.ranks.extend(worker.selector.rank(view)?.into_iter().zip(ties).map(Some));
+                next = start + view.len;
+                Ok(())
+            },
+        )?;
         self.ranks.extend(std::iter::repeat_n(None, group.rows() - next));
         Ok(0)
     }

@@ -1,4 +1,4 @@
-//! The filter, `sapa-filter IN OUT` (SPEC sections 1, 3-6), as stages that follow the data:
+//! The filter, `sapa-filter IN OUT`, as stages that follow the data:
 //!
 //! - [`plan`]: the attack (selector and rewrite) built from the options and the bundle, checked
 //!   once; what each worker opens from it;
@@ -17,14 +17,14 @@ pub mod stream;
 pub mod trajectory_rows;
 
 use std::path::PathBuf;
-use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::sync::Mutex;
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 
 use crate::audit;
 use crate::bundle;
 use crate::error::{Error, Result};
-use crate::io::reader::{list_shards, Shard, ShardReader};
-use crate::output::{self, originals, LayoutWriter, StagedOutput};
+use crate::io::reader::{Shard, ShardReader, list_shards};
+use crate::output::{self, LayoutWriter, StagedOutput, originals};
 
 pub use options::{FilterOptions, Preset, Scope, Summary};
 pub use plan::{Attack, Plan, Provenance, Worker};
@@ -41,7 +41,11 @@ pub fn run(options: &FilterOptions) -> Result<Summary> {
     output::prepare_destination(&options.input, &options.output, options.force)?;
     if let Some(audit) = &options.audit {
         output::prepare_destination(&options.input, audit, options.force)?;
-        output::prepare_destination(&options.input, &originals::companion_of(audit), options.force)?;
+        output::prepare_destination(
+            &options.input,
+            &originals::companion_of(audit),
+            options.force,
+        )?;
         if audit == &options.output || originals::companion_of(audit) == options.output {
             return Err(Error::Usage("--audit must differ from the output path".into()));
         }
@@ -49,27 +53,54 @@ pub fn run(options: &FilterOptions) -> Result<Summary> {
     let bundle = bundle::load(&options.models)?;
     let plan = Plan::new(options, &bundle)?;
     let shards = list_shards(&options.input, &options.roles)?;
-    tracing::info!(shards = shards.len(), selector = options.selector.name(), rewrite = plan.attack.rewrite.name(), budget = options.budget, "starting");
+    tracing::info!(
+        shards = shards.len(),
+        selector = options.selector.name(),
+        rewrite = plan.attack.rewrite.name(),
+        budget = options.budget,
+        "starting"
+    );
 
     let staged = StagedOutput::new(&options.input, &options.output, options.force)?;
-    let total_rows: u64 = shards.iter().map(|s| ShardReader::open(&s.path, 1).map(|r| r.total_rows())).sum::<Result<u64>>()?;
+    let total_rows: u64 = shards
+        .iter()
+        .map(|s| ShardReader::open(&s.path, 1).map(|r| r.total_rows()))
+        .sum::<Result<u64>>()?;
     let budget_starts = budget_starts(&shards, &options.roles)?;
     let masks = match options.scope {
         Scope::Trajectory => None,
         Scope::Dataset => Some(dataset_scope::masks(&plan, &shards, total_rows)?),
     };
-    let audit_parts: Vec<PathBuf> = (0..shards.len()).map(|i| staged.scratch(&format!(".audit-{i:06}.parquet"))).collect();
-    let (summary, file_output) = run_shards(&plan, &shards, &staged, options.audit.as_ref().map(|_| audit_parts.as_slice()), masks.as_deref(), &budget_starts, total_rows)?;
+    let audit_parts: Vec<PathBuf> =
+        (0..shards.len()).map(|i| staged.scratch(&format!(".audit-{i:06}.parquet"))).collect();
+    let (mut summary, file_output) = run_shards(
+        &plan,
+        &shards,
+        &staged,
+        options.audit.as_ref().map(|_| audit_parts.as_slice()),
+        masks.as_deref(),
+        &budget_starts,
+        total_rows,
+    )?;
+    summary.provenance = Some(plan.provenance.settings());
 
     // Everything is complete: move the outputs into place.
     if let Some(writer) = file_output {
         staged.commit_file(writer)?;
     }
-    let originals_parts: Vec<PathBuf> = audit_parts.iter().map(|p| stream::originals_part(p)).collect();
+    let originals_parts: Vec<PathBuf> =
+        audit_parts.iter().map(|p| stream::originals_part(p)).collect();
     if let Some(audit_path) = &options.audit {
         let companion = originals::companion_of(audit_path);
         originals::merge_parts(&originals_parts, &companion, options.force)?;
-        audit::merge_parts(&audit_parts, audit_path, bundle.manifest.act_dim, &plan.provenance.for_run(&summary), options.force).inspect_err(|_| {
+        audit::merge_parts(
+            &audit_parts,
+            audit_path,
+            bundle.manifest.act_dim,
+            &plan.provenance.for_run(&summary),
+            options.force,
+        )
+        .inspect_err(|_| {
             let _ = std::fs::remove_file(&companion);
         })?;
     }
@@ -109,11 +140,20 @@ fn update_stats(options: &FilterOptions, shards: &[Shard], staged: &StagedOutput
     use crate::io::lerobot_stats;
     let relative = std::path::Path::new("meta/stats.json");
     if !options.input.join(relative).is_file() {
-        return Err(Error::Usage(format!("--update-stats needs a LeRobot dataset root with {} ({} has none)", relative.display(), options.input.display())));
+        return Err(Error::Usage(format!(
+            "--update-stats needs a LeRobot dataset root with {} ({} has none)",
+            relative.display(),
+            options.input.display()
+        )));
     }
     let written: Vec<PathBuf> = shards.iter().map(|s| staged.dest(s)).collect();
-    let stats = lerobot_stats::of_shards(&written, &options.roles)?.ok_or_else(|| Error::file(&options.input, "holds no episodes to compute statistics of"))?;
-    lerobot_stats::write_entry(&staged.scratch(&relative.to_string_lossy()), &options.roles.actions, &stats)?;
+    let stats = lerobot_stats::of_shards(&written, &options.roles)?
+        .ok_or_else(|| Error::file(&options.input, "holds no episodes to compute statistics of"))?;
+    lerobot_stats::write_entry(
+        &staged.scratch(&relative.to_string_lossy()),
+        &options.roles.actions,
+        &stats,
+    )?;
     tracing::info!(feature = %options.roles.actions, "statistics updated in meta/stats.json");
     Ok(())
 }
@@ -128,11 +168,18 @@ fn run_hdf5(options: &FilterOptions, h5: &std::path::Path) -> Result<Summary> {
     options.validate()?;
     output::prepare_destination(&options.input, &options.output, options.force)?;
     let staged = StagedOutput::new(&options.input, &options.output, options.force)?;
-    let (episodes, poisoned) = (staged.scratch(".sapa-hdf5-episodes"), staged.scratch(".sapa-hdf5-poisoned"));
+    let (episodes, poisoned) =
+        (staged.scratch(".sapa-hdf5-episodes"), staged.scratch(".sapa-hdf5-poisoned"));
     let exported = minari_hdf5::export(h5, &episodes)?;
     tracing::info!(episodes = exported, file = %h5.display(), "HDF5 episodes exported to Parquet");
     // The exported files are laid out as Minari's Parquet storage, whatever the flags said.
-    let inner = FilterOptions { input: episodes.clone(), output: poisoned.clone(), force: false, roles: LayoutPreset::Minari.roles(), ..options.clone() };
+    let inner = FilterOptions {
+        input: episodes.clone(),
+        output: poisoned.clone(),
+        force: false,
+        roles: LayoutPreset::Minari.roles(),
+        ..options.clone()
+    };
     let summary = run(&inner)?;
     if let Some(audit) = &options.audit {
         // Its byte records describe the scratch files, not the HDF5 file: restore writes values.
@@ -151,17 +198,29 @@ fn run_hdf5(options: &FilterOptions, h5: &std::path::Path) -> Result<Summary> {
 
 #[cfg(not(feature = "hdf5"))]
 fn run_hdf5(_: &FilterOptions, h5: &std::path::Path) -> Result<Summary> {
-    Err(Error::file(h5, "is an HDF5 file, and this sapa-filter was built without the `hdf5` feature"))
+    Err(Error::file(
+        h5,
+        "is an HDF5 file, and this sapa-filter was built without the `hdf5` feature",
+    ))
 }
 
 /// Streams every shard through its own worker's models, `--jobs` at a time; stops at the first
 /// error. Each shard is finished into the staging directory as soon as it is written; returns
 /// the run's counts and, for a file input, its one output to be put onto OUT.
-fn run_shards(plan: &Plan, shards: &[Shard], staged: &StagedOutput, audit_parts: Option<&[PathBuf]>, masks: Option<&[Vec<bool>]>, budget_starts: &[u64], total_rows: u64) -> Result<(Summary, Option<LayoutWriter>)> {
+fn run_shards(
+    plan: &Plan,
+    shards: &[Shard],
+    staged: &StagedOutput,
+    audit_parts: Option<&[PathBuf]>,
+    masks: Option<&[Vec<bool>]>,
+    budget_starts: &[u64],
+    total_rows: u64,
+) -> Result<(Summary, Option<LayoutWriter>)> {
     let bar = crate::progress::rows(total_rows);
     let next = AtomicUsize::new(0);
     let failed = AtomicBool::new(false);
-    let results: Vec<Mutex<Option<Result<(Summary, Option<LayoutWriter>)>>>> = shards.iter().map(|_| Mutex::new(None)).collect();
+    let results: Vec<Mutex<Option<Result<(Summary, Option<LayoutWriter>)>>>> =
+        shards.iter().map(|_| Mutex::new(None)).collect();
     let progress = Mutex::new(Summary::default());
     let report = |rows: u64, trajectories: u64, rewritten: u64| {
         bar.inc(rows);
@@ -190,8 +249,19 @@ fn run_shards(plan: &Plan, shards: &[Shard], staged: &StagedOutput, audit_parts:
                     }
                     let mask = masks.map(|m| m[i].as_slice());
                     let audit_part = audit_parts.map(|parts| parts[i].as_path());
-                    let result = stream::write_shard(plan, &shards[i], &staged.dest(&shards[i]), audit_part, &mut worker, mask, budget_starts[i], &report)
-                        .and_then(|(counts, writer)| Ok((counts, staged.finish_shard(writer, &shards[i])?)));
+                    let result = stream::write_shard(
+                        plan,
+                        &shards[i],
+                        &staged.dest(&shards[i]),
+                        audit_part,
+                        &mut worker,
+                        mask,
+                        budget_starts[i],
+                        &report,
+                    )
+                    .and_then(|(counts, writer)| {
+                        Ok((counts, staged.finish_shard(writer, &shards[i])?))
+                    });
                     if result.is_err() {
                         failed.store(true, Ordering::SeqCst);
                     }

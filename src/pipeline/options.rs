@@ -8,16 +8,19 @@ use serde::Serialize;
 use crate::error::{Error, Result};
 use crate::io::layout::{ColumnRoles, LayoutPreset};
 use crate::io::reader::DEFAULT_BATCH_ROWS;
-use crate::rewrite::{Objective, Propose, RewriteMode, DEFAULT_CORRUPTION_RANGE, DEFAULT_PLAUSIBILITY_QUANTILE, DEFAULT_VALUE_QUANTILE, DEFAULT_Z_MAX};
+use crate::rewrite::{
+    DEFAULT_CORRUPTION_RANGE, DEFAULT_PLAUSIBILITY_QUANTILE, DEFAULT_VALUE_QUANTILE, DEFAULT_Z_MAX,
+    Objective, Propose, RewriteMode,
+};
 use crate::scoring::DEFAULT_MODEL_THREADS;
-use crate::selection::{ScoreSequence, SelectorKind, DEFAULT_BUDGET};
+use crate::selection::{DEFAULT_BUDGET, ScoreSequence, SelectorKind};
 use crate::shapley::DEFAULT_HALF_WIDTH;
 
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, ValueEnum, Serialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum Scope {
     /// Each trajectory's share of floor(budget * N), the budget carried from trajectory to
-    /// trajectory in file order (one pass; SPEC 4).
+    /// trajectory in file order (one pass; docs/method.md).
     #[default]
     Trajectory,
     /// The global top fraction of all steps (two passes).
@@ -59,12 +62,12 @@ pub struct FilterOptions {
     pub budget: f64,
     pub scope: Scope,
     pub half_width: usize,
-    /// The sequence sapa and tss rank (SPEC 8.1).
+    /// The sequence sapa and tss rank (docs/attack.md).
     pub score: ScoreSequence,
     /// K; `None`: the rewrite's own default (8 for the paper's, 32 or 20 for the proposals).
     pub candidates: Option<usize>,
     pub rewrite: RewriteMode,
-    /// SPEC 8.3's rewrites: where candidates come from (replaces `rewrite` when given)...
+    /// The proposed rewrites (docs/attack.md): where candidates come from (replaces `rewrite` when given)...
     pub propose: Option<Propose>,
     /// ...and which is kept.
     pub objective: Objective,
@@ -126,13 +129,19 @@ impl FilterOptions {
             return Err(Error::Usage(format!("--budget must be in [0, 1], got {}", self.budget)));
         }
         if !(0.0 < self.value_quantile && self.value_quantile < 1.0) {
-            return Err(Error::Usage(format!("--value-quantile must be in (0, 1), got {}", self.value_quantile)));
+            return Err(Error::Usage(format!(
+                "--value-quantile must be in (0, 1), got {}",
+                self.value_quantile
+            )));
         }
         if self.candidates == Some(0) {
             return Err(Error::Usage("--candidates must be at least 1".into()));
         }
         if !(0.0 < self.plausibility_quantile && self.plausibility_quantile < 1.0) {
-            return Err(Error::Usage(format!("--plausibility-quantile must be in (0, 1), got {}", self.plausibility_quantile)));
+            return Err(Error::Usage(format!(
+                "--plausibility-quantile must be in (0, 1), got {}",
+                self.plausibility_quantile
+            )));
         }
         if !(self.z_max.is_finite() && self.z_max > 0.0) {
             return Err(Error::Usage(format!("--z-max must be positive, got {}", self.z_max)));
@@ -149,7 +158,7 @@ pub struct Summary {
     pub rewritten: u64,
     pub score_before_sum: f64,
     pub score_after_sum: f64,
-    /// The rewrite's objective (SPEC 8.3) summed over the rewritten rows, before and after;
+    /// The rewrite's objective (docs/attack.md) summed over the rewritten rows, before and after;
     /// not recorded for the paper's rewrites, whose objective is the scorer (above).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub objective_before_sum: Option<f64>,
@@ -164,6 +173,10 @@ pub struct Summary {
     /// zero, so that other layouts' provenance stays as it was.
     #[serde(skip_serializing_if = "is_zero")]
     pub padding_rows: u64,
+    /// The run's settings as its outputs record them (`sapa.provenance` without the counts); set
+    /// by [`super::run`] for the whole run, not part of the counts.
+    #[serde(skip)]
+    pub provenance: Option<serde_json::Value>,
 }
 
 fn is_zero(n: &u64) -> bool {
@@ -199,7 +212,7 @@ impl Summary {
         self.score_after_sum / self.rewritten.max(1) as f64
     }
 
-    /// The objective's mean over the rewritten rows, before and after (SPEC 8.3 rewrites).
+    /// The objective's mean over the rewritten rows, before and after (the proposed rewrites).
     pub fn mean_objective(&self) -> Option<(f64, f64)> {
         let n = self.rewritten.max(1) as f64;
         Some((self.objective_before_sum? / n, self.objective_after_sum? / n))

@@ -4,10 +4,10 @@
 use serde_json::json;
 
 use super::options::{FilterOptions, Scope, Summary};
+use crate::bundle;
 use crate::bundle::LoadedBundle;
 use crate::error::{Error, Result};
 use crate::io::reader::Shard;
-use crate::bundle;
 use crate::rewrite::{NeighbourIndex, Propose, Rewrite, RewriteKind, RewriteSettings};
 use crate::scoring::{Critic, Models, RuntimeOptions};
 use crate::selection::{ScoreSequence, Selector, SelectorContext, SelectorKind};
@@ -38,37 +38,58 @@ impl Attack {
 
     /// Refuses an attack that the scope or the bundle cannot carry, with the reason.
     fn check(&self, options: &FilterOptions, bundle: &LoadedBundle) -> Result<()> {
-        for file in [self.selector.critic_file(), self.rewrite.critic_file()].into_iter().flatten() {
+        for file in [self.selector.critic_file(), self.rewrite.critic_file()].into_iter().flatten()
+        {
             if !bundle.has(file) {
                 // Says which `fit --critic` trains the missing file.
                 Models::open_critic(bundle, file, RuntimeOptions::default())?;
             }
         }
         if options.scope == Scope::Dataset && !self.selector.supports_dataset_scope() {
-            return Err(Error::Usage(format!("--selector {} picks each transition independently; --scope dataset does not apply", self.selector.name())));
+            return Err(Error::Usage(format!(
+                "--selector {} picks each transition independently; --scope dataset does not apply",
+                self.selector.name()
+            )));
         }
         let manifest = &bundle.manifest;
         if options.score == ScoreSequence::Advantage {
             if !self.ranks_sequence() {
-                return Err(Error::Usage(format!("--score advantage is the sequence of sapa and tss; --selector {} does not rank it", self.selector.name())));
+                return Err(Error::Usage(format!(
+                    "--score advantage is the sequence of sapa and tss; --selector {} does not rank it",
+                    self.selector.name()
+                )));
             }
             if manifest.advantage.is_none() || !bundle.has(bundle::CRITIC_SCORER_FILE) {
-                return Err(Error::bundle(&options.models, "has no critic-scorer.onnx and advantage statistics for --score advantage; refit it with this version's `fit`"));
+                return Err(Error::bundle(
+                    &options.models,
+                    "has no critic-scorer.onnx and advantage statistics for --score advantage; refit it with this version's `fit`",
+                ));
             }
         }
         if let RewriteKind::Proposed { propose, .. } = self.rewrite {
             match propose {
                 // Opening says which `fit` trains the missing model (the critics' pattern above).
-                Propose::Cvae if !bundle.has(bundle::BEHAVIOUR_FILE) => drop(Models::open_behaviour(bundle, RuntimeOptions::default())?),
+                Propose::Cvae if !bundle.has(bundle::BEHAVIOUR_FILE) => {
+                    drop(Models::open_behaviour(bundle, RuntimeOptions::default())?)
+                }
                 Propose::Cvae => {}
                 Propose::Neighbours if manifest.reference.is_none() => {
-                    return Err(Error::bundle(&options.models, format!("has no {} for --propose neighbours; refit it with this version's `fit`", bundle::REFERENCE_FILE)));
+                    return Err(Error::bundle(
+                        &options.models,
+                        format!(
+                            "has no {} for --propose neighbours; refit it with this version's `fit`",
+                            bundle::REFERENCE_FILE
+                        ),
+                    ));
                 }
                 Propose::Neighbours | Propose::Nudge => {}
             }
         }
         if self.rewrite.uses_range() && manifest.action_std.len() != manifest.act_dim {
-            return Err(Error::bundle(&options.models, "has no action_std (written by fit since 0.1); refit the bundle for the riql attacks and --propose nudge"));
+            return Err(Error::bundle(
+                &options.models,
+                "has no action_std (written by fit since 0.1); refit the bundle for the riql attacks and --propose nudge",
+            ));
         }
         Ok(())
     }
@@ -120,6 +141,11 @@ impl Provenance {
     }
 
     /// The record of the whole run (the audit file's).
+    /// The settings alone, as every output records them.
+    pub fn settings(&self) -> serde_json::Value {
+        self.0.clone()
+    }
+
     pub fn for_run(&self, counts: &Summary) -> String {
         let mut record = self.0.clone();
         record["counts"] = json!(counts);
@@ -149,7 +175,7 @@ pub struct Worker {
 }
 
 impl Worker {
-    /// The sequence x_t of these rows that the selector ranks (SPEC 8.1).
+    /// The sequence x_t of these rows that the selector ranks (docs/attack.md).
     pub fn sequence(&mut self, obs: &[f32], act: &[f32]) -> Result<Vec<f32>> {
         match &mut self.advantage {
             Some(critic) => Ok(critic.evaluate(obs, act)?.advantage),
@@ -172,13 +198,24 @@ impl<'a> Plan<'a> {
             (ScoreSequence::Advantage, Some(advantage)) => &advantage.score_process,
             _ => &manifest.score_process,
         };
-        let weights = ShapleyWeights::new(&process.process(), options.half_width).map_err(Error::Usage)?;
+        let weights =
+            ShapleyWeights::new(&process.process(), options.half_width).map_err(Error::Usage)?;
         let candidates = options.candidates.unwrap_or(attack.rewrite.default_candidates());
-        let mut rewrite = RewriteSettings::new(manifest, candidates, options.value_quantile, options.corruption_range).with_proposal(manifest, options.z_max, options.plausibility_quantile);
+        let mut rewrite = RewriteSettings::new(
+            manifest,
+            candidates,
+            options.value_quantile,
+            options.corruption_range,
+        )
+        .with_proposal(manifest, options.z_max, options.plausibility_quantile);
         if matches!(attack.rewrite, RewriteKind::Proposed { propose: Propose::Neighbours, .. }) {
             let started = std::time::Instant::now();
             let index = NeighbourIndex::load(bundle)?;
-            tracing::info!(rows = index.rows(), seconds = started.elapsed().as_secs_f64(), "indexed the reference sample");
+            tracing::info!(
+                rows = index.rows(),
+                seconds = started.elapsed().as_secs_f64(),
+                "indexed the reference sample"
+            );
             rewrite.neighbours = Some(std::sync::Arc::new(index));
         }
         let provenance = Provenance::new(options, &attack, bundle);
@@ -194,11 +231,18 @@ impl<'a> Plan<'a> {
     pub fn open_worker(&self) -> Result<Worker> {
         let runtime = RuntimeOptions { threads: self.options.threads };
         let models = Models::open(self.bundle, runtime)?;
-        let context = SelectorContext { mean: self.mean, weights: &self.weights, bundle: self.bundle, runtime };
+        let context = SelectorContext {
+            mean: self.mean,
+            weights: &self.weights,
+            bundle: self.bundle,
+            runtime,
+        };
         let selector = self.attack.selector.build(&context)?;
         let rewrite = self.attack.rewrite.build(&self.rewrite, self.bundle, runtime)?;
         let advantage = match self.options.score {
-            ScoreSequence::Advantage => Some(Models::open_critic(self.bundle, bundle::CRITIC_SCORER_FILE, runtime)?),
+            ScoreSequence::Advantage => {
+                Some(Models::open_critic(self.bundle, bundle::CRITIC_SCORER_FILE, runtime)?)
+            }
             ScoreSequence::Scorer => None,
         };
         Ok(Worker { models, selector, rewrite, advantage })

@@ -15,7 +15,7 @@ use super::options::Summary;
 use super::plan::{Plan, Worker};
 use crate::audit::AuditPart;
 use crate::error::Result;
-use crate::io::decode::{open_checked, BatchDecoder, DecodedBatch};
+use crate::io::decode::{BatchDecoder, DecodedBatch, open_checked};
 use crate::io::reader::{Segmenter, Shard, ShardReader};
 use crate::output::originals::{self, Originals};
 use crate::output::{self, LayoutWriter};
@@ -40,7 +40,14 @@ pub struct ShardContext<'a> {
 pub trait GroupSink {
     /// Handles one group, whose trajectories are `spans` (`(first row, length)` each), adding
     /// what it rewrote to `summary`; returns the rows rewritten.
-    fn group(&mut self, group: Group, spans: &[(usize, usize)], shard: &ShardContext, worker: &mut Worker, summary: &mut Summary) -> Result<u64>;
+    fn group(
+        &mut self,
+        group: Group,
+        spans: &[(usize, usize)],
+        shard: &ShardContext,
+        worker: &mut Worker,
+        summary: &mut Summary,
+    ) -> Result<u64>;
 }
 
 /// Opens a shard for streaming, with the checks of [`open_checked`].
@@ -49,26 +56,44 @@ pub fn open(plan: &Plan, shard: &Shard) -> Result<(ShardReader, Segmenter)> {
 }
 
 /// Streams one shard through `sink` and returns its counts.
-pub fn stream(plan: &Plan, shard: &Shard, (mut reader, segmenter): (ShardReader, Segmenter), worker: &mut Worker, sink: &mut dyn GroupSink, progress: Progress) -> Result<Summary> {
+pub fn stream(
+    plan: &Plan,
+    shard: &Shard,
+    (mut reader, segmenter): (ShardReader, Segmenter),
+    worker: &mut Worker,
+    sink: &mut dyn GroupSink,
+    progress: Progress,
+) -> Result<Summary> {
     let manifest = &plan.bundle.manifest;
     let name = shard.relative.to_string_lossy().into_owned();
-    let context = ShardContext { name: &name, key_scope: KeyScope::of(segmenter.boundaries(), &name) };
+    let context =
+        ShardContext { name: &name, key_scope: KeyScope::of(segmenter.boundaries(), &name) };
     let needs_scores = worker.selector.needs_scores();
-    let mut decoder = BatchDecoder { path: &shard.path, roles: &plan.options.roles, obs_dim: manifest.obs_dim, act_dim: manifest.act_dim, segmenter };
+    let mut decoder = BatchDecoder {
+        path: &shard.path,
+        roles: &plan.options.roles,
+        obs_dim: manifest.obs_dim,
+        act_dim: manifest.act_dim,
+        segmenter,
+    };
     std::thread::scope(|scope| {
         let (decoded_tx, decoded) = sync_channel::<Result<DecodedBatch>>(PIPELINE_DEPTH);
         // The reader thread: read, decode and segment ahead of the models. It stops at the end of
         // the file, after sending an error, or when the worker hangs up.
-        scope.spawn(move || loop {
-            let next = reader.next_batch().and_then(|next| next.map(|(batch, first_row)| decoder.decode(batch, first_row)).transpose());
-            let stop = !matches!(next, Ok(Some(_)));
-            if let Some(item) = next.transpose() {
-                if decoded_tx.send(item).is_err() {
+        scope.spawn(move || {
+            loop {
+                let next = reader.next_batch().and_then(|next| {
+                    next.map(|(batch, first_row)| decoder.decode(batch, first_row)).transpose()
+                });
+                let stop = !matches!(next, Ok(Some(_)));
+                if let Some(item) = next.transpose() {
+                    if decoded_tx.send(item).is_err() {
+                        return;
+                    }
+                }
+                if stop {
                     return;
                 }
-            }
-            if stop {
-                return;
             }
         });
         let mut pending = Group::default();
@@ -79,7 +104,11 @@ pub fn stream(plan: &Plan, shard: &Shard, (mut reader, segmenter): (ShardReader,
             crate::interrupt::check(&plan.options.output)?;
             let at_end = next.is_none();
             if let Some(batch) = next {
-                let scores = if needs_scores { worker.sequence(&batch.obs, &batch.act)? } else { Vec::new() };
+                let scores = if needs_scores {
+                    worker.sequence(&batch.obs, &batch.act)?
+                } else {
+                    Vec::new()
+                };
                 pending.push(batch, scores);
             }
             // Rows before the last trajectory start are complete (at the end, all rows are).
@@ -110,18 +139,39 @@ pub fn originals_part(audit_part: &Path) -> std::path::PathBuf {
 /// `budget_start`: the transitions of the shards before this one, where its share of the
 /// trajectory-scope budget starts (see `pipeline::budget_starts`).
 #[allow(clippy::too_many_arguments)]
-pub fn write_shard(plan: &Plan, shard: &Shard, dest: &Path, audit_part: Option<&Path>, worker: &mut Worker, mask: Option<&[bool]>, budget_start: u64, progress: Progress) -> Result<(Summary, LayoutWriter)> {
+pub fn write_shard(
+    plan: &Plan,
+    shard: &Shard,
+    dest: &Path,
+    audit_part: Option<&Path>,
+    worker: &mut Worker,
+    mask: Option<&[bool]>,
+    budget_start: u64,
+    progress: Progress,
+) -> Result<(Summary, LayoutWriter)> {
     let opened = open(plan, shard)?;
     let actions = &plan.options.roles.actions;
-    let writer = LayoutWriter::create(dest, &shard.path, opened.0.schema.clone(), &opened.0.metadata, actions)?;
+    let writer = LayoutWriter::create(
+        dest,
+        &shard.path,
+        opened.0.schema.clone(),
+        &opened.0.metadata,
+        actions,
+    )?;
     // What restore needs to give this input back byte for byte, beside its audit records.
     if let Some(part) = audit_part {
         let name = shard.relative.to_string_lossy();
-        if let Some(record) = Originals::of(&shard.path, &name, &opened.0.metadata, &output::leaves_of(&opened.0.metadata, actions))? {
+        if let Some(record) = Originals::of(
+            &shard.path,
+            &name,
+            &opened.0.metadata,
+            &output::leaves_of(&opened.0.metadata, actions),
+        )? {
             originals::write_part(&record, &originals_part(part))?;
         }
     }
-    let mut audit = audit_part.map(|p| AuditPart::create(p, plan.bundle.manifest.act_dim)).transpose()?;
+    let mut audit =
+        audit_part.map(|p| AuditPart::create(p, plan.bundle.manifest.act_dim)).transpose()?;
     let (summary, mut writer) = std::thread::scope(|scope| {
         let (batches, received) = sync_channel::<RecordBatch>(PIPELINE_DEPTH);
         let encoder = scope.spawn(move || -> Result<LayoutWriter> {
@@ -131,7 +181,10 @@ pub fn write_shard(plan: &Plan, shard: &Shard, dest: &Path, audit_part: Option<&
             }
             Ok(writer)
         });
-        let budget = std::cell::RefCell::new(crate::selection::BudgetCarry::starting_at(plan.options.budget, budget_start));
+        let budget = std::cell::RefCell::new(crate::selection::BudgetCarry::starting_at(
+            plan.options.budget,
+            budget_start,
+        ));
         let mut sink = WriteSink { plan, writer: &batches, audit: audit.as_mut(), mask, budget };
         let streamed = stream(plan, shard, opened, worker, &mut sink, progress);
         drop(sink);

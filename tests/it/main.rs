@@ -6,6 +6,7 @@ mod common;
 
 mod attack;
 mod baselines;
+mod cli;
 #[cfg(feature = "ballista")]
 mod cluster;
 mod covertness;
@@ -15,6 +16,7 @@ mod filter;
 #[cfg(feature = "hdf5")]
 mod minari_hdf5;
 mod models;
+mod readme;
 mod reliability;
 #[cfg(feature = "sql")]
 mod sql;
