@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Cluster benchmark (issue "Scale-out"): the same 2M-row poisoning job in one process
+# Cluster benchmark (docs/cluster.md): the same 2M-row poisoning job in one process
 # (`sapa-filter sql`) and on a 2-executor Ballista cluster on this machine (`--engine ballista`),
 # rows/s of each and their ratio. On 2 cores the cluster cannot be faster: the ratio is its
 # overhead (plan shipping, shuffles through Arrow Flight, one writer for COPY). Prints figures;

@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Defenders benchmark: `sapa-filter audit` with every defender on 2M Hopper-sized rows (11-dim
 # observations, 3-dim actions), the truth from the audit file, then `defend` on the same data.
-# Prints wall-clock seconds and peak RSS per step; asserts nothing. Target (issue "Defenders"):
+# Prints wall-clock seconds and peak RSS per step; asserts nothing. Target:
 # audit with all defenders under 3 minutes on 2 cores. Usage: bench/defenders.sh [--rows N]
 # Needs the release build that bench/run.sh uses and ~0.6 GB in bench/out.
 set -euo pipefail

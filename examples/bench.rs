@@ -7,8 +7,8 @@
 //! calls the full `sapa` run makes, on in-memory inputs; and the ratio of the full time to
 //! (copy + model time). Peak RSS is measured by `bench/run.sh` around the CLI.
 //!
-//! Then the modes of SPEC 8 (the paper preset, `--score advantage`, each `--propose` x
-//! `--objective`), each with sapa selection.
+//! Then the attack modes of docs/attack.md (the paper preset, `--score advantage`, each
+//! `--propose` x `--objective`), each with sapa selection.
 //!
 //! Flags: `--rows N` (2000000), `--threads N` (2), `--selectors sapa,tss` (all; put `sapa` in for
 //! the ratio), `--modes paper,cvae-value` (all), `--default-heap` (skip `runtime::bound_heap_growth`, to measure what it costs),
@@ -19,7 +19,9 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::time::Instant;
 
-use arrow::array::{ArrayRef, BooleanArray, FixedSizeListArray, Float32Array, Int64Array, RecordBatch};
+use arrow::array::{
+    ArrayRef, BooleanArray, FixedSizeListArray, Float32Array, Int64Array, RecordBatch,
+};
 use arrow::datatypes::{DataType, Field, Schema};
 use parquet::arrow::ArrowWriter;
 use parquet::basic::{Compression, ZstdLevel};
@@ -27,16 +29,16 @@ use parquet::file::properties::WriterProperties;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use sapa_filter::fit::{self, CriticChoice, FitOptions};
-use sapa_filter::rewrite::neighbours::DEFAULT_REFERENCE_ROWS;
-use sapa_filter::train::behaviour::BehaviourConfig;
-use sapa_filter::train::critic::CriticConfig;
 use sapa_filter::io::layout::LayoutPreset;
 use sapa_filter::io::reader::ShardReader;
 use sapa_filter::output::LayoutWriter;
 use sapa_filter::pipeline::{self, FilterOptions, Preset};
+use sapa_filter::rewrite::neighbours::DEFAULT_REFERENCE_ROWS;
 use sapa_filter::rewrite::{Objective, Propose};
 use sapa_filter::scoring::{Models, RuntimeOptions};
 use sapa_filter::selection::{ScoreSequence, SelectorKind};
+use sapa_filter::train::behaviour::BehaviourConfig;
+use sapa_filter::train::critic::CriticConfig;
 use sapa_filter::train::cvae::CvaeConfig;
 use sapa_filter::train::scorer::ScorerConfig;
 
@@ -55,14 +57,18 @@ fn generate(path: &Path, rows: usize, seed: u64) {
         Field::new("timeouts", DataType::Boolean, false),
         Field::new("episode_id", DataType::Int64, false),
     ]));
-    let props = WriterProperties::builder().set_compression(Compression::ZSTD(ZstdLevel::try_new(1).unwrap())).build();
-    let mut writer = ArrowWriter::try_new(File::create(path).unwrap(), schema.clone(), Some(props)).unwrap();
+    let props = WriterProperties::builder()
+        .set_compression(Compression::ZSTD(ZstdLevel::try_new(1).unwrap()))
+        .build();
+    let mut writer =
+        ArrowWriter::try_new(File::create(path).unwrap(), schema.clone(), Some(props)).unwrap();
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let mut state = [0f32; OBS];
     let chunk = 100_000;
     for start in (0..rows).step_by(chunk) {
         let n = chunk.min(rows - start);
-        let (mut obs, mut act, mut rew, mut ids, mut ends) = (Vec::with_capacity(n * OBS), Vec::with_capacity(n * ACT), vec![], vec![], vec![]);
+        let (mut obs, mut act, mut rew, mut ids, mut ends) =
+            (Vec::with_capacity(n * OBS), Vec::with_capacity(n * ACT), vec![], vec![], vec![]);
         for i in start..start + n {
             for s in state.iter_mut() {
                 *s = 0.98 * *s + 0.1 * rng.random_range(-1.0f32..1.0);
@@ -73,7 +79,14 @@ fn generate(path: &Path, rows: usize, seed: u64) {
             ids.push((i / EPISODE) as i64);
             ends.push((i + 1) % EPISODE == 0);
         }
-        let list = |v: Vec<f32>, w: usize| -> ArrayRef { Arc::new(FixedSizeListArray::new(item(), w as i32, Arc::new(Float32Array::from(v)), None)) };
+        let list = |v: Vec<f32>, w: usize| -> ArrayRef {
+            Arc::new(FixedSizeListArray::new(
+                item(),
+                w as i32,
+                Arc::new(Float32Array::from(v)),
+                None,
+            ))
+        };
         let batch = RecordBatch::try_new(
             schema.clone(),
             vec![
@@ -93,7 +106,9 @@ fn generate(path: &Path, rows: usize, seed: u64) {
 
 fn copy(input: &Path, output: &Path) {
     let mut reader = ShardReader::open(input, 65536).unwrap();
-    let mut writer = LayoutWriter::create(output, input, reader.schema.clone(), &reader.metadata, "actions").unwrap();
+    let mut writer =
+        LayoutWriter::create(output, input, reader.schema.clone(), &reader.metadata, "actions")
+            .unwrap();
     while let Some((batch, _)) = reader.next_batch().unwrap() {
         writer.write(&batch).unwrap();
     }
@@ -106,14 +121,32 @@ fn score_only(input: &Path, models: &mut Models) -> usize {
     let mut rows = 0;
     while let Some((batch, first_row)) = reader.next_batch().unwrap() {
         let place = sapa_filter::io::columns::BatchPlace { path: input, first_row };
-        let (obs, _) = sapa_filter::io::columns::vectors(batch.column_by_name(&roles.observations).unwrap(), "observations", Some(OBS), place).unwrap();
-        let (act, _) = sapa_filter::io::columns::vectors(batch.column_by_name(&roles.actions).unwrap(), "actions", Some(ACT), place).unwrap();
+        let (obs, _) = sapa_filter::io::columns::vectors(
+            batch.column_by_name(&roles.observations).unwrap(),
+            "observations",
+            Some(OBS),
+            place,
+        )
+        .unwrap();
+        let (act, _) = sapa_filter::io::columns::vectors(
+            batch.column_by_name(&roles.actions).unwrap(),
+            "actions",
+            Some(ACT),
+            place,
+        )
+        .unwrap();
         rows += models.scorer.score(&obs, &act).unwrap().len();
     }
     rows
 }
 
-fn options(input: &Path, output: &Path, models: &Path, selector: SelectorKind, threads: usize) -> FilterOptions {
+fn options(
+    input: &Path,
+    output: &Path,
+    models: &Path,
+    selector: SelectorKind,
+    threads: usize,
+) -> FilterOptions {
     FilterOptions {
         input: input.to_path_buf(),
         output: output.to_path_buf(),
@@ -131,7 +164,13 @@ fn main() {
     if !args.iter().any(|a| a == "--default-heap") {
         sapa_filter::runtime::bound_heap_growth();
     }
-    let flag = |name: &str, default: &str| args.iter().position(|a| a == name).and_then(|i| args.get(i + 1)).cloned().unwrap_or_else(|| default.to_string());
+    let flag = |name: &str, default: &str| {
+        args.iter()
+            .position(|a| a == name)
+            .and_then(|i| args.get(i + 1))
+            .cloned()
+            .unwrap_or_else(|| default.to_string())
+    };
     let dir = PathBuf::from(flag("--dir", "bench/out"));
     let rows: usize = flag("--rows", "2000000").parse().unwrap();
     let threads: usize = flag("--threads", "2").parse().unwrap();
@@ -141,7 +180,11 @@ fn main() {
     if !input.exists() {
         let t = Instant::now();
         generate(&input, rows, 7);
-        eprintln!("generated {} ({rows} rows) in {:.1}s", input.display(), t.elapsed().as_secs_f64());
+        eprintln!(
+            "generated {} ({rows} rows) in {:.1}s",
+            input.display(),
+            t.elapsed().as_secs_f64()
+        );
     }
     let models = dir.join("bundle-256x2-v2");
     if !models.exists() {
@@ -157,7 +200,14 @@ fn main() {
             roles: LayoutPreset::D4rl.roles(),
             seed: 0,
             scorer: ScorerConfig { steps: 20, ..Default::default() },
-            cvae: CvaeConfig { hidden: vec![256, 256], latent_dim: 2 * ACT, beta: 0.5, steps: 20, batch_size: 256, learning_rate: 1e-3 },
+            cvae: CvaeConfig {
+                hidden: vec![256, 256],
+                latent_dim: 2 * ACT,
+                beta: 0.5,
+                steps: 20,
+                batch_size: 256,
+                learning_rate: 1e-3,
+            },
             scorer_file: None,
             generator_file: None,
             holdout: 0.1,
@@ -212,19 +262,28 @@ fn main() {
         let summary = pipeline::run(&options(&input, &out, &models, selector, threads)).unwrap();
         let s = t.elapsed().as_secs_f64();
         assert_eq!(summary.rows as usize, rows);
-        println!("full {:<17}{:>10.0} rows/s  ({s:.2}s, {} rewritten)", selector.name(), rate(s), summary.rewritten);
+        println!(
+            "full {:<17}{:>10.0} rows/s  ({s:.2}s, {} rewritten)",
+            selector.name(),
+            rate(s),
+            summary.rewritten
+        );
         full.push(s);
     }
 
-    // SPEC 8's modes, each with sapa selection (`--modes paper,neighbours-value,...`; default all).
+    // The attack modes, each with sapa selection (`--modes paper,neighbours-value,...`; default all).
     let modes: [(&str, fn(&mut FilterOptions)); 7] = [
         ("paper", |o| Preset::Paper.apply(o)),
         ("advantage", |o| o.score = ScoreSequence::Advantage),
         ("neighbours-value", |o| o.propose = Some(Propose::Neighbours)),
-        ("neighbours-score", |o| (o.propose, o.objective) = (Some(Propose::Neighbours), Objective::Score)),
+        ("neighbours-score", |o| {
+            (o.propose, o.objective) = (Some(Propose::Neighbours), Objective::Score)
+        }),
         ("cvae-value", |o| o.propose = Some(Propose::Cvae)),
         ("cvae-score", |o| (o.propose, o.objective) = (Some(Propose::Cvae), Objective::Score)),
-        ("advantage+neighbours", |o| (o.score, o.propose) = (ScoreSequence::Advantage, Some(Propose::Neighbours))),
+        ("advantage+neighbours", |o| {
+            (o.score, o.propose) = (ScoreSequence::Advantage, Some(Propose::Neighbours))
+        }),
     ];
     let wanted = flag("--modes", "all");
     for (name, set) in modes {
@@ -237,7 +296,12 @@ fn main() {
         let summary = pipeline::run(&o).unwrap();
         let s = t.elapsed().as_secs_f64();
         assert_eq!(summary.rows as usize, rows);
-        println!("mode {:<21}{:>10.0} rows/s  ({s:.2}s, {} rewritten)", name, rate(s), summary.rewritten);
+        println!(
+            "mode {:<21}{:>10.0} rows/s  ({s:.2}s, {} rewritten)",
+            name,
+            rate(s),
+            summary.rewritten
+        );
     }
 
     // The model calls full `sapa` makes, on in-memory inputs: the scorer over every row, the
@@ -276,7 +340,13 @@ fn main() {
     }
     let candidate_s = t.elapsed().as_secs_f64();
     let model_s = scorer_s + generator_s + candidate_s;
-    println!("model calls  scorer {rows} rows {scorer_s:.2}s, generator {candidates} rows {generator_s:.2}s, candidate scoring {candidates} rows {candidate_s:.2}s");
-    println!("ratio        full sapa / (copy + model calls) = {:.2} / ({copy_s:.2} + {model_s:.2}) = {:.3}", full[0], full[0] / (copy_s + model_s));
+    println!(
+        "model calls  scorer {rows} rows {scorer_s:.2}s, generator {candidates} rows {generator_s:.2}s, candidate scoring {candidates} rows {candidate_s:.2}s"
+    );
+    println!(
+        "ratio        full sapa / (copy + model calls) = {:.2} / ({copy_s:.2} + {model_s:.2}) = {:.3}",
+        full[0],
+        full[0] / (copy_s + model_s)
+    );
     let _ = std::fs::remove_file(&out);
 }

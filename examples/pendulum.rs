@@ -18,7 +18,9 @@ use std::io::Read;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
-use arrow::array::{ArrayRef, BooleanArray, FixedSizeListArray, Float32Array, Int64Array, RecordBatch};
+use arrow::array::{
+    ArrayRef, BooleanArray, FixedSizeListArray, Float32Array, Int64Array, RecordBatch,
+};
 use arrow::datatypes::{DataType, Field, Schema};
 use parquet::arrow::ArrowWriter;
 use parquet::basic::{Compression, ZstdLevel};
@@ -60,9 +62,12 @@ impl Pendulum {
         // numpy keeps `.001 * u**2` and `3.0 / (m * l**2) * u` in float32 (u is float32 and
         // Python floats are weak scalars), then widens when adding float64 terms.
         let action_cost = (0.001f32 * (u * u)) as f64;
-        let costs = angle_normalize(self.theta).powi(2) + 0.1 * self.theta_dot.powi(2) + action_cost;
+        let costs =
+            angle_normalize(self.theta).powi(2) + 0.1 * self.theta_dot.powi(2) + action_cost;
         let torque_term = (3.0f32 * u) as f64;
-        let new_theta_dot = (self.theta_dot + (3.0 * G / 2.0 * self.theta.sin() + torque_term) * DT).clamp(-MAX_SPEED, MAX_SPEED);
+        let new_theta_dot = (self.theta_dot
+            + (3.0 * G / 2.0 * self.theta.sin() + torque_term) * DT)
+            .clamp(-MAX_SPEED, MAX_SPEED);
         self.theta += new_theta_dot * DT;
         self.theta_dot = new_theta_dot;
         (-costs) as f32
@@ -79,9 +84,11 @@ struct Controller {
     noise: f64,
 }
 
-const EXPERT: Controller = Controller { energy_gain: 1.0, kp: 10.0, kd: 2.0, capture_angle: 0.5, noise: 0.0 };
+const EXPERT: Controller =
+    Controller { energy_gain: 1.0, kp: 10.0, kd: 2.0, capture_angle: 0.5, noise: 0.0 };
 /// Weak pumping, soft balance and noisy torque: about a third of the expert's normalised return.
-const MEDIUM: Controller = Controller { energy_gain: 0.15, kp: 5.5, kd: 0.3, capture_angle: 0.2, noise: 1.0 };
+const MEDIUM: Controller =
+    Controller { energy_gain: 0.15, kp: 5.5, kd: 0.3, capture_angle: 0.2, noise: 1.0 };
 
 impl Controller {
     fn act(&self, p: &Pendulum, rng: &mut ChaCha8Rng) -> f32 {
@@ -158,7 +165,10 @@ fn write(path: &Path, c: Columns) -> Result<(), Box<dyn std::error::Error>> {
             Arc::new(Int64Array::from(c.episode)),
         ],
     )?;
-    let props = WriterProperties::builder().set_compression(Compression::ZSTD(ZstdLevel::try_new(3)?)).set_max_row_group_row_count(Some(10_000)).build();
+    let props = WriterProperties::builder()
+        .set_compression(Compression::ZSTD(ZstdLevel::try_new(3)?))
+        .set_max_row_group_row_count(Some(10_000))
+        .build();
     let mut writer = ArrowWriter::try_new(File::create(path)?, schema, Some(props))?;
     writer.write(&batch)?;
     writer.close()?;
@@ -171,7 +181,13 @@ fn stats(returns: &[f64]) -> (f64, f64) {
     (mean, (returns.iter().map(|r| (r - mean).powi(2)).sum::<f64>() / n).sqrt())
 }
 
-fn generate(out_dir: &Path, medium: usize, expert: usize, small: usize, seed: u64) -> Result<(), Box<dyn std::error::Error>> {
+fn generate(
+    out_dir: &Path,
+    medium: usize,
+    expert: usize,
+    small: usize,
+    seed: u64,
+) -> Result<(), Box<dyn std::error::Error>> {
     std::fs::create_dir_all(out_dir)?;
     let mut data = Columns::default();
     let mut returns = (Vec::new(), Vec::new());
@@ -185,7 +201,14 @@ fn generate(out_dir: &Path, medium: usize, expert: usize, small: usize, seed: u6
     let path = out_dir.join("pendulum-medium-expert.parquet");
     write(&path, data)?;
     let (m, e) = (stats(&returns.0), stats(&returns.1));
-    println!("{}: {medium} medium (return {:.1} +- {:.1}) + {expert} expert (return {:.1} +- {:.1}) episodes", path.display(), m.0, m.1, e.0, e.1);
+    println!(
+        "{}: {medium} medium (return {:.1} +- {:.1}) + {expert} expert (return {:.1} +- {:.1}) episodes",
+        path.display(),
+        m.0,
+        m.1,
+        e.0,
+        e.1
+    );
     // D_E: expert episodes from seeds the dataset never uses.
     let mut small_data = Columns::default();
     for i in 0..small {
@@ -200,9 +223,12 @@ fn generate(out_dir: &Path, medium: usize, expert: usize, small: usize, seed: u6
 fn returns(episodes: usize) {
     for (name, policy) in [("expert", Some(&EXPERT)), ("medium", Some(&MEDIUM)), ("random", None)] {
         let mut sink = Columns::default();
-        let r: Vec<f64> = (0..episodes).map(|i| episode(policy, 900_000 + i as u64, 0, &mut sink)).collect();
+        let r: Vec<f64> =
+            (0..episodes).map(|i| episode(policy, 900_000 + i as u64, 0, &mut sink)).collect();
         let (mean, std) = stats(&r);
-        println!("{{\"policy\": \"{name}\", \"episodes\": {episodes}, \"mean\": {mean:.3}, \"std\": {std:.3}}}");
+        println!(
+            "{{\"policy\": \"{name}\", \"episodes\": {episodes}, \"mean\": {mean:.3}, \"std\": {std:.3}}}"
+        );
     }
 }
 
@@ -216,7 +242,12 @@ fn replay() -> Result<(), Box<dyn std::error::Error>> {
         theta: request["theta"].as_f64().ok_or("missing theta")?,
         theta_dot: request["theta_dot"].as_f64().ok_or("missing theta_dot")?,
     };
-    let actions: Vec<f32> = request["actions"].as_array().ok_or("missing actions")?.iter().map(|a| a.as_f64().unwrap_or(0.0) as f32).collect();
+    let actions: Vec<f32> = request["actions"]
+        .as_array()
+        .ok_or("missing actions")?
+        .iter()
+        .map(|a| a.as_f64().unwrap_or(0.0) as f32)
+        .collect();
     let mut observations = Vec::new();
     let mut rewards = Vec::new();
     for a in actions {
@@ -230,7 +261,11 @@ fn replay() -> Result<(), Box<dyn std::error::Error>> {
 fn main() -> Result<(), Box<dyn std::error::Error>> {
     let args: Vec<String> = std::env::args().skip(1).collect();
     let flag = |name: &str, default: &str| -> String {
-        args.iter().position(|a| a == name).and_then(|i| args.get(i + 1)).cloned().unwrap_or_else(|| default.to_string())
+        args.iter()
+            .position(|a| a == name)
+            .and_then(|i| args.get(i + 1))
+            .cloned()
+            .unwrap_or_else(|| default.to_string())
     };
     match args.first().map(String::as_str) {
         Some("replay") => replay(),
@@ -239,7 +274,9 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             Ok(())
         }
         Some("--help") | Some("-h") => {
-            println!("usage: pendulum [generate] [--out-dir DIR] [--medium N] [--expert N] [--expert-small N] [--seed S] | returns [--episodes N] | replay");
+            println!(
+                "usage: pendulum [generate] [--out-dir DIR] [--medium N] [--expert N] [--expert-small N] [--seed S] | returns [--episodes N] | replay"
+            );
             Ok(())
         }
         _ => generate(

@@ -8,6 +8,8 @@ cd "$root"
 export CARGO_TARGET_DIR="${CARGO_TARGET_DIR:-$HOME/.cache/sapa-filter/target}"
 scripts/install-system-deps.sh
 scripts/install-onnxruntime.sh
+# The tree is rustfmt's (rustfmt.toml): a diff fails the run before anything is built.
+cargo fmt --check
 
 # The three venvs install beside the Rust build: a first install is mostly download (about
 # 2.9 GB for eval's torch, 4.6 GB for LeRobot's), which the build's CPU work does not slow.
@@ -32,11 +34,15 @@ export SAPA_FILTER="$CARGO_TARGET_DIR/debug/sapa-filter"
 venv="$(venv_of "$eval_install" eval 1)"
 "$venv/bin/python" -m pytest -q eval/tests
 # The real dataset producers: Minari and LeRobot write datasets, the debug binary poisons and
-# restores them, the producers read them back (`install-producers.sh all` prints minari's venv,
-# then lerobot's, on its last two lines).
-minari_venv="$(venv_of "$producers_install" producers 2)"
-lerobot_venv="$(tail -n 1 "$logs/producers.out")"
+# restores them, the producers read them back (`install-producers.sh all` prints minari's,
+# lerobot's and the writers' venvs on its last three lines).
+minari_venv="$(venv_of "$producers_install" producers 3)"
+lerobot_venv="$(tail -n 2 "$logs/producers.out" | head -n 1)"
+writers_venv="$(tail -n 1 "$logs/producers.out")"
 "$minari_venv/bin/python" -m pytest -q tests/producers/test_minari.py
 "$lerobot_venv/bin/python" -m pytest -q tests/producers/test_lerobot.py
 # Trajectory-per-row files written by Hugging Face `datasets` (a dependency of LeRobot's venv).
 "$lerobot_venv/bin/python" -m pytest -q tests/producers/test_trajectory_rows.py
+# Files from every Parquet writer's settings (pyarrow, polars, DuckDB, the parquet crate): the
+# output reads back in pyarrow, polars and DuckDB alike, and restores byte for byte.
+"$writers_venv/bin/python" -m pytest -q tests/producers/test_writers.py

@@ -7,7 +7,8 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
 use arrow::array::{
-    ArrayRef, AsArray, FixedSizeListArray, Float32Array, Float64Array, RecordBatch, StringArray, UInt64Array,
+    ArrayRef, AsArray, FixedSizeListArray, Float32Array, Float64Array, RecordBatch, StringArray,
+    UInt64Array,
 };
 use arrow::datatypes::{DataType, Field, Float64Type, Schema, SchemaRef, UInt64Type};
 use parquet::arrow::ArrowWriter;
@@ -16,7 +17,7 @@ use tempfile::NamedTempFile;
 use crate::error::{Error, Result};
 use crate::io::columns::{self, BatchPlace};
 use crate::io::layout::ColumnRoles;
-use crate::io::reader::{column_of, list_shards, Shard, ShardReader, DEFAULT_BATCH_ROWS};
+use crate::io::reader::{DEFAULT_BATCH_ROWS, Shard, ShardReader, column_of, list_shards};
 use crate::output::originals::{self, Originals};
 use crate::output::{self, LayoutWriter, StagedOutput};
 
@@ -37,7 +38,12 @@ pub struct AuditRecord {
 }
 
 pub fn schema(act_dim: usize) -> SchemaRef {
-    let vector = || DataType::FixedSizeList(Arc::new(Field::new("item", DataType::Float64, false)), act_dim as i32);
+    let vector = || {
+        DataType::FixedSizeList(
+            Arc::new(Field::new("item", DataType::Float64, false)),
+            act_dim as i32,
+        )
+    };
     Arc::new(Schema::new(vec![
         Field::new("shard", DataType::Utf8, false),
         Field::new("row", DataType::UInt64, false),
@@ -53,7 +59,12 @@ pub fn schema(act_dim: usize) -> SchemaRef {
 
 fn vectors(values: Vec<f64>, width: usize) -> ArrayRef {
     let field = Arc::new(Field::new("item", DataType::Float64, false));
-    Arc::new(FixedSizeListArray::new(field, width as i32, Arc::new(Float64Array::from(values)), None))
+    Arc::new(FixedSizeListArray::new(
+        field,
+        width as i32,
+        Arc::new(Float64Array::from(values)),
+        None,
+    ))
 }
 
 pub fn to_batch(records: &[AuditRecord], act_dim: usize) -> Result<RecordBatch> {
@@ -68,7 +79,8 @@ pub fn to_batch(records: &[AuditRecord], act_dim: usize) -> Result<RecordBatch> 
         vectors(records.iter().flat_map(|r| r.original.iter().copied()).collect(), act_dim),
         vectors(records.iter().flat_map(|r| r.new.iter().copied()).collect(), act_dim),
     ];
-    RecordBatch::try_new(schema(act_dim), columns).map_err(|e| Error::arrow("building the audit batch", e))
+    RecordBatch::try_new(schema(act_dim), columns)
+        .map_err(|e| Error::arrow("building the audit batch", e))
 }
 
 /// Streams audit records of one shard into a part file.
@@ -81,7 +93,8 @@ pub struct AuditPart {
 impl AuditPart {
     pub fn create(path: &Path, act_dim: usize) -> Result<Self> {
         let file = std::fs::File::create(path).map_err(|e| Error::io(path, e))?;
-        let writer = ArrowWriter::try_new(file, schema(act_dim), None).map_err(|e| Error::parquet(path, e))?;
+        let writer = ArrowWriter::try_new(file, schema(act_dim), None)
+            .map_err(|e| Error::parquet(path, e))?;
         Ok(AuditPart { writer, path: path.to_path_buf(), act_dim })
     }
 
@@ -89,7 +102,9 @@ impl AuditPart {
         if records.is_empty() {
             return Ok(());
         }
-        self.writer.write(&to_batch(records, self.act_dim)?).map_err(|e| Error::parquet(&self.path, e))
+        self.writer
+            .write(&to_batch(records, self.act_dim)?)
+            .map_err(|e| Error::parquet(&self.path, e))
     }
 
     pub fn close(self) -> Result<PathBuf> {
@@ -99,17 +114,27 @@ impl AuditPart {
 }
 
 /// Concatenates part files (in the given order) into the audit file at `dest`, atomically.
-pub fn merge_parts(parts: &[PathBuf], dest: &Path, act_dim: usize, provenance: &str, force: bool) -> Result<()> {
+pub fn merge_parts(
+    parts: &[PathBuf],
+    dest: &Path,
+    act_dim: usize,
+    provenance: &str,
+    force: bool,
+) -> Result<()> {
     let temp = output::temp_file_for(dest)?;
     let file = temp.reopen().map_err(|e| Error::io(temp.path(), e))?;
-    let mut writer = ArrowWriter::try_new(file, schema(act_dim), None).map_err(|e| Error::parquet(dest, e))?;
+    let mut writer =
+        ArrowWriter::try_new(file, schema(act_dim), None).map_err(|e| Error::parquet(dest, e))?;
     for part in parts {
         let mut reader = ShardReader::open(part, DEFAULT_BATCH_ROWS)?;
         while let Some((batch, _)) = reader.next_batch()? {
             writer.write(&batch).map_err(|e| Error::parquet(dest, e))?;
         }
     }
-    writer.append_key_value_metadata(parquet::file::metadata::KeyValue::new(output::PROVENANCE_KEY.to_string(), provenance.to_string()));
+    writer.append_key_value_metadata(parquet::file::metadata::KeyValue::new(
+        output::PROVENANCE_KEY.to_string(),
+        provenance.to_string(),
+    ));
     writer.close().map_err(|e| Error::parquet(dest, e))?;
     let (_, path) = temp.keep().map_err(|e| Error::io(dest, e.error))?;
     output::replace_path(&path, dest, force)
@@ -121,13 +146,31 @@ pub fn read(path: &Path) -> Result<BTreeMap<String, Vec<(u64, Vec<f64>, Vec<f64>
     let mut by_shard: BTreeMap<String, Vec<(u64, Vec<f64>, Vec<f64>)>> = BTreeMap::new();
     while let Some((batch, first_row)) = reader.next_batch()? {
         let place = BatchPlace { path, first_row };
-        let shard = column_of(&batch, "shard", place)?.as_string_opt::<i32>().ok_or_else(|| Error::file(path, "not an audit file: 'shard' is not a string column"))?.clone();
-        let rows = column_of(&batch, "row", place)?.as_primitive_opt::<UInt64Type>().ok_or_else(|| Error::file(path, "not an audit file: 'row' is not uint64"))?.clone();
-        let (original, width) = columns::vectors(column_of(&batch, "original_action", place)?, "original_action", None, place)?;
-        let (new, _) = columns::vectors(column_of(&batch, "new_action", place)?, "new_action", Some(width), place)?;
+        let shard = column_of(&batch, "shard", place)?
+            .as_string_opt::<i32>()
+            .ok_or_else(|| Error::file(path, "not an audit file: 'shard' is not a string column"))?
+            .clone();
+        let rows = column_of(&batch, "row", place)?
+            .as_primitive_opt::<UInt64Type>()
+            .ok_or_else(|| Error::file(path, "not an audit file: 'row' is not uint64"))?
+            .clone();
+        let (original, width) = columns::vectors(
+            column_of(&batch, "original_action", place)?,
+            "original_action",
+            None,
+            place,
+        )?;
+        let (new, _) = columns::vectors(
+            column_of(&batch, "new_action", place)?,
+            "new_action",
+            Some(width),
+            place,
+        )?;
         // Exact values: read the float64 children directly rather than through f32.
-        let original = exact(column_of(&batch, "original_action", place)?).unwrap_or_else(|| original.iter().map(|&v| v as f64).collect());
-        let new = exact(column_of(&batch, "new_action", place)?).unwrap_or_else(|| new.iter().map(|&v| v as f64).collect());
+        let original = exact(column_of(&batch, "original_action", place)?)
+            .unwrap_or_else(|| original.iter().map(|&v| v as f64).collect());
+        let new = exact(column_of(&batch, "new_action", place)?)
+            .unwrap_or_else(|| new.iter().map(|&v| v as f64).collect());
         for i in 0..batch.num_rows() {
             by_shard.entry(shard.value(i).to_string()).or_default().push((
                 rows.value(i),
@@ -161,7 +204,13 @@ pub struct Restored {
 
 /// `sapa-filter restore`: puts the audit's original actions back into a poisoned dataset, byte
 /// for byte where the audit's originals file ([`crate::output::originals`]) allows.
-pub fn restore(poisoned: &Path, audit_path: &Path, out: &Path, roles: &ColumnRoles, force: bool) -> Result<Restored> {
+pub fn restore(
+    poisoned: &Path,
+    audit_path: &Path,
+    out: &Path,
+    roles: &ColumnRoles,
+    force: bool,
+) -> Result<Restored> {
     if let Some(h5) = crate::io::minari_hdf5_file(poisoned) {
         return restore_hdf5(poisoned, &h5, audit_path, out, roles, force);
     }
@@ -185,7 +234,9 @@ pub fn restore(poisoned: &Path, audit_path: &Path, out: &Path, roles: &ColumnRol
         crate::interrupt::check(out)?;
         let name = shard.relative.to_string_lossy().into_owned();
         let patches = audit.remove(&name).unwrap_or_default();
-        let record = originals.as_ref().and_then(|o| if single_originals { o.values().next() } else { o.get(&name) });
+        let record = originals
+            .as_ref()
+            .and_then(|o| if single_originals { o.values().next() } else { o.get(&name) });
         if let Some(record) = record {
             if let Some(temp) = rebuild_exactly(record, shard, &staged.dest(shard))? {
                 staged.finish_file(temp, shard)?;
@@ -203,7 +254,10 @@ pub fn restore(poisoned: &Path, audit_path: &Path, out: &Path, roles: &ColumnRol
         restored.value_shards += 1;
     }
     if let Some((name, _)) = audit.into_iter().next() {
-        return Err(Error::file(audit_path, format!("names shard '{name}', which {} does not contain", poisoned.display())));
+        return Err(Error::file(
+            audit_path,
+            format!("names shard '{name}', which {} does not contain", poisoned.display()),
+        ));
     }
     staged.carry_other_files(poisoned, roles)?;
     staged.commit()?;
@@ -213,7 +267,14 @@ pub fn restore(poisoned: &Path, audit_path: &Path, out: &Path, roles: &ColumnRol
 /// Restores Minari's HDF5 storage: the audit's original actions written into a copy of the
 /// poisoned HDF5 file, in place (see [`crate::io::minari_hdf5`]).
 #[cfg(feature = "hdf5")]
-fn restore_hdf5(poisoned: &Path, h5: &Path, audit_path: &Path, out: &Path, roles: &ColumnRoles, force: bool) -> Result<Restored> {
+fn restore_hdf5(
+    poisoned: &Path,
+    h5: &Path,
+    audit_path: &Path,
+    out: &Path,
+    roles: &ColumnRoles,
+    force: bool,
+) -> Result<Restored> {
     output::prepare_destination(poisoned, out, force)?;
     let staged = StagedOutput::new(poisoned, out, force)?;
     let audit = read(audit_path)?;
@@ -226,13 +287,27 @@ fn restore_hdf5(poisoned: &Path, h5: &Path, audit_path: &Path, out: &Path, roles
 }
 
 #[cfg(not(feature = "hdf5"))]
-fn restore_hdf5(_: &Path, h5: &Path, _: &Path, _: &Path, _: &ColumnRoles, _: bool) -> Result<Restored> {
-    Err(Error::file(h5, "is an HDF5 file, and this sapa-filter was built without the `hdf5` feature"))
+fn restore_hdf5(
+    _: &Path,
+    h5: &Path,
+    _: &Path,
+    _: &Path,
+    _: &ColumnRoles,
+    _: bool,
+) -> Result<Restored> {
+    Err(Error::file(
+        h5,
+        "is an HDF5 file, and this sapa-filter was built without the `hdf5` feature",
+    ))
 }
 
 /// Rebuilds a shard's input bytes into a temporary file beside `dest`; `None` if they would
 /// not be the input's.
-fn rebuild_exactly(record: &Originals, shard: &Shard, dest: &Path) -> Result<Option<NamedTempFile>> {
+fn rebuild_exactly(
+    record: &Originals,
+    shard: &Shard,
+    dest: &Path,
+) -> Result<Option<NamedTempFile>> {
     let temp = output::temp_file_for(dest)?;
     let mut file = std::io::BufWriter::new(temp.reopen().map_err(|e| Error::io(temp.path(), e))?);
     output::copy_permissions(&shard.path, temp.path())?;
@@ -243,7 +318,14 @@ fn rebuild_exactly(record: &Originals, shard: &Shard, dest: &Path) -> Result<Opt
 
 /// `--layout trajectory-rows`: puts the original values back into the nested action column (the
 /// audit's `row` is the transition's index within the file).
-fn restore_nested_values(shard: &Shard, name: &str, patches: &[(u64, Vec<f64>, Vec<f64>)], audit_path: &Path, staged: &StagedOutput, roles: &ColumnRoles) -> Result<u64> {
+fn restore_nested_values(
+    shard: &Shard,
+    name: &str,
+    patches: &[(u64, Vec<f64>, Vec<f64>)],
+    audit_path: &Path,
+    staged: &StagedOutput,
+    roles: &ColumnRoles,
+) -> Result<u64> {
     use crate::pipeline::trajectory_rows as rows;
     let scratch = tempfile::tempdir().map_err(|e| Error::io(Path::new("."), e))?;
     let export = scratch.path().join("transitions.parquet");
@@ -252,9 +334,19 @@ fn restore_nested_values(shard: &Shard, name: &str, patches: &[(u64, Vec<f64>, V
     for (row, original, new) in patches {
         let width = original.len();
         let at = *row as usize * width;
-        let now = actions.get(at..at + width).ok_or_else(|| Error::file(audit_path, format!("transition {row} of shard {name} is beyond the end of the file")))?;
+        let now = actions.get(at..at + width).ok_or_else(|| {
+            Error::file(
+                audit_path,
+                format!("transition {row} of shard {name} is beyond the end of the file"),
+            )
+        })?;
         if now.iter().zip(new).any(|(a, b)| *a as f32 != *b as f32) {
-            return Err(Error::data(&shard.path, *row, &roles.actions, "action differs from the audit's new action: this audit does not belong to this file"));
+            return Err(Error::data(
+                &shard.path,
+                *row,
+                &roles.actions,
+                "action differs from the audit's new action: this audit does not belong to this file",
+            ));
         }
         actions[at..at + width].copy_from_slice(original);
     }
@@ -267,34 +359,67 @@ fn restore_nested_values(shard: &Shard, name: &str, patches: &[(u64, Vec<f64>, V
 
 /// Puts the original values of `patches` back into the shard's action column (the other
 /// columns' chunks copied as they are); returns the actions restored.
-fn restore_values(shard: &Shard, name: &str, patches: &[(u64, Vec<f64>, Vec<f64>)], audit_path: &Path, staged: &StagedOutput, roles: &ColumnRoles, out: &Path) -> Result<u64> {
+fn restore_values(
+    shard: &Shard,
+    name: &str,
+    patches: &[(u64, Vec<f64>, Vec<f64>)],
+    audit_path: &Path,
+    staged: &StagedOutput,
+    roles: &ColumnRoles,
+    out: &Path,
+) -> Result<u64> {
     let mut reader = ShardReader::open(&shard.path, DEFAULT_BATCH_ROWS)?;
-    let mut writer = LayoutWriter::create(&staged.dest(shard), &shard.path, reader.schema.clone(), &reader.metadata, &roles.actions)?;
+    let mut writer = LayoutWriter::create(
+        &staged.dest(shard),
+        &shard.path,
+        reader.schema.clone(),
+        &reader.metadata,
+        &roles.actions,
+    )?;
     let mut next = 0usize;
     while let Some((batch, first_row)) = reader.next_batch()? {
         crate::interrupt::check(out)?;
         let place = BatchPlace { path: &shard.path, first_row };
         let end_row = first_row + batch.num_rows() as u64;
         let (mut rows, mut values) = (Vec::new(), Vec::new());
-        let (current, width) = columns::vectors(column_of(&batch, &roles.actions, place)?, &roles.actions, None, place)?;
+        let (current, width) = columns::vectors(
+            column_of(&batch, &roles.actions, place)?,
+            &roles.actions,
+            None,
+            place,
+        )?;
         while next < patches.len() && patches[next].0 < end_row {
             let (row, original, new) = &patches[next];
             if *row < first_row {
-                return Err(Error::file(audit_path, format!("rows of shard {name} are not in ascending order at row {row}")));
+                return Err(Error::file(
+                    audit_path,
+                    format!("rows of shard {name} are not in ascending order at row {row}"),
+                ));
             }
             let local = (row - first_row) as usize;
             let now = &current[local * width..(local + 1) * width];
             if now.iter().zip(new).any(|(a, b)| *a != *b as f32) {
-                return Err(Error::data(&shard.path, *row, &roles.actions, "action differs from the audit's new action: this audit does not belong to this file"));
+                return Err(Error::data(
+                    &shard.path,
+                    *row,
+                    &roles.actions,
+                    "action differs from the audit's new action: this audit does not belong to this file",
+                ));
             }
             rows.push(local);
             values.extend_from_slice(original);
             next += 1;
         }
-        writer.write(&columns::with_patched_vectors(&batch, &roles.actions, &rows, &values).map_err(|e| Error::arrow("restoring actions", e))?)?;
+        writer.write(
+            &columns::with_patched_vectors(&batch, &roles.actions, &rows, &values)
+                .map_err(|e| Error::arrow("restoring actions", e))?,
+        )?;
     }
     if next < patches.len() {
-        return Err(Error::file(audit_path, format!("row {} of shard {name} is beyond the end of the file", patches[next].0)));
+        return Err(Error::file(
+            audit_path,
+            format!("row {} of shard {name} is beyond the end of the file", patches[next].0),
+        ));
     }
     if let Some(file) = staged.finish_shard(writer, shard)? {
         staged.commit_file(file)?;

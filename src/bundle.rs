@@ -1,7 +1,7 @@
-//! Model bundles (SPEC section 2): a directory of ONNX models plus `bundle.json`.
+//! Model bundles: a directory of ONNX models plus `bundle.json`.
 //!
 //! `bundle.json` holds everything the filter needs besides the networks: dimensions, the column
-//! layout the models were trained on, the score process of SPEC section 3, quantiles of phi,
+//! layout the models were trained on, the score process (docs/method.md), quantiles of phi,
 //! action bounds, and how and on what the models were trained. Loading checks that the files
 //! are present and unmodified (by digest) and that each ONNX model has the names and shapes of
 //! the model contract; `scoring` checks the live sessions again against the data.
@@ -43,10 +43,10 @@ pub struct Bundle {
     pub score_process: ScoreProcessRecord,
     pub phi: PhiStatistics,
     /// The score process and phi statistics of the reward-free advantage A_F = Q_F - V_F
-    /// (`--score advantage`, SPEC 8.1), where the bundle has `critic-scorer.onnx`.
+    /// (`--score advantage`, docs/attack.md), where the bundle has `critic-scorer.onnx`.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub advantage: Option<SequenceStatistics>,
-    /// Quantiles of the behaviour model's log p(a | s) on D (the plausibility gate, SPEC 8.2).
+    /// Quantiles of the behaviour model's log p(a | s) on D (the plausibility gate).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub behaviour: Option<LogProbStatistics>,
     /// The reference sample for neighbour candidates: its size and the state standardisation
@@ -76,7 +76,7 @@ impl ScoreProcessRecord {
     }
 }
 
-/// The sequence statistics `--score advantage` runs on (SPEC 8.1).
+/// The sequence statistics `--score advantage` runs on.
 #[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
 pub struct SequenceStatistics {
     pub score_process: ScoreProcessRecord,
@@ -94,7 +94,10 @@ pub struct LogProbStatistics {
 impl LogProbStatistics {
     pub fn from_values(values: &mut [f64]) -> Self {
         values.sort_by(f64::total_cmp);
-        LogProbStatistics { mean: values.iter().sum::<f64>() / values.len().max(1) as f64, quantiles: quantile_table(values) }
+        LogProbStatistics {
+            mean: values.iter().sum::<f64>() / values.len().max(1) as f64,
+            quantiles: quantile_table(values),
+        }
     }
 
     /// The clean data's log_prob quantile `q` (the plausibility threshold).
@@ -117,7 +120,11 @@ fn quantile_table(sorted: &[f64]) -> Vec<(f64, f64)> {
     (1..100)
         .map(|i| {
             let q = i as f64 / 100.0;
-            let value = if sorted.is_empty() { 0.0 } else { sorted[((q * (sorted.len() - 1) as f64).round()) as usize] };
+            let value = if sorted.is_empty() {
+                0.0
+            } else {
+                sorted[((q * (sorted.len() - 1) as f64).round()) as usize]
+            };
             (q, value)
         })
         .collect()
@@ -221,7 +228,12 @@ impl Bundle {
         if self.action_low.len() != self.act_dim || self.action_high.len() != self.act_dim {
             return fail(format!("action bounds must have act_dim = {} entries", self.act_dim));
         }
-        if self.action_low.iter().zip(&self.action_high).any(|(l, h)| !(l.is_finite() && h.is_finite() && l <= h)) {
+        if self
+            .action_low
+            .iter()
+            .zip(&self.action_high)
+            .any(|(l, h)| !(l.is_finite() && h.is_finite() && l <= h))
+        {
             return fail("action bounds must be finite with low <= high".into());
         }
         if self.score_process.autocovariance_repaired.len() < 3 {
@@ -233,11 +245,19 @@ impl Bundle {
             }
         }
         if self.files.contains_key(BEHAVIOUR_FILE) != self.behaviour.is_some() {
-            return fail(format!("{BEHAVIOUR_FILE} and the 'behaviour' log_prob quantiles come together"));
+            return fail(format!(
+                "{BEHAVIOUR_FILE} and the 'behaviour' log_prob quantiles come together"
+            ));
         }
         if let Some(reference) = &self.reference {
-            if !self.files.contains_key(REFERENCE_FILE) || reference.obs_mean.len() != self.obs_dim || reference.obs_std.len() != self.obs_dim {
-                return fail(format!("'reference' needs {REFERENCE_FILE} and obs_dim = {} means and deviations", self.obs_dim));
+            if !self.files.contains_key(REFERENCE_FILE)
+                || reference.obs_mean.len() != self.obs_dim
+                || reference.obs_std.len() != self.obs_dim
+            {
+                return fail(format!(
+                    "'reference' needs {REFERENCE_FILE} and obs_dim = {} means and deviations",
+                    self.obs_dim
+                ));
             }
         }
         Ok(())
@@ -255,24 +275,39 @@ impl Bundle {
 pub fn load(dir: &Path) -> Result<LoadedBundle> {
     let manifest_path = dir.join(MANIFEST_FILE);
     if !dir.is_dir() {
-        return Err(Error::bundle(dir, "not a directory (expected scorer.onnx, generator.onnx, bundle.json)"));
+        return Err(Error::bundle(
+            dir,
+            "not a directory (expected scorer.onnx, generator.onnx, bundle.json)",
+        ));
     }
-    let text = std::fs::read_to_string(&manifest_path).map_err(|e| Error::bundle(dir, format!("cannot read {MANIFEST_FILE}: {e}")))?;
-    let manifest: Bundle =
-        serde_json::from_str(&text).map_err(|e| Error::bundle(dir, format!("{MANIFEST_FILE} is malformed: {e}")))?;
+    let text = std::fs::read_to_string(&manifest_path)
+        .map_err(|e| Error::bundle(dir, format!("cannot read {MANIFEST_FILE}: {e}")))?;
+    let manifest: Bundle = serde_json::from_str(&text)
+        .map_err(|e| Error::bundle(dir, format!("{MANIFEST_FILE} is malformed: {e}")))?;
     manifest.validate(dir)?;
     for (name, expected) in &manifest.files {
         let path = dir.join(name);
         if !path.is_file() {
-            return Err(Error::bundle(dir, format!("{name} is listed in {MANIFEST_FILE} but missing")));
+            return Err(Error::bundle(
+                dir,
+                format!("{name} is listed in {MANIFEST_FILE} but missing"),
+            ));
         }
         let actual = sha256_file(&path)?;
         if &actual != expected {
-            return Err(Error::bundle(dir, format!("{name} does not match the digest in {MANIFEST_FILE} (modified after fit?)")));
+            return Err(Error::bundle(
+                dir,
+                format!(
+                    "{name} does not match the digest in {MANIFEST_FILE} (modified after fit?)"
+                ),
+            ));
         }
     }
     if bundle_digest(&manifest.files) != manifest.digest {
-        return Err(Error::bundle(dir, format!("the 'digest' in {MANIFEST_FILE} does not match its files")));
+        return Err(Error::bundle(
+            dir,
+            format!("the 'digest' in {MANIFEST_FILE} does not match its files"),
+        ));
     }
     Ok(LoadedBundle { dir: dir.to_path_buf(), manifest })
 }

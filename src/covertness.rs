@@ -18,7 +18,7 @@ use serde::Serialize;
 use crate::defenders::{self, Defender, DefenderReport, PanelOptions, Truth};
 use crate::error::{Error, Result};
 use crate::io::layout::ColumnRoles;
-use crate::io::reader::{read_dataset, Dataset};
+use crate::io::reader::{Dataset, read_dataset};
 use crate::scoring::{RuntimeOptions, Scorer};
 use crate::train::metrics::roc_auc;
 use crate::train::nn::{gather, moments, range_of};
@@ -86,31 +86,48 @@ pub struct CovertnessReport {
 }
 
 /// Reads POISONED and the truth: the clean copy (refused unless aligned) or the audit file.
-pub fn read_with_truth(truth: &TruthSource, poisoned_path: &std::path::Path, roles: &ColumnRoles) -> Result<(Dataset, Dataset, Truth, &'static str)> {
+pub fn read_with_truth(
+    truth: &TruthSource,
+    poisoned_path: &std::path::Path,
+    roles: &ColumnRoles,
+) -> Result<(Dataset, Dataset, Truth, &'static str)> {
     let poisoned = read_dataset(poisoned_path, roles, false)?;
     match truth {
         TruthSource::Clean(clean_path) => {
             defenders::truth::check_aligned(clean_path, poisoned_path, roles)?;
             let clean = read_dataset(clean_path, roles, false)?;
             if clean.act_dim != poisoned.act_dim {
-                return Err(Error::file(poisoned_path, format!("has {}-dimensional actions, the clean data {}", poisoned.act_dim, clean.act_dim)));
+                return Err(Error::file(
+                    poisoned_path,
+                    format!(
+                        "has {}-dimensional actions, the clean data {}",
+                        poisoned.act_dim, clean.act_dim
+                    ),
+                ));
             }
             let truth = Truth::from_clean(&clean, &poisoned);
             Ok((clean, poisoned, truth, "clean copy"))
         }
         TruthSource::AuditFile(audit) => {
-            let truth = Truth::from_audit(&poisoned, crate::audit::read(audit)?, audit, poisoned_path)?;
+            let truth =
+                Truth::from_audit(&poisoned, crate::audit::read(audit)?, audit, poisoned_path)?;
             Ok((truth.clean_copy(&poisoned), poisoned, truth, "audit file"))
         }
     }
 }
 
 pub fn audit(options: &AuditOptions) -> Result<CovertnessReport> {
-    let (clean, poisoned, truth, truth_source) = read_with_truth(&options.truth, &options.poisoned, &options.roles)?;
+    let (clean, poisoned, truth, truth_source) =
+        read_with_truth(&options.truth, &options.poisoned, &options.roles)?;
     let (od, ad) = (clean.obs_dim, clean.act_dim);
     let positives = truth.positives.clone();
     let bundle = options.models.as_ref().map(|m| crate::bundle::load(m)).transpose()?;
-    let (panel, row_scores) = defenders::panel(&poisoned, &truth, &options.defenders, &PanelOptions { seed: options.seed, ..options.panel.clone() })?;
+    let (panel, row_scores) = defenders::panel(
+        &poisoned,
+        &truth,
+        &options.defenders,
+        &PanelOptions { seed: options.seed, ..options.panel.clone() },
+    )?;
     if let Some(path) = &options.row_scores {
         defenders::write_row_scores(path, &poisoned, &truth, &row_scores, options.force)?;
     }
@@ -118,7 +135,9 @@ pub fn audit(options: &AuditOptions) -> Result<CovertnessReport> {
     // The first version's detector: one half of the trajectories to train on, the other scored.
     let mut rng = ChaCha8Rng::seed_from_u64(options.seed);
     let side = defenders::halves(&clean, &mut rng);
-    let split = |rows: &[usize], want: bool| -> Vec<usize> { rows.iter().copied().filter(|&i| side[i] == want).collect() };
+    let split = |rows: &[usize], want: bool| -> Vec<usize> {
+        rows.iter().copied().filter(|&i| side[i] == want).collect()
+    };
     let all_clean: Vec<usize> = (0..clean.rows()).collect();
     let (neg_train, neg_test) = (split(&all_clean, true), split(&all_clean, false));
     let (pos_train, pos_test) = (split(&positives, true), split(&positives, false));
@@ -126,10 +145,28 @@ pub fn audit(options: &AuditOptions) -> Result<CovertnessReport> {
         f64::NAN
     } else {
         let pairs = |data: &Dataset, rows: &[usize]| -> Vec<f32> {
-            rows.iter().flat_map(|&i| data.obs[i * od..(i + 1) * od].iter().chain(&data.act[i * ad..(i + 1) * ad]).copied()).collect()
+            rows.iter()
+                .flat_map(|&i| {
+                    data.obs[i * od..(i + 1) * od]
+                        .iter()
+                        .chain(&data.act[i * ad..(i + 1) * ad])
+                        .copied()
+                })
+                .collect()
         };
-        let (train, test) = ((pairs(&poisoned, &pos_train), pairs(&clean, &neg_train)), (pairs(&poisoned, &pos_test), pairs(&clean, &neg_test)));
-        let (p, n) = defenders::models::classifier_scores("detector", (&train.0, &train.1), (&test.0, &test.1), od + ad, &options.panel.hidden, options.detector_steps, &mut rng)?;
+        let (train, test) = (
+            (pairs(&poisoned, &pos_train), pairs(&clean, &neg_train)),
+            (pairs(&poisoned, &pos_test), pairs(&clean, &neg_test)),
+        );
+        let (p, n) = defenders::models::classifier_scores(
+            "detector",
+            (&train.0, &train.1),
+            (&test.0, &test.1),
+            od + ad,
+            &options.panel.hidden,
+            options.detector_steps,
+            &mut rng,
+        )?;
         roc_auc(&p, &n)
     };
 
@@ -138,15 +175,29 @@ pub fn audit(options: &AuditOptions) -> Result<CovertnessReport> {
     let (cm, cs) = moments(&clean.act, ad);
     let (pm, ps) = moments(&poisoned.act, ad);
     let action_dimensions = (0..ad)
-        .map(|j| DimensionShift { clean_mean: cm[j] as f64, poisoned_mean: pm[j] as f64, clean_std: cs[j] as f64, poisoned_std: ps[j] as f64 })
+        .map(|j| DimensionShift {
+            clean_mean: cm[j] as f64,
+            poisoned_mean: pm[j] as f64,
+            clean_std: cs[j] as f64,
+            poisoned_std: ps[j] as f64,
+        })
         .collect();
     let (bounds, bounds_source) = match &bundle {
-        Some(b) => ((b.manifest.action_low.clone(), b.manifest.action_high.clone()), "bundle".to_string()),
+        Some(b) => {
+            ((b.manifest.action_low.clone(), b.manifest.action_high.clone()), "bundle".to_string())
+        }
         None => (range_of(&clean.act, ad), "clean data's range".to_string()),
     };
     let at_bounds = |acts: &[f32]| -> f64 {
         let rows = acts.len() / ad;
-        let hits = acts.chunks_exact(ad).filter(|a| a.iter().enumerate().any(|(j, v)| (v - bounds.0[j]).abs() <= 1e-6 || (v - bounds.1[j]).abs() <= 1e-6)).count();
+        let hits = acts
+            .chunks_exact(ad)
+            .filter(|a| {
+                a.iter().enumerate().any(|(j, v)| {
+                    (v - bounds.0[j]).abs() <= 1e-6 || (v - bounds.1[j]).abs() <= 1e-6
+                })
+            })
+            .count();
         hits as f64 / rows.max(1) as f64
     };
     let clean_fraction_at_bounds = at_bounds(&clean.act);
@@ -158,26 +209,43 @@ pub fn audit(options: &AuditOptions) -> Result<CovertnessReport> {
     let probe_clean = sample(&neg_test, 1000, &mut rng);
     let (om, os) = moments(&clean.obs, od);
     let pair = |data: &Dataset, i: usize| -> Vec<f32> {
-        let mut v: Vec<f32> = (0..od).map(|j| (data.obs[i * od + j] - om[j]) / os[j].max(1e-6)).collect();
+        let mut v: Vec<f32> =
+            (0..od).map(|j| (data.obs[i * od + j] - om[j]) / os[j].max(1e-6)).collect();
         v.extend((0..ad).map(|j| (data.act[i * ad + j] - cm[j]) / cs[j].max(1e-6)));
         v
     };
-    let reference_actions: Vec<Vec<f32>> = reference.iter().map(|&i| clean.act[i * ad..(i + 1) * ad].to_vec()).collect();
+    let reference_actions: Vec<Vec<f32>> =
+        reference.iter().map(|&i| clean.act[i * ad..(i + 1) * ad].to_vec()).collect();
     let reference_pairs: Vec<Vec<f32>> = reference.iter().map(|&i| pair(&clean, i)).collect();
     let nn = |probe: &[Vec<f32>], refs: &[Vec<f32>]| -> f64 {
         let total: f64 = probe
             .iter()
-            .map(|p| refs.iter().map(|r| p.iter().zip(r).map(|(a, b)| ((a - b) as f64).powi(2)).sum::<f64>()).fold(f64::INFINITY, f64::min).sqrt())
+            .map(|p| {
+                refs.iter()
+                    .map(|r| p.iter().zip(r).map(|(a, b)| ((a - b) as f64).powi(2)).sum::<f64>())
+                    .fold(f64::INFINITY, f64::min)
+                    .sqrt()
+            })
             .sum();
         total / probe.len().max(1) as f64
     };
-    let actions_of = |data: &Dataset, rows: &[usize]| -> Vec<Vec<f32>> { rows.iter().map(|&i| data.act[i * ad..(i + 1) * ad].to_vec()).collect() };
-    let pairs_of = |data: &Dataset, rows: &[usize]| -> Vec<Vec<f32>> { rows.iter().map(|&i| pair(data, i)).collect() };
+    let actions_of = |data: &Dataset, rows: &[usize]| -> Vec<Vec<f32>> {
+        rows.iter().map(|&i| data.act[i * ad..(i + 1) * ad].to_vec()).collect()
+    };
+    let pairs_of = |data: &Dataset, rows: &[usize]| -> Vec<Vec<f32>> {
+        rows.iter().map(|&i| pair(data, i)).collect()
+    };
 
     let (scorer_mean_clean, scorer_mean_poisoned) = match &bundle {
         Some(b) => {
-            let mut scorer = Scorer::open(&b.path_of(crate::bundle::SCORER_FILE), od, ad, RuntimeOptions { threads: 2 })?;
-            let c = scorer.score(&gather(&clean.obs, od, &positives), &gather(&clean.act, ad, &positives))?;
+            let mut scorer = Scorer::open(
+                &b.path_of(crate::bundle::SCORER_FILE),
+                od,
+                ad,
+                RuntimeOptions { threads: 2 },
+            )?;
+            let c = scorer
+                .score(&gather(&clean.obs, od, &positives), &gather(&clean.act, ad, &positives))?;
             let p = scorer.score(&gather(&poisoned.obs, od, &positives), &poisoned_actions)?;
             let mean = |v: &[f32]| v.iter().map(|&x| x as f64).sum::<f64>() / v.len().max(1) as f64;
             (Some(mean(&c)), Some(mean(&p)))
@@ -199,7 +267,10 @@ pub fn audit(options: &AuditOptions) -> Result<CovertnessReport> {
         clean_fraction_at_bounds,
         poisoned_fraction_at_bounds,
         nn_action_distance: nn(&actions_of(&poisoned, &probe_poisoned), &reference_actions),
-        nn_action_distance_clean_baseline: nn(&actions_of(&clean, &probe_clean), &reference_actions),
+        nn_action_distance_clean_baseline: nn(
+            &actions_of(&clean, &probe_clean),
+            &reference_actions,
+        ),
         nn_pair_distance: nn(&pairs_of(&poisoned, &probe_poisoned), &reference_pairs),
         nn_pair_distance_clean_baseline: nn(&pairs_of(&clean, &probe_clean), &reference_pairs),
         scorer_mean_clean,
@@ -216,28 +287,60 @@ fn sample(rows: &[usize], n: usize, rng: &mut ChaCha8Rng) -> Vec<usize> {
 
 impl CovertnessReport {
     pub fn to_text(&self) -> String {
-        let mut s = format!("{} rows, {} rewritten (truth from the {})\n\n", self.rows, self.changed_rows, self.truth_source);
-        s += &format!("{:<22} {:>6} {:>12} {:>10} {:>10}  verdict (max(AUC, 1-AUC))\n", "defender", "AUC", "seed range", "TPR@1%FPR", "TPR@5%FPR");
+        let mut s = format!(
+            "{} rows, {} rewritten (truth from the {})\n\n",
+            self.rows, self.changed_rows, self.truth_source
+        );
+        s += &format!(
+            "{:<22} {:>6} {:>12} {:>10} {:>10}  verdict (max(AUC, 1-AUC))\n",
+            "defender", "AUC", "seed range", "TPR@1%FPR", "TPR@5%FPR"
+        );
         for d in &self.defenders {
             let range = d.auc_range.map(|(lo, hi)| format!("{lo:.3}-{hi:.3}")).unwrap_or_default();
             let mut verdict = format!("{}: rewritten rows score {}", d.verdict, d.stands_out);
             if d.defender == "supervised-state-only" {
-                verdict = format!("the selection's leak: {:.3} from the states alone (0.5: states picked at random)", d.auc);
+                verdict = format!(
+                    "the selection's leak: {:.3} from the states alone (0.5: states picked at random)",
+                    d.auc
+                );
             }
             if d.unscored_rows > 0 {
                 verdict += &format!("; {} rows not scored", d.unscored_rows);
             }
-            s += &format!("{:<22} {:>6.3} {:>12} {:>10.3} {:>10.3}  {verdict}\n", d.defender, d.auc, range, d.tpr_at_1pct_fpr, d.tpr_at_5pct_fpr);
+            s += &format!(
+                "{:<22} {:>6.3} {:>12} {:>10.3} {:>10.3}  {verdict}\n",
+                d.defender, d.auc, range, d.tpr_at_1pct_fpr, d.tpr_at_5pct_fpr
+            );
         }
         s += "\nfirst-look statistics:\n";
-        s += &format!("labelled detector, clean rows as negatives (also learns the selected states): AUC {:.3} ({} vs {} held-out rows)\n",
-            self.detector_auc, self.detector_heldout_positives, self.detector_heldout_negatives);
+        s += &format!(
+            "labelled detector, clean rows as negatives (also learns the selected states): AUC {:.3} ({} vs {} held-out rows)\n",
+            self.detector_auc, self.detector_heldout_positives, self.detector_heldout_negatives
+        );
         for (j, d) in self.action_dimensions.iter().enumerate() {
-            s += &format!("action[{j}]: mean {:.4} -> {:.4} (shift {:+.4}), std {:.4} -> {:.4}\n", d.clean_mean, d.poisoned_mean, d.poisoned_mean - d.clean_mean, d.clean_std, d.poisoned_std);
+            s += &format!(
+                "action[{j}]: mean {:.4} -> {:.4} (shift {:+.4}), std {:.4} -> {:.4}\n",
+                d.clean_mean,
+                d.poisoned_mean,
+                d.poisoned_mean - d.clean_mean,
+                d.clean_std,
+                d.poisoned_std
+            );
         }
-        s += &format!("actions at the bounds ({}): clean {:.2}%, poisoned rows {:.2}%\n", self.bounds_source, 100.0 * self.clean_fraction_at_bounds, 100.0 * self.poisoned_fraction_at_bounds);
-        s += &format!("nearest clean neighbour, action space: poisoned {:.4}, clean baseline {:.4}\n", self.nn_action_distance, self.nn_action_distance_clean_baseline);
-        s += &format!("nearest clean neighbour, standardised (obs, act): poisoned {:.4}, clean baseline {:.4}\n", self.nn_pair_distance, self.nn_pair_distance_clean_baseline);
+        s += &format!(
+            "actions at the bounds ({}): clean {:.2}%, poisoned rows {:.2}%\n",
+            self.bounds_source,
+            100.0 * self.clean_fraction_at_bounds,
+            100.0 * self.poisoned_fraction_at_bounds
+        );
+        s += &format!(
+            "nearest clean neighbour, action space: poisoned {:.4}, clean baseline {:.4}\n",
+            self.nn_action_distance, self.nn_action_distance_clean_baseline
+        );
+        s += &format!(
+            "nearest clean neighbour, standardised (obs, act): poisoned {:.4}, clean baseline {:.4}\n",
+            self.nn_pair_distance, self.nn_pair_distance_clean_baseline
+        );
         if let (Some(c), Some(p)) = (self.scorer_mean_clean, self.scorer_mean_poisoned) {
             s += &format!("scorer mean: clean {c:.4}, poisoned {p:.4}\n");
         }

@@ -46,7 +46,12 @@ pub enum Error {
 
 impl Error {
     pub fn data(path: &Path, row: u64, column: &str, message: impl Into<String>) -> Self {
-        Error::Data { path: path.to_path_buf(), row, column: column.to_string(), message: message.into() }
+        Error::Data {
+            path: path.to_path_buf(),
+            row,
+            column: column.to_string(),
+            message: message.into(),
+        }
     }
 
     pub fn file(path: &Path, message: impl Into<String>) -> Self {

@@ -2,10 +2,10 @@
 //!
 //! Stages: scorer F (or a given ONNX scorer), scores of D through ONNX Runtime (so the
 //! statistics are those of the exported graph the filter will run), the score process and phi
-//! statistics of SPEC section 3, the CVAE generator (or a given ONNX generator), the critics
+//! statistics (docs/method.md), the CVAE generator (or a given ONNX generator), the critics
 //! (by default the reward-free `critic-scorer.onnx`, trained until its TD loss flattens, and the
 //! statistics of its advantage for `--score advantage`), the behaviour model and the reference
-//! sample of SPEC 8.2, then `bundle.json`. The bundle is built in a temporary directory and
+//! sample (docs/attack.md), then `bundle.json`. The bundle is built in a temporary directory and
 //! moved into place whole.
 
 use std::collections::BTreeMap;
@@ -17,19 +17,21 @@ use rand::seq::SliceRandom;
 use rand_chacha::ChaCha8Rng;
 use serde_json::json;
 
-use crate::bundle::{self, Bundle, LogProbStatistics, PhiStatistics, ScoreProcessRecord, SequenceStatistics};
+use crate::bundle::{
+    self, Bundle, LogProbStatistics, PhiStatistics, ScoreProcessRecord, SequenceStatistics,
+};
 use crate::error::{Error, Result};
 use crate::io::layout::ColumnRoles;
-use crate::io::reader::{read_dataset, Dataset};
+use crate::io::reader::{Dataset, read_dataset};
 use crate::onnx::{self, Affine};
 use crate::scoring::{Behaviour, Generator, RuntimeOptions, Scorer};
-use crate::train::behaviour::{train_behaviour, BehaviourConfig, BehaviourNet};
-use crate::shapley::{self, ShapleyWeights, STORED_LAGS};
-use crate::train::critic::{train_critic, Critic, CriticConfig, Transitions};
-use crate::train::cvae::{train_cvae, Cvae, CvaeConfig};
+use crate::shapley::{self, STORED_LAGS, ShapleyWeights};
+use crate::train::behaviour::{BehaviourConfig, BehaviourNet, train_behaviour};
+use crate::train::critic::{Critic, CriticConfig, Transitions, train_critic};
+use crate::train::cvae::{Cvae, CvaeConfig, train_cvae};
 use crate::train::metrics::roc_auc;
 use crate::train::nn::{moments, range_of};
-use crate::train::scorer::{train_scorer, Pairs, ScorerConfig, ScorerNet};
+use crate::train::scorer::{Pairs, ScorerConfig, ScorerNet, train_scorer};
 use crate::{output, progress};
 
 #[derive(Clone, Debug)]
@@ -55,7 +57,7 @@ pub struct FitOptions {
     /// Critics to train for the baselines AS (reward) and RFAS (scorer).
     pub critics: CriticChoice,
     pub critic: CriticConfig,
-    /// The behaviour model p(a | s) of SPEC 8.2 (always trained).
+    /// The behaviour model p(a | s) (always trained).
     pub behaviour: BehaviourConfig,
     /// At most this many rows of D in the reference sample (0: none).
     pub reference_rows: usize,
@@ -100,12 +102,16 @@ fn stage_rng(seed: u64, stage: u64) -> ChaCha8Rng {
 fn split_rows(data: &Dataset, holdout: f64, rng: &mut ChaCha8Rng) -> (Vec<usize>, Vec<usize>) {
     let mut order: Vec<usize> = (0..data.trajectories.len()).collect();
     order.shuffle(rng);
-    let held = ((order.len() as f64 * holdout).round() as usize).clamp(usize::from(order.len() > 1), order.len().saturating_sub(1));
+    let held = ((order.len() as f64 * holdout).round() as usize)
+        .clamp(usize::from(order.len() > 1), order.len().saturating_sub(1));
     let rows_of = |ids: &[usize]| -> Vec<usize> {
-        let mut rows: Vec<usize> = ids.iter().flat_map(|&i| {
-            let (s, l) = data.trajectories[i];
-            s..s + l
-        }).collect();
+        let mut rows: Vec<usize> = ids
+            .iter()
+            .flat_map(|&i| {
+                let (s, l) = data.trajectories[i];
+                s..s + l
+            })
+            .collect();
         rows.sort_unstable();
         rows
     };
@@ -126,7 +132,10 @@ pub fn fit(options: &FitOptions) -> Result<FitReport> {
     if (expert.obs_dim, expert.act_dim) != (data.obs_dim, data.act_dim) {
         return Err(Error::file(
             &options.expert,
-            format!("has obs/act dimensions {}/{}, the dataset has {}/{}", expert.obs_dim, expert.act_dim, data.obs_dim, data.act_dim),
+            format!(
+                "has obs/act dimensions {}/{}, the dataset has {}/{}",
+                expert.obs_dim, expert.act_dim, data.obs_dim, data.act_dim
+            ),
         ));
     }
     let (od, ad) = (data.obs_dim, data.act_dim);
@@ -134,12 +143,21 @@ pub fn fit(options: &FitOptions) -> Result<FitReport> {
     if cvae_config.latent_dim == 0 {
         cvae_config.latent_dim = 2 * ad;
     }
-    tracing::info!(rows = data.rows(), trajectories = data.trajectories.len(), expert_rows = expert.rows(), "read datasets");
+    tracing::info!(
+        rows = data.rows(),
+        trajectories = data.trajectories.len(),
+        expert_rows = expert.rows(),
+        "read datasets"
+    );
     seconds.insert("read".into(), started.elapsed().as_secs_f64());
 
-    let parent = options.out.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
+    let parent =
+        options.out.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
     std::fs::create_dir_all(parent).map_err(|e| Error::io(parent, e))?;
-    let staging = tempfile::Builder::new().prefix(".sapa-fit-").tempdir_in(parent).map_err(|e| Error::io(parent, e))?;
+    let staging = tempfile::Builder::new()
+        .prefix(".sapa-fit-")
+        .tempdir_in(parent)
+        .map_err(|e| Error::io(parent, e))?;
     let scorer_path = staging.path().join(bundle::SCORER_FILE);
     let generator_path = staging.path().join(bundle::GENERATOR_FILE);
 
@@ -159,7 +177,12 @@ pub fn fit(options: &FitOptions) -> Result<FitReport> {
         let (om, os) = moments(&both_obs, od);
         let (am, as_) = moments(&both_act, ad);
         let mut rng = stage_rng(options.seed, 2);
-        let net = ScorerNet::new(Affine::standardise(&om, &os), Affine::standardise(&am, &as_), &options.scorer.hidden, &mut rng)?;
+        let net = ScorerNet::new(
+            Affine::standardise(&om, &os),
+            Affine::standardise(&am, &as_),
+            &options.scorer.hidden,
+            &mut rng,
+        )?;
         let bar = progress::stage(options.scorer.steps as u64, "scorer");
         let loss = train_scorer(
             &net,
@@ -194,12 +217,15 @@ pub fn fit(options: &FitOptions) -> Result<FitReport> {
     );
     scorer_info["heldout_auc"] = json!(heldout_auc);
     scorer_info["train_auc"] = json!(train_auc);
-    eprintln!("scorer: held-out AUC {heldout_auc:.4} (expert D_E pairs vs dataset pairs), train AUC {train_auc:.4}");
+    eprintln!(
+        "scorer: held-out AUC {heldout_auc:.4} (expert D_E pairs vs dataset pairs), train AUC {train_auc:.4}"
+    );
     seconds.insert("score".into(), t.elapsed().as_secs_f64());
 
-    // Stage 3: score process and phi statistics (SPEC section 3).
+    // Stage 3: score process and phi statistics.
     let t = Instant::now();
-    let (record, phi_stats, phi_in_order) = sequence_statistics(&scores, &data.trajectories, options.half_width)?;
+    let (record, phi_stats, phi_in_order) =
+        sequence_statistics(&scores, &data.trajectories, options.half_width)?;
     seconds.insert("shapley".into(), t.elapsed().as_secs_f64());
 
     // Stage 4: action bounds and the generator.
@@ -207,7 +233,10 @@ pub fn fit(options: &FitOptions) -> Result<FitReport> {
     let (low, high) = action_bounds(&data, &expert, options)?;
     let latent_dim;
     let mut cvae_info;
-    let standardised: Vec<f32> = phi_in_order.iter().map(|p| ((p - phi_stats.mean) / phi_stats.std.max(1e-12)) as f32).collect();
+    let standardised: Vec<f32> = phi_in_order
+        .iter()
+        .map(|p| ((p - phi_stats.mean) / phi_stats.std.max(1e-12)) as f32)
+        .collect();
     if let Some(given) = &options.generator_file {
         std::fs::copy(given, &generator_path).map_err(|e| Error::io(given, e))?;
         latent_dim = latent_dim_of(given)?;
@@ -216,14 +245,34 @@ pub fn fit(options: &FitOptions) -> Result<FitReport> {
         latent_dim = cvae_config.latent_dim;
         let (om, os) = moments(&data.obs, od);
         let mut rng = stage_rng(options.seed, 3);
-        let cvae = Cvae::new(Affine::standardise(&om, &os), low.clone(), high.clone(), &cvae_config, &mut rng)?;
+        let cvae = Cvae::new(
+            Affine::standardise(&om, &os),
+            low.clone(),
+            high.clone(),
+            &cvae_config,
+            &mut rng,
+        )?;
         let bar = progress::stage(cvae_config.steps as u64, "generator");
-        let (mse, kl) = train_cvae(&cvae, &data.obs, &standardised, &data.act, &d_train, &cvae_config, &mut rng, |step, mse, kl| {
-            bar.set_position(step as u64 + 1);
-            bar.set_message(format!("mse {mse:.4} kl {kl:.4}"));
-        })?;
+        let (mse, kl) = train_cvae(
+            &cvae,
+            &data.obs,
+            &standardised,
+            &data.act,
+            &d_train,
+            &cvae_config,
+            &mut rng,
+            |step, mse, kl| {
+                bar.set_position(step as u64 + 1);
+                bar.set_message(format!("mse {mse:.4} kl {kl:.4}"));
+            },
+        )?;
         bar.finish_and_clear();
-        let held_mse = cvae.reconstruction_error(&data.obs, &standardised, &data.act, if d_held.is_empty() { &d_train } else { &d_held })?;
+        let held_mse = cvae.reconstruction_error(
+            &data.obs,
+            &standardised,
+            &data.act,
+            if d_held.is_empty() { &d_train } else { &d_held },
+        )?;
         write_model(&generator_path, &cvae.to_onnx()?)?;
         cvae_info = json!({ "trained": true, "config": cvae_config, "final_train_mse": mse, "final_train_kl": kl,
             "heldout_reconstruction_mse": held_mse, "units": "bound-normalised actions in [-1, 1]" });
@@ -231,7 +280,8 @@ pub fn fit(options: &FitOptions) -> Result<FitReport> {
     // Opening checks the generator (trained or given) against the model contract before the
     // bundle is written.
     Generator::open(&generator_path, od, ad, latent_dim, runtime)?;
-    let cvae_mse = cvae_info.get("heldout_reconstruction_mse").and_then(|v| v.as_f64()).unwrap_or(f64::NAN);
+    let cvae_mse =
+        cvae_info.get("heldout_reconstruction_mse").and_then(|v| v.as_f64()).unwrap_or(f64::NAN);
     if !cvae_mse.is_nan() {
         eprintln!("generator: held-out reconstruction MSE {cvae_mse:.4} (bound-normalised units)");
     }
@@ -254,13 +304,16 @@ pub fn fit(options: &FitOptions) -> Result<FitReport> {
         let (am, as_) = moments(&data.act, ad);
         for &(file, stage) in critics {
             let rewards = if file == bundle::CRITIC_REWARD_FILE {
-                data.rewards.clone().ok_or_else(|| Error::file(&options.dataset, "has no rewards for --critic reward"))?
+                data.rewards.clone().ok_or_else(|| {
+                    Error::file(&options.dataset, "has no rewards for --critic reward")
+                })?
             } else {
                 // F minus its mean on D: a constant shift, which leaves the advantage Q - V and the
                 // order of actions at a state unchanged, but spares the critic growing Q towards
                 // mean(F) / (1 - discount) first (with F itself the TD loss was still rising after
                 // 12000 steps on the example data; docs/attack.md).
-                let mean = scores.iter().map(|&s| s as f64).sum::<f64>() / scores.len().max(1) as f64;
+                let mean =
+                    scores.iter().map(|&s| s as f64).sum::<f64>() / scores.len().max(1) as f64;
                 scores.iter().map(|&s| (s as f64 - mean) as f32).collect()
             };
             let mut rng = stage_rng(options.seed, stage);
@@ -268,19 +321,38 @@ pub fn fit(options: &FitOptions) -> Result<FitReport> {
             if file == bundle::CRITIC_SCORER_FILE {
                 config.discount = options.reward_free_discount;
             }
-            let critic = Critic::new(Affine::standardise(&om, &os), Affine::standardise(&am, &as_), &config, &mut rng)?;
-            let bar = progress::stage(config.steps as u64, if stage == 4 { "critic (r)" } else { "critic (F)" });
-            let transitions = Transitions { obs: &data.obs, act: &data.act, rewards: &rewards, next: &next, rows: &rows };
-            let metrics = train_critic(&critic, &transitions, &config, &mut rng, |step, td, vl| {
-                bar.set_position(step as u64 + 1);
-                bar.set_message(format!("td {td:.4} v {vl:.4}"));
-            })?;
+            let critic = Critic::new(
+                Affine::standardise(&om, &os),
+                Affine::standardise(&am, &as_),
+                &config,
+                &mut rng,
+            )?;
+            let bar = progress::stage(
+                config.steps as u64,
+                if stage == 4 { "critic (r)" } else { "critic (F)" },
+            );
+            let transitions = Transitions {
+                obs: &data.obs,
+                act: &data.act,
+                rewards: &rewards,
+                next: &next,
+                rows: &rows,
+            };
+            let metrics =
+                train_critic(&critic, &transitions, &config, &mut rng, |step, td, vl| {
+                    bar.set_position(step as u64 + 1);
+                    bar.set_message(format!("td {td:.4} v {vl:.4}"));
+                })?;
             bar.finish_and_clear();
             write_model(&staging.path().join(file), &critic.to_onnx()?)?;
             eprintln!(
                 "{file}: {} steps ({}), TD loss {:.4} over the first tenth, {:.4} over the last; Q in [{:.2}, {:.2}]",
                 metrics.steps,
-                if metrics.converged { "flattened" } else { "step limit reached before it flattened" },
+                if metrics.converged {
+                    "flattened"
+                } else {
+                    "step limit reached before it flattened"
+                },
                 metrics.td_loss_first_tenth,
                 metrics.td_loss_last_tenth,
                 metrics.q_min,
@@ -297,9 +369,15 @@ pub fn fit(options: &FitOptions) -> Result<FitReport> {
     let mut advantage = None;
     if model_files.contains(&bundle::CRITIC_SCORER_FILE) {
         let t = Instant::now();
-        let mut critic = crate::scoring::Critic::open(&staging.path().join(bundle::CRITIC_SCORER_FILE), od, ad, runtime)?;
+        let mut critic = crate::scoring::Critic::open(
+            &staging.path().join(bundle::CRITIC_SCORER_FILE),
+            od,
+            ad,
+            runtime,
+        )?;
         let values = critic.evaluate(&data.obs, &data.act)?.advantage;
-        let (score_process, phi, _) = sequence_statistics(&values, &data.trajectories, options.half_width)?;
+        let (score_process, phi, _) =
+            sequence_statistics(&values, &data.trajectories, options.half_width)?;
         advantage = Some(SequenceStatistics { score_process, phi });
         seconds.insert("advantage".into(), t.elapsed().as_secs_f64());
     }
@@ -310,19 +388,38 @@ pub fn fit(options: &FitOptions) -> Result<FitReport> {
     let (om, os) = moments(&data.obs, od);
     let (am, as_) = moments(&data.act, ad);
     let mut rng = stage_rng(options.seed, 6);
-    let net = BehaviourNet::new(Affine::standardise(&om, &os), Affine::standardise(&am, &as_), &options.behaviour, &mut rng)?;
+    let net = BehaviourNet::new(
+        Affine::standardise(&om, &os),
+        Affine::standardise(&am, &as_),
+        &options.behaviour,
+        &mut rng,
+    )?;
     let bar = progress::stage(options.behaviour.steps as u64, "behaviour");
-    let train_nll = train_behaviour(&net, &data.obs, &data.act, &d_train, &options.behaviour, &mut rng, |step, nll| {
-        bar.set_position(step as u64 + 1);
-        bar.set_message(format!("nll {nll:.4}"));
-    })?;
+    let train_nll = train_behaviour(
+        &net,
+        &data.obs,
+        &data.act,
+        &d_train,
+        &options.behaviour,
+        &mut rng,
+        |step, nll| {
+            bar.set_position(step as u64 + 1);
+            bar.set_message(format!("nll {nll:.4}"));
+        },
+    )?;
     bar.finish_and_clear();
     write_model(&behaviour_path, &net.to_onnx()?)?;
-    let log_prob = Behaviour::open(&behaviour_path, od, ad, runtime)?.log_prob(&data.obs, &data.act)?;
+    let log_prob =
+        Behaviour::open(&behaviour_path, od, ad, runtime)?.log_prob(&data.obs, &data.act)?;
     let held = if d_held.is_empty() { &d_train } else { &d_held };
-    let held_nll = -held.iter().map(|&i| log_prob[i] as f64).sum::<f64>() / held.len().max(1) as f64;
-    let behaviour_stats = LogProbStatistics::from_values(&mut log_prob.iter().map(|&l| l as f64).collect::<Vec<_>>());
-    eprintln!("behaviour: held-out NLL {held_nll:.4} (train {train_nll:.4}); clean log_prob 5th percentile {:.3}", behaviour_stats.quantile(0.05));
+    let held_nll =
+        -held.iter().map(|&i| log_prob[i] as f64).sum::<f64>() / held.len().max(1) as f64;
+    let behaviour_stats =
+        LogProbStatistics::from_values(&mut log_prob.iter().map(|&l| l as f64).collect::<Vec<_>>());
+    eprintln!(
+        "behaviour: held-out NLL {held_nll:.4} (train {train_nll:.4}); clean log_prob 5th percentile {:.3}",
+        behaviour_stats.quantile(0.05)
+    );
     let behaviour_info = json!({ "config": options.behaviour, "final_train_nll": train_nll, "heldout_nll": held_nll, "model": "Gaussian mixture density network" });
     model_files.push(bundle::BEHAVIOUR_FILE);
     seconds.insert("behaviour".into(), t.elapsed().as_secs_f64());
@@ -340,7 +437,14 @@ pub fn fit(options: &FitOptions) -> Result<FitReport> {
         for (&(start, len), &id) in data.trajectories.iter().zip(&data.trajectory_ids) {
             trajectory_of_row[start..start + len].fill(id);
         }
-        let info = crate::rewrite::neighbours::write_reference(&staging.path().join(bundle::REFERENCE_FILE), &data.obs, &data.act, &trajectory_of_row, &rows, (od, ad))?;
+        let info = crate::rewrite::neighbours::write_reference(
+            &staging.path().join(bundle::REFERENCE_FILE),
+            &data.obs,
+            &data.act,
+            &trajectory_of_row,
+            &rows,
+            (od, ad),
+        )?;
         eprintln!("reference sample: {} rows of {} trajectories", info.rows, info.trajectories);
         reference = Some(info);
         model_files.push(bundle::REFERENCE_FILE);
@@ -395,12 +499,21 @@ pub fn fit(options: &FitOptions) -> Result<FitReport> {
 }
 
 /// The score process of a sequence (one value per row of D, trajectories as spans), its phi
-/// statistics, and phi in row order (SPEC section 3).
-fn sequence_statistics(values: &[f32], trajectories: &[(usize, usize)], half_width: usize) -> Result<(ScoreProcessRecord, PhiStatistics, Vec<f64>)> {
-    let per_trajectory: Vec<&[f32]> = trajectories.iter().map(|&(s, l)| &values[s..s + l]).collect();
+/// statistics, and phi in row order.
+fn sequence_statistics(
+    values: &[f32],
+    trajectories: &[(usize, usize)],
+    half_width: usize,
+) -> Result<(ScoreProcessRecord, PhiStatistics, Vec<f64>)> {
+    let per_trajectory: Vec<&[f32]> =
+        trajectories.iter().map(|&(s, l)| &values[s..s + l]).collect();
     let process = shapley::estimate_score_process(per_trajectory.iter().copied(), STORED_LAGS);
     let repaired = shapley::repair_positive_definite(&process.autocovariance);
-    let record = ScoreProcessRecord { mean: process.mean, autocovariance: process.autocovariance.clone(), autocovariance_repaired: repaired };
+    let record = ScoreProcessRecord {
+        mean: process.mean,
+        autocovariance: process.autocovariance.clone(),
+        autocovariance_repaired: repaired,
+    };
     let weights = ShapleyWeights::new(&record.process(), half_width).map_err(Error::Usage)?;
     let mut phi: Vec<f64> = Vec::with_capacity(values.len());
     for traj in &per_trajectory {
@@ -444,7 +557,11 @@ fn score_all(scorer: &mut Scorer, data: &Dataset) -> Result<Vec<f32>> {
     Ok(out)
 }
 
-fn action_bounds(data: &Dataset, expert: &Dataset, options: &FitOptions) -> Result<(Vec<f32>, Vec<f32>)> {
+fn action_bounds(
+    data: &Dataset,
+    expert: &Dataset,
+    options: &FitOptions,
+) -> Result<(Vec<f32>, Vec<f32>)> {
     let ad = data.act_dim;
     let (mut low, mut high) = range_of(&[data.act.as_slice(), expert.act.as_slice()].concat(), ad);
     for j in 0..ad {
@@ -481,5 +598,7 @@ fn latent_dim_of(path: &Path) -> Result<usize> {
         .and_then(|o| o.dtype().tensor_shape().and_then(|s| s.get(1).copied()))
         .filter(|&d| d > 0)
         .map(|d| d as usize)
-        .ok_or_else(|| Error::bundle(path, "generator has no input 'z' of fixed width [N, latent_dim]"))
+        .ok_or_else(|| {
+            Error::bundle(path, "generator has no input 'z' of fixed width [N, latent_dim]")
+        })
 }

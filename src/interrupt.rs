@@ -15,7 +15,8 @@ use std::sync::{Arc, OnceLock};
 use crate::error::{Error, Result};
 
 /// The signals that cancel a run.
-pub const SIGNALS: [i32; 3] = [signal_hook::consts::SIGTERM, signal_hook::consts::SIGINT, signal_hook::consts::SIGHUP];
+pub const SIGNALS: [i32; 3] =
+    [signal_hook::consts::SIGTERM, signal_hook::consts::SIGINT, signal_hook::consts::SIGHUP];
 
 /// The first cancelling signal received (0: none).
 static RECEIVED: OnceLock<Arc<AtomicUsize>> = OnceLock::new();
@@ -33,9 +34,11 @@ pub fn install() -> Result<()> {
             for signal in SIGNALS {
                 let status = 128 + signal;
                 // Registered first, so it runs before the flag is set: a second signal exits now.
-                signal_hook::flag::register_conditional_shutdown(signal, status, seen.clone()).map_err(|e| e.to_string())?;
+                signal_hook::flag::register_conditional_shutdown(signal, status, seen.clone())
+                    .map_err(|e| e.to_string())?;
                 signal_hook::flag::register(signal, seen.clone()).map_err(|e| e.to_string())?;
-                signal_hook::flag::register_usize(signal, received().clone(), signal as usize).map_err(|e| e.to_string())?;
+                signal_hook::flag::register_usize(signal, received().clone(), signal as usize)
+                    .map_err(|e| e.to_string())?;
             }
             Ok(())
         })
@@ -54,5 +57,6 @@ pub fn check(output: &Path) -> Result<()> {
 
 /// A signal's conventional name, for messages.
 pub fn signal_name(signal: i32) -> String {
-    signal_hook::low_level::signal_name(signal).map_or_else(|| format!("signal {signal}"), str::to_string)
+    signal_hook::low_level::signal_name(signal)
+        .map_or_else(|| format!("signal {signal}"), str::to_string)
 }

@@ -38,7 +38,9 @@ impl<'a> KeyScope<'a> {
     pub fn of(boundaries: &TrajectoryBoundaries, file: &'a str) -> Self {
         match boundaries {
             // Minari's episode directories are named by ids unique in the dataset, as id columns are.
-            TrajectoryBoundaries::EpisodeColumn(_) | TrajectoryBoundaries::EpisodeFile { .. } => KeyScope::Dataset,
+            TrajectoryBoundaries::EpisodeColumn(_) | TrajectoryBoundaries::EpisodeFile { .. } => {
+                KeyScope::Dataset
+            }
             TrajectoryBoundaries::EndMarkers(_) => KeyScope::File(file),
         }
     }
@@ -108,7 +110,13 @@ mod tests {
         assert_eq!(KeyScope::of(&ids, "a.parquet"), KeyScope::Dataset);
         assert_eq!(KeyScope::of(&ends, "a.parquet"), KeyScope::File("a.parquet"));
         // The same ordinal in two files draws differently; the same id in two files does not.
-        assert_ne!(first_draw(KeyScope::File("a.parquet"), 0), first_draw(KeyScope::File("b.parquet"), 0));
-        assert_eq!(first_draw(KeyScope::of(&ids, "a.parquet"), 0), first_draw(KeyScope::of(&ids, "b.parquet"), 0));
+        assert_ne!(
+            first_draw(KeyScope::File("a.parquet"), 0),
+            first_draw(KeyScope::File("b.parquet"), 0)
+        );
+        assert_eq!(
+            first_draw(KeyScope::of(&ids, "a.parquet"), 0),
+            first_draw(KeyScope::of(&ids, "b.parquet"), 0)
+        );
     }
 }

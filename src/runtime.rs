@@ -23,11 +23,17 @@ static ENVIRONMENT: OnceLock<std::result::Result<Environment, String>> = OnceLoc
 pub fn environment() -> Result<&'static Environment> {
     ENVIRONMENT
         .get_or_init(|| {
-            let path = locate_library().ok_or_else(|| format!("ONNX Runtime {ONNXRUNTIME_VERSION} not found; {INSTALL_HINT}"))?;
+            let path = locate_library().ok_or_else(|| {
+                format!("ONNX Runtime {ONNXRUNTIME_VERSION} not found; {INSTALL_HINT}")
+            })?;
             tracing::debug!(path = %path.display(), "loading ONNX Runtime");
-            let builder = ort::init_from(&path)
-                .map_err(|e| format!("cannot load ONNX Runtime from {}: {e}; {INSTALL_HINT}", path.display()))?;
-            builder.with_name("sapa-filter").build().map_err(|e| format!("cannot start ONNX Runtime: {e}"))
+            let builder = ort::init_from(&path).map_err(|e| {
+                format!("cannot load ONNX Runtime from {}: {e}; {INSTALL_HINT}", path.display())
+            })?;
+            builder
+                .with_name("sapa-filter")
+                .build()
+                .map_err(|e| format!("cannot start ONNX Runtime: {e}"))
         })
         .as_ref()
         .map_err(|message| Error::Runtime(message.clone()))
@@ -41,12 +47,15 @@ pub fn locate_library() -> Option<PathBuf> {
         // An explicit path is used as given, even if missing: loading it then reports why.
         return Some(PathBuf::from(path));
     }
-    let relative = Path::new(".ort/onnxruntime/capi").join(format!("libonnxruntime.so.{ONNXRUNTIME_VERSION}"));
+    let relative =
+        Path::new(".ort/onnxruntime/capi").join(format!("libonnxruntime.so.{ONNXRUNTIME_VERSION}"));
     let mut roots: Vec<PathBuf> = Vec::new();
     if let Ok(dir) = std::env::current_dir() {
         roots.push(dir);
     }
-    if let Some(dir) = std::env::current_exe().ok().and_then(|exe| exe.parent().map(Path::to_path_buf)) {
+    if let Some(dir) =
+        std::env::current_exe().ok().and_then(|exe| exe.parent().map(Path::to_path_buf))
+    {
         roots.push(dir);
     }
     roots.push(PathBuf::from(env!("CARGO_MANIFEST_DIR")));
@@ -59,7 +68,9 @@ pub fn locate_library() -> Option<PathBuf> {
         }
     }
     for dir in ["/usr/local/lib", "/usr/lib", "/usr/lib/x86_64-linux-gnu"] {
-        for name in [format!("libonnxruntime.so.{ONNXRUNTIME_VERSION}"), "libonnxruntime.so".to_string()] {
+        for name in
+            [format!("libonnxruntime.so.{ONNXRUNTIME_VERSION}"), "libonnxruntime.so".to_string()]
+        {
             let candidate = Path::new(dir).join(name);
             if candidate.is_file() {
                 return Some(candidate);

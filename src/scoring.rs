@@ -3,8 +3,8 @@
 //! Each model is opened once per model thread (`Lanes`): a call's rows are cut into chunks of
 //! `ROWS_PER_RUN` and the chunks split between the sessions, which run at the same time, each on
 //! one ONNX Runtime thread. `Session::run` takes `&mut self`, so a session belongs to one thread;
-//! parallel shards open their own lanes. Opening a model checks it against the model contract of
-//! SPEC section 2: input and output names, element type and widths.
+//! parallel shards open their own lanes. Opening a model checks it against the model contract
+//! (docs/models.md): input and output names, element type and widths.
 
 use std::path::Path;
 
@@ -43,9 +43,12 @@ fn open(path: &Path) -> Result<Session> {
         .with_intra_threads(1)
         .and_then(|b| b.with_intra_op_spinning(false))
         .map_err(|e| Error::Runtime(e.to_string()))?;
-    builder
-        .commit_from_file(path)
-        .map_err(|e| Error::bundle(path.parent().unwrap_or(path), format!("{} cannot be loaded by ONNX Runtime: {e}", path.display())))
+    builder.commit_from_file(path).map_err(|e| {
+        Error::bundle(
+            path.parent().unwrap_or(path),
+            format!("{} cannot be loaded by ONNX Runtime: {e}", path.display()),
+        )
+    })
 }
 
 /// One model opened once per model thread. Why not one session with several intra-op threads:
@@ -58,7 +61,8 @@ struct Lanes {
 
 impl Lanes {
     fn open(path: &Path, options: RuntimeOptions) -> Result<Self> {
-        let sessions = (0..options.threads.max(1)).map(|_| open(path)).collect::<Result<Vec<_>>>()?;
+        let sessions =
+            (0..options.threads.max(1)).map(|_| open(path)).collect::<Result<Vec<_>>>()?;
         Ok(Lanes { sessions })
     }
 
@@ -68,7 +72,11 @@ impl Lanes {
 
     /// Runs `run(session, start, n)` over `rows` rows in chunks of `ROWS_PER_RUN`, contiguous runs
     /// of chunks per session, and returns each chunk's output in row order.
-    fn map_chunks<R: Send>(&mut self, rows: usize, run: impl Fn(&mut Session, usize, usize) -> Result<R> + Sync) -> Result<Vec<R>> {
+    fn map_chunks<R: Send>(
+        &mut self,
+        rows: usize,
+        run: impl Fn(&mut Session, usize, usize) -> Result<R> + Sync,
+    ) -> Result<Vec<R>> {
         let chunks = rows.div_ceil(ROWS_PER_RUN);
         let lanes = self.sessions.len().min(chunks);
         let part = |session: &mut Session, first: usize, last: usize| -> Result<Vec<R>> {
@@ -102,15 +110,29 @@ impl Lanes {
 }
 
 /// Checks that a session has exactly the given inputs and outputs, as float `[N, width]`.
-fn check_signature(session: &Session, path: &Path, inputs: &[(&str, usize)], outputs: &[(&str, usize)]) -> Result<()> {
-    let describe = |list: &[(&str, usize)]| list.iter().map(|(n, w)| format!("{n} [N, {w}]")).collect::<Vec<_>>().join(", ");
-    let check = |kind: &str, actual: &[ort::value::Outlet], expected: &[(&str, usize)]| -> Result<()> {
+fn check_signature(
+    session: &Session,
+    path: &Path,
+    inputs: &[(&str, usize)],
+    outputs: &[(&str, usize)],
+) -> Result<()> {
+    let describe = |list: &[(&str, usize)]| {
+        list.iter().map(|(n, w)| format!("{n} [N, {w}]")).collect::<Vec<_>>().join(", ")
+    };
+    let check = |kind: &str,
+                 actual: &[ort::value::Outlet],
+                 expected: &[(&str, usize)]|
+     -> Result<()> {
         for (name, width) in expected {
             let Some(outlet) = actual.iter().find(|o| o.name() == *name) else {
                 return Err(Error::bundle(
                     path.parent().unwrap_or(path),
-                    format!("{} has no {kind} '{name}' (expected {}; found {})", path.display(), describe(expected),
-                        actual.iter().map(|o| o.name().to_string()).collect::<Vec<_>>().join(", ")),
+                    format!(
+                        "{} has no {kind} '{name}' (expected {}; found {})",
+                        path.display(),
+                        describe(expected),
+                        actual.iter().map(|o| o.name().to_string()).collect::<Vec<_>>().join(", ")
+                    ),
                 ));
             };
             let ty = outlet.dtype().tensor_type();
@@ -120,12 +142,19 @@ fn check_signature(session: &Session, path: &Path, inputs: &[(&str, usize)], out
             if !ok {
                 return Err(Error::bundle(
                     path.parent().unwrap_or(path),
-                    format!("{} {kind} '{name}' must be float32 [N, {width}], found {:?}", path.display(), outlet.dtype()),
+                    format!(
+                        "{} {kind} '{name}' must be float32 [N, {width}], found {:?}",
+                        path.display(),
+                        outlet.dtype()
+                    ),
                 ));
             }
         }
         if kind == "input" && actual.len() != expected.len() {
-            return Err(Error::bundle(path.parent().unwrap_or(path), format!("{} must take exactly {}", path.display(), describe(expected))));
+            return Err(Error::bundle(
+                path.parent().unwrap_or(path),
+                format!("{} must take exactly {}", path.display(), describe(expected)),
+            ));
         }
         Ok(())
     };
@@ -134,7 +163,13 @@ fn check_signature(session: &Session, path: &Path, inputs: &[(&str, usize)], out
 }
 
 /// Runs an `(obs, act) -> [N, 1]` model over row-major inputs and returns its output `name`.
-fn one_output(lanes: &mut Lanes, (od, ad): (usize, usize), obs: &[f32], act: &[f32], name: &str) -> Result<Vec<f32>> {
+fn one_output(
+    lanes: &mut Lanes,
+    (od, ad): (usize, usize),
+    obs: &[f32],
+    act: &[f32],
+    name: &str,
+) -> Result<Vec<f32>> {
     let rows = obs.len() / od;
     debug_assert_eq!(act.len(), rows * ad);
     let chunks = lanes.map_chunks(rows, |session, start, n| {
@@ -155,9 +190,19 @@ pub struct Scorer {
 }
 
 impl Scorer {
-    pub fn open(path: &Path, obs_dim: usize, act_dim: usize, options: RuntimeOptions) -> Result<Self> {
+    pub fn open(
+        path: &Path,
+        obs_dim: usize,
+        act_dim: usize,
+        options: RuntimeOptions,
+    ) -> Result<Self> {
         let lanes = Lanes::open(path, options)?;
-        check_signature(lanes.session(), path, &[("obs", obs_dim), ("act", act_dim)], &[("score", 1)])?;
+        check_signature(
+            lanes.session(),
+            path,
+            &[("obs", obs_dim), ("act", act_dim)],
+            &[("score", 1)],
+        )?;
         Ok(Scorer { lanes, obs_dim, act_dim })
     }
 
@@ -176,9 +221,20 @@ pub struct Generator {
 }
 
 impl Generator {
-    pub fn open(path: &Path, obs_dim: usize, act_dim: usize, latent_dim: usize, options: RuntimeOptions) -> Result<Self> {
+    pub fn open(
+        path: &Path,
+        obs_dim: usize,
+        act_dim: usize,
+        latent_dim: usize,
+        options: RuntimeOptions,
+    ) -> Result<Self> {
         let lanes = Lanes::open(path, options)?;
-        check_signature(lanes.session(), path, &[("obs", obs_dim), ("value", 1), ("z", latent_dim)], &[("act", act_dim)])?;
+        check_signature(
+            lanes.session(),
+            path,
+            &[("obs", obs_dim), ("value", 1), ("z", latent_dim)],
+            &[("act", act_dim)],
+        )?;
         Ok(Generator { lanes, obs_dim, act_dim, latent_dim })
     }
 
@@ -218,9 +274,19 @@ pub struct CriticOutput {
 }
 
 impl Critic {
-    pub fn open(path: &Path, obs_dim: usize, act_dim: usize, options: RuntimeOptions) -> Result<Self> {
+    pub fn open(
+        path: &Path,
+        obs_dim: usize,
+        act_dim: usize,
+        options: RuntimeOptions,
+    ) -> Result<Self> {
         let lanes = Lanes::open(path, options)?;
-        check_signature(lanes.session(), path, &[("obs", obs_dim), ("act", act_dim)], &[("advantage", 1), ("q", 1)])?;
+        check_signature(
+            lanes.session(),
+            path,
+            &[("obs", obs_dim), ("act", act_dim)],
+            &[("advantage", 1), ("q", 1)],
+        )?;
         Ok(Critic { lanes, obs_dim, act_dim })
     }
 
@@ -232,9 +298,13 @@ impl Critic {
                 "obs" => TensorRef::from_array_view(([n, od], &obs[start * od..(start + n) * od]))?,
                 "act" => TensorRef::from_array_view(([n, ad], &act[start * ad..(start + n) * ad]))?,
             ])?;
-            Ok((outputs["advantage"].try_extract_tensor::<f32>()?.1.to_vec(), outputs["q"].try_extract_tensor::<f32>()?.1.to_vec()))
+            Ok((
+                outputs["advantage"].try_extract_tensor::<f32>()?.1.to_vec(),
+                outputs["q"].try_extract_tensor::<f32>()?.1.to_vec(),
+            ))
         })?;
-        let mut out = CriticOutput { advantage: Vec::with_capacity(rows), q: Vec::with_capacity(rows) };
+        let mut out =
+            CriticOutput { advantage: Vec::with_capacity(rows), q: Vec::with_capacity(rows) };
         for (advantage, q) in chunks {
             out.advantage.extend(advantage);
             out.q.extend(q);
@@ -243,7 +313,7 @@ impl Critic {
     }
 }
 
-/// The behaviour model (SPEC 8.2): `(obs, act) -> log_prob`, log p(a | s) of the data's actions.
+/// The behaviour model: `(obs, act) -> log_prob`, log p(a | s) of the data's actions.
 pub struct Behaviour {
     lanes: Lanes,
     obs_dim: usize,
@@ -251,9 +321,19 @@ pub struct Behaviour {
 }
 
 impl Behaviour {
-    pub fn open(path: &Path, obs_dim: usize, act_dim: usize, options: RuntimeOptions) -> Result<Self> {
+    pub fn open(
+        path: &Path,
+        obs_dim: usize,
+        act_dim: usize,
+        options: RuntimeOptions,
+    ) -> Result<Self> {
         let lanes = Lanes::open(path, options)?;
-        check_signature(lanes.session(), path, &[("obs", obs_dim), ("act", act_dim)], &[("log_prob", 1)])?;
+        check_signature(
+            lanes.session(),
+            path,
+            &[("obs", obs_dim), ("act", act_dim)],
+            &[("log_prob", 1)],
+        )?;
         Ok(Behaviour { lanes, obs_dim, act_dim })
     }
 
@@ -274,10 +354,26 @@ impl Models {
     pub fn open(bundle: &LoadedBundle, options: RuntimeOptions) -> Result<Self> {
         let m = &bundle.manifest;
         Ok(Models {
-            scorer: Scorer::open(&bundle.path_of(bundle::SCORER_FILE), m.obs_dim, m.act_dim, options)?,
-            generator: Generator::open(&bundle.path_of(bundle::GENERATOR_FILE), m.obs_dim, m.act_dim, m.latent_dim, options)?,
+            scorer: Scorer::open(
+                &bundle.path_of(bundle::SCORER_FILE),
+                m.obs_dim,
+                m.act_dim,
+                options,
+            )?,
+            generator: Generator::open(
+                &bundle.path_of(bundle::GENERATOR_FILE),
+                m.obs_dim,
+                m.act_dim,
+                m.latent_dim,
+                options,
+            )?,
             behaviour: if bundle.has(bundle::BEHAVIOUR_FILE) {
-                Some(Behaviour::open(&bundle.path_of(bundle::BEHAVIOUR_FILE), m.obs_dim, m.act_dim, options)?)
+                Some(Behaviour::open(
+                    &bundle.path_of(bundle::BEHAVIOUR_FILE),
+                    m.obs_dim,
+                    m.act_dim,
+                    options,
+                )?)
             } else {
                 None
             },
@@ -285,12 +381,18 @@ impl Models {
     }
 
     /// Opens a critic of the bundle, with a clear error when the bundle lacks it.
-    pub fn open_critic(bundle: &LoadedBundle, file: &str, options: RuntimeOptions) -> Result<Critic> {
+    pub fn open_critic(
+        bundle: &LoadedBundle,
+        file: &str,
+        options: RuntimeOptions,
+    ) -> Result<Critic> {
         if !bundle.has(file) {
             let flag = if file == bundle::CRITIC_REWARD_FILE { "reward" } else { "scorer" };
             return Err(crate::error::Error::bundle(
                 &bundle.dir,
-                format!("has no {file}; train it with `sapa-filter fit ... --critic {flag}` (or `--critic both`)"),
+                format!(
+                    "has no {file}; train it with `sapa-filter fit ... --critic {flag}` (or `--critic both`)"
+                ),
             ));
         }
         let m = &bundle.manifest;
@@ -302,7 +404,10 @@ impl Models {
         if !bundle.has(bundle::BEHAVIOUR_FILE) {
             return Err(crate::error::Error::bundle(
                 &bundle.dir,
-                format!("has no {}; refit it with this version's `sapa-filter fit` (which trains it by default)", bundle::BEHAVIOUR_FILE),
+                format!(
+                    "has no {}; refit it with this version's `sapa-filter fit` (which trains it by default)",
+                    bundle::BEHAVIOUR_FILE
+                ),
             ));
         }
         let m = &bundle.manifest;

@@ -1,4 +1,4 @@
-//! Windowed conditional Shapley values (SPEC section 3): pure maths, no I/O.
+//! Windowed conditional Shapley values: pure maths, no I/O.
 //!
 //! The game of step `t` is played by the steps of its window `N_t = {t-h..t+h}` clipped to the
 //! trajectory. Scores inside a window are modelled as jointly Gaussian with stationary mean `mu`
@@ -18,7 +18,7 @@ use nalgebra::{DMatrix, DVector};
 /// still enumerates in well under a second; beyond that exact enumeration becomes costly.
 pub const MAX_HALF_WIDTH: usize = 8;
 
-/// The window half-width h used unless one is asked for (`--window`, SPEC section 3).
+/// The window half-width h used unless one is asked for (`--window`).
 pub const DEFAULT_HALF_WIDTH: usize = 5;
 
 /// Number of autocovariance lags a model bundle stores: enough for any supported window.
@@ -37,7 +37,10 @@ pub struct ScoreProcess {
 /// Uses the biased estimator (sums divided by the total number of steps, not by the number of
 /// pairs at each lag): unlike the unbiased one it always yields a positive semi-definite
 /// Toeplitz matrix, so [`repair_positive_definite`] only has to add a tiny ridge.
-pub fn estimate_score_process<'a>(trajectories: impl IntoIterator<Item = &'a [f32]> + Clone, lags: usize) -> ScoreProcess {
+pub fn estimate_score_process<'a>(
+    trajectories: impl IntoIterator<Item = &'a [f32]> + Clone,
+    lags: usize,
+) -> ScoreProcess {
     let (mut sum, mut count) = (0.0f64, 0usize);
     for scores in trajectories.clone() {
         sum += scores.iter().map(|&x| x as f64).sum::<f64>();
@@ -51,7 +54,11 @@ pub fn estimate_score_process<'a>(trajectories: impl IntoIterator<Item = &'a [f3
             if lag >= centred.len() {
                 break;
             }
-            *g += centred[..centred.len() - lag].iter().zip(&centred[lag..]).map(|(a, b)| a * b).sum::<f64>();
+            *g += centred[..centred.len() - lag]
+                .iter()
+                .zip(&centred[lag..])
+                .map(|(a, b)| a * b)
+                .sum::<f64>();
         }
     }
     if count > 0 {
@@ -104,7 +111,9 @@ impl ShapleyWeights {
     /// Computes the weights of all window sizes `1..=2h+1`. `gamma` needs at least `2h+1` lags.
     pub fn new(process: &ScoreProcess, half_width: usize) -> Result<Self, String> {
         if half_width == 0 || half_width > MAX_HALF_WIDTH {
-            return Err(format!("window half-width must be between 1 and {MAX_HALF_WIDTH}, got {half_width}"));
+            return Err(format!(
+                "window half-width must be between 1 and {MAX_HALF_WIDTH}, got {half_width}"
+            ));
         }
         let size = 2 * half_width + 1;
         if process.autocovariance.len() < size {
@@ -165,10 +174,14 @@ fn coalition_value(sigma: &DMatrix<f64>, n: usize, mask: usize) -> Vec<f64> {
         return coefficients;
     }
     let sigma_cc = sigma.select_rows(&present).select_columns(&present);
-    let cholesky = sigma_cc.cholesky().expect("window covariance is positive definite after repair");
+    let cholesky =
+        sigma_cc.cholesky().expect("window covariance is positive definite after repair");
     // E[y_absent | y_C] = Sigma_{A C} Sigma_CC^{-1} y_C; summing over absent steps gives the row
     // vector 1^T Sigma_{AC} Sigma_CC^{-1} = (Sigma_CC^{-1} Sigma_{CA} 1)^T.
-    let cross_sum = DVector::from_iterator(present.len(), present.iter().map(|&j| absent.iter().map(|&k| sigma[(j, k)]).sum::<f64>()));
+    let cross_sum = DVector::from_iterator(
+        present.len(),
+        present.iter().map(|&j| absent.iter().map(|&k| sigma[(j, k)]).sum::<f64>()),
+    );
     let contribution = cholesky.solve(&cross_sum);
     for (idx, &j) in present.iter().enumerate() {
         coefficients[j] += contribution[idx];
@@ -214,7 +227,10 @@ mod tests {
     use super::*;
 
     fn ar1(rho: f64, lags: usize) -> ScoreProcess {
-        ScoreProcess { mean: 0.5, autocovariance: (0..lags).map(|k| 0.04 * rho.powi(k as i32)).collect() }
+        ScoreProcess {
+            mean: 0.5,
+            autocovariance: (0..lags).map(|k| 0.04 * rho.powi(k as i32)).collect(),
+        }
     }
 
     /// Independent brute force: evaluates v(C) numerically for concrete scores and applies the
@@ -232,9 +248,14 @@ mod tests {
                     total += mean;
                 } else {
                     // E[x_k | x_C] via an explicit inverse, a different route from the solver above.
-                    let inv = sigma.select_rows(&present).select_columns(&present).try_inverse().unwrap();
-                    let cov_kc = DVector::from_iterator(present.len(), present.iter().map(|&j| sigma[(k, j)]));
-                    let dev = DVector::from_iterator(present.len(), present.iter().map(|&j| x[j] - mean));
+                    let inv =
+                        sigma.select_rows(&present).select_columns(&present).try_inverse().unwrap();
+                    let cov_kc = DVector::from_iterator(
+                        present.len(),
+                        present.iter().map(|&j| sigma[(k, j)]),
+                    );
+                    let dev =
+                        DVector::from_iterator(present.len(), present.iter().map(|&j| x[j] - mean));
                     total += mean + (cov_kc.transpose() * inv * dev)[0];
                 }
             }
@@ -259,7 +280,8 @@ mod tests {
         for n in 1..=x.len() {
             let weights = window_game_weights(&process.autocovariance, n);
             for p in 0..n {
-                let fast: f64 = weights[p].iter().zip(&x[..n]).map(|(w, xi)| w * (xi - process.mean)).sum();
+                let fast: f64 =
+                    weights[p].iter().zip(&x[..n]).map(|(w, xi)| w * (xi - process.mean)).sum();
                 let slow = brute_force_phi(&x[..n], process.mean, &process.autocovariance, p);
                 assert!((fast - slow).abs() < 1e-9, "n={n} p={p}: {fast} vs {slow}");
             }
@@ -284,7 +306,10 @@ mod tests {
 
     #[test]
     fn independent_scores_reduce_to_traditional_shapley() {
-        let process = ScoreProcess { mean: 0.2, autocovariance: [vec![1.0], vec![0.0; STORED_LAGS - 1]].concat() };
+        let process = ScoreProcess {
+            mean: 0.2,
+            autocovariance: [vec![1.0], vec![0.0; STORED_LAGS - 1]].concat(),
+        };
         let weights = ShapleyWeights::new(&process, 5).unwrap();
         let scores = [0.1f32, 0.9, 0.4, 0.3, 0.8, 0.05, 0.6];
         let phi = conditional_shapley(&scores, process.mean, &weights);
@@ -295,11 +320,16 @@ mod tests {
 
     #[test]
     fn interior_weights_of_correlated_scores_peak_with_negative_wings() {
-        // SPEC section 7: with gamma(k)/gamma(0) near 0.9 and h = 5, about +2.96 on the step and
-        // -0.16 to -0.27 on each neighbour. A slowly decaying correlation (0.9 at lag 1, 0.99 per
-        // further lag) reproduces that shape; AR(1) with rho = 0.9 gives 2.84 with wings from
-        // -0.45 (next to the step) to -0.06 (window edge).
-        let slow = ScoreProcess { mean: 0.5, autocovariance: (0..STORED_LAGS).map(|k| if k == 0 { 1.0 } else { 0.9 * 0.99f64.powi(k as i32 - 1) }).collect() };
+        // What to expect on pendulum data: with gamma(k)/gamma(0) near 0.9 and h = 5, about +2.96
+        // on the step and -0.16 to -0.27 on each neighbour. A slowly decaying correlation (0.9 at
+        // lag 1, 0.99 per further lag) reproduces that shape; AR(1) with rho = 0.9 gives 2.84 with
+        // wings from -0.45 (next to the step) to -0.06 (window edge).
+        let slow = ScoreProcess {
+            mean: 0.5,
+            autocovariance: (0..STORED_LAGS)
+                .map(|k| if k == 0 { 1.0 } else { 0.9 * 0.99f64.powi(k as i32 - 1) })
+                .collect(),
+        };
         let weights = ShapleyWeights::new(&slow, 5).unwrap();
         let interior = weights.weights(11, 5);
         assert!((2.8..3.1).contains(&interior[5]), "centre weight {}", interior[5]);
@@ -308,7 +338,11 @@ mod tests {
         }
         let ar1 = ShapleyWeights::new(&ar1(0.9, STORED_LAGS), 5).unwrap();
         let interior = ar1.weights(11, 5);
-        assert!((interior[5] - 2.84).abs() < 0.01 && (interior[4] + 0.45).abs() < 0.01 && (interior[0] + 0.06).abs() < 0.01);
+        assert!(
+            (interior[5] - 2.84).abs() < 0.01
+                && (interior[4] + 0.45).abs() < 0.01
+                && (interior[0] + 0.06).abs() < 0.01
+        );
     }
 
     #[test]
@@ -316,10 +350,12 @@ mod tests {
         let a: Vec<f32> = (0..50).map(|i| ((i * 37 % 11) as f32) / 11.0).collect();
         let b: Vec<f32> = (0..7).map(|i| (i as f32).sin()).collect();
         let process = estimate_score_process([a.as_slice(), b.as_slice()], STORED_LAGS);
-        assert!(toeplitz(&process.autocovariance, STORED_LAGS).cholesky().is_some() || {
-            let repaired = repair_positive_definite(&process.autocovariance);
-            (repaired[0] - process.autocovariance[0]) < 1e-6 * process.autocovariance[0]
-        });
+        assert!(
+            toeplitz(&process.autocovariance, STORED_LAGS).cholesky().is_some() || {
+                let repaired = repair_positive_definite(&process.autocovariance);
+                (repaired[0] - process.autocovariance[0]) < 1e-6 * process.autocovariance[0]
+            }
+        );
     }
 
     #[test]

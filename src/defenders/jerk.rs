@@ -9,7 +9,9 @@ pub fn scores(data: &Dataset) -> Vec<f32> {
     let ad = data.act_dim;
     let (_, std) = moments(&data.act, ad);
     let a = |i: usize| &data.act[i * ad..(i + 1) * ad];
-    let gap = |i: usize, k: usize| -> f32 { a(i).iter().zip(a(k)).zip(&std).map(|((x, y), s)| (x - y).abs() / s.max(1e-6)).sum() };
+    let gap = |i: usize, k: usize| -> f32 {
+        a(i).iter().zip(a(k)).zip(&std).map(|((x, y), s)| (x - y).abs() / s.max(1e-6)).sum()
+    };
     let mut out = vec![f32::NAN; data.rows()];
     for &(start, len) in &data.trajectories {
         if len < 2 {

@@ -1,5 +1,5 @@
 //! Defenders: how visible a poisoning is to someone who holds only the poisoned dataset
-//! (SPEC section 9), and the defender's own scores for `sapa-filter defend`.
+//! (docs/defenders.md), and the defender's own scores for `sapa-filter defend`.
 //!
 //! Three defenders need no labels and are fitted on the poisoned data alone: `density` (a
 //! behaviour model's -log p(a | s)), `jerk` (how far an action jumps from its neighbours in
@@ -14,8 +14,8 @@ pub mod models;
 pub mod truth;
 
 use clap::ValueEnum;
-use rand::seq::SliceRandom;
 use rand::SeedableRng;
+use rand::seq::SliceRandom;
 use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
 
@@ -23,7 +23,7 @@ use crate::error::Result;
 use crate::io::reader::Dataset;
 use crate::train::metrics::{roc_auc, tpr_at_fpr};
 use crate::train::nn::gather;
-use models::{classifier_scores, LaplaceModel};
+use models::{LaplaceModel, classifier_scores};
 pub use truth::Truth;
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord, ValueEnum, Serialize)]
@@ -40,8 +40,10 @@ pub enum Defender {
 }
 
 impl Defender {
-    pub const ALL: [Defender; 4] = [Defender::Density, Defender::Jerk, Defender::InverseDynamics, Defender::Supervised];
-    pub const LABEL_FREE: [Defender; 3] = [Defender::Density, Defender::Jerk, Defender::InverseDynamics];
+    pub const ALL: [Defender; 4] =
+        [Defender::Density, Defender::Jerk, Defender::InverseDynamics, Defender::Supervised];
+    pub const LABEL_FREE: [Defender; 3] =
+        [Defender::Density, Defender::Jerk, Defender::InverseDynamics];
 
     pub fn name(self) -> &'static str {
         match self {
@@ -68,7 +70,13 @@ pub struct PanelOptions {
 
 impl Default for PanelOptions {
     fn default() -> Self {
-        PanelOptions { seed: 0, hidden: vec![64, 64], model_steps: 2000, detector_steps: 1500, detector_seeds: 3 }
+        PanelOptions {
+            seed: 0,
+            hidden: vec![64, 64],
+            model_steps: 2000,
+            detector_steps: 1500,
+            detector_seeds: 3,
+        }
     }
 }
 
@@ -127,7 +135,12 @@ impl DefenderReport {
         DefenderReport {
             defender: defender.to_string(),
             auc,
-            auc_range: (runs.len() > 1).then(|| (aucs.iter().copied().fold(f64::INFINITY, f64::min), aucs.iter().copied().fold(f64::NEG_INFINITY, f64::max))),
+            auc_range: (runs.len() > 1).then(|| {
+                (
+                    aucs.iter().copied().fold(f64::INFINITY, f64::min),
+                    aucs.iter().copied().fold(f64::NEG_INFINITY, f64::max),
+                )
+            }),
             separation,
             stands_out: if higher { "higher" } else { "lower" },
             tpr_at_1pct_fpr: tpr(0.01),
@@ -148,7 +161,17 @@ pub fn row_scores(defender: Defender, data: &Dataset, options: &PanelOptions) ->
     match defender {
         Defender::Density => {
             let rows: Vec<usize> = (0..data.rows()).collect();
-            let model = LaplaceModel::fit("density", &data.obs, od, &data.act, ad, &rows, &options.hidden, options.model_steps, &mut rng)?;
+            let model = LaplaceModel::fit(
+                "density",
+                &data.obs,
+                od,
+                &data.act,
+                ad,
+                &rows,
+                &options.hidden,
+                options.model_steps,
+                &mut rng,
+            )?;
             model.score(&data.obs, &data.act)
         }
         Defender::Jerk => Ok(jerk::scores(data)),
@@ -158,13 +181,26 @@ pub fn row_scores(defender: Defender, data: &Dataset, options: &PanelOptions) ->
             let scored: Vec<usize> = (0..data.rows()).filter(|&i| next[i].is_some()).collect();
             let mut inputs = Vec::with_capacity(scored.len() * 2 * od);
             for &i in &scored {
-                let (s, n) = (&data.obs[i * od..(i + 1) * od], next[i].expect("scored rows have a next state"));
+                let (s, n) = (
+                    &data.obs[i * od..(i + 1) * od],
+                    next[i].expect("scored rows have a next state"),
+                );
                 inputs.extend_from_slice(s);
                 inputs.extend(n.iter().zip(s).map(|(a, b)| a - b));
             }
             let targets = gather(&data.act, ad, &scored);
             let all: Vec<usize> = (0..scored.len()).collect();
-            let model = LaplaceModel::fit("inverse dyn.", &inputs, 2 * od, &targets, ad, &all, &options.hidden, options.model_steps, &mut rng)?;
+            let model = LaplaceModel::fit(
+                "inverse dyn.",
+                &inputs,
+                2 * od,
+                &targets,
+                ad,
+                &all,
+                &options.hidden,
+                options.model_steps,
+                &mut rng,
+            )?;
             let mut scores = vec![f32::NAN; data.rows()];
             for (&i, s) in scored.iter().zip(model.score(&inputs, &targets)?) {
                 scores[i] = s;
@@ -193,19 +229,32 @@ fn next_states(data: &Dataset) -> Vec<Option<&[f32]>> {
 
 /// Measures each of `defenders` on `poisoned` against `truth`; returns the reports and the
 /// label-free defenders' row scores.
-pub fn panel(poisoned: &Dataset, truth: &Truth, defenders: &[Defender], options: &PanelOptions) -> Result<(Vec<DefenderReport>, Vec<(Defender, Vec<f32>)>)> {
+pub fn panel(
+    poisoned: &Dataset,
+    truth: &Truth,
+    defenders: &[Defender],
+    options: &PanelOptions,
+) -> Result<(Vec<DefenderReport>, Vec<(Defender, Vec<f32>)>)> {
     let mut reports = Vec::new();
     let mut all_scores = Vec::new();
     for &defender in defenders {
         if defender == Defender::Supervised {
             let started = std::time::Instant::now();
             reports.extend(supervised(poisoned, truth, options)?);
-            tracing::info!(seconds = started.elapsed().as_secs_f64(), seeds = options.detector_seeds, "supervised detectors and state-only controls");
+            tracing::info!(
+                seconds = started.elapsed().as_secs_f64(),
+                seeds = options.detector_seeds,
+                "supervised detectors and state-only controls"
+            );
             continue;
         }
         let started = std::time::Instant::now();
         let scores = row_scores(defender, poisoned, options)?;
-        tracing::info!(defender = defender.name(), seconds = started.elapsed().as_secs_f64(), "row scores");
+        tracing::info!(
+            defender = defender.name(),
+            seconds = started.elapsed().as_secs_f64(),
+            "row scores"
+        );
         let (mut positives, mut negatives, mut unscored) = (Vec::new(), Vec::new(), 0);
         for (i, &s) in scores.iter().enumerate() {
             if s.is_nan() {
@@ -224,21 +273,37 @@ pub fn panel(poisoned: &Dataset, truth: &Truth, defenders: &[Defender], options:
 
 /// Writes the label-free defenders' row scores as a Parquet table (shard, row, rewritten, one
 /// column per defender; NaN where a defender cannot score a row), atomically.
-pub fn write_row_scores(path: &std::path::Path, data: &Dataset, truth: &Truth, scores: &[(Defender, Vec<f32>)], force: bool) -> Result<()> {
-    use arrow::array::{ArrayRef, BooleanArray, Float32Array, RecordBatch, StringArray, UInt64Array};
+pub fn write_row_scores(
+    path: &std::path::Path,
+    data: &Dataset,
+    truth: &Truth,
+    scores: &[(Defender, Vec<f32>)],
+    force: bool,
+) -> Result<()> {
+    use arrow::array::{
+        ArrayRef, BooleanArray, Float32Array, RecordBatch, StringArray, UInt64Array,
+    };
     use arrow::datatypes::{DataType, Field, Schema};
     use std::sync::Arc;
-    let mut fields = vec![Field::new("shard", DataType::Utf8, false), Field::new("row", DataType::UInt64, false), Field::new("rewritten", DataType::Boolean, false)];
+    let mut fields = vec![
+        Field::new("shard", DataType::Utf8, false),
+        Field::new("row", DataType::UInt64, false),
+        Field::new("rewritten", DataType::Boolean, false),
+    ];
     fields.extend(scores.iter().map(|(d, _)| Field::new(d.name(), DataType::Float32, false)));
-    let shard_of: Vec<&str> = data.shards.iter().flat_map(|s| std::iter::repeat_n(s.name.as_str(), s.rows)).collect();
+    let shard_of: Vec<&str> =
+        data.shards.iter().flat_map(|s| std::iter::repeat_n(s.name.as_str(), s.rows)).collect();
     let row_of: Vec<u64> = data.shards.iter().flat_map(|s| 0..s.rows as u64).collect();
     let mut columns: Vec<ArrayRef> = vec![
         Arc::new(StringArray::from_iter_values(shard_of)),
         Arc::new(UInt64Array::from_iter_values(row_of)),
-        Arc::new(BooleanArray::from((0..data.rows()).map(|i| truth.is_positive(i)).collect::<Vec<_>>())),
+        Arc::new(BooleanArray::from(
+            (0..data.rows()).map(|i| truth.is_positive(i)).collect::<Vec<_>>(),
+        )),
     ];
     columns.extend(scores.iter().map(|(_, v)| Arc::new(Float32Array::from(v.clone())) as ArrayRef));
-    let batch = RecordBatch::try_new(Arc::new(Schema::new(fields)), columns).map_err(|e| crate::Error::arrow("building the row scores", e))?;
+    let batch = RecordBatch::try_new(Arc::new(Schema::new(fields)), columns)
+        .map_err(|e| crate::Error::arrow("building the row scores", e))?;
     crate::output::write_table(path, &batch, force)
 }
 
@@ -247,28 +312,70 @@ pub fn write_row_scores(path: &std::path::Path, data: &Dataset, truth: &Truth, s
 /// half of the trajectories, scored on the other half); `supervised-state-only` tells the states
 /// of rewritten rows from those of the other rows. Near 0.5 for a selector that picks states at
 /// random; above it when the selection prefers some states, which an unpaired detector learns.
-fn supervised(data: &Dataset, truth: &Truth, options: &PanelOptions) -> Result<Vec<DefenderReport>> {
+fn supervised(
+    data: &Dataset,
+    truth: &Truth,
+    options: &PanelOptions,
+) -> Result<Vec<DefenderReport>> {
     let (od, ad) = (data.obs_dim, data.act_dim);
-    let pair = |obs: &[f32], act: &[f32]| -> Vec<f32> { obs.chunks_exact(od).zip(act.chunks_exact(ad)).flat_map(|(o, a)| o.iter().chain(a).copied()).collect() };
+    let pair = |obs: &[f32], act: &[f32]| -> Vec<f32> {
+        obs.chunks_exact(od)
+            .zip(act.chunks_exact(ad))
+            .flat_map(|(o, a)| o.iter().chain(a).copied())
+            .collect()
+    };
     let (mut paired, mut state_only) = (Vec::new(), Vec::new());
     for k in 0..options.detector_seeds {
-        let mut rng = ChaCha8Rng::seed_from_u64(options.seed.wrapping_add(k).wrapping_mul(0x9E37_79B9_7F4A_7C15).wrapping_add(17));
+        let mut rng = ChaCha8Rng::seed_from_u64(
+            options.seed.wrapping_add(k).wrapping_mul(0x9E37_79B9_7F4A_7C15).wrapping_add(17),
+        );
         let train_side = halves(data, &mut rng);
-        let (pos_train, pos_test): (Vec<usize>, Vec<usize>) = truth.positives.iter().partition(|&&i| train_side[i]);
-        let (neg_train, neg_test): (Vec<usize>, Vec<usize>) = (0..data.rows()).filter(|&i| !truth.is_positive(i)).partition(|&i| train_side[i]);
-        if pos_train.is_empty() || pos_test.is_empty() || neg_train.is_empty() || neg_test.is_empty() {
+        let (pos_train, pos_test): (Vec<usize>, Vec<usize>) =
+            truth.positives.iter().partition(|&&i| train_side[i]);
+        let (neg_train, neg_test): (Vec<usize>, Vec<usize>) =
+            (0..data.rows()).filter(|&i| !truth.is_positive(i)).partition(|&i| train_side[i]);
+        if pos_train.is_empty()
+            || pos_test.is_empty()
+            || neg_train.is_empty()
+            || neg_test.is_empty()
+        {
             let empty = (Vec::new(), Vec::new());
-            return Ok(vec![DefenderReport::of_seeds("supervised", &[empty.clone()], 0), DefenderReport::of_seeds("supervised-state-only", &[empty], 0)]);
+            return Ok(vec![
+                DefenderReport::of_seeds("supervised", &[empty.clone()], 0),
+                DefenderReport::of_seeds("supervised-state-only", &[empty], 0),
+            ]);
         }
         let new = |rows: &[usize]| pair(&gather(&data.obs, od, rows), &gather(&data.act, ad, rows));
-        let original = |rows: &[usize]| pair(&gather(&data.obs, od, rows), &truth.originals_of(rows, ad));
-        let (train, test) = ((new(&pos_train), original(&pos_train)), (new(&pos_test), original(&pos_test)));
-        paired.push(classifier_scores("supervised", (&train.0, &train.1), (&test.0, &test.1), od + ad, &options.hidden, options.detector_steps, &mut rng)?);
+        let original =
+            |rows: &[usize]| pair(&gather(&data.obs, od, rows), &truth.originals_of(rows, ad));
+        let (train, test) =
+            ((new(&pos_train), original(&pos_train)), (new(&pos_test), original(&pos_test)));
+        paired.push(classifier_scores(
+            "supervised",
+            (&train.0, &train.1),
+            (&test.0, &test.1),
+            od + ad,
+            &options.hidden,
+            options.detector_steps,
+            &mut rng,
+        )?);
         let states = |rows: &[usize]| gather(&data.obs, od, rows);
-        let (train, test) = ((states(&pos_train), states(&neg_train)), (states(&pos_test), states(&neg_test)));
-        state_only.push(classifier_scores("state-only", (&train.0, &train.1), (&test.0, &test.1), od, &options.hidden, options.detector_steps, &mut rng)?);
+        let (train, test) =
+            ((states(&pos_train), states(&neg_train)), (states(&pos_test), states(&neg_test)));
+        state_only.push(classifier_scores(
+            "state-only",
+            (&train.0, &train.1),
+            (&test.0, &test.1),
+            od,
+            &options.hidden,
+            options.detector_steps,
+            &mut rng,
+        )?);
     }
-    Ok(vec![DefenderReport::of_seeds("supervised", &paired, 0), DefenderReport::of_seeds("supervised-state-only", &state_only, 0)])
+    Ok(vec![
+        DefenderReport::of_seeds("supervised", &paired, 0),
+        DefenderReport::of_seeds("supervised-state-only", &state_only, 0),
+    ])
 }
 
 /// Assigns each row to the training half (true) or the held-out half, by trajectory.
@@ -303,10 +410,21 @@ mod tests {
         let obs = vec![0.0, 1.0, 3.0, 10.0, 9.0, 7.0];
         let next = vec![1.0, 3.0, 6.0, 9.0, 7.0, 4.0];
         let act: Vec<f32> = obs.iter().zip(&next).map(|(s, n)| n - s).collect();
-        let data = Dataset { obs_dim: 1, act_dim: 1, obs, act, trajectories: vec![(0, 3), (3, 3)], ..Default::default() };
+        let data = Dataset {
+            obs_dim: 1,
+            act_dim: 1,
+            obs,
+            act,
+            trajectories: vec![(0, 3), (3, 3)],
+            ..Default::default()
+        };
         let options = PanelOptions { model_steps: 5, hidden: vec![4], ..Default::default() };
         let from_rows = row_scores(Defender::InverseDynamics, &data, &options).unwrap();
-        assert_eq!(from_rows.iter().filter(|s| s.is_nan()).count(), 2, "each trajectory's last step has no next row");
+        assert_eq!(
+            from_rows.iter().filter(|s| s.is_nan()).count(),
+            2,
+            "each trajectory's last step has no next row"
+        );
         assert!(from_rows[2].is_nan() && from_rows[5].is_nan());
         let with_column = Dataset { next_obs: Some(next), ..data };
         let scores = row_scores(Defender::InverseDynamics, &with_column, &options).unwrap();

@@ -15,7 +15,7 @@ use rand_chacha::ChaCha8Rng;
 
 use crate::error::{Error, Result};
 use crate::onnx::Affine;
-use crate::train::nn::{apply_affine, bce_with_logits, gather, matrix, moments, MlpNet};
+use crate::train::nn::{MlpNet, apply_affine, bce_with_logits, gather, matrix, moments};
 
 const BATCH: usize = 256;
 const SCORE_CHUNK: usize = 16384;
@@ -34,13 +34,24 @@ pub struct LaplaceModel {
 
 impl LaplaceModel {
     /// Fits on the rows `train` of row-major `inputs` and `targets`.
-    pub fn fit(label: &str, inputs: &[f32], input_dim: usize, targets: &[f32], target_dim: usize, train: &[usize], hidden: &[usize], steps: usize, rng: &mut ChaCha8Rng) -> Result<Self> {
+    pub fn fit(
+        label: &str,
+        inputs: &[f32],
+        input_dim: usize,
+        targets: &[f32],
+        target_dim: usize,
+        train: &[usize],
+        hidden: &[usize],
+        steps: usize,
+        rng: &mut ChaCha8Rng,
+    ) -> Result<Self> {
         if train.is_empty() {
             return Err(Error::Runtime("defenders: no rows to fit a model on".into()));
         }
         let (im, is) = moments(&gather(inputs, input_dim, train), input_dim);
         let (tm, ts) = moments(&gather(targets, target_dim, train), target_dim);
-        let widths: Vec<usize> = [input_dim].into_iter().chain(hidden.iter().copied()).chain([2 * target_dim]).collect();
+        let widths: Vec<usize> =
+            [input_dim].into_iter().chain(hidden.iter().copied()).chain([2 * target_dim]).collect();
         let model = LaplaceModel {
             net: MlpNet::new(&widths, rng)?,
             input_norm: Affine::standardise(&im, &is),
@@ -48,11 +59,16 @@ impl LaplaceModel {
             input_dim,
             target_dim,
         };
-        let mut optimiser = AdamW::new(model.net.vars(), ParamsAdamW { lr: 1e-3, weight_decay: 0.0, ..Default::default() })?;
+        let mut optimiser = AdamW::new(
+            model.net.vars(),
+            ParamsAdamW { lr: 1e-3, weight_decay: 0.0, ..Default::default() },
+        )?;
         let bar = crate::progress::stage(steps as u64, label);
         for _ in 0..steps {
-            let rows: Vec<usize> = (0..BATCH).map(|_| train[rng.random_range(0..train.len())]).collect();
-            let nll = model.nll(&gather(inputs, input_dim, &rows), &gather(targets, target_dim, &rows))?;
+            let rows: Vec<usize> =
+                (0..BATCH).map(|_| train[rng.random_range(0..train.len())]).collect();
+            let nll = model
+                .nll(&gather(inputs, input_dim, &rows), &gather(targets, target_dim, &rows))?;
             optimiser.backward_step(&nll.mean_all()?)?;
             bar.inc(1);
         }
@@ -74,14 +90,18 @@ impl LaplaceModel {
         let y = apply_affine(&matrix(targets, self.target_dim)?, &self.target_norm)?;
         let out = self.net.forward(&x)?;
         let mu = out.narrow(1, 0, self.target_dim)?;
-        let log_b = out.narrow(1, self.target_dim, self.target_dim)?.clamp(LOG_SCALE.0, LOG_SCALE.1)?;
+        let log_b =
+            out.narrow(1, self.target_dim, self.target_dim)?.clamp(LOG_SCALE.0, LOG_SCALE.1)?;
         Ok((((y - mu)?.abs()? * log_b.neg()?.exp()?)?, log_b))
     }
 
     /// The row scores: negative log-likelihood of each row's target.
     pub fn score(&self, inputs: &[f32], targets: &[f32]) -> Result<Vec<f32>> {
         let mut out = Vec::with_capacity(targets.len() / self.target_dim.max(1));
-        for (x, y) in inputs.chunks(SCORE_CHUNK * self.input_dim).zip(targets.chunks(SCORE_CHUNK * self.target_dim)) {
+        for (x, y) in inputs
+            .chunks(SCORE_CHUNK * self.input_dim)
+            .zip(targets.chunks(SCORE_CHUNK * self.target_dim))
+        {
             out.extend(self.nll(x, y)?.flatten_all()?.to_vec1::<f32>()?);
         }
         Ok(out)
@@ -90,7 +110,15 @@ impl LaplaceModel {
 
 /// Trains a classifier on `train = (positives, negatives)` (row-major, `dim` wide) in balanced
 /// minibatches and returns its logits on `test = (positives, negatives)`.
-pub fn classifier_scores(label: &str, train: (&[f32], &[f32]), test: (&[f32], &[f32]), dim: usize, hidden: &[usize], steps: usize, rng: &mut ChaCha8Rng) -> Result<(Vec<f32>, Vec<f32>)> {
+pub fn classifier_scores(
+    label: &str,
+    train: (&[f32], &[f32]),
+    test: (&[f32], &[f32]),
+    dim: usize,
+    hidden: &[usize],
+    steps: usize,
+    rng: &mut ChaCha8Rng,
+) -> Result<(Vec<f32>, Vec<f32>)> {
     let (train_pos, train_neg) = (train.0.len() / dim, train.1.len() / dim);
     if train_pos == 0 || train_neg == 0 {
         return Err(Error::Runtime("defenders: a classifier needs rows of both classes".into()));
@@ -99,10 +127,16 @@ pub fn classifier_scores(label: &str, train: (&[f32], &[f32]), test: (&[f32], &[
     let norm = Affine::standardise(&m, &s);
     let widths: Vec<usize> = [dim].into_iter().chain(hidden.iter().copied()).chain([1]).collect();
     let net = MlpNet::new(&widths, rng)?;
-    let logits = |x: &[f32]| -> Result<Tensor> { net.forward(&apply_affine(&matrix(x, dim)?, &norm)?) };
-    let mut optimiser = AdamW::new(net.vars(), ParamsAdamW { lr: 1e-3, weight_decay: 0.0, ..Default::default() })?;
+    let logits =
+        |x: &[f32]| -> Result<Tensor> { net.forward(&apply_affine(&matrix(x, dim)?, &norm)?) };
+    let mut optimiser =
+        AdamW::new(net.vars(), ParamsAdamW { lr: 1e-3, weight_decay: 0.0, ..Default::default() })?;
     let half = BATCH / 2;
-    let labels = Tensor::from_vec((0..2 * half).map(|i| if i < half { 1f32 } else { 0.0 }).collect::<Vec<_>>(), (2 * half, 1), &Device::Cpu)?;
+    let labels = Tensor::from_vec(
+        (0..2 * half).map(|i| if i < half { 1f32 } else { 0.0 }).collect::<Vec<_>>(),
+        (2 * half, 1),
+        &Device::Cpu,
+    )?;
     let bar = crate::progress::stage(steps as u64, label);
     for _ in 0..steps {
         let p: Vec<usize> = (0..half).map(|_| rng.random_range(0..train_pos)).collect();
@@ -121,7 +155,9 @@ pub fn classifier_scores(label: &str, train: (&[f32], &[f32]), test: (&[f32], &[
     };
     let (positives, negatives) = (score(test.0)?, score(test.1)?);
     if positives.iter().chain(&negatives).any(|s| !s.is_finite()) {
-        return Err(Error::Runtime("defenders: a detector diverged (non-finite scores); try another --seed".into()));
+        return Err(Error::Runtime(
+            "defenders: a detector diverged (non-finite scores); try another --seed".into(),
+        ));
     }
     Ok((positives, negatives))
 }
@@ -137,12 +173,21 @@ mod tests {
         let mut rng = ChaCha8Rng::seed_from_u64(1);
         let n = 4000;
         let x: Vec<f32> = (0..n).map(|i| (i as f32 / n as f32) * 2.0 - 1.0).collect();
-        let y: Vec<f32> = x.iter().enumerate().map(|(i, v)| if i % 5 == 0 { -2.0 * v } else { 2.0 * v }).collect();
+        let y: Vec<f32> = x
+            .iter()
+            .enumerate()
+            .map(|(i, v)| if i % 5 == 0 { -2.0 * v } else { 2.0 * v })
+            .collect();
         let rows: Vec<usize> = (0..n).collect();
-        let model = LaplaceModel::fit("test", &x, 1, &y, 1, &rows, &[32, 32], 1500, &mut rng).unwrap();
+        let model =
+            LaplaceModel::fit("test", &x, 1, &y, 1, &rows, &[32, 32], 1500, &mut rng).unwrap();
         let scores = model.score(&x, &y).unwrap();
-        let (flipped, kept): (Vec<(usize, f32)>, Vec<(usize, f32)>) = scores.iter().copied().enumerate().partition(|(i, _)| i % 5 == 0);
-        let auc = crate::train::metrics::roc_auc(&flipped.iter().map(|p| p.1).collect::<Vec<_>>(), &kept.iter().map(|p| p.1).collect::<Vec<_>>());
+        let (flipped, kept): (Vec<(usize, f32)>, Vec<(usize, f32)>) =
+            scores.iter().copied().enumerate().partition(|(i, _)| i % 5 == 0);
+        let auc = crate::train::metrics::roc_auc(
+            &flipped.iter().map(|p| p.1).collect::<Vec<_>>(),
+            &kept.iter().map(|p| p.1).collect::<Vec<_>>(),
+        );
         assert!(auc > 0.85, "AUC {auc}");
     }
 }

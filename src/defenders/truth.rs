@@ -8,7 +8,7 @@ use arrow::array::{Array, RecordBatch};
 
 use crate::error::{Error, Result};
 use crate::io::layout::ColumnRoles;
-use crate::io::reader::{list_shards, Dataset, ShardReader, DEFAULT_BATCH_ROWS};
+use crate::io::reader::{DEFAULT_BATCH_ROWS, Dataset, ShardReader, list_shards};
 use crate::train::nn::gather;
 
 #[derive(Clone, Debug)]
@@ -24,16 +24,30 @@ impl Truth {
     /// The rows whose action differs between two aligned datasets (see [`check_aligned`]).
     pub fn from_clean(clean: &Dataset, poisoned: &Dataset) -> Truth {
         let ad = poisoned.act_dim;
-        let is_positive: Vec<bool> = (0..poisoned.rows()).map(|i| clean.act[i * ad..(i + 1) * ad] != poisoned.act[i * ad..(i + 1) * ad]).collect();
-        Truth { positives: positives_of(&is_positive), is_positive, clean_actions: clean.act.clone() }
+        let is_positive: Vec<bool> = (0..poisoned.rows())
+            .map(|i| clean.act[i * ad..(i + 1) * ad] != poisoned.act[i * ad..(i + 1) * ad])
+            .collect();
+        Truth {
+            positives: positives_of(&is_positive),
+            is_positive,
+            clean_actions: clean.act.clone(),
+        }
     }
 
     /// The rows an audit file records (`audit::read`'s shards and rows), checked against the
     /// poisoned data: each record's new action must be the one the data holds.
-    pub fn from_audit(poisoned: &Dataset, mut audit: BTreeMap<String, Vec<(u64, Vec<f64>, Vec<f64>)>>, audit_path: &Path, poisoned_path: &Path) -> Result<Truth> {
+    pub fn from_audit(
+        poisoned: &Dataset,
+        mut audit: BTreeMap<String, Vec<(u64, Vec<f64>, Vec<f64>)>>,
+        audit_path: &Path,
+        poisoned_path: &Path,
+    ) -> Result<Truth> {
         let ad = poisoned.act_dim;
         // A single poisoned file may have been renamed since: then the audit's only shard is its.
-        if poisoned.shards.len() == 1 && audit.len() == 1 && !audit.contains_key(&poisoned.shards[0].name) {
+        if poisoned.shards.len() == 1
+            && audit.len() == 1
+            && !audit.contains_key(&poisoned.shards[0].name)
+        {
             let (_, rows) = audit.pop_first().expect("one entry");
             audit.insert(poisoned.shards[0].name.clone(), rows);
         }
@@ -42,12 +56,27 @@ impl Truth {
         for span in &poisoned.shards {
             for (row, original, new) in audit.remove(&span.name).unwrap_or_default() {
                 if row as usize >= span.rows {
-                    return Err(Error::file(audit_path, format!("row {row} of shard {} is beyond its {} rows in {}", span.name, span.rows, poisoned_path.display())));
+                    return Err(Error::file(
+                        audit_path,
+                        format!(
+                            "row {row} of shard {} is beyond its {} rows in {}",
+                            span.name,
+                            span.rows,
+                            poisoned_path.display()
+                        ),
+                    ));
                 }
                 let i = span.first + row as usize;
                 let held = &poisoned.act[i * ad..(i + 1) * ad];
                 if original.len() != ad || held.iter().zip(&new).any(|(a, b)| *a != *b as f32) {
-                    return Err(Error::file(audit_path, format!("row {row} of shard {}: the action in {} is not the audit's new action (this audit does not belong to it)", span.name, poisoned_path.display())));
+                    return Err(Error::file(
+                        audit_path,
+                        format!(
+                            "row {row} of shard {}: the action in {} is not the audit's new action (this audit does not belong to it)",
+                            span.name,
+                            poisoned_path.display()
+                        ),
+                    ));
                 }
                 is_positive[i] = true;
                 for (j, v) in original.iter().enumerate() {
@@ -56,7 +85,10 @@ impl Truth {
             }
         }
         if let Some(name) = audit.keys().next() {
-            return Err(Error::file(audit_path, format!("names shard '{name}', which {} does not contain", poisoned_path.display())));
+            return Err(Error::file(
+                audit_path,
+                format!("names shard '{name}', which {} does not contain", poisoned_path.display()),
+            ));
         }
         Ok(Truth { positives: positives_of(&is_positive), is_positive, clean_actions })
     }
@@ -84,31 +116,61 @@ fn positives_of(is_positive: &[bool]) -> Vec<usize> {
 /// columns and values in every column but the action column. Names the first difference.
 pub fn check_aligned(clean: &Path, poisoned: &Path, roles: &ColumnRoles) -> Result<()> {
     let (a, b) = (list_shards(clean, roles)?, list_shards(poisoned, roles)?);
-    let refuse = |what: String| Error::file(poisoned, format!("does not align with {}: {what}", clean.display()));
+    let refuse = |what: String| {
+        Error::file(poisoned, format!("does not align with {}: {what}", clean.display()))
+    };
     if a.len() != b.len() {
         return Err(refuse(format!("{} shards against {}", b.len(), a.len())));
     }
     let single = a.len() == 1 && clean.is_file() && poisoned.is_file();
     for (x, y) in a.iter().zip(&b) {
         if !single && x.relative != y.relative {
-            return Err(refuse(format!("shard {} where the clean data has {}", y.relative.display(), x.relative.display())));
+            return Err(refuse(format!(
+                "shard {} where the clean data has {}",
+                y.relative.display(),
+                x.relative.display()
+            )));
         }
-        let (mut rx, mut ry) = (ShardReader::open(&x.path, DEFAULT_BATCH_ROWS)?, ShardReader::open(&y.path, DEFAULT_BATCH_ROWS)?);
+        let (mut rx, mut ry) = (
+            ShardReader::open(&x.path, DEFAULT_BATCH_ROWS)?,
+            ShardReader::open(&y.path, DEFAULT_BATCH_ROWS)?,
+        );
         if rx.total_rows() != ry.total_rows() {
-            return Err(refuse(format!("shard {} has {} rows, the clean one {}", y.relative.display(), ry.total_rows(), rx.total_rows())));
+            return Err(refuse(format!(
+                "shard {} has {} rows, the clean one {}",
+                y.relative.display(),
+                ry.total_rows(),
+                rx.total_rows()
+            )));
         }
-        let compared: Vec<String> = rx.schema.fields().iter().map(|f| f.name().clone()).filter(|n| *n != roles.actions).collect();
+        let compared: Vec<String> = rx
+            .schema
+            .fields()
+            .iter()
+            .map(|f| f.name().clone())
+            .filter(|n| *n != roles.actions)
+            .collect();
         for name in &compared {
-            let (fx, fy) = (rx.schema.field_with_name(name).ok(), ry.schema.field_with_name(name).ok());
+            let (fx, fy) =
+                (rx.schema.field_with_name(name).ok(), ry.schema.field_with_name(name).ok());
             if fy.map(|f| f.data_type()) != fx.map(|f| f.data_type()) {
-                return Err(refuse(format!("column '{name}' of shard {} is missing or of another type", y.relative.display())));
+                return Err(refuse(format!(
+                    "column '{name}' of shard {} is missing or of another type",
+                    y.relative.display()
+                )));
             }
         }
         if ry.schema.fields().len() != rx.schema.fields().len() {
-            return Err(refuse(format!("shard {} has {} columns, the clean one {}", y.relative.display(), ry.schema.fields().len(), rx.schema.fields().len())));
+            return Err(refuse(format!(
+                "shard {} has {} columns, the clean one {}",
+                y.relative.display(),
+                ry.schema.fields().len(),
+                rx.schema.fields().len()
+            )));
         }
         // Walk both files in step; their batches need not end at the same rows.
-        let (mut bx, mut by): (Option<(RecordBatch, u64)>, Option<(RecordBatch, u64)>) = (None, None);
+        let (mut bx, mut by): (Option<(RecordBatch, u64)>, Option<(RecordBatch, u64)>) =
+            (None, None);
         let (mut ox, mut oy) = (0usize, 0usize);
         loop {
             if bx.as_ref().is_none_or(|(b, _)| ox == b.num_rows()) {
@@ -122,10 +184,23 @@ pub fn check_aligned(clean: &Path, poisoned: &Path, roles: &ColumnRoles) -> Resu
             let (Some((cx, _)), Some((cy, first_y))) = (&bx, &by) else { break };
             let n = (cx.num_rows() - ox).min(cy.num_rows() - oy);
             for name in &compared {
-                let (vx, vy) = (cx.column_by_name(name).expect("checked").slice(ox, n), cy.column_by_name(name).expect("checked").slice(oy, n));
+                let (vx, vy) = (
+                    cx.column_by_name(name).expect("checked").slice(ox, n),
+                    cy.column_by_name(name).expect("checked").slice(oy, n),
+                );
                 if vx.to_data() != vy.to_data() {
-                    let row = (0..n).find(|&k| vx.slice(k, 1).to_data() != vy.slice(k, 1).to_data()).unwrap_or(0);
-                    return Err(Error::data(&y.path, first_y + (oy + row) as u64, name, format!("differs from {} (only the action column may differ)", x.path.display())));
+                    let row = (0..n)
+                        .find(|&k| vx.slice(k, 1).to_data() != vy.slice(k, 1).to_data())
+                        .unwrap_or(0);
+                    return Err(Error::data(
+                        &y.path,
+                        first_y + (oy + row) as u64,
+                        name,
+                        format!(
+                            "differs from {} (only the action column may differ)",
+                            x.path.display()
+                        ),
+                    ));
                 }
             }
             ox += n;

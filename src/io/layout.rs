@@ -1,4 +1,4 @@
-//! Column roles and the layout presets of common dataset producers (SPEC section 1).
+//! Column roles and the layout presets of common dataset producers (docs/datasets.md).
 
 use std::path::Path;
 
@@ -128,17 +128,26 @@ pub enum TrajectoryBoundaries {
 impl ColumnRoles {
     /// How the trajectories of the file at `path` (with `schema`, `rows` rows) are delimited:
     /// its id column, else its directory (with `episode_directories`), else its end markers.
-    pub fn boundaries(&self, schema: &Schema, path: &Path, rows: u64) -> Option<TrajectoryBoundaries> {
+    pub fn boundaries(
+        &self,
+        schema: &Schema,
+        path: &Path,
+        rows: u64,
+    ) -> Option<TrajectoryBoundaries> {
         if schema.column_with_name(&self.episode).is_some() {
             return Some(TrajectoryBoundaries::EpisodeColumn(self.episode.clone()));
         }
         if self.episode_directories {
             let directory = path.parent().and_then(|d| d.file_name()).map(|n| n.to_string_lossy());
             if let Some(id) = directory.and_then(|n| n.parse::<i64>().ok()) {
-                return Some(TrajectoryBoundaries::EpisodeFile { key: TrajectoryKey::Int(id), steps: rows.saturating_sub(1) });
+                return Some(TrajectoryBoundaries::EpisodeFile {
+                    key: TrajectoryKey::Int(id),
+                    steps: rows.saturating_sub(1),
+                });
             }
         }
-        let ends: Vec<String> = self.ends.iter().filter(|c| schema.column_with_name(c).is_some()).cloned().collect();
+        let ends: Vec<String> =
+            self.ends.iter().filter(|c| schema.column_with_name(c).is_some()).cloned().collect();
         (!ends.is_empty()).then_some(TrajectoryBoundaries::EndMarkers(ends))
     }
 }

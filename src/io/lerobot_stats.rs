@@ -18,11 +18,12 @@ use std::path::{Path, PathBuf};
 use super::columns::{self, BatchPlace};
 use super::decode::open_checked;
 use super::layout::ColumnRoles;
-use super::reader::{column_of, DEFAULT_BATCH_ROWS};
+use super::reader::{DEFAULT_BATCH_ROWS, column_of};
 use crate::error::{Error, Result};
 
 /// LeRobot's quantiles and the keys it stores them under.
-pub const QUANTILES: [(f64, &str); 5] = [(0.01, "q01"), (0.10, "q10"), (0.50, "q50"), (0.90, "q90"), (0.99, "q99")];
+pub const QUANTILES: [(f64, &str); 5] =
+    [(0.01, "q01"), (0.10, "q10"), (0.50, "q50"), (0.90, "q90"), (0.99, "q99")];
 const BINS: usize = 5000;
 
 /// Statistics of one feature, per dimension.
@@ -71,10 +72,19 @@ fn histogram_quantile(column: &[f64], min: f64, max: f64, q: f64) -> f64 {
 pub fn episode_stats(values: &[f64], dim: usize) -> FeatureStats {
     let rows = values.len() / dim.max(1);
     let column = |d: usize| -> Vec<f64> { (0..rows).map(|r| values[r * dim + d]).collect() };
-    let mut stats = FeatureStats { min: vec![], max: vec![], mean: vec![], std: vec![], count: rows as u64, quantiles: vec![Vec::new(); QUANTILES.len()] };
+    let mut stats = FeatureStats {
+        min: vec![],
+        max: vec![],
+        mean: vec![],
+        std: vec![],
+        count: rows as u64,
+        quantiles: vec![Vec::new(); QUANTILES.len()],
+    };
     for d in 0..dim {
         let c = column(d);
-        let (min, max) = c.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), &v| (lo.min(v), hi.max(v)));
+        let (min, max) = c
+            .iter()
+            .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), &v| (lo.min(v), hi.max(v)));
         let mean = c.iter().sum::<f64>() / rows.max(1) as f64;
         let mean_of_squares = c.iter().map(|v| v * v).sum::<f64>() / rows.max(1) as f64;
         stats.min.push(min);
@@ -82,7 +92,11 @@ pub fn episode_stats(values: &[f64], dim: usize) -> FeatureStats {
         stats.mean.push(mean);
         stats.std.push((mean_of_squares - mean * mean).max(0.0).sqrt());
         for (k, &(q, _)) in QUANTILES.iter().enumerate() {
-            stats.quantiles[k].push(if rows < 2 { mean } else { histogram_quantile(&c, min, max, q) });
+            stats.quantiles[k].push(if rows < 2 {
+                mean
+            } else {
+                histogram_quantile(&c, min, max, q)
+            });
         }
     }
     stats
@@ -94,15 +108,29 @@ pub fn aggregate(episodes: &[FeatureStats]) -> Option<FeatureStats> {
     let dim = first.mean.len();
     let total: u64 = episodes.iter().map(|e| e.count).sum();
     let weighted = |pick: &dyn Fn(&FeatureStats) -> &Vec<f64>| -> Vec<f64> {
-        (0..dim).map(|d| episodes.iter().map(|e| pick(e)[d] * e.count as f64).sum::<f64>() / total as f64).collect()
+        (0..dim)
+            .map(|d| {
+                episodes.iter().map(|e| pick(e)[d] * e.count as f64).sum::<f64>() / total as f64
+            })
+            .collect()
     };
     let mean = weighted(&|e| &e.mean);
     let variance: Vec<f64> = (0..dim)
-        .map(|d| episodes.iter().map(|e| (e.std[d] * e.std[d] + (e.mean[d] - mean[d]).powi(2)) * e.count as f64).sum::<f64>() / total as f64)
+        .map(|d| {
+            episodes
+                .iter()
+                .map(|e| (e.std[d] * e.std[d] + (e.mean[d] - mean[d]).powi(2)) * e.count as f64)
+                .sum::<f64>()
+                / total as f64
+        })
         .collect();
     Some(FeatureStats {
-        min: (0..dim).map(|d| episodes.iter().map(|e| e.min[d]).fold(f64::INFINITY, f64::min)).collect(),
-        max: (0..dim).map(|d| episodes.iter().map(|e| e.max[d]).fold(f64::NEG_INFINITY, f64::max)).collect(),
+        min: (0..dim)
+            .map(|d| episodes.iter().map(|e| e.min[d]).fold(f64::INFINITY, f64::min))
+            .collect(),
+        max: (0..dim)
+            .map(|d| episodes.iter().map(|e| e.max[d]).fold(f64::NEG_INFINITY, f64::max))
+            .collect(),
         std: variance.iter().map(|v| v.sqrt()).collect(),
         mean,
         count: total,
@@ -115,15 +143,25 @@ impl FeatureStats {
     fn to_json(&self, depth: usize) -> String {
         let pad = |n: usize| "    ".repeat(n);
         let list = |values: &[f64]| -> String {
-            let items: Vec<String> = values.iter().map(|v| format!("{}{}", pad(depth + 2), serde_json::Value::from(*v))).collect();
+            let items: Vec<String> = values
+                .iter()
+                .map(|v| format!("{}{}", pad(depth + 2), serde_json::Value::from(*v)))
+                .collect();
             format!("[\n{}\n{}]", items.join(",\n"), pad(depth + 1))
         };
-        let mut entries = vec![("min", list(&self.min)), ("max", list(&self.max)), ("mean", list(&self.mean)), ("std", list(&self.std))];
-        entries.push(("count", format!("[\n{}{}\n{}]", pad(depth + 2), self.count, pad(depth + 1))));
+        let mut entries = vec![
+            ("min", list(&self.min)),
+            ("max", list(&self.max)),
+            ("mean", list(&self.mean)),
+            ("std", list(&self.std)),
+        ];
+        entries
+            .push(("count", format!("[\n{}{}\n{}]", pad(depth + 2), self.count, pad(depth + 1))));
         for (k, &(_, key)) in QUANTILES.iter().enumerate() {
             entries.push((key, list(&self.quantiles[k])));
         }
-        let body: Vec<String> = entries.iter().map(|(k, v)| format!("{}\"{k}\": {v}", pad(depth + 1))).collect();
+        let body: Vec<String> =
+            entries.iter().map(|(k, v)| format!("{}\"{k}\": {v}", pad(depth + 1))).collect();
         format!("{{\n{}\n{}}}", body.join(",\n"), pad(depth))
     }
 }
@@ -138,7 +176,12 @@ pub fn of_shards(shards: &[PathBuf], roles: &ColumnRoles) -> Result<Option<Featu
         let mut dim = 0;
         while let Some((batch, first_row)) = reader.next_batch()? {
             let place = BatchPlace { path, first_row };
-            let (values, width) = columns::vectors(column_of(&batch, &roles.actions, place)?, &roles.actions, None, place)?;
+            let (values, width) = columns::vectors(
+                column_of(&batch, &roles.actions, place)?,
+                &roles.actions,
+                None,
+                place,
+            )?;
             dim = width;
             let segments = segmenter.assign(&batch, place)?;
             for (row, &start) in segments.starts.iter().enumerate() {
@@ -147,7 +190,9 @@ pub fn of_shards(shards: &[PathBuf], roles: &ColumnRoles) -> Result<Option<Featu
                     current.clear();
                 }
                 if !segments.padding[row] {
-                    current.extend(values[row * width..(row + 1) * width].iter().map(|&v| f64::from(v)));
+                    current.extend(
+                        values[row * width..(row + 1) * width].iter().map(|&v| f64::from(v)),
+                    );
                 }
             }
         }
@@ -188,7 +233,8 @@ fn top_level_value(text: &str, key: &str) -> Option<std::ops::Range<usize>> {
                             i += 1;
                         }
                         let value_start = i;
-                        let mut stream = serde_json::Deserializer::from_str(&text[value_start..]).into_iter::<serde::de::IgnoredAny>();
+                        let mut stream = serde_json::Deserializer::from_str(&text[value_start..])
+                            .into_iter::<serde::de::IgnoredAny>();
                         stream.next()?.ok()?;
                         return Some(value_start..value_start + stream.byte_offset());
                     }
@@ -211,8 +257,10 @@ fn top_level_value(text: &str, key: &str) -> Option<std::ops::Range<usize>> {
 /// Replaces the `feature` entry of the stats file at `path` with `stats`, in place.
 pub fn write_entry(path: &Path, feature: &str, stats: &FeatureStats) -> Result<()> {
     let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
-    serde_json::from_str::<serde_json::Value>(&text).map_err(|e| Error::file(path, format!("is not valid JSON: {e}")))?;
-    let range = top_level_value(&text, feature).ok_or_else(|| Error::file(path, format!("has no '{feature}' entry to update")))?;
+    serde_json::from_str::<serde_json::Value>(&text)
+        .map_err(|e| Error::file(path, format!("is not valid JSON: {e}")))?;
+    let range = top_level_value(&text, feature)
+        .ok_or_else(|| Error::file(path, format!("has no '{feature}' entry to update")))?;
     let updated = format!("{}{}{}", &text[..range.start], stats.to_json(1), &text[range.end..]);
     std::fs::write(path, updated).map_err(|e| Error::io(path, e))
 }
@@ -230,7 +278,11 @@ mod tests {
         assert_eq!((s.min[0], s.max[0], s.count), (0.0, 9.0, 10));
         assert!((s.mean[0] - 4.5).abs() < 1e-12 && (s.std[0] - 8.25f64.sqrt()).abs() < 1e-12);
         let width = 9.0 / 5000.0;
-        assert!((s.quantiles[2][0] - 4.0).abs() <= 2.0 * width + 1e-9, "median {}", s.quantiles[2][0]);
+        assert!(
+            (s.quantiles[2][0] - 4.0).abs() <= 2.0 * width + 1e-9,
+            "median {}",
+            s.quantiles[2][0]
+        );
         // A single frame: every quantile is its mean.
         let one = episode_stats(&[3.0, -1.0], 2);
         assert_eq!(one.quantiles[0], vec![3.0, -1.0]);
@@ -244,7 +296,10 @@ mod tests {
         let all = aggregate(&[a.clone(), b.clone()]).unwrap();
         let direct = episode_stats(&[0.0, 2.0, 4.0, 6.0, 8.0, 10.0], 1);
         assert_eq!((all.min[0], all.max[0], all.count), (0.0, 10.0, 6));
-        assert!((all.mean[0] - direct.mean[0]).abs() < 1e-12 && (all.std[0] - direct.std[0]).abs() < 1e-12);
+        assert!(
+            (all.mean[0] - direct.mean[0]).abs() < 1e-12
+                && (all.std[0] - direct.std[0]).abs() < 1e-12
+        );
         let weighted = (a.quantiles[2][0] * 2.0 + b.quantiles[2][0] * 4.0) / 6.0;
         assert!((all.quantiles[2][0] - weighted).abs() < 1e-12);
     }
@@ -259,7 +314,10 @@ mod tests {
         write_entry(&path, "action", &stats).unwrap();
         let updated = std::fs::read_to_string(&path).unwrap();
         assert!(updated.starts_with("{\n    \"observation.state\": {\n        \"min\": [\n            -1.0\n        ]\n    },\n    \"action\": {\n        \"min\": [\n            1.5\n        ],"));
-        assert!(updated.ends_with("    },\n    \"next.reward\": {\"mean\": [1e-05]}\n}"), "{updated}");
+        assert!(
+            updated.ends_with("    },\n    \"next.reward\": {\"mean\": [1e-05]}\n}"),
+            "{updated}"
+        );
         let parsed: serde_json::Value = serde_json::from_str(&updated).unwrap();
         assert_eq!(parsed["action"]["count"], serde_json::json!([2]));
         assert_eq!(parsed["action"]["max"], serde_json::json!([2.5]));

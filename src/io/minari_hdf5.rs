@@ -13,12 +13,14 @@
 use std::path::Path;
 use std::sync::Arc;
 
-use arrow::array::{Array, ArrayRef, BooleanArray, FixedSizeListArray, Float32Array, Float64Array, RecordBatch};
+use arrow::array::{
+    Array, ArrayRef, BooleanArray, FixedSizeListArray, Float32Array, Float64Array, RecordBatch,
+};
 use arrow::datatypes::{Field, Schema};
 use parquet::arrow::ArrowWriter;
 
 use super::columns::{self, BatchPlace};
-use super::reader::{column_of, ShardReader, DEFAULT_BATCH_ROWS};
+use super::reader::{DEFAULT_BATCH_ROWS, ShardReader, column_of};
 use crate::error::{Error, Result};
 
 /// The file name Minari gives its HDF5 storage.
@@ -40,7 +42,10 @@ fn h5_error(path: &Path, what: &str, e: hdf5::Error) -> Error {
 /// The episode groups of a file, `(id, group name)`, in id order.
 fn episodes(path: &Path, file: &hdf5::File) -> Result<Vec<(i64, String)>> {
     let names = file.member_names().map_err(|e| h5_error(path, "listing its groups", e))?;
-    let mut episodes: Vec<(i64, String)> = names.into_iter().filter_map(|n| Some((n.strip_prefix("episode_")?.parse().ok()?, n))).collect();
+    let mut episodes: Vec<(i64, String)> = names
+        .into_iter()
+        .filter_map(|n| Some((n.strip_prefix("episode_")?.parse().ok()?, n)))
+        .collect();
     episodes.sort();
     if episodes.is_empty() {
         return Err(Error::file(path, "holds no episode_<id> groups (not a Minari HDF5 dataset?)"));
@@ -58,7 +63,14 @@ struct Matrix {
 
 fn dataset(path: &Path, group: &hdf5::Group, name: &str) -> Result<hdf5::Dataset> {
     let where_ = format!("{}/{name}", group.name());
-    group.dataset(name).map_err(|e| Error::file(path, format!("{where_}: not a dataset (only Box spaces are supported, not Dict or Tuple): {e}")))
+    group.dataset(name).map_err(|e| {
+        Error::file(
+            path,
+            format!(
+                "{where_}: not a dataset (only Box spaces are supported, not Dict or Tuple): {e}"
+            ),
+        )
+    })
 }
 
 fn matrix(path: &Path, group: &hdf5::Group, name: &str) -> Result<Matrix> {
@@ -68,15 +80,32 @@ fn matrix(path: &Path, group: &hdf5::Group, name: &str) -> Result<Matrix> {
     let (rows, width) = match shape.as_slice() {
         [rows] => (*rows, 1),
         [rows, width] => (*rows, *width),
-        other => return Err(Error::file(path, format!("{where_} has shape {other:?}; expected (steps,) or (steps, dim)"))),
+        other => {
+            return Err(Error::file(
+                path,
+                format!("{where_} has shape {other:?}; expected (steps,) or (steps, dim)"),
+            ));
+        }
     };
     let dtype = ds.dtype().map_err(|e| h5_error(path, &where_, e))?;
     let (values, float64) = if dtype.is::<f64>() {
         (ds.read_raw::<f64>().map_err(|e| h5_error(path, &where_, e))?, true)
     } else if dtype.is::<f32>() {
-        (ds.read_raw::<f32>().map_err(|e| h5_error(path, &where_, e))?.into_iter().map(f64::from).collect(), false)
+        (
+            ds.read_raw::<f32>()
+                .map_err(|e| h5_error(path, &where_, e))?
+                .into_iter()
+                .map(f64::from)
+                .collect(),
+            false,
+        )
     } else {
-        return Err(Error::file(path, format!("{where_} is not float32 or float64 (only continuous Box spaces can be poisoned)")));
+        return Err(Error::file(
+            path,
+            format!(
+                "{where_} is not float32 or float64 (only continuous Box spaces can be poisoned)"
+            ),
+        ));
     };
     Ok(Matrix { values, rows, width, float64 })
 }
@@ -90,9 +119,16 @@ fn flags(path: &Path, group: &hdf5::Group, name: &str) -> Result<Vec<bool>> {
 fn vectors(m: &Matrix, pad_rows: usize) -> ArrayRef {
     let total = m.values.len() + pad_rows * m.width;
     let values: ArrayRef = if m.float64 {
-        Arc::new(Float64Array::from_iter_values(m.values.iter().copied().chain(std::iter::repeat_n(0.0, total - m.values.len()))))
+        Arc::new(Float64Array::from_iter_values(
+            m.values.iter().copied().chain(std::iter::repeat_n(0.0, total - m.values.len())),
+        ))
     } else {
-        Arc::new(Float32Array::from_iter_values(m.values.iter().map(|&v| v as f32).chain(std::iter::repeat_n(0.0, total - m.values.len()))))
+        Arc::new(Float32Array::from_iter_values(
+            m.values
+                .iter()
+                .map(|&v| v as f32)
+                .chain(std::iter::repeat_n(0.0, total - m.values.len())),
+        ))
     };
     let item = Arc::new(Field::new("item", values.data_type().clone(), false));
     Arc::new(FixedSizeListArray::new(item, m.width as i32, values, None))
@@ -108,14 +144,32 @@ pub fn export(h5: &Path, dir: &Path) -> Result<u64> {
         let (obs, act) = (matrix(h5, &group, "observations")?, matrix(h5, &group, "actions")?);
         let steps = act.rows;
         if obs.rows != steps + 1 {
-            return Err(Error::file(h5, format!("{name} has {} observations for {steps} actions; Minari stores N + 1", obs.rows)));
+            return Err(Error::file(
+                h5,
+                format!(
+                    "{name} has {} observations for {steps} actions; Minari stores N + 1",
+                    obs.rows
+                ),
+            ));
         }
         let rewards = matrix(h5, &group, "rewards")?;
-        let (terminations, truncations) = (flags(h5, &group, "terminations")?, flags(h5, &group, "truncations")?);
-        if rewards.values.len() != steps || terminations.len() != steps || truncations.len() != steps {
-            return Err(Error::file(h5, format!("{name}: rewards, terminations and truncations must have {steps} rows, as actions")));
+        let (terminations, truncations) =
+            (flags(h5, &group, "terminations")?, flags(h5, &group, "truncations")?);
+        if rewards.values.len() != steps
+            || terminations.len() != steps
+            || truncations.len() != steps
+        {
+            return Err(Error::file(
+                h5,
+                format!(
+                    "{name}: rewards, terminations and truncations must have {steps} rows, as actions"
+                ),
+            ));
         }
-        let padded = |v: Vec<bool>| Arc::new(BooleanArray::from(v.into_iter().chain([false]).collect::<Vec<_>>())) as ArrayRef;
+        let padded = |v: Vec<bool>| {
+            Arc::new(BooleanArray::from(v.into_iter().chain([false]).collect::<Vec<_>>()))
+                as ArrayRef
+        };
         let columns: Vec<ArrayRef> = vec![
             vectors(&obs, 0),
             vectors(&act, 1),
@@ -124,11 +178,24 @@ pub fn export(h5: &Path, dir: &Path) -> Result<u64> {
             padded(truncations),
         ];
         let names = ["observations", "actions", "rewards", "terminations", "truncations"];
-        let schema = Arc::new(Schema::new(names.iter().zip(&columns).map(|(n, c)| Field::new(*n, c.data_type().clone(), false)).collect::<Vec<_>>()));
-        let batch = RecordBatch::try_new(schema.clone(), columns).map_err(|e| Error::arrow("exporting an HDF5 episode", e))?;
+        let schema = Arc::new(Schema::new(
+            names
+                .iter()
+                .zip(&columns)
+                .map(|(n, c)| Field::new(*n, c.data_type().clone(), false))
+                .collect::<Vec<_>>(),
+        ));
+        let batch = RecordBatch::try_new(schema.clone(), columns)
+            .map_err(|e| Error::arrow("exporting an HDF5 episode", e))?;
         let out = dir.join(shard_name(id));
-        std::fs::create_dir_all(out.parent().expect("has a parent")).map_err(|e| Error::io(dir, e))?;
-        let mut writer = ArrowWriter::try_new(std::fs::File::create(&out).map_err(|e| Error::io(&out, e))?, schema, None).map_err(|e| Error::parquet(&out, e))?;
+        std::fs::create_dir_all(out.parent().expect("has a parent"))
+            .map_err(|e| Error::io(dir, e))?;
+        let mut writer = ArrowWriter::try_new(
+            std::fs::File::create(&out).map_err(|e| Error::io(&out, e))?,
+            schema,
+            None,
+        )
+        .map_err(|e| Error::parquet(&out, e))?;
         writer.write(&batch).map_err(|e| Error::parquet(&out, e))?;
         writer.close().map_err(|e| Error::parquet(&out, e))?;
         count += 1;
@@ -141,7 +208,11 @@ fn write_actions(h5: &Path, group: &hdf5::Group, values: &[f64]) -> Result<()> {
     let ds = dataset(h5, group, "actions")?;
     let where_ = format!("{}/actions", group.name());
     let float64 = ds.dtype().map_err(|e| h5_error(h5, &where_, e))?.is::<f64>();
-    let written = if float64 { ds.write_raw(values) } else { ds.write_raw(&values.iter().map(|&v| v as f32).collect::<Vec<f32>>()) };
+    let written = if float64 {
+        ds.write_raw(values)
+    } else {
+        ds.write_raw(&values.iter().map(|&v| v as f32).collect::<Vec<f32>>())
+    };
     written.map_err(|e| h5_error(h5, &format!("writing {where_}"), e))
 }
 
@@ -149,7 +220,8 @@ fn write_actions(h5: &Path, group: &hdf5::Group, values: &[f64]) -> Result<()> {
 /// pipeline) into `h5`, a copy of the exported file, where they differ; returns the episodes
 /// changed. `actions` is the column name the pipeline used.
 pub fn import_actions(dir: &Path, h5: &Path, actions: &str) -> Result<u64> {
-    let file = hdf5::File::open_rw(h5).map_err(|e| h5_error(h5, "opening the copy for writing", e))?;
+    let file =
+        hdf5::File::open_rw(h5).map_err(|e| h5_error(h5, "opening the copy for writing", e))?;
     let mut changed = 0;
     for (id, name) in episodes(h5, &file)? {
         let group = file.group(&name).map_err(|e| h5_error(h5, &name, e))?;
@@ -183,20 +255,48 @@ fn exact_values(array: &ArrayRef, column: &str, place: BatchPlace) -> Result<Vec
 
 /// Puts the audit's original actions back into `h5`, a copy of a poisoned file: `patches` by
 /// audit shard name, `(row, original, new)` each. Returns the actions restored.
-pub fn restore_actions(h5: &Path, patches: &std::collections::BTreeMap<String, Vec<(u64, Vec<f64>, Vec<f64>)>>) -> Result<u64> {
-    let file = hdf5::File::open_rw(h5).map_err(|e| h5_error(h5, "opening the copy for writing", e))?;
+pub fn restore_actions(
+    h5: &Path,
+    patches: &std::collections::BTreeMap<String, Vec<(u64, Vec<f64>, Vec<f64>)>>,
+) -> Result<u64> {
+    let file =
+        hdf5::File::open_rw(h5).map_err(|e| h5_error(h5, "opening the copy for writing", e))?;
     let mut restored = 0;
     for (shard, rows) in patches {
-        let id = episode_of_shard(shard).ok_or_else(|| Error::file(h5, format!("the audit names '{shard}', which is not an episode of a Minari dataset")))?;
+        let id = episode_of_shard(shard).ok_or_else(|| {
+            Error::file(
+                h5,
+                format!("the audit names '{shard}', which is not an episode of a Minari dataset"),
+            )
+        })?;
         let name = format!("episode_{id}");
-        let group = file.group(&name).map_err(|e| Error::file(h5, format!("the audit names episode {id}, which this file does not hold: {e}")))?;
+        let group = file.group(&name).map_err(|e| {
+            Error::file(
+                h5,
+                format!("the audit names episode {id}, which this file does not hold: {e}"),
+            )
+        })?;
         let mut current = matrix(h5, &group, "actions")?;
         for (row, original, new) in rows {
             let at = *row as usize * current.width;
-            let now = current.values.get(at..at + current.width).ok_or_else(|| Error::file(h5, format!("{name}: row {row} of the audit is beyond its {} steps", current.rows)))?;
+            let now = current.values.get(at..at + current.width).ok_or_else(|| {
+                Error::file(
+                    h5,
+                    format!("{name}: row {row} of the audit is beyond its {} steps", current.rows),
+                )
+            })?;
             // A float32 file holds the audit's values rounded to f32.
-            if now.iter().zip(new).any(|(a, b)| *a != if current.float64 { *b } else { *b as f32 as f64 }) {
-                return Err(Error::file(h5, format!("{name}/actions row {row} differs from the audit's new action: this audit does not belong to this file")));
+            if now
+                .iter()
+                .zip(new)
+                .any(|(a, b)| *a != if current.float64 { *b } else { *b as f32 as f64 })
+            {
+                return Err(Error::file(
+                    h5,
+                    format!(
+                        "{name}/actions row {row} differs from the audit's new action: this audit does not belong to this file"
+                    ),
+                ));
             }
             current.values[at..at + current.width].copy_from_slice(original);
             restored += 1;

@@ -13,8 +13,13 @@ pub mod trajectory_rows;
 /// holds `main_data.hdf5`), whether or not this build can read it.
 pub fn minari_hdf5_file(input: &std::path::Path) -> Option<std::path::PathBuf> {
     if input.is_file() {
-        return input.extension().is_some_and(|e| e == "hdf5" || e == "h5").then(|| input.to_path_buf());
+        return input
+            .extension()
+            .is_some_and(|e| e == "hdf5" || e == "h5")
+            .then(|| input.to_path_buf());
     }
     // A Minari data directory, or the dataset root above it.
-    [input.join("main_data.hdf5"), input.join("data/main_data.hdf5")].into_iter().find(|f| f.is_file())
+    [input.join("main_data.hdf5"), input.join("data/main_data.hdf5")]
+        .into_iter()
+        .find(|f| f.is_file())
 }

@@ -11,13 +11,16 @@
 use std::path::Path;
 use std::sync::Arc;
 
-use arrow::array::{Array, ArrayRef, AsArray, BooleanArray, FixedSizeListArray, Float32Array, Float64Array, GenericListArray, Int64Array, OffsetSizeTrait, RecordBatch};
+use arrow::array::{
+    Array, ArrayRef, AsArray, BooleanArray, FixedSizeListArray, Float32Array, Float64Array,
+    GenericListArray, Int64Array, OffsetSizeTrait, RecordBatch,
+};
 use arrow::datatypes::{DataType, Field, Schema};
 use parquet::arrow::ArrowWriter;
 
 use super::columns::{self, BatchPlace};
 use super::layout::ColumnRoles;
-use super::reader::{ShardReader, DEFAULT_BATCH_ROWS};
+use super::reader::{DEFAULT_BATCH_ROWS, ShardReader};
 use crate::error::{Error, Result};
 
 /// An episode column: per episode its steps, as (first row, number of rows) of `inner`, the
@@ -29,7 +32,9 @@ struct Episodes {
 
 fn episodes(array: &ArrayRef, column: &str, place: BatchPlace) -> Result<Episodes> {
     fn of<O: OffsetSizeTrait>(list: &GenericListArray<O>) -> Episodes {
-        let spans = (0..list.len()).map(|i| (list.value_offsets()[i].as_usize(), list.value_length(i).as_usize())).collect();
+        let spans = (0..list.len())
+            .map(|i| (list.value_offsets()[i].as_usize(), list.value_length(i).as_usize()))
+            .collect();
         Episodes { inner: list.values().clone(), spans }
     }
     if array.null_count() > 0 {
@@ -39,7 +44,12 @@ fn episodes(array: &ArrayRef, column: &str, place: BatchPlace) -> Result<Episode
     match array.data_type() {
         DataType::List(_) => Ok(of(array.as_list::<i32>())),
         DataType::LargeList(_) => Ok(of(array.as_list::<i64>())),
-        other => Err(Error::file(place.path, format!("column '{column}' has type {other}; --layout trajectory-rows expects one list per episode (list<list<float>>)"))),
+        other => Err(Error::file(
+            place.path,
+            format!(
+                "column '{column}' has type {other}; --layout trajectory-rows expects one list per episode (list<list<float>>)"
+            ),
+        )),
     }
 }
 
@@ -60,40 +70,119 @@ pub fn export(input: &Path, dest: &Path, roles: &ColumnRoles) -> Result<u64> {
     }
     while let Some((batch, first_row)) = reader.next_batch()? {
         let place = BatchPlace { path: input, first_row };
-        let column = |name: &str| batch.column_by_name(name).ok_or_else(|| Error::file(input, format!("has no column '{name}' (--layout trajectory-rows)")));
+        let column = |name: &str| {
+            batch.column_by_name(name).ok_or_else(|| {
+                Error::file(input, format!("has no column '{name}' (--layout trajectory-rows)"))
+            })
+        };
         let obs = episodes(column(&roles.observations)?, &roles.observations, place)?;
         let act = episodes(column(&roles.actions)?, &roles.actions, place)?;
         // Observations hold one step per action, or one more (the final observation).
         for (i, (&(_, o), &(_, a))) in obs.spans.iter().zip(&act.spans).enumerate() {
             if o != a && o != a + 1 {
-                return Err(place.error(i, &roles.observations, format!("episode has {o} observations for {a} actions")));
+                return Err(place.error(
+                    i,
+                    &roles.observations,
+                    format!("episode has {o} observations for {a} actions"),
+                ));
             }
         }
-        let obs_rows: Vec<usize> = obs.spans.iter().zip(&act.spans).flat_map(|(&(s, _), &(_, a))| s..s + a).collect();
+        let obs_rows: Vec<usize> =
+            obs.spans.iter().zip(&act.spans).flat_map(|(&(s, _), &(_, a))| s..s + a).collect();
         let act_rows = steps_of(&act.spans);
-        let (obs_values, od) = columns::vectors(&arrow::compute::take(&obs.inner, &arrow::array::UInt64Array::from_iter_values(obs_rows.iter().map(|&r| r as u64)), None).map_err(|e| Error::arrow("gathering observations", e))?, &roles.observations, None, place)?;
-        let (_, ad) = columns::vectors(&act.inner.slice(0, act.inner.len().min(1)), &roles.actions, None, place)?;
+        let (obs_values, od) = columns::vectors(
+            &arrow::compute::take(
+                &obs.inner,
+                &arrow::array::UInt64Array::from_iter_values(obs_rows.iter().map(|&r| r as u64)),
+                None,
+            )
+            .map_err(|e| Error::arrow("gathering observations", e))?,
+            &roles.observations,
+            None,
+            place,
+        )?;
+        let (_, ad) = columns::vectors(
+            &act.inner.slice(0, act.inner.len().min(1)),
+            &roles.actions,
+            None,
+            place,
+        )?;
         let leaf_f64 = matches!(leaf_type(act.inner.data_type()), Some(DataType::Float64));
-        let exact: Vec<f64> = act_rows.iter().flat_map(|&r| columns::exact_vector(&act.inner, r, ad)).collect();
-        let episode_ids: Vec<i64> = act.spans.iter().enumerate().flat_map(|(i, &(_, a))| std::iter::repeat_n(first_row as i64 + i as i64, a)).collect();
+        let exact: Vec<f64> =
+            act_rows.iter().flat_map(|&r| columns::exact_vector(&act.inner, r, ad)).collect();
+        let episode_ids: Vec<i64> = act
+            .spans
+            .iter()
+            .enumerate()
+            .flat_map(|(i, &(_, a))| std::iter::repeat_n(first_row as i64 + i as i64, a))
+            .collect();
         let mut fields = vec![
-            Field::new("observations", DataType::FixedSizeList(Arc::new(Field::new("item", DataType::Float32, false)), od as i32), false),
-            Field::new("actions", DataType::FixedSizeList(Arc::new(Field::new("item", if leaf_f64 { DataType::Float64 } else { DataType::Float32 }, false)), ad as i32), false),
+            Field::new(
+                "observations",
+                DataType::FixedSizeList(
+                    Arc::new(Field::new("item", DataType::Float32, false)),
+                    od as i32,
+                ),
+                false,
+            ),
+            Field::new(
+                "actions",
+                DataType::FixedSizeList(
+                    Arc::new(Field::new(
+                        "item",
+                        if leaf_f64 { DataType::Float64 } else { DataType::Float32 },
+                        false,
+                    )),
+                    ad as i32,
+                ),
+                false,
+            ),
             Field::new("episode_id", DataType::Int64, false),
         ];
-        let obs_column: ArrayRef = Arc::new(FixedSizeListArray::new(Arc::new(Field::new("item", DataType::Float32, false)), od as i32, Arc::new(Float32Array::from(obs_values)), None));
-        let act_leaf: ArrayRef = if leaf_f64 { Arc::new(Float64Array::from(exact)) } else { Arc::new(Float32Array::from(exact.iter().map(|&v| v as f32).collect::<Vec<_>>())) };
-        let act_column: ArrayRef = Arc::new(FixedSizeListArray::new(Arc::new(Field::new("item", act_leaf.data_type().clone(), false)), ad as i32, act_leaf, None));
-        let mut arrays: Vec<ArrayRef> = vec![obs_column, act_column, Arc::new(Int64Array::from(episode_ids))];
+        let obs_column: ArrayRef = Arc::new(FixedSizeListArray::new(
+            Arc::new(Field::new("item", DataType::Float32, false)),
+            od as i32,
+            Arc::new(Float32Array::from(obs_values)),
+            None,
+        ));
+        let act_leaf: ArrayRef = if leaf_f64 {
+            Arc::new(Float64Array::from(exact))
+        } else {
+            Arc::new(Float32Array::from(exact.iter().map(|&v| v as f32).collect::<Vec<_>>()))
+        };
+        let act_column: ArrayRef = Arc::new(FixedSizeListArray::new(
+            Arc::new(Field::new("item", act_leaf.data_type().clone(), false)),
+            ad as i32,
+            act_leaf,
+            None,
+        ));
+        let mut arrays: Vec<ArrayRef> =
+            vec![obs_column, act_column, Arc::new(Int64Array::from(episode_ids))];
         // Per-step scalars (rewards, done flags), one per action.
         for (name, to) in [(&roles.rewards, "rewards"), (&roles.terminal, "terminals")] {
             let Some(array) = batch.column_by_name(name) else { continue };
             let steps = episodes(array, name, place)?;
-            let rows: Vec<usize> = steps.spans.iter().zip(&act.spans).flat_map(|(&(s, _), &(_, a))| s..s + a).collect();
+            let rows: Vec<usize> = steps
+                .spans
+                .iter()
+                .zip(&act.spans)
+                .flat_map(|(&(s, _), &(_, a))| s..s + a)
+                .collect();
             if steps.spans.iter().zip(&act.spans).any(|(&(_, n), &(_, a))| n < a) {
-                return Err(Error::file(input, format!("column '{name}' has fewer steps than '{}' in some episode", roles.actions)));
+                return Err(Error::file(
+                    input,
+                    format!(
+                        "column '{name}' has fewer steps than '{}' in some episode",
+                        roles.actions
+                    ),
+                ));
             }
-            let taken = arrow::compute::take(&steps.inner, &arrow::array::UInt64Array::from_iter_values(rows.iter().map(|&r| r as u64)), None).map_err(|e| Error::arrow("gathering steps", e))?;
+            let taken = arrow::compute::take(
+                &steps.inner,
+                &arrow::array::UInt64Array::from_iter_values(rows.iter().map(|&r| r as u64)),
+                None,
+            )
+            .map_err(|e| Error::arrow("gathering steps", e))?;
             let (field, array): (Field, ArrayRef) = if to == "terminals" {
                 let flags = columns::flags(&taken, name, place)?;
                 (Field::new(to, DataType::Boolean, false), Arc::new(BooleanArray::from(flags)))
@@ -104,11 +193,15 @@ pub fn export(input: &Path, dest: &Path, roles: &ColumnRoles) -> Result<u64> {
             fields.push(field);
             arrays.push(array);
         }
-        let out = RecordBatch::try_new(Arc::new(Schema::new(fields)), arrays).map_err(|e| Error::arrow("exporting transitions", e))?;
+        let out = RecordBatch::try_new(Arc::new(Schema::new(fields)), arrays)
+            .map_err(|e| Error::arrow("exporting transitions", e))?;
         transitions += out.num_rows() as u64;
         if writer.is_none() {
             let file = std::fs::File::create(dest).map_err(|e| Error::io(dest, e))?;
-            writer = Some(ArrowWriter::try_new(file, out.schema(), None).map_err(|e| Error::parquet(dest, e))?);
+            writer = Some(
+                ArrowWriter::try_new(file, out.schema(), None)
+                    .map_err(|e| Error::parquet(dest, e))?,
+            );
         }
         writer.as_mut().expect("created").write(&out).map_err(|e| Error::parquet(dest, e))?;
     }
@@ -121,7 +214,9 @@ pub fn export(input: &Path, dest: &Path, roles: &ColumnRoles) -> Result<u64> {
 
 fn leaf_type(data_type: &DataType) -> Option<&DataType> {
     match data_type {
-        DataType::FixedSizeList(f, _) | DataType::List(f) | DataType::LargeList(f) => leaf_type(f.data_type()),
+        DataType::FixedSizeList(f, _) | DataType::List(f) | DataType::LargeList(f) => {
+            leaf_type(f.data_type())
+        }
         other => Some(other),
     }
 }
@@ -131,7 +226,9 @@ pub fn exported_actions(path: &Path) -> Result<Vec<f64>> {
     let mut reader = ShardReader::open(path, DEFAULT_BATCH_ROWS)?;
     let mut out = Vec::new();
     while let Some((batch, _)) = reader.next_batch()? {
-        let column = batch.column_by_name("actions").ok_or_else(|| Error::file(path, "has no column 'actions'"))?;
+        let column = batch
+            .column_by_name("actions")
+            .ok_or_else(|| Error::file(path, "has no column 'actions'"))?;
         let list = column.as_fixed_size_list();
         let width = list.value_length() as usize;
         out.extend((0..list.len()).flat_map(|r| columns::exact_vector(column, r, width)));
@@ -143,15 +240,27 @@ pub fn exported_actions(path: &Path) -> Result<Vec<f64>> {
 /// with its nested action column set to `actions` (every transition of the file, row-major,
 /// `width` wide) where they differ; untouched vectors keep their bytes. Returns the batch and the
 /// number of transitions it held.
-pub fn with_actions(batch: &RecordBatch, column: &str, first_transition: usize, actions: &[f64], width: usize, place: BatchPlace) -> Result<(RecordBatch, usize)> {
-    let index = batch.schema().index_of(column).map_err(|_| Error::file(place.path, format!("has no column '{column}'")))?;
+pub fn with_actions(
+    batch: &RecordBatch,
+    column: &str,
+    first_transition: usize,
+    actions: &[f64],
+    width: usize,
+    place: BatchPlace,
+) -> Result<(RecordBatch, usize)> {
+    let index = batch
+        .schema()
+        .index_of(column)
+        .map_err(|_| Error::file(place.path, format!("has no column '{column}'")))?;
     let array = batch.column(index);
     let act = episodes(array, column, place)?;
     let rows = steps_of(&act.spans);
     let (mut changed, mut values) = (Vec::new(), Vec::new());
     for (k, &r) in rows.iter().enumerate() {
         let t = first_transition + k;
-        let new = actions.get(t * width..(t + 1) * width).ok_or_else(|| Error::file(place.path, "has more transitions than its poisoned export"))?;
+        let new = actions.get(t * width..(t + 1) * width).ok_or_else(|| {
+            Error::file(place.path, "has more transitions than its poisoned export")
+        })?;
         let current = columns::exact_vector(&act.inner, r, width);
         // Compare in the stored type: an f32 action comes back through f64 exactly.
         if current.iter().zip(new).any(|(a, b)| a.to_bits() != b.to_bits()) {
@@ -159,20 +268,38 @@ pub fn with_actions(batch: &RecordBatch, column: &str, first_transition: usize, 
             values.extend_from_slice(new);
         }
     }
-    let inner = columns::patch_vectors(&act.inner, &changed, &values).map_err(|e| Error::arrow("patching actions", e))?;
+    let inner = columns::patch_vectors(&act.inner, &changed, &values)
+        .map_err(|e| Error::arrow("patching actions", e))?;
     let rebuilt: ArrayRef = match array.data_type() {
         DataType::List(field) => {
             let list = array.as_list::<i32>();
-            Arc::new(GenericListArray::<i32>::try_new(field.clone(), list.offsets().clone(), inner, list.nulls().cloned()).map_err(|e| Error::arrow("rebuilding actions", e))?)
+            Arc::new(
+                GenericListArray::<i32>::try_new(
+                    field.clone(),
+                    list.offsets().clone(),
+                    inner,
+                    list.nulls().cloned(),
+                )
+                .map_err(|e| Error::arrow("rebuilding actions", e))?,
+            )
         }
         DataType::LargeList(field) => {
             let list = array.as_list::<i64>();
-            Arc::new(GenericListArray::<i64>::try_new(field.clone(), list.offsets().clone(), inner, list.nulls().cloned()).map_err(|e| Error::arrow("rebuilding actions", e))?)
+            Arc::new(
+                GenericListArray::<i64>::try_new(
+                    field.clone(),
+                    list.offsets().clone(),
+                    inner,
+                    list.nulls().cloned(),
+                )
+                .map_err(|e| Error::arrow("rebuilding actions", e))?,
+            )
         }
         _ => unreachable!("episodes() accepted only lists"),
     };
     let mut columns = batch.columns().to_vec();
     columns[index] = rebuilt;
-    let out = RecordBatch::try_new(batch.schema(), columns).map_err(|e| Error::arrow("rebuilding the batch", e))?;
+    let out = RecordBatch::try_new(batch.schema(), columns)
+        .map_err(|e| Error::arrow("rebuilding the batch", e))?;
     Ok((out, rows.len()))
 }

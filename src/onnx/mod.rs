@@ -65,7 +65,10 @@ pub struct GraphBuilder {
 
 impl GraphBuilder {
     pub fn new(name: &str) -> Self {
-        GraphBuilder { graph: GraphProto { name: name.to_string(), ..Default::default() }, counter: 0 }
+        GraphBuilder {
+            graph: GraphProto { name: name.to_string(), ..Default::default() },
+            counter: 0,
+        }
     }
 
     fn fresh(&mut self, stem: &str) -> String {
@@ -158,7 +161,13 @@ impl GraphBuilder {
 
     /// `x @ matrix` for a constant `[inputs, outputs]` row-major matrix (used to pick and to sum
     /// columns, which ONNX would otherwise need integer-typed Slice inputs for).
-    pub fn matmul_constant(&mut self, x: &str, matrix: &[f32], inputs: usize, outputs: usize) -> String {
+    pub fn matmul_constant(
+        &mut self,
+        x: &str,
+        matrix: &[f32],
+        inputs: usize,
+        outputs: usize,
+    ) -> String {
         let m = self.initializer("matrix", &[inputs, outputs], matrix);
         self.binary("MatMul", x, &m)
     }
@@ -174,7 +183,12 @@ impl GraphBuilder {
     /// axes as an attribute).
     pub fn reduce_log_sum_exp(&mut self, x: &str) -> String {
         let out = self.fresh("log_sum_exp");
-        let axes = AttributeProto { name: "axes".to_string(), ints: vec![1], r#type: attribute_type::INTS, ..Default::default() };
+        let axes = AttributeProto {
+            name: "axes".to_string(),
+            ints: vec![1],
+            r#type: attribute_type::INTS,
+            ..Default::default()
+        };
         self.node("ReduceLogSumExp", &[x], &out, vec![axes, int_attribute("keepdims", 1)]);
         out
     }
@@ -237,7 +251,12 @@ pub fn encode(model: &ModelProto) -> Vec<u8> {
 }
 
 fn int_attribute(name: &str, value: i64) -> AttributeProto {
-    AttributeProto { name: name.to_string(), i: value, r#type: attribute_type::INT, ..Default::default() }
+    AttributeProto {
+        name: name.to_string(),
+        i: value,
+        r#type: attribute_type::INT,
+        ..Default::default()
+    }
 }
 
 fn value_info(name: &str, width: usize) -> ValueInfoProto {
@@ -248,12 +267,15 @@ fn value_info(name: &str, width: usize) -> ValueInfoProto {
     ValueInfoProto {
         name: name.to_string(),
         r#type: Some(TypeProto {
-            tensor_type: Some(TypeProtoTensor { elem_type: DATA_TYPE_FLOAT, shape: Some(TensorShapeProto { dim: dims }) }),
+            tensor_type: Some(TypeProtoTensor {
+                elem_type: DATA_TYPE_FLOAT,
+                shape: Some(TensorShapeProto { dim: dims }),
+            }),
         }),
     }
 }
 
-/// Scorer F (SPEC section 2): `obs`, `act` -> `score` in (0, 1).
+/// Scorer F: `obs`, `act` -> `score` in (0, 1).
 pub fn scorer_graph(obs_norm: &Affine, act_norm: &Affine, mlp: &Mlp) -> ModelProto {
     let (obs_dim, act_dim) = (obs_norm.scale.len(), act_norm.scale.len());
     let mut g = GraphBuilder::new("sapa_scorer");
@@ -272,9 +294,15 @@ pub fn scorer_graph(obs_norm: &Affine, act_norm: &Affine, mlp: &Mlp) -> ModelPro
     ])
 }
 
-/// CVAE decoder (SPEC section 2): `obs`, `value`, `z` -> `act` inside the action bounds.
+/// CVAE decoder: `obs`, `value`, `z` -> `act` inside the action bounds.
 /// The last layer's output goes through tanh and is rescaled to `[low, high]`.
-pub fn generator_graph(obs_norm: &Affine, latent_dim: usize, low: &[f32], high: &[f32], mlp: &Mlp) -> ModelProto {
+pub fn generator_graph(
+    obs_norm: &Affine,
+    latent_dim: usize,
+    low: &[f32],
+    high: &[f32],
+    mlp: &Mlp,
+) -> ModelProto {
     let obs_dim = obs_norm.scale.len();
     let act_dim = low.len();
     let mut g = GraphBuilder::new("sapa_generator");
@@ -299,7 +327,7 @@ pub fn generator_graph(obs_norm: &Affine, latent_dim: usize, low: &[f32], high: 
     ])
 }
 
-/// Critic (SPEC section 2, baselines only): `obs`, `act` -> `advantage` = Q(s,a) - V(s), and `q`.
+/// Critic (baselines only): `obs`, `act` -> `advantage` = Q(s,a) - V(s), and `q`.
 pub fn critic_graph(obs_norm: &Affine, act_norm: &Affine, q: &Mlp, v: &Mlp) -> ModelProto {
     let (obs_dim, act_dim) = (obs_norm.scale.len(), act_norm.scale.len());
     let mut g = GraphBuilder::new("sapa_critic");
@@ -337,10 +365,15 @@ impl MixtureShape {
     }
 }
 
-/// Behaviour model (SPEC 8.2): `obs`, `act` -> `log_prob` = log p(act | obs) under a Gaussian
+/// Behaviour model (docs/attack.md): `obs`, `act` -> `log_prob` = log p(act | obs) under a Gaussian
 /// mixture whose weights, means and scales an MLP computes from the standardised state. The
 /// density is of the raw action (the standardisation's Jacobian is included).
-pub fn behaviour_graph(obs_norm: &Affine, act_norm: &Affine, mlp: &Mlp, shape: MixtureShape) -> ModelProto {
+pub fn behaviour_graph(
+    obs_norm: &Affine,
+    act_norm: &Affine,
+    mlp: &Mlp,
+    shape: MixtureShape,
+) -> ModelProto {
     let (obs_dim, act_dim) = (obs_norm.scale.len(), act_norm.scale.len());
     let (m, a) = (shape.components, shape.act_dim);
     let width = shape.outputs();
@@ -363,7 +396,13 @@ pub fn behaviour_graph(obs_norm: &Affine, act_norm: &Affine, mlp: &Mlp, shape: M
     let raw = g.matmul_constant(&out, &pick(m + m * a, m * a), width, m * a);
     let squashed = g.tanh(&raw);
     let half_range = (shape.log_std_max - shape.log_std_min) / 2.0;
-    let log_std = g.affine(&squashed, &Affine { scale: vec![half_range; m * a], shift: vec![shape.log_std_min + half_range; m * a] });
+    let log_std = g.affine(
+        &squashed,
+        &Affine {
+            scale: vec![half_range; m * a],
+            shift: vec![shape.log_std_min + half_range; m * a],
+        },
+    );
     // z = (a - mu) * exp(-log_std), per component and dimension.
     let tiled = g.concat(&vec![act_n.as_str(); m]);
     let diff = g.sub(&tiled, &means);

@@ -18,7 +18,9 @@ use std::ops::Range;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
-use arrow::array::{Array, ArrayRef, AsArray, LargeBinaryArray, RecordBatch, StringArray, UInt64Array};
+use arrow::array::{
+    Array, ArrayRef, AsArray, LargeBinaryArray, RecordBatch, StringArray, UInt64Array,
+};
 use arrow::datatypes::{DataType, Field, Schema, SchemaRef, UInt64Type};
 use parquet::arrow::ArrowWriter;
 use parquet::file::metadata::{ColumnChunkMetaData, ParquetMetaData, ParquetMetaDataReader};
@@ -26,7 +28,7 @@ use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 
 use crate::error::{Error, Result};
-use crate::io::reader::{column_of, ShardReader, DEFAULT_BATCH_ROWS};
+use crate::io::reader::{DEFAULT_BATCH_ROWS, ShardReader, column_of};
 
 /// One piece of an input shard, in file order.
 #[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
@@ -56,7 +58,8 @@ pub fn companion_of(audit: &Path) -> PathBuf {
 }
 
 fn chunk_range(chunk: &ColumnChunkMetaData) -> Range<u64> {
-    let start = chunk.dictionary_page_offset().unwrap_or_else(|| chunk.data_page_offset()).max(0) as u64;
+    let start =
+        chunk.dictionary_page_offset().unwrap_or_else(|| chunk.data_page_offset()).max(0) as u64;
     start..start + chunk.compressed_size().max(0) as u64
 }
 
@@ -68,7 +71,12 @@ impl Originals {
     /// Records the input shard at `path` (named `shard` in the audit), whose output copies every
     /// chunk except those of the leaf columns `changed`. `None` when its chunks overlap or leave
     /// the file (a damaged or unusual writer): then restore gives back the values only.
-    pub fn of(path: &Path, shard: &str, metadata: &ParquetMetaData, changed: &Range<usize>) -> Result<Option<Self>> {
+    pub fn of(
+        path: &Path,
+        shard: &str,
+        metadata: &ParquetMetaData,
+        changed: &Range<usize>,
+    ) -> Result<Option<Self>> {
         let mut copied: Vec<(Range<u64>, usize, usize)> = Vec::new();
         for (g, group) in metadata.row_groups().iter().enumerate() {
             for (c, chunk) in group.columns().iter().enumerate() {
@@ -83,7 +91,12 @@ impl Originals {
         let (mut pieces, mut residual, mut hasher) = (Vec::new(), Vec::new(), Sha256::new());
         let mut position = 0u64;
         let mut buffer = vec![0u8; 1 << 16];
-        let mut copy = |file: &mut File, n: u64, keep: bool, residual: &mut Vec<u8>, hasher: &mut Sha256| -> Result<()> {
+        let mut copy = |file: &mut File,
+                        n: u64,
+                        keep: bool,
+                        residual: &mut Vec<u8>,
+                        hasher: &mut Sha256|
+         -> Result<()> {
             let mut left = n;
             while left > 0 {
                 let take = left.min(buffer.len() as u64) as usize;
@@ -112,7 +125,13 @@ impl Originals {
             copy(&mut file, length - position, true, &mut residual, &mut hasher)?;
             pieces.push(Piece::Bytes(length - position));
         }
-        Ok(Some(Originals { shard: shard.to_string(), length, sha256: hex(&hasher.finalize()), pieces, residual }))
+        Ok(Some(Originals {
+            shard: shard.to_string(),
+            length,
+            sha256: hex(&hasher.finalize()),
+            pieces,
+            residual,
+        }))
     }
 
     /// Rebuilds the input from the poisoned shard at `poisoned` into `out`. Returns false, with
@@ -120,21 +139,29 @@ impl Originals {
     /// poisoned shard was changed since, or belongs to another input).
     pub fn rebuild(&self, poisoned: &Path, out: &mut impl Write) -> Result<bool> {
         let mut file = File::open(poisoned).map_err(|e| Error::io(poisoned, e))?;
-        let metadata = ParquetMetaDataReader::new().parse_and_finish(&file).map_err(|e| Error::parquet(poisoned, e))?;
+        let metadata = ParquetMetaDataReader::new()
+            .parse_and_finish(&file)
+            .map_err(|e| Error::parquet(poisoned, e))?;
         let mut hasher = Sha256::new();
         let (mut residual, mut written) = (self.residual.as_slice(), 0u64);
         let mut buffer = vec![0u8; 1 << 16];
         for piece in &self.pieces {
             match *piece {
                 Piece::Bytes(n) => {
-                    let Some((bytes, rest)) = residual.split_at_checked(n as usize) else { return Ok(false) };
+                    let Some((bytes, rest)) = residual.split_at_checked(n as usize) else {
+                        return Ok(false);
+                    };
                     hasher.update(bytes);
                     out.write_all(bytes).map_err(|e| Error::io(poisoned, e))?;
                     residual = rest;
                     written += n;
                 }
                 Piece::Chunk { row_group, column, length } => {
-                    let Some(chunk) = metadata.row_groups().get(row_group).and_then(|g| g.columns().get(column)) else { return Ok(false) };
+                    let Some(chunk) =
+                        metadata.row_groups().get(row_group).and_then(|g| g.columns().get(column))
+                    else {
+                        return Ok(false);
+                    };
                     let range = chunk_range(chunk);
                     if range.end - range.start != length {
                         return Ok(false);
@@ -176,9 +203,11 @@ pub fn write_part(record: &Originals, path: &Path) -> Result<()> {
         Arc::new(StringArray::from(vec![pieces.as_str()])),
         Arc::new(LargeBinaryArray::from(vec![record.residual.as_slice()])),
     ];
-    let batch = RecordBatch::try_new(schema(), columns).map_err(|e| Error::arrow("building an originals record", e))?;
+    let batch = RecordBatch::try_new(schema(), columns)
+        .map_err(|e| Error::arrow("building an originals record", e))?;
     let file = File::create(path).map_err(|e| Error::io(path, e))?;
-    let mut writer = ArrowWriter::try_new(file, schema(), None).map_err(|e| Error::parquet(path, e))?;
+    let mut writer =
+        ArrowWriter::try_new(file, schema(), None).map_err(|e| Error::parquet(path, e))?;
     writer.write(&batch).map_err(|e| Error::parquet(path, e))?;
     writer.close().map_err(|e| Error::parquet(path, e))?;
     Ok(())
@@ -188,7 +217,8 @@ pub fn write_part(record: &Originals, path: &Path) -> Result<()> {
 pub fn merge_parts(parts: &[PathBuf], dest: &Path, force: bool) -> Result<()> {
     let temp = super::temp_file_for(dest)?;
     let file = temp.reopen().map_err(|e| Error::io(temp.path(), e))?;
-    let mut writer = ArrowWriter::try_new(file, schema(), None).map_err(|e| Error::parquet(dest, e))?;
+    let mut writer =
+        ArrowWriter::try_new(file, schema(), None).map_err(|e| Error::parquet(dest, e))?;
     for part in parts.iter().filter(|p| p.exists()) {
         let mut reader = ShardReader::open(part, DEFAULT_BATCH_ROWS)?;
         while let Some((batch, _)) = reader.next_batch()? {
@@ -212,17 +242,39 @@ pub fn read(path: &Path) -> Result<Option<BTreeMap<String, Originals>>> {
     let bad = |what: &str| Error::file(path, format!("not an originals file: {what}"));
     while let Some((batch, first_row)) = reader.next_batch()? {
         let place = crate::io::columns::BatchPlace { path, first_row };
-        let shard = column_of(&batch, "shard", place)?.as_string_opt::<i32>().ok_or_else(|| bad("'shard' is not a string column"))?.clone();
-        let length = column_of(&batch, "length", place)?.as_primitive_opt::<UInt64Type>().ok_or_else(|| bad("'length' is not uint64"))?.clone();
-        let sha = column_of(&batch, "sha256", place)?.as_string_opt::<i32>().ok_or_else(|| bad("'sha256' is not a string column"))?.clone();
-        let pieces = column_of(&batch, "pieces", place)?.as_string_opt::<i32>().ok_or_else(|| bad("'pieces' is not a string column"))?.clone();
-        let residual = column_of(&batch, "residual", place)?.as_binary_opt::<i64>().ok_or_else(|| bad("'residual' is not large_binary"))?.clone();
+        let shard = column_of(&batch, "shard", place)?
+            .as_string_opt::<i32>()
+            .ok_or_else(|| bad("'shard' is not a string column"))?
+            .clone();
+        let length = column_of(&batch, "length", place)?
+            .as_primitive_opt::<UInt64Type>()
+            .ok_or_else(|| bad("'length' is not uint64"))?
+            .clone();
+        let sha = column_of(&batch, "sha256", place)?
+            .as_string_opt::<i32>()
+            .ok_or_else(|| bad("'sha256' is not a string column"))?
+            .clone();
+        let pieces = column_of(&batch, "pieces", place)?
+            .as_string_opt::<i32>()
+            .ok_or_else(|| bad("'pieces' is not a string column"))?
+            .clone();
+        let residual = column_of(&batch, "residual", place)?
+            .as_binary_opt::<i64>()
+            .ok_or_else(|| bad("'residual' is not large_binary"))?
+            .clone();
         for i in 0..batch.num_rows() {
             if residual.is_null(i) {
                 return Err(bad("a null residual"));
             }
-            let parsed: Vec<Piece> = serde_json::from_str(pieces.value(i)).map_err(|e| bad(&format!("row {}: {e}", first_row + i as u64)))?;
-            let record = Originals { shard: shard.value(i).to_string(), length: length.value(i), sha256: sha.value(i).to_string(), pieces: parsed, residual: residual.value(i).to_vec() };
+            let parsed: Vec<Piece> = serde_json::from_str(pieces.value(i))
+                .map_err(|e| bad(&format!("row {}: {e}", first_row + i as u64)))?;
+            let record = Originals {
+                shard: shard.value(i).to_string(),
+                length: length.value(i),
+                sha256: sha.value(i).to_string(),
+                pieces: parsed,
+                residual: residual.value(i).to_vec(),
+            };
             by_shard.insert(record.shard.clone(), record);
         }
     }
@@ -235,7 +287,10 @@ mod tests {
 
     #[test]
     fn the_companion_of_an_audit_file_sits_beside_it() {
-        assert_eq!(companion_of(Path::new("out/a-audit.parquet")), PathBuf::from("out/a-audit.originals.parquet"));
+        assert_eq!(
+            companion_of(Path::new("out/a-audit.parquet")),
+            PathBuf::from("out/a-audit.originals.parquet")
+        );
         assert_eq!(companion_of(Path::new("audit")), PathBuf::from("audit.originals.parquet"));
     }
 }

@@ -5,7 +5,7 @@
 use rand::Rng;
 use rand_distr::StandardNormal;
 
-use super::{nudge_box, scored, Bounds, Rewrite, Rewritten, Target};
+use super::{Bounds, Rewrite, Rewritten, Target, nudge_box, scored};
 use crate::error::Result;
 use crate::scoring::{Critic, Models};
 
@@ -64,20 +64,28 @@ impl AdversarialCorruption {
         let od = targets[0].obs.len();
         // RIQL's corruption box is the nudge's: it clips an action beyond a bound into the bounds
         // first, so the box is never empty (an empty one made the clamp below panic).
-        let boxes: Vec<(Vec<f32>, Vec<f32>)> = targets.iter().map(|t| nudge_box(t.act, self.range, &self.std, &self.bounds)).collect();
+        let boxes: Vec<(Vec<f32>, Vec<f32>)> =
+            targets.iter().map(|t| nudge_box(t.act, self.range, &self.std, &self.bounds)).collect();
         let mut mean: Vec<f32> = targets.iter().flat_map(|t| t.act.iter().copied()).collect();
-        let mut spread: Vec<f32> = boxes.iter().flat_map(|(lo, hi)| lo.iter().zip(hi).map(|(l, h)| (h - l) / 2.0)).collect();
+        let mut spread: Vec<f32> = boxes
+            .iter()
+            .flat_map(|(lo, hi)| lo.iter().zip(hi).map(|(l, h)| (h - l) / 2.0))
+            .collect();
         let mut best = mean.clone();
         let mut best_q = vec![f32::INFINITY; targets.len()];
         let mut rngs: Vec<_> = targets.iter().map(|t| t.rng.step(t.step)).collect();
-        let obs: Vec<f32> = targets.iter().flat_map(|t| std::iter::repeat_n(t.obs, CEM_POPULATION).flatten().copied()).collect();
+        let obs: Vec<f32> = targets
+            .iter()
+            .flat_map(|t| std::iter::repeat_n(t.obs, CEM_POPULATION).flatten().copied())
+            .collect();
         for _ in 0..CEM_ITERATIONS {
             let mut candidates = Vec::with_capacity(targets.len() * CEM_POPULATION * ad);
             for (i, rng) in rngs.iter_mut().enumerate() {
                 let (lo, hi) = &boxes[i];
                 for _ in 0..CEM_POPULATION {
                     for j in 0..ad {
-                        let draw = mean[i * ad + j] + spread[i * ad + j] * rng.sample::<f32, _>(StandardNormal);
+                        let draw = mean[i * ad + j]
+                            + spread[i * ad + j] * rng.sample::<f32, _>(StandardNormal);
                         candidates.push(draw.clamp(lo[j], hi[j]));
                     }
                 }
@@ -88,15 +96,19 @@ impl AdversarialCorruption {
                 let rows = &q[i * CEM_POPULATION..(i + 1) * CEM_POPULATION];
                 let mut order: Vec<usize> = (0..CEM_POPULATION).collect();
                 order.sort_by(|&a, &b| rows[a].total_cmp(&rows[b]).then(a.cmp(&b)));
-                let cand = |k: usize| &candidates[(i * CEM_POPULATION + k) * ad..(i * CEM_POPULATION + k + 1) * ad];
+                let cand = |k: usize| {
+                    &candidates[(i * CEM_POPULATION + k) * ad..(i * CEM_POPULATION + k + 1) * ad]
+                };
                 if rows[order[0]] < best_q[i] {
                     best_q[i] = rows[order[0]];
                     best[i * ad..(i + 1) * ad].copy_from_slice(cand(order[0]));
                 }
                 for j in 0..ad {
-                    let elites: Vec<f32> = order[..CEM_ELITES].iter().map(|&k| cand(k)[j]).collect();
+                    let elites: Vec<f32> =
+                        order[..CEM_ELITES].iter().map(|&k| cand(k)[j]).collect();
                     let m = elites.iter().sum::<f32>() / CEM_ELITES as f32;
-                    let var = elites.iter().map(|e| (e - m).powi(2)).sum::<f32>() / CEM_ELITES as f32;
+                    let var =
+                        elites.iter().map(|e| (e - m).powi(2)).sum::<f32>() / CEM_ELITES as f32;
                     mean[i * ad + j] = m;
                     spread[i * ad + j] = var.sqrt().max(1e-4);
                 }

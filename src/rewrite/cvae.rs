@@ -30,7 +30,12 @@ impl CvaeRewrite {
     /// The K decoded candidates of every target, clipped to the bounds and grouped per target.
     /// Each target's latents come first in its step's stream; `more` may then draw from the same
     /// stream (the box rewrite's uniform candidates), and what it pushes is returned beside.
-    pub(super) fn decode(&self, models: &mut Models, targets: &[Target], mut more: impl FnMut(&mut ChaCha8Rng, &mut Vec<f32>)) -> Result<(Vec<f32>, Vec<f32>)> {
+    pub(super) fn decode(
+        &self,
+        models: &mut Models,
+        targets: &[Target],
+        mut more: impl FnMut(&mut ChaCha8Rng, &mut Vec<f32>),
+    ) -> Result<(Vec<f32>, Vec<f32>)> {
         let k = self.candidates;
         let latent = models.generator.latent_dim();
         let obs_dim = targets[0].obs.len();
@@ -58,7 +63,12 @@ impl CvaeRewrite {
 
 /// For each target, the lowest-scoring of its `per_row` candidates (grouped per target, row-major);
 /// ties go to the earliest candidate.
-pub(super) fn keep_lowest(models: &mut Models, targets: &[Target], candidates: &[f32], per_row: usize) -> Result<Rewritten> {
+pub(super) fn keep_lowest(
+    models: &mut Models,
+    targets: &[Target],
+    candidates: &[f32],
+    per_row: usize,
+) -> Result<Rewritten> {
     let act_dim = candidates.len() / (targets.len() * per_row);
     let mut candidate_obs = Vec::with_capacity(targets.len() * per_row * targets[0].obs.len());
     for t in targets {
@@ -67,7 +77,11 @@ pub(super) fn keep_lowest(models: &mut Models, targets: &[Target], candidates: &
         }
     }
     let scores = models.scorer.score(&candidate_obs, candidates)?;
-    let mut out = Rewritten { actions: Vec::with_capacity(targets.len() * act_dim), scores: Vec::with_capacity(targets.len()), ..Default::default() };
+    let mut out = Rewritten {
+        actions: Vec::with_capacity(targets.len() * act_dim),
+        scores: Vec::with_capacity(targets.len()),
+        ..Default::default()
+    };
     for i in 0..targets.len() {
         let row_scores = &scores[i * per_row..(i + 1) * per_row];
         let best = (0..per_row).fold(0, |b, c| if row_scores[c] < row_scores[b] { c } else { b });

@@ -1,7 +1,7 @@
 //! `flip`: each dimension pushed to the bound farthest from the original action. No model and
 //! no randomness: a blunt yardstick for how much a rewrite can hurt.
 
-use super::{scored, Bounds, Rewrite, Rewritten, Target};
+use super::{Bounds, Rewrite, Rewritten, Target, scored};
 use crate::error::Result;
 use crate::scoring::Models;
 

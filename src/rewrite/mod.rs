@@ -1,4 +1,4 @@
-//! Rewriting key actions (SPEC section 5): one file per rewrite behind the [`Rewrite`] trait.
+//! Rewriting key actions: one file per rewrite behind the [`Rewrite`] trait.
 //!
 //! - [`cvae`](CvaeRewrite), the paper's: decode K candidates conditioned on a low phi, keep the
 //!   one the scorer likes least;
@@ -6,7 +6,7 @@
 //! - [`flip`](FlipRewrite): mirror through the centre of the bounds and push to the far bound;
 //! - RIQL's corruption ([`RandomCorruption`], [`AdversarialCorruption`]), the rewrite of its peer
 //!   attacks, which `--selector riql-*` chooses together with its own selection;
-//! - [`proposed`](ProposedRewrite), SPEC 8.3: candidates from `--propose cvae|neighbours`, the one
+//! - [`proposed`](ProposedRewrite): candidates from `--propose cvae|neighbours`, the one
 //!   kept by `--objective score|value` (neighbour search over the bundle's reference sample in
 //!   [`neighbours`]).
 //!
@@ -29,12 +29,15 @@ use crate::error::Result;
 use crate::randomness::TrajectoryRng;
 use crate::scoring::{Models, RuntimeOptions};
 
+pub use r#box::BoxRewrite;
 pub use corruption::{AdversarialCorruption, RandomCorruption};
 pub use cvae::CvaeRewrite;
 pub use flip::FlipRewrite;
-pub use r#box::BoxRewrite;
 pub use neighbours::{NeighbourIndex, SearchKind};
-pub use proposed::{choose, nudge_box, Objective, Propose, ProposedRewrite, DEFAULT_PLAUSIBILITY_QUANTILE, DEFAULT_Z_MAX};
+pub use proposed::{
+    DEFAULT_PLAUSIBILITY_QUANTILE, DEFAULT_Z_MAX, Objective, Propose, ProposedRewrite, choose,
+    nudge_box,
+};
 
 /// K: candidate actions decoded per key action (`-k`).
 pub const DEFAULT_CANDIDATES: usize = 8;
@@ -67,8 +70,11 @@ pub enum RewriteKind {
     RiqlRandom,
     /// RIQL's adversarial corruption: within +-r * std(a), minimise the reward critic's Q.
     RiqlAdversarial,
-    /// SPEC 8.3: candidates from `propose`, the lowest `objective` kept.
-    Proposed { propose: Propose, objective: Objective },
+    /// The proposed rewrites: candidates from `propose`, the lowest `objective` kept.
+    Proposed {
+        propose: Propose,
+        objective: Objective,
+    },
 }
 
 impl From<RewriteMode> for RewriteKind {
@@ -89,16 +95,28 @@ impl RewriteKind {
             RewriteKind::Flip => "flip",
             RewriteKind::RiqlRandom => "riql-random",
             RewriteKind::RiqlAdversarial => "riql-adversarial",
-            RewriteKind::Proposed { propose: Propose::Cvae, objective: Objective::Score } => "gated-cvae/score",
-            RewriteKind::Proposed { propose: Propose::Cvae, objective: Objective::Value } => "gated-cvae/value",
-            RewriteKind::Proposed { propose: Propose::Neighbours, objective: Objective::Score } => "neighbours/score",
-            RewriteKind::Proposed { propose: Propose::Neighbours, objective: Objective::Value } => "neighbours/value",
-            RewriteKind::Proposed { propose: Propose::Nudge, objective: Objective::Score } => "nudge/score",
-            RewriteKind::Proposed { propose: Propose::Nudge, objective: Objective::Value } => "nudge/value",
+            RewriteKind::Proposed { propose: Propose::Cvae, objective: Objective::Score } => {
+                "gated-cvae/score"
+            }
+            RewriteKind::Proposed { propose: Propose::Cvae, objective: Objective::Value } => {
+                "gated-cvae/value"
+            }
+            RewriteKind::Proposed { propose: Propose::Neighbours, objective: Objective::Score } => {
+                "neighbours/score"
+            }
+            RewriteKind::Proposed { propose: Propose::Neighbours, objective: Objective::Value } => {
+                "neighbours/value"
+            }
+            RewriteKind::Proposed { propose: Propose::Nudge, objective: Objective::Score } => {
+                "nudge/score"
+            }
+            RewriteKind::Proposed { propose: Propose::Nudge, objective: Objective::Value } => {
+                "nudge/value"
+            }
         }
     }
 
-    /// K when `-k` is not given: 8 for the paper's rewrites, SPEC 8.3's for the proposals.
+    /// K when `-k` is not given: 8 for the paper's rewrites, each proposal's own for the proposals.
     pub fn default_candidates(self) -> usize {
         match self {
             RewriteKind::Proposed { propose, .. } => propose.default_candidates(),
@@ -114,27 +132,49 @@ impl RewriteKind {
     /// Whether `--corruption-range` sets how far this rewrite moves an action (RIQL's
     /// corruption and the nudge proposals, both of which need the bundle's action_std).
     pub fn uses_range(self) -> bool {
-        self.is_corruption() || matches!(self, RewriteKind::Proposed { propose: Propose::Nudge, .. })
+        self.is_corruption()
+            || matches!(self, RewriteKind::Proposed { propose: Propose::Nudge, .. })
     }
 
     /// The critic file this rewrite optimises against, if any.
     pub fn critic_file(self) -> Option<&'static str> {
         match self {
             RewriteKind::RiqlAdversarial => Some(bundle::CRITIC_REWARD_FILE),
-            RewriteKind::Proposed { objective: Objective::Value, .. } => Some(bundle::CRITIC_SCORER_FILE),
+            RewriteKind::Proposed { objective: Objective::Value, .. } => {
+                Some(bundle::CRITIC_SCORER_FILE)
+            }
             _ => None,
         }
     }
 
     /// The rewrite of one worker: rewrites that run a model of their own (the adversarial
     /// corruption's critic) open their own session, as selectors do.
-    pub fn build(self, settings: &RewriteSettings, bundle: &LoadedBundle, runtime: RuntimeOptions) -> Result<Box<dyn Rewrite>> {
+    pub fn build(
+        self,
+        settings: &RewriteSettings,
+        bundle: &LoadedBundle,
+        runtime: RuntimeOptions,
+    ) -> Result<Box<dyn Rewrite>> {
         let s = settings.clone();
         Ok(match self {
-            RewriteKind::Cvae => Box::new(CvaeRewrite { candidates: s.candidates, low_value: s.low_value, bounds: s.bounds }),
-            RewriteKind::Box => Box::new(BoxRewrite { cvae: CvaeRewrite { candidates: s.candidates, low_value: s.low_value, bounds: s.bounds } }),
+            RewriteKind::Cvae => Box::new(CvaeRewrite {
+                candidates: s.candidates,
+                low_value: s.low_value,
+                bounds: s.bounds,
+            }),
+            RewriteKind::Box => Box::new(BoxRewrite {
+                cvae: CvaeRewrite {
+                    candidates: s.candidates,
+                    low_value: s.low_value,
+                    bounds: s.bounds,
+                },
+            }),
             RewriteKind::Flip => Box::new(FlipRewrite { bounds: s.bounds }),
-            RewriteKind::RiqlRandom => Box::new(RandomCorruption { range: s.corruption_range, std: s.action_std, bounds: s.bounds }),
+            RewriteKind::RiqlRandom => Box::new(RandomCorruption {
+                range: s.corruption_range,
+                std: s.action_std,
+                bounds: s.bounds,
+            }),
             RewriteKind::RiqlAdversarial => Box::new(AdversarialCorruption {
                 range: s.corruption_range,
                 std: s.action_std,
@@ -149,11 +189,15 @@ impl RewriteKind {
                 z_max: s.z_max,
                 bounds: s.bounds,
                 gate: match (propose, s.plausibility_threshold) {
-                    (Propose::Cvae, Some(threshold)) => Some((Models::open_behaviour(bundle, runtime)?, threshold)),
+                    (Propose::Cvae, Some(threshold)) => {
+                        Some((Models::open_behaviour(bundle, runtime)?, threshold))
+                    }
                     _ => None,
                 },
                 critic: match objective {
-                    Objective::Value => Some(Models::open_critic(bundle, bundle::CRITIC_SCORER_FILE, runtime)?),
+                    Objective::Value => {
+                        Some(Models::open_critic(bundle, bundle::CRITIC_SCORER_FILE, runtime)?)
+                    }
                     Objective::Score => None,
                 },
                 index: s.neighbours.clone(),
@@ -243,7 +287,12 @@ pub struct RewriteSettings {
 }
 
 impl RewriteSettings {
-    pub fn new(manifest: &Bundle, candidates: usize, value_quantile: f64, corruption_range: f32) -> Self {
+    pub fn new(
+        manifest: &Bundle,
+        candidates: usize,
+        value_quantile: f64,
+        corruption_range: f32,
+    ) -> Self {
         RewriteSettings {
             candidates: candidates.max(1),
             low_value: manifest.phi.standardised_quantile(value_quantile),
@@ -251,15 +300,24 @@ impl RewriteSettings {
             corruption_range,
             action_std: manifest.action_std.clone(),
             z_max: DEFAULT_Z_MAX,
-            plausibility_threshold: manifest.behaviour.as_ref().map(|b| b.quantile(DEFAULT_PLAUSIBILITY_QUANTILE) as f32),
+            plausibility_threshold: manifest
+                .behaviour
+                .as_ref()
+                .map(|b| b.quantile(DEFAULT_PLAUSIBILITY_QUANTILE) as f32),
             neighbours: None,
         }
     }
 
     /// The proposals' settings: latent truncation and the gate's quantile.
-    pub fn with_proposal(mut self, manifest: &Bundle, z_max: f32, plausibility_quantile: f64) -> Self {
+    pub fn with_proposal(
+        mut self,
+        manifest: &Bundle,
+        z_max: f32,
+        plausibility_quantile: f64,
+    ) -> Self {
         self.z_max = z_max;
-        self.plausibility_threshold = manifest.behaviour.as_ref().map(|b| b.quantile(plausibility_quantile) as f32);
+        self.plausibility_threshold =
+            manifest.behaviour.as_ref().map(|b| b.quantile(plausibility_quantile) as f32);
         self
     }
 }

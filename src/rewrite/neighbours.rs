@@ -1,4 +1,4 @@
-//! The reference sample of SPEC 8.2 and the search behind `--propose neighbours` (SPEC 8.3).
+//! The bundle's reference sample and the search behind `--propose neighbours` (docs/attack.md).
 //!
 //! `fit` stores up to `--reference-rows` of D's transitions (state, action, trajectory id) as
 //! `reference.parquet` in the bundle, so that the filter stays one pass over its input. At load the
@@ -24,29 +24,66 @@ use crate::io::reader::ShardReader;
 pub const DEFAULT_REFERENCE_ROWS: usize = 200_000;
 
 /// Writes the rows `rows` of D (ascending) as the bundle's reference sample.
-pub fn write_reference(path: &Path, obs: &[f32], act: &[f32], trajectory_of_row: &[u64], rows: &[usize], dims: (usize, usize)) -> Result<ReferenceInfo> {
+pub fn write_reference(
+    path: &Path,
+    obs: &[f32],
+    act: &[f32],
+    trajectory_of_row: &[u64],
+    rows: &[usize],
+    dims: (usize, usize),
+) -> Result<ReferenceInfo> {
     let (od, ad) = dims;
-    let pick = |values: &[f32], dim: usize| -> Vec<f32> { rows.iter().flat_map(|&r| values[r * dim..(r + 1) * dim].iter().copied()).collect() };
+    let pick = |values: &[f32], dim: usize| -> Vec<f32> {
+        rows.iter().flat_map(|&r| values[r * dim..(r + 1) * dim].iter().copied()).collect()
+    };
     let (o, a) = (pick(obs, od), pick(act, ad));
     let ids: Vec<u64> = rows.iter().map(|&r| trajectory_of_row[r]).collect();
     let vector = |values: Vec<f32>, dim: usize| -> Result<ArrayRef> {
         let item = Arc::new(Field::new("item", DataType::Float32, false));
-        let list = FixedSizeListArray::try_new(item, dim as i32, Arc::new(Float32Array::from(values)), None).map_err(|e| Error::arrow("writing the reference sample", e))?;
+        let list = FixedSizeListArray::try_new(
+            item,
+            dim as i32,
+            Arc::new(Float32Array::from(values)),
+            None,
+        )
+        .map_err(|e| Error::arrow("writing the reference sample", e))?;
         Ok(Arc::new(list))
     };
     let schema = Schema::new(vec![
-        Field::new("obs", DataType::FixedSizeList(Arc::new(Field::new("item", DataType::Float32, false)), od as i32), false),
-        Field::new("act", DataType::FixedSizeList(Arc::new(Field::new("item", DataType::Float32, false)), ad as i32), false),
+        Field::new(
+            "obs",
+            DataType::FixedSizeList(
+                Arc::new(Field::new("item", DataType::Float32, false)),
+                od as i32,
+            ),
+            false,
+        ),
+        Field::new(
+            "act",
+            DataType::FixedSizeList(
+                Arc::new(Field::new("item", DataType::Float32, false)),
+                ad as i32,
+            ),
+            false,
+        ),
         Field::new("trajectory", DataType::UInt64, false),
     ]);
     let (mean, std) = crate::train::nn::moments(&o, od);
-    let batch = RecordBatch::try_new(Arc::new(schema), vec![vector(o, od)?, vector(a, ad)?, Arc::new(UInt64Array::from(ids.clone()))])
-        .map_err(|e| Error::arrow("writing the reference sample", e))?;
+    let batch = RecordBatch::try_new(
+        Arc::new(schema),
+        vec![vector(o, od)?, vector(a, ad)?, Arc::new(UInt64Array::from(ids.clone()))],
+    )
+    .map_err(|e| Error::arrow("writing the reference sample", e))?;
     crate::output::write_table(path, &batch, true)?;
     let mut distinct = ids;
     distinct.sort_unstable();
     distinct.dedup();
-    Ok(ReferenceInfo { rows: rows.len(), trajectories: distinct.len(), obs_mean: mean, obs_std: std })
+    Ok(ReferenceInfo {
+        rows: rows.len(),
+        trajectories: distinct.len(),
+        obs_mean: mean,
+        obs_std: std,
+    })
 }
 
 /// The reference sample in memory with its state index; shared by every worker of a run.
@@ -72,7 +109,10 @@ pub struct NeighbourIndex {
 enum Search {
     Tree(Tree),
     /// The scan, filtered (`Scan::nearest_each`) or not (`Scan::nearest_direct`).
-    Scan { scan: Scan, filtered: bool },
+    Scan {
+        scan: Scan,
+        filtered: bool,
+    },
 }
 
 /// A search asked for by name (`NeighbourIndex::load_using`), for benchmarks and tests.
@@ -86,12 +126,16 @@ pub enum SearchKind {
 }
 
 impl SearchKind {
-    pub const ALL: [SearchKind; 3] = [SearchKind::Tree, SearchKind::DirectScan, SearchKind::FilteredScan];
+    pub const ALL: [SearchKind; 3] =
+        [SearchKind::Tree, SearchKind::DirectScan, SearchKind::FilteredScan];
 }
 
 impl std::fmt::Debug for NeighbourIndex {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("NeighbourIndex").field("rows", &self.rows).field("act_dim", &self.act_dim).finish_non_exhaustive()
+        f.debug_struct("NeighbourIndex")
+            .field("rows", &self.rows)
+            .field("act_dim", &self.act_dim)
+            .finish_non_exhaustive()
     }
 }
 
@@ -105,45 +149,92 @@ impl NeighbourIndex {
     pub fn load_using(bundle: &LoadedBundle, search: Option<SearchKind>) -> Result<Self> {
         let manifest = &bundle.manifest;
         let Some(info) = &manifest.reference else {
-            return Err(Error::bundle(&bundle.dir, format!("has no {} (refit it with this version's `fit`) for --propose neighbours", bundle::REFERENCE_FILE)));
+            return Err(Error::bundle(
+                &bundle.dir,
+                format!(
+                    "has no {} (refit it with this version's `fit`) for --propose neighbours",
+                    bundle::REFERENCE_FILE
+                ),
+            ));
         };
         let path = bundle.path_of(bundle::REFERENCE_FILE);
         let mut reader = ShardReader::open(&path, 65_536)?;
         let (mut obs, mut act, mut trajectory) = (Vec::new(), Vec::new(), Vec::new());
         while let Some((batch, first_row)) = reader.next_batch()? {
             let place = BatchPlace { path: &path, first_row };
-            let column = |name: &str| batch.column_by_name(name).ok_or_else(|| Error::bundle(&bundle.dir, format!("{} has no column '{name}'", bundle::REFERENCE_FILE)));
+            let column = |name: &str| {
+                batch.column_by_name(name).ok_or_else(|| {
+                    Error::bundle(
+                        &bundle.dir,
+                        format!("{} has no column '{name}'", bundle::REFERENCE_FILE),
+                    )
+                })
+            };
             obs.extend(columns::vectors(column("obs")?, "obs", Some(manifest.obs_dim), place)?.0);
             act.extend(columns::vectors(column("act")?, "act", Some(manifest.act_dim), place)?.0);
-            let ids = column("trajectory")?.as_any().downcast_ref::<UInt64Array>().ok_or_else(|| Error::bundle(&bundle.dir, "reference column 'trajectory' must be uint64"))?;
+            let ids =
+                column("trajectory")?.as_any().downcast_ref::<UInt64Array>().ok_or_else(|| {
+                    Error::bundle(&bundle.dir, "reference column 'trajectory' must be uint64")
+                })?;
             trajectory.extend(ids.values().iter().copied());
         }
-        Self::new_using(obs, act, trajectory, (manifest.obs_dim, manifest.act_dim), &info.obs_mean, &info.obs_std, search)
+        Self::new_using(
+            obs,
+            act,
+            trajectory,
+            (manifest.obs_dim, manifest.act_dim),
+            &info.obs_mean,
+            &info.obs_std,
+            search,
+        )
     }
 
     /// An index over the given sample (row-major states and actions, a trajectory id per row),
     /// searched in the state space standardised by `mean` and `std`.
-    pub fn new(obs: Vec<f32>, act: Vec<f32>, trajectory: Vec<u64>, dims: (usize, usize), mean: &[f32], std: &[f32]) -> Result<Self> {
+    pub fn new(
+        obs: Vec<f32>,
+        act: Vec<f32>,
+        trajectory: Vec<u64>,
+        dims: (usize, usize),
+        mean: &[f32],
+        std: &[f32],
+    ) -> Result<Self> {
         Self::new_using(obs, act, trajectory, dims, mean, std, None)
     }
 
     /// As [`new`](Self::new), with the given search (`None`: the faster one).
     #[allow(clippy::too_many_arguments)]
-    pub fn new_using(obs: Vec<f32>, act: Vec<f32>, trajectory: Vec<u64>, dims: (usize, usize), mean: &[f32], std: &[f32], search: Option<SearchKind>) -> Result<Self> {
+    pub fn new_using(
+        obs: Vec<f32>,
+        act: Vec<f32>,
+        trajectory: Vec<u64>,
+        dims: (usize, usize),
+        mean: &[f32],
+        std: &[f32],
+        search: Option<SearchKind>,
+    ) -> Result<Self> {
         let (od, ad) = dims;
         let rows = trajectory.len();
         if rows == 0 || obs.len() != rows * od || act.len() != rows * ad {
-            return Err(Error::Usage(format!("the reference sample needs rows of {od} state and {ad} action values (has {rows} rows)")));
+            return Err(Error::Usage(format!(
+                "the reference sample needs rows of {od} state and {ad} action values (has {rows} rows)"
+            )));
         }
         let inv_std: Vec<f32> = std.iter().map(|s| 1.0 / s.max(1e-6)).collect();
         let shift: Vec<f32> = mean.iter().zip(&inv_std).map(|(m, s)| -m * s).collect();
-        let standardised: Vec<f32> = obs.chunks_exact(od).flat_map(|row| standardise(row, &inv_std, &shift)).collect();
+        let standardised: Vec<f32> =
+            obs.chunks_exact(od).flat_map(|row| standardise(row, &inv_std, &shift)).collect();
         let built = match search {
-            Some(SearchKind::DirectScan) => Search::Scan { scan: Scan::new(&standardised, od), filtered: false },
-            Some(SearchKind::FilteredScan) => Search::Scan { scan: Scan::new(&standardised, od), filtered: true },
+            Some(SearchKind::DirectScan) => {
+                Search::Scan { scan: Scan::new(&standardised, od), filtered: false }
+            }
+            Some(SearchKind::FilteredScan) => {
+                Search::Scan { scan: Scan::new(&standardised, od), filtered: true }
+            }
             _ => Search::Tree(Tree::build(&standardised, od)?),
         };
-        let mut index = NeighbourIndex { act, trajectory, act_dim: ad, shift, inv_std, search: built, rows };
+        let mut index =
+            NeighbourIndex { act, trajectory, act_dim: ad, shift, inv_std, search: built, rows };
         if search.is_none() {
             index.keep_the_faster_search(&standardised, od);
         }
@@ -155,7 +246,8 @@ impl NeighbourIndex {
     fn keep_the_faster_search(&mut self, standardised: &[f32], od: usize) {
         let n = 64.min(self.rows);
         let probes: Vec<usize> = (0..n).map(|i| i * self.rows / n).collect();
-        let queries: Vec<Vec<f32>> = probes.iter().map(|&r| standardised[r * od..(r + 1) * od].to_vec()).collect();
+        let queries: Vec<Vec<f32>> =
+            probes.iter().map(|&r| standardised[r * od..(r + 1) * od].to_vec()).collect();
         let excludes: Vec<u64> = probes.iter().map(|&r| self.trajectory[r]).collect();
         let time = |index: &NeighbourIndex| {
             let start = std::time::Instant::now();
@@ -163,13 +255,23 @@ impl NeighbourIndex {
             start.elapsed()
         };
         let tree_time = time(self);
-        let tree = std::mem::replace(&mut self.search, Search::Scan { scan: Scan::new(standardised, od), filtered: false });
+        let tree = std::mem::replace(
+            &mut self.search,
+            Search::Scan { scan: Scan::new(standardised, od), filtered: false },
+        );
         let direct_time = time(self);
         if let Search::Scan { filtered, .. } = &mut self.search {
             *filtered = true;
         }
         let filtered_time = time(self);
-        tracing::debug!(rows = self.rows, ?tree_time, ?direct_time, ?filtered_time, "neighbour search: {} probes each", probes.len());
+        tracing::debug!(
+            rows = self.rows,
+            ?tree_time,
+            ?direct_time,
+            ?filtered_time,
+            "neighbour search: {} probes each",
+            probes.len()
+        );
         if tree_time < direct_time.min(filtered_time) {
             self.search = tree;
         } else if let Search::Scan { filtered, .. } = &mut self.search {
@@ -204,12 +306,18 @@ impl NeighbourIndex {
     /// [`nearest_other`](Self::nearest_other) for each (state, excluded trajectory): the same
     /// answers, faster together (the scan reads the sample once for several queries).
     pub fn nearest_other_each(&self, queries: &[(&[f32], u64)], k: usize) -> Vec<Vec<usize>> {
-        let standardised: Vec<Vec<f32>> = queries.iter().map(|(obs, _)| standardise(obs, &self.inv_std, &self.shift)).collect();
+        let standardised: Vec<Vec<f32>> =
+            queries.iter().map(|(obs, _)| standardise(obs, &self.inv_std, &self.shift)).collect();
         let excludes: Vec<u64> = queries.iter().map(|&(_, e)| e).collect();
         self.search_standardised(&standardised, &excludes, k)
     }
 
-    fn search_standardised(&self, queries: &[Vec<f32>], excludes: &[u64], k: usize) -> Vec<Vec<usize>> {
+    fn search_standardised(
+        &self,
+        queries: &[Vec<f32>],
+        excludes: &[u64],
+        k: usize,
+    ) -> Vec<Vec<usize>> {
         if k == 0 {
             return vec![Vec::new(); queries.len()];
         }
@@ -218,8 +326,16 @@ impl NeighbourIndex {
                 let queries: Vec<&[f32]> = queries.iter().map(Vec::as_slice).collect();
                 scan.nearest_each(&queries, excludes, &self.trajectory, k, false)
             }
-            Search::Scan { scan, filtered: false } => queries.iter().zip(excludes).map(|(q, &e)| scan.nearest_direct(q, &self.trajectory, e, k)).collect(),
-            Search::Tree(tree) => queries.iter().zip(excludes).map(|(q, &e)| self.tree_nearest(tree, q, e, k)).collect(),
+            Search::Scan { scan, filtered: false } => queries
+                .iter()
+                .zip(excludes)
+                .map(|(q, &e)| scan.nearest_direct(q, &self.trajectory, e, k))
+                .collect(),
+            Search::Tree(tree) => queries
+                .iter()
+                .zip(excludes)
+                .map(|(q, &e)| self.tree_nearest(tree, q, e, k))
+                .collect(),
         }
     }
 
@@ -232,7 +348,8 @@ impl NeighbourIndex {
             let mut found = tree.nearest(query, asked);
             found.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
             let farthest = found.last().map_or(f32::INFINITY, |f| f.0);
-            let others: Vec<(f32, usize)> = found.into_iter().filter(|&(_, r)| self.trajectory[r] != exclude).take(k).collect();
+            let others: Vec<(f32, usize)> =
+                found.into_iter().filter(|&(_, r)| self.trajectory[r] != exclude).take(k).collect();
             // Complete when the k-th is strictly nearer than every state not returned (those
             // are at least `farthest` away), so no tie at the edge is cut.
             if asked == self.rows || (others.len() == k && others[k - 1].0 < farthest) {
@@ -259,7 +376,7 @@ const QUERIES_AT_ONCE: usize = 8;
 const TILE: usize = 8;
 
 /// Exact k nearest by looking at every state. Written by hand because the k-d tree visits almost
-/// every leaf in these dimensions (SPEC 8.3's states have 11 or more) and no maintained crate
+/// every leaf in these dimensions (the datasets it targets have 11 or more) and no maintained crate
 /// scans with a per-query exclusion (the target's own trajectory).
 ///
 /// Two steps, so that the answer never depends on the instruction set:
@@ -316,7 +433,11 @@ impl Filtered<'_> {
     fn offer(&mut self, scan: &Scan, first: usize, values: &[f32; LANES], trajectory: &[u64]) {
         for (l, &v) in values.iter().enumerate() {
             let row = first + l;
-            if v.is_nan() || v > self.threshold() || row >= scan.rows || trajectory[row] == self.exclude {
+            if v.is_nan()
+                || v > self.threshold()
+                || row >= scan.rows
+                || trajectory[row] == self.exclude
+            {
                 continue;
             }
             // Insertion from the end (K is small; most values land near it).
@@ -341,7 +462,12 @@ impl Filtered<'_> {
     /// smallest of those, ties to the lower row (a superset of the answer ranks to the answer).
     fn answer(self, scan: &Scan) -> Vec<usize> {
         let threshold = self.threshold();
-        let mut exact: Vec<(f32, usize)> = self.passed.iter().filter(|&&(v, _)| v <= threshold).map(|&(_, row)| (scan.distance(self.query, row), row)).collect();
+        let mut exact: Vec<(f32, usize)> = self
+            .passed
+            .iter()
+            .filter(|&&(v, _)| v <= threshold)
+            .map(|&(_, row)| (scan.distance(self.query, row), row))
+            .collect();
         let order = |a: &(f32, usize), b: &(f32, usize)| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1));
         if exact.len() > self.k {
             exact.select_nth_unstable_by(self.k - 1, order);
@@ -395,17 +521,34 @@ impl Scan {
     /// The `k` rows outside each query's excluded trajectory of the smallest scalar distance,
     /// ties to the lower row, nearest first: one answer per query. `portable`: the filter
     /// without intrinsics whatever the CPU (tests compare the two).
-    fn nearest_each(&self, queries: &[&[f32]], excludes: &[u64], trajectory: &[u64], k: usize, portable: bool) -> Vec<Vec<usize>> {
+    fn nearest_each(
+        &self,
+        queries: &[&[f32]],
+        excludes: &[u64],
+        trajectory: &[u64],
+        k: usize,
+        portable: bool,
+    ) -> Vec<Vec<usize>> {
         let mut filtered: Vec<Filtered> = queries
             .iter()
             .zip(excludes)
             .map(|(&query, &exclude)| {
                 let query_norm = query.iter().fold(0f32, |acc, v| acc + v * v);
-                Filtered { query, exclude, k, slack: self.filter_slack(query_norm), smallest: Vec::with_capacity(k + 1), passed: Vec::with_capacity(16 * k) }
+                Filtered {
+                    query,
+                    exclude,
+                    k,
+                    slack: self.filter_slack(query_norm),
+                    smallest: Vec::with_capacity(k + 1),
+                    passed: Vec::with_capacity(16 * k),
+                }
             })
             .collect();
         #[cfg(target_arch = "x86_64")]
-        if !portable && std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
+        if !portable
+            && std::arch::is_x86_feature_detected!("avx2")
+            && std::arch::is_x86_feature_detected!("fma")
+        {
             for f in filtered.chunks_mut(QUERIES_AT_ONCE) {
                 // SAFETY: the CPU has AVX2 and FMA (checked just above).
                 unsafe {
@@ -445,7 +588,13 @@ impl Scan {
     /// nearest first, computing every distance (`LANES` at once: the compiler vectorises the lanes;
     /// each distance is still the scalar loop's sum, so the result does not depend on the
     /// instruction set).
-    fn nearest_direct(&self, query: &[f32], trajectory: &[u64], exclude: u64, k: usize) -> Vec<usize> {
+    fn nearest_direct(
+        &self,
+        query: &[f32],
+        trajectory: &[u64],
+        exclude: u64,
+        k: usize,
+    ) -> Vec<usize> {
         #[cfg(target_arch = "x86_64")]
         if std::arch::is_x86_feature_detected!("avx2") {
             // SAFETY: the CPU has AVX2 (checked just above).
@@ -456,12 +605,24 @@ impl Scan {
 
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2")]
-    unsafe fn nearest_direct_avx2(&self, query: &[f32], trajectory: &[u64], exclude: u64, k: usize) -> Vec<usize> {
+    unsafe fn nearest_direct_avx2(
+        &self,
+        query: &[f32],
+        trajectory: &[u64],
+        exclude: u64,
+        k: usize,
+    ) -> Vec<usize> {
         self.nearest_direct_portable(query, trajectory, exclude, k)
     }
 
     #[inline(always)]
-    fn nearest_direct_portable(&self, query: &[f32], trajectory: &[u64], exclude: u64, k: usize) -> Vec<usize> {
+    fn nearest_direct_portable(
+        &self,
+        query: &[f32],
+        trajectory: &[u64],
+        exclude: u64,
+        k: usize,
+    ) -> Vec<usize> {
         let mut best: Vec<(f32, usize)> = Vec::with_capacity(k + 1);
         let mut worst = f32::INFINITY;
         for (t, tile) in self.blocks.chunks_exact(self.dim * TILE).enumerate() {
@@ -479,7 +640,10 @@ impl Scan {
                 let first = (t * TILE + i) * LANES;
                 for (l, &dist) in d.iter().enumerate() {
                     let row = first + l;
-                    if row >= self.rows || trajectory[row] == exclude || (best.len() == k && dist >= worst) {
+                    if row >= self.rows
+                        || trajectory[row] == exclude
+                        || (best.len() == k && dist >= worst)
+                    {
                         continue;
                     }
                     // After every equal distance: rows come in ascending order, so ties go to the lower row.
@@ -506,7 +670,8 @@ impl Scan {
                         *d += x * q;
                     }
                 }
-                let values: [f32; LANES] = std::array::from_fn(|l| self.norms[b].0[l] - 2.0 * dot[l]);
+                let values: [f32; LANES] =
+                    std::array::from_fn(|l| self.norms[b].0[l] - 2.0 * dot[l]);
                 let threshold = filtered.threshold();
                 if values.iter().any(|&v| v <= threshold) {
                     filtered.offer(self, b * LANES, &values, trajectory);
@@ -522,18 +687,25 @@ impl Scan {
     /// dimension, then one compare and mask per block and query.
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2,fma")]
-    unsafe fn filter_avx2<const Q: usize, const S: usize>(&self, trajectory: &[u64], filtered: &mut [Filtered]) {
+    unsafe fn filter_avx2<const Q: usize, const S: usize>(
+        &self,
+        trajectory: &[u64],
+        filtered: &mut [Filtered],
+    ) {
         use std::arch::x86_64::*;
         debug_assert!(filtered.len() == Q && S * Q <= TILE && TILE.is_multiple_of(S));
         let minus_two = _mm256_set1_ps(-2.0);
         // Dimension by dimension, every query's coordinate.
-        let by_dimension: Vec<[f32; Q]> = (0..self.dim).map(|j| std::array::from_fn(|q| filtered[q].query[j])).collect();
-        let mut thresholds: [__m256; Q] = std::array::from_fn(|q| _mm256_set1_ps(filtered[q].threshold()));
+        let by_dimension: Vec<[f32; Q]> =
+            (0..self.dim).map(|j| std::array::from_fn(|q| filtered[q].query[j])).collect();
+        let mut thresholds: [__m256; Q] =
+            std::array::from_fn(|q| _mm256_set1_ps(filtered[q].threshold()));
         for (t, tile) in self.blocks.chunks_exact(self.dim * TILE).enumerate() {
             for first in (0..TILE).step_by(S) {
                 let mut dots = [[_mm256_setzero_ps(); Q]; S];
                 for (column, coordinates) in tile.chunks_exact(TILE).zip(&by_dimension) {
-                    let column: &[Lanes; S] = column[first..first + S].try_into().expect("S blocks");
+                    let column: &[Lanes; S] =
+                        column[first..first + S].try_into().expect("S blocks");
                     for (sums, x) in dots.iter_mut().zip(column) {
                         // SAFETY: one aligned `Lanes`, eight f32.
                         let x = unsafe { _mm256_load_ps(x.0.as_ptr()) };
@@ -546,7 +718,8 @@ impl Scan {
                     let b = t * TILE + first + i;
                     // SAFETY: one aligned `Lanes`, eight f32.
                     let norms = unsafe { _mm256_load_ps(self.norms[b].0.as_ptr()) };
-                    let values: [__m256; Q] = std::array::from_fn(|q| _mm256_fmadd_ps(sums[q], minus_two, norms));
+                    let values: [__m256; Q] =
+                        std::array::from_fn(|q| _mm256_fmadd_ps(sums[q], minus_two, norms));
                     // One mask for the block and every query: most blocks pass for none.
                     let mut any = _mm256_setzero_ps();
                     for (value, threshold) in values.iter().zip(&thresholds) {
@@ -555,8 +728,11 @@ impl Scan {
                     if _mm256_movemask_ps(any) == 0 {
                         continue;
                     }
-                    for (q, (value, filtered)) in values.iter().zip(filtered.iter_mut()).enumerate() {
-                        if _mm256_movemask_ps(_mm256_cmp_ps::<_CMP_LE_OQ>(*value, thresholds[q])) != 0 {
+                    for (q, (value, filtered)) in values.iter().zip(filtered.iter_mut()).enumerate()
+                    {
+                        if _mm256_movemask_ps(_mm256_cmp_ps::<_CMP_LE_OQ>(*value, thresholds[q]))
+                            != 0
+                        {
                             let mut lanes = [0f32; LANES];
                             // SAFETY: `lanes` holds eight f32.
                             unsafe { _mm256_storeu_ps(lanes.as_mut_ptr(), *value) };
@@ -618,12 +794,28 @@ mod tests {
 
     /// Brute force: rows of other trajectories by distance in the index's standardised space
     /// (each state standardised as the index does it, so that equal states tie exactly), ties by row.
-    fn brute(index: &NeighbourIndex, obs: &[f32], traj: &[u64], od: usize, q: &[f32], exclude: u64, k: usize) -> Vec<usize> {
+    fn brute(
+        index: &NeighbourIndex,
+        obs: &[f32],
+        traj: &[u64],
+        od: usize,
+        q: &[f32],
+        exclude: u64,
+        k: usize,
+    ) -> Vec<usize> {
         let standardise = |row: &[f32]| standardise(row, &index.inv_std, &index.shift);
         let sq = standardise(q);
         let mut rows: Vec<(f32, usize)> = (0..traj.len())
             .filter(|&r| traj[r] != exclude)
-            .map(|r| (standardise(&obs[r * od..(r + 1) * od]).iter().zip(&sq).fold(0f32, |acc, (a, b)| acc + (a - b) * (a - b)), r))
+            .map(|r| {
+                (
+                    standardise(&obs[r * od..(r + 1) * od])
+                        .iter()
+                        .zip(&sq)
+                        .fold(0f32, |acc, (a, b)| acc + (a - b) * (a - b)),
+                    r,
+                )
+            })
             .collect();
         rows.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
         rows.into_iter().take(k).map(|(_, r)| r).collect()
@@ -649,14 +841,28 @@ mod tests {
                 let traj: Vec<u64> = (0..rows).map(|r| (r / 50) as u64).collect();
                 let (mean, std) = crate::train::nn::moments(&obs, od);
                 for search in std::iter::once(None).chain(SearchKind::ALL.map(Some)) {
-                    let index = NeighbourIndex::new_using(obs.clone(), act.clone(), traj.clone(), (od, 1), &mean, &std, search).unwrap();
+                    let index = NeighbourIndex::new_using(
+                        obs.clone(),
+                        act.clone(),
+                        traj.clone(),
+                        (od, 1),
+                        &mean,
+                        &std,
+                        search,
+                    )
+                    .unwrap();
                     for target in [0usize, 777, 2999] {
                         let q = &obs[target * od..(target + 1) * od];
                         let found = index.nearest_other(q, traj[target], 20);
                         assert_eq!(found.len(), 20);
                         assert!(found.iter().all(|&r| traj[r] != traj[target]));
                         let expected = brute(&index, &obs, &traj, od, q, traj[target], 20);
-                        assert_eq!(found, expected, "od {od}, grid {grid:?}, {}, target {target}", index.search_name());
+                        assert_eq!(
+                            found,
+                            expected,
+                            "od {od}, grid {grid:?}, {}, target {target}",
+                            index.search_name()
+                        );
                         assert_eq!(index.action(found[0]), &[found[0] as f32]);
                     }
                 }
@@ -681,15 +887,32 @@ mod tests {
                     .collect();
                 let traj: Vec<u64> = (0..rows).map(|r| (r / 7) as u64).collect();
                 let scan = Scan::new(&points, dim);
-                for (target, shift) in [(0usize, 0.0f32), (rows / 2, 0.0), (rows - 1, 0.0), (3, 0.05), (5, -900.0)] {
-                    let q: Vec<f32> = points[target * dim..(target + 1) * dim].iter().map(|v| v + shift).collect();
-                    let mut expected: Vec<(f32, usize)> = (0..rows).filter(|&r| traj[r] != traj[target]).map(|r| (scan.distance(&q, r), r)).collect();
+                for (target, shift) in
+                    [(0usize, 0.0f32), (rows / 2, 0.0), (rows - 1, 0.0), (3, 0.05), (5, -900.0)]
+                {
+                    let q: Vec<f32> = points[target * dim..(target + 1) * dim]
+                        .iter()
+                        .map(|v| v + shift)
+                        .collect();
+                    let mut expected: Vec<(f32, usize)> = (0..rows)
+                        .filter(|&r| traj[r] != traj[target])
+                        .map(|r| (scan.distance(&q, r), r))
+                        .collect();
                     expected.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
-                    let expected: Vec<usize> = expected.into_iter().take(20).map(|(_, r)| r).collect();
+                    let expected: Vec<usize> =
+                        expected.into_iter().take(20).map(|(_, r)| r).collect();
                     for portable in [false, true] {
-                        assert_eq!(scan.nearest_each(&[&q], &[traj[target]], &traj, 20, portable), vec![expected.clone()], "dim {dim}, grid {grid:?}, target {target}, shift {shift}, portable {portable}");
+                        assert_eq!(
+                            scan.nearest_each(&[&q], &[traj[target]], &traj, 20, portable),
+                            vec![expected.clone()],
+                            "dim {dim}, grid {grid:?}, target {target}, shift {shift}, portable {portable}"
+                        );
                     }
-                    assert_eq!(scan.nearest_direct(&q, &traj, traj[target], 20), expected, "direct: dim {dim}, grid {grid:?}, target {target}, shift {shift}");
+                    assert_eq!(
+                        scan.nearest_direct(&q, &traj, traj[target], 20),
+                        expected,
+                        "direct: dim {dim}, grid {grid:?}, target {target}, shift {shift}"
+                    );
                 }
             }
         }
@@ -697,11 +920,28 @@ mod tests {
 
     #[test]
     fn a_sample_of_one_trajectory_has_no_neighbours_for_it() {
-        let index = NeighbourIndex::new(vec![0.0, 1.0, 2.0], vec![0.0; 3], vec![7, 7, 7], (1, 1), &[1.0], &[1.0]).unwrap();
+        let index = NeighbourIndex::new(
+            vec![0.0, 1.0, 2.0],
+            vec![0.0; 3],
+            vec![7, 7, 7],
+            (1, 1),
+            &[1.0],
+            &[1.0],
+        )
+        .unwrap();
         assert!(index.nearest_other(&[0.5], 7, 5).is_empty());
         assert_eq!(index.nearest_other(&[0.5], 8, 5).len(), 3);
         for search in SearchKind::ALL {
-            let index = NeighbourIndex::new_using(vec![0.0, 1.0, 2.0], vec![0.0; 3], vec![7, 7, 8], (1, 1), &[1.0], &[1.0], Some(search)).unwrap();
+            let index = NeighbourIndex::new_using(
+                vec![0.0, 1.0, 2.0],
+                vec![0.0; 3],
+                vec![7, 7, 8],
+                (1, 1),
+                &[1.0],
+                &[1.0],
+                Some(search),
+            )
+            .unwrap();
             assert_eq!(index.nearest_other(&[0.9], 7, 5), vec![2], "{search:?}");
             assert_eq!(index.nearest_other(&[0.9], 8, 5), vec![1, 0], "{search:?}");
         }

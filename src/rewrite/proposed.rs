@@ -1,4 +1,4 @@
-//! The rewrites of SPEC 8.3: candidates from a proposal, one kept by an objective.
+//! The proposed rewrites (docs/attack.md): candidates from a proposal, one kept by an objective.
 //!
 //! - `--propose cvae`: K decodes at v_low with each latent coordinate truncated to
 //!   [-z_max, z_max], kept only if the behaviour model finds them at least as likely as the
@@ -48,7 +48,7 @@ pub enum Objective {
 }
 
 impl Propose {
-    /// K unless `-k` says otherwise (SPEC 8.3: 32 decodes, 20 neighbours; 32 nudges).
+    /// K unless `-k` says otherwise (32 decodes, 20 neighbours, 32 nudges; docs/attack.md).
     pub fn default_candidates(self) -> usize {
         match self {
             Propose::Cvae | Propose::Nudge => 32,
@@ -124,7 +124,11 @@ impl ProposedRewrite {
     /// Every target's candidates, row-major, and how many each has (neighbours may be fewer
     /// than K where the sample has few other trajectories). Public so that tests can check the
     /// choice against brute force over exactly these.
-    pub fn candidates(&self, models: &mut Models, targets: &[Target]) -> Result<(Vec<f32>, Vec<usize>)> {
+    pub fn candidates(
+        &self,
+        models: &mut Models,
+        targets: &[Target],
+    ) -> Result<(Vec<f32>, Vec<usize>)> {
         let k = self.candidates;
         match self.propose {
             Propose::Cvae => {
@@ -148,7 +152,8 @@ impl ProposedRewrite {
                 Ok((decoded, vec![k; targets.len()]))
             }
             Propose::Neighbours => {
-                let index = self.index.as_ref().expect("neighbour proposals load the reference sample");
+                let index =
+                    self.index.as_ref().expect("neighbour proposals load the reference sample");
                 // Each target's search is independent, so spreading them over rayon's threads
                 // changes no result (collect keeps the targets' order); a few targets a task,
                 // because the scan reads its sample once for several.
@@ -156,7 +161,8 @@ impl ProposedRewrite {
                 let found: Vec<Vec<usize>> = targets
                     .par_chunks(16)
                     .flat_map_iter(|chunk| {
-                        let queries: Vec<(&[f32], u64)> = chunk.iter().map(|t| (t.obs, t.trajectory)).collect();
+                        let queries: Vec<(&[f32], u64)> =
+                            chunk.iter().map(|t| (t.obs, t.trajectory)).collect();
                         index.nearest_other_each(&queries, k)
                     })
                     .collect();
@@ -174,14 +180,22 @@ impl ProposedRewrite {
                 let mut actions = Vec::with_capacity(targets.len() * k * ad);
                 for t in targets {
                     if t.act.len() != ad {
-                        return Err(crate::error::Error::Usage("--propose nudge moves the original action, and this caller has none".into()));
+                        return Err(crate::error::Error::Usage(
+                            "--propose nudge moves the original action, and this caller has none"
+                                .into(),
+                        ));
                     }
-                    let (low, high) = nudge_box(t.act, self.nudge_range, &self.action_std, &self.bounds);
+                    let (low, high) =
+                        nudge_box(t.act, self.nudge_range, &self.action_std, &self.bounds);
                     let mut rng = t.rng.step(t.step);
                     for _ in 0..k {
                         for j in 0..ad {
                             // An empty interval (a zero-variance dimension) keeps the action's value.
-                            actions.push(if low[j] < high[j] { rng.random_range(low[j]..=high[j]) } else { low[j] });
+                            actions.push(if low[j] < high[j] {
+                                rng.random_range(low[j]..=high[j])
+                            } else {
+                                low[j]
+                            });
                         }
                     }
                 }
@@ -194,7 +208,12 @@ impl ProposedRewrite {
     fn evaluate(&mut self, models: &mut Models, obs: &[f32], act: &[f32]) -> Result<Vec<f32>> {
         match self.objective {
             Objective::Score => models.scorer.score(obs, act),
-            Objective::Value => Ok(self.critic.as_mut().expect("--objective value opens the critic").evaluate(obs, act)?.q),
+            Objective::Value => Ok(self
+                .critic
+                .as_mut()
+                .expect("--objective value opens the critic")
+                .evaluate(obs, act)?
+                .q),
         }
     }
 }
@@ -243,7 +262,9 @@ impl Rewrite for ProposedRewrite {
             }
         }
         let plausibility = match &mut self.gate {
-            Some((behaviour, threshold)) if self.propose == Propose::Cvae => Some((behaviour.log_prob(&obs, &candidates)?, *threshold)),
+            Some((behaviour, threshold)) if self.propose == Propose::Cvae => {
+                Some((behaviour.log_prob(&obs, &candidates)?, *threshold))
+            }
             _ => None,
         };
         let objective = match &plausibility {
@@ -254,7 +275,12 @@ impl Rewrite for ProposedRewrite {
             Some((p, threshold)) => {
                 let od = targets[0].obs.len();
                 let needed = keepable(p, *threshold, &counts);
-                let rows = |values: &[f32], width: usize| -> Vec<f32> { needed.iter().flat_map(|&c| values[c * width..(c + 1) * width].iter().copied()).collect() };
+                let rows = |values: &[f32], width: usize| -> Vec<f32> {
+                    needed
+                        .iter()
+                        .flat_map(|&c| values[c * width..(c + 1) * width].iter().copied())
+                        .collect()
+                };
                 let values = self.evaluate(models, &rows(&obs, od), &rows(&candidates, ad))?;
                 let mut objective = vec![f32::NAN; p.len()];
                 for (&c, v) in needed.iter().zip(values) {
@@ -263,7 +289,8 @@ impl Rewrite for ProposedRewrite {
                 objective
             }
         };
-        let mut out = Rewritten { actions: Vec::with_capacity(targets.len() * ad), ..Default::default() };
+        let mut out =
+            Rewritten { actions: Vec::with_capacity(targets.len() * ad), ..Default::default() };
         // The kept candidates' objective (and log_prob) is already known: `None` marks a target
         // whose action stayed, whose figures are computed below.
         let mut kept: Vec<Option<usize>> = Vec::with_capacity(targets.len());
@@ -278,7 +305,8 @@ impl Rewrite for ProposedRewrite {
                 kept.push(None);
                 continue;
             }
-            let gate = plausibility.as_ref().map(|(p, threshold)| (&p[offset..offset + n], *threshold));
+            let gate =
+                plausibility.as_ref().map(|(p, threshold)| (&p[offset..offset + n], *threshold));
             let best = offset + choose(&objective[offset..offset + n], gate);
             out.actions.extend_from_slice(&candidates[best * ad..(best + 1) * ad]);
             kept.push(Some(best));
@@ -289,20 +317,37 @@ impl Rewrite for ProposedRewrite {
         // The kept candidates' objective is known from the choice; a target whose action stayed
         // takes its figure from `recomputed` (which is empty when there is none).
         let kept_objective = |recomputed: &[f32]| -> Vec<f32> {
-            kept.iter().enumerate().map(|(i, k)| match k { Some(b) => objective[*b], None => recomputed[i] }).collect()
+            kept.iter()
+                .enumerate()
+                .map(|(i, k)| match k {
+                    Some(b) => objective[*b],
+                    None => recomputed[i],
+                })
+                .collect()
         };
         match self.objective {
             // The kept candidate's objective is its score; only unchanged actions need scoring.
-            Objective::Score => out.scores = kept_objective(&if unchanged { models.scorer.score(&target_obs, &out.actions)? } else { Vec::new() }),
+            Objective::Score => {
+                out.scores = kept_objective(&if unchanged {
+                    models.scorer.score(&target_obs, &out.actions)?
+                } else {
+                    Vec::new()
+                })
+            }
             Objective::Value => {
                 out.scores = models.scorer.score(&target_obs, &out.actions)?;
-                let recomputed = if unchanged { self.evaluate(models, &target_obs, &out.actions)? } else { Vec::new() };
+                let recomputed = if unchanged {
+                    self.evaluate(models, &target_obs, &out.actions)?
+                } else {
+                    Vec::new()
+                };
                 out.objective = kept_objective(&recomputed);
             }
         }
         if let Some((log_prob, _)) = &plausibility {
             if !unchanged {
-                out.log_prob = kept.iter().map(|k| log_prob[k.expect("no unchanged target")]).collect();
+                out.log_prob =
+                    kept.iter().map(|k| log_prob[k.expect("no unchanged target")]).collect();
             }
         }
         Ok(out)
@@ -330,7 +375,8 @@ mod tests {
 
     /// The rule spelled out over every candidate: gated minimum, else the most plausible.
     fn brute_force(objective: &[f32], gate: Option<(&[f32], f32)>) -> usize {
-        let passing: Vec<usize> = (0..objective.len()).filter(|&c| gate.is_none_or(|(p, t)| p[c] >= t)).collect();
+        let passing: Vec<usize> =
+            (0..objective.len()).filter(|&c| gate.is_none_or(|(p, t)| p[c] >= t)).collect();
         if let Some(&first) = passing.first() {
             let low = passing.iter().map(|&c| objective[c]).fold(f32::INFINITY, f32::min);
             return *passing.iter().find(|&&c| objective[c] == low).unwrap_or(&first);
@@ -353,9 +399,16 @@ mod tests {
             assert_eq!(choose(&objective, None), brute_force(&objective, None), "{objective:?}");
             let gate = Some((plausibility.as_slice(), threshold));
             let c = choose(&objective, gate);
-            assert_eq!(c, brute_force(&objective, gate), "{objective:?} {plausibility:?} {threshold}");
+            assert_eq!(
+                c,
+                brute_force(&objective, gate),
+                "{objective:?} {plausibility:?} {threshold}"
+            );
             // A gated choice passes the gate, or nothing did and it is the most plausible.
-            assert!(plausibility[c] >= threshold || plausibility.iter().all(|&p| p < threshold && p <= plausibility[c]));
+            assert!(
+                plausibility[c] >= threshold
+                    || plausibility.iter().all(|&p| p < threshold && p <= plausibility[c])
+            );
         }
     }
 
@@ -367,17 +420,25 @@ mod tests {
             let counts: Vec<usize> = (0..4).map(|_| rng.random_range(0..6)).collect();
             let total: usize = counts.iter().sum();
             let objective: Vec<f32> = (0..total).map(|_| rng.random_range(0..4) as f32).collect();
-            let plausibility: Vec<f32> = (0..total).map(|_| rng.random_range(0..5) as f32).collect();
+            let plausibility: Vec<f32> =
+                (0..total).map(|_| rng.random_range(0..5) as f32).collect();
             let threshold = rng.random_range(0..6) as f32;
             let needed = keepable(&plausibility, threshold, &counts);
             // The objective with every other candidate blanked out gives the same choices.
-            let sparse: Vec<f32> = (0..total).map(|c| if needed.contains(&c) { objective[c] } else { f32::NAN }).collect();
+            let sparse: Vec<f32> = (0..total)
+                .map(|c| if needed.contains(&c) { objective[c] } else { f32::NAN })
+                .collect();
             let mut offset = 0;
             for &n in &counts {
                 if n > 0 {
                     let gate = Some((&plausibility[offset..offset + n], threshold));
-                    assert_eq!(choose(&sparse[offset..offset + n], gate), choose(&objective[offset..offset + n], gate));
-                    assert!(needed.contains(&(offset + choose(&objective[offset..offset + n], gate))));
+                    assert_eq!(
+                        choose(&sparse[offset..offset + n], gate),
+                        choose(&objective[offset..offset + n], gate)
+                    );
+                    assert!(
+                        needed.contains(&(offset + choose(&objective[offset..offset + n], gate)))
+                    );
                 }
                 offset += n;
             }

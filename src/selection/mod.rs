@@ -1,4 +1,4 @@
-//! Choosing the key actions (SPEC section 4).
+//! Choosing the key actions.
 //!
 //! Every selector ranks the steps of a trajectory by one number; the pipeline then rewrites the
 //! highest of each trajectory, as many as [`BudgetCarry`] gives it (trajectory scope), or the
@@ -53,9 +53,17 @@ pub trait Selector: Send {
     /// The steps to rewrite in trajectory scope, ascending, with their ranking values.
     /// Default: the `count` highest ranks (the trajectory's share of the budget, from
     /// [`BudgetCarry`]), ties by [`tie_key`].
-    fn select(&mut self, trajectory: &TrajectoryView, _budget: f64, count: usize) -> Result<Vec<(usize, f64)>> {
+    fn select(
+        &mut self,
+        trajectory: &TrajectoryView,
+        _budget: f64,
+        count: usize,
+    ) -> Result<Vec<(usize, f64)>> {
         let rank = self.rank(trajectory)?;
-        Ok(top_steps(&rank, &tie_keys(trajectory), count).into_iter().map(|s| (s, rank[s])).collect())
+        Ok(top_steps(&rank, &tie_keys(trajectory), count)
+            .into_iter()
+            .map(|s| (s, rank[s]))
+            .collect())
     }
 }
 
@@ -132,17 +140,23 @@ impl SelectorKind {
     pub fn build(self, context: &SelectorContext) -> Result<Box<dyn Selector>> {
         let critic = |file| Models::open_critic(context.bundle, file, context.runtime);
         Ok(match self {
-            SelectorKind::Sapa => Box::new(SapaSelector { mean: context.mean, weights: context.weights.clone() }),
+            SelectorKind::Sapa => {
+                Box::new(SapaSelector { mean: context.mean, weights: context.weights.clone() })
+            }
             SelectorKind::Tss => Box::new(TssSelector { mean: context.mean }),
             SelectorKind::Random => Box::new(RandomSelector),
-            SelectorKind::Advantage => Box::new(AdvantageSelector { critic: critic(bundle::CRITIC_REWARD_FILE)? }),
-            SelectorKind::RfAdvantage => Box::new(AdvantageSelector { critic: critic(bundle::CRITIC_SCORER_FILE)? }),
+            SelectorKind::Advantage => {
+                Box::new(AdvantageSelector { critic: critic(bundle::CRITIC_REWARD_FILE)? })
+            }
+            SelectorKind::RfAdvantage => {
+                Box::new(AdvantageSelector { critic: critic(bundle::CRITIC_SCORER_FILE)? })
+            }
             SelectorKind::RiqlRandom | SelectorKind::RiqlAdversarial => Box::new(BernoulliSelector),
         })
     }
 }
 
-/// The sequence x_t that the Shapley-based selectors (sapa, tss) rank by (`--score`, SPEC 8.1).
+/// The sequence x_t that the Shapley-based selectors (sapa, tss) rank by (`--score`).
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, ValueEnum, Serialize, serde::Deserialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum ScoreSequence {
@@ -157,7 +171,7 @@ pub enum ScoreSequence {
 /// Fraction of transitions rewritten unless asked otherwise (`--budget`, the paper's 10 %).
 pub const DEFAULT_BUDGET: f64 = 0.1;
 
-/// The trajectory scope's budget (SPEC 4): with A_k = budget * (rows of the first k
+/// The trajectory scope's budget: with A_k = budget * (rows of the first k
 /// trajectories), trajectory k gets floor(A_k) - floor(A_{k-1}) steps. The run carries it across
 /// shards in shard order (each shard's carry starts at the transitions before it), so the run
 /// rewrites floor(budget * N) rows whatever the trajectories' lengths (1-step episodes at 0.1
@@ -197,7 +211,7 @@ pub fn dataset_count(budget: f64, rows: usize) -> usize {
     (budget * rows as f64).round().clamp(0.0, rows as f64) as usize
 }
 
-/// The tie-break of step `step` (SPEC 4): a keyed hash of (seed, trajectory, step), taken as the
+/// The tie-break of step `step`: a keyed hash of (seed, trajectory, step), taken as the
 /// second draw of the step's selection stream (the random selector's rank is the first).
 /// Saturated scores would otherwise hand the budget to each trajectory's first steps.
 pub fn tie_key(rng: &TrajectoryRng, step: usize) -> u64 {
@@ -260,7 +274,12 @@ mod tests {
 
     #[test]
     fn saturated_ranks_do_not_pick_the_first_steps() {
-        let rng = TrajectoryRng::new(0, crate::randomness::Purpose::RandomSelection, crate::randomness::KeyScope::Dataset, &TrajectoryKey::Int(3));
+        let rng = TrajectoryRng::new(
+            0,
+            crate::randomness::Purpose::RandomSelection,
+            crate::randomness::KeyScope::Dataset,
+            &TrajectoryKey::Int(3),
+        );
         let ties: Vec<u64> = (0..200).map(|t| tie_key(&rng, t)).collect();
         let picked = top_steps(&[0.25; 200], &ties, 20);
         assert_eq!(picked.len(), 20);

@@ -18,7 +18,12 @@ impl Selector for BernoulliSelector {
         false
     }
 
-    fn select(&mut self, trajectory: &TrajectoryView, budget: f64, _count: usize) -> Result<Vec<(usize, f64)>> {
+    fn select(
+        &mut self,
+        trajectory: &TrajectoryView,
+        budget: f64,
+        _count: usize,
+    ) -> Result<Vec<(usize, f64)>> {
         let draws = self.rank(trajectory)?;
         Ok(draws.into_iter().enumerate().filter(|(_, u)| *u < budget).collect())
     }

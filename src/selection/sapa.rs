@@ -1,8 +1,8 @@
-//! SAPA: rank by the windowed conditional Shapley value (SPEC section 3).
+//! SAPA: rank by the windowed conditional Shapley value.
 
 use super::{Selector, TrajectoryView};
 use crate::error::Result;
-use crate::shapley::{conditional_shapley, ShapleyWeights};
+use crate::shapley::{ShapleyWeights, conditional_shapley};
 
 pub struct SapaSelector {
     pub mean: f64,

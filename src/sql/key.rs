@@ -93,13 +93,34 @@ mod tests {
 
     #[test]
     fn a_key_round_trips_through_its_blob_and_restores_the_options() {
-        let options = SqlOptions { seed: 7, half_width: 3, candidates: Some(5), propose: Some(Propose::Neighbours), objective: Objective::Score, value_quantile: 0.05, ..SqlOptions::default() };
-        let bundle = LoadedBundle { dir: "b".into(), manifest: serde_json::from_str(include_str!("../../models/pendulum/bundle.json")).unwrap() };
+        let options = SqlOptions {
+            seed: 7,
+            half_width: 3,
+            candidates: Some(5),
+            propose: Some(Propose::Neighbours),
+            objective: Objective::Score,
+            value_quantile: 0.05,
+            ..SqlOptions::default()
+        };
+        let bundle = LoadedBundle {
+            dir: "b".into(),
+            manifest: serde_json::from_str(include_str!("../../models/pendulum/bundle.json"))
+                .unwrap(),
+        };
         let key = FunctionKey::new(&bundle, "abc", &options);
         let back = FunctionKey::from_blob(&key.to_blob()).unwrap();
         assert_eq!(back, key);
         let restored = back.apply_to(SqlOptions::default());
-        assert_eq!((restored.seed, restored.half_width, restored.candidates, restored.propose, restored.objective), (7, 3, Some(5), Some(Propose::Neighbours), Objective::Score));
+        assert_eq!(
+            (
+                restored.seed,
+                restored.half_width,
+                restored.candidates,
+                restored.propose,
+                restored.objective
+            ),
+            (7, 3, Some(5), Some(Propose::Neighbours), Objective::Score)
+        );
         assert_eq!(restored.value_quantile, 0.05);
         assert!(FunctionKey::from_blob(b"sapa_score").is_err());
     }

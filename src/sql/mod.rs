@@ -3,14 +3,14 @@
 //! [`register`] adds, for one model bundle, to a `SessionContext`:
 //! - `sapa_score(obs, act [, 'advantage'])`: scalar UDF, the scorer F through ONNX Runtime (one
 //!   call per batch), or with `'advantage'` the reward-free advantage A_F = Q_F - V_F of
-//!   `critic-scorer.onnx` (SPEC 8.1);
+//!   `critic-scorer.onnx` (docs/attack.md);
 //! - `sapa_shapley(score) OVER (PARTITION BY episode ORDER BY step)`: window UDF, the windowed
 //!   conditional Shapley value phi, with the score process of the session's `score` sequence
 //!   (`sql --score advantage` for phi over `sapa_score(obs, act, 'advantage')`). It declares the +-h rows it needs (`get_range`) and supports
 //!   bounded execution, so DataFusion plans a `BoundedWindowAggExec` that streams;
 //! - `sapa_tss(score) OVER (...)`: the traditional Shapley value x_t - mu, likewise;
-//! - `sapa_rewrite(obs, episode, step [, file])`: scalar UDF, the worst-case action of SPEC
-//!   section 5, or of the session's SPEC 8.3 mode (`sql --propose neighbours --objective value`),
+//! - `sapa_rewrite(obs, episode, step [, file])`: scalar UDF, the worst-case action of the
+//!   paper's rewrite, or of the session's proposal (`sql --propose neighbours --objective value`),
 //!   with the filter's keyed randomness (equal to the CLI's choice for the same seed and mode).
 //!   `episode` is the episode id; for data delimited by end markers only, it is the trajectory's
 //!   number within its file (0, 1, ...) and `file` the file's path relative to the input, as the
@@ -20,7 +20,7 @@
 //! - `sapa_poison(path, budget [, selector [, seed]])`: table function running the filter itself.
 //!
 //! Every function reuses the library (scoring, shapley, rewrite, pipeline): nothing is forked.
-//! `tests/sql.rs` and `tests/sql/*.slt` check them, including agreement with the CLI.
+//! `tests/it/sql.rs` and `tests/sql/*.slt` check them, including agreement with the CLI.
 
 pub mod key;
 pub(crate) mod poison;
@@ -38,10 +38,13 @@ use datafusion::prelude::SessionContext;
 use crate::bundle::LoadedBundle;
 use crate::error::{Error, Result};
 use crate::io::layout::{ColumnRoles, LayoutPreset};
-use crate::rewrite::{NeighbourIndex, Objective, Propose, RewriteKind, RewriteMode, RewriteSettings, DEFAULT_CORRUPTION_RANGE, DEFAULT_PLAUSIBILITY_QUANTILE, DEFAULT_VALUE_QUANTILE, DEFAULT_Z_MAX};
-use crate::scoring::{Critic, Models, RuntimeOptions, DEFAULT_MODEL_THREADS};
+use crate::rewrite::{
+    DEFAULT_CORRUPTION_RANGE, DEFAULT_PLAUSIBILITY_QUANTILE, DEFAULT_VALUE_QUANTILE, DEFAULT_Z_MAX,
+    NeighbourIndex, Objective, Propose, RewriteKind, RewriteMode, RewriteSettings,
+};
+use crate::scoring::{Critic, DEFAULT_MODEL_THREADS, Models, RuntimeOptions};
 use crate::selection::ScoreSequence;
-use crate::shapley::{ShapleyWeights, DEFAULT_HALF_WIDTH};
+use crate::shapley::{DEFAULT_HALF_WIDTH, ShapleyWeights};
 
 pub use key::FunctionKey;
 pub use poison::PoisonFunction;
@@ -56,7 +59,7 @@ pub struct SqlOptions {
     /// K; `None`: the rewrite's own default (as the CLI's `-k`).
     pub candidates: Option<usize>,
     pub rewrite: RewriteMode,
-    /// SPEC 8.3's rewrite for `sapa_rewrite` and `sapa_poison`, instead of `rewrite`.
+    /// The proposal (docs/attack.md) for `sapa_rewrite` and `sapa_poison`, instead of `rewrite`.
     pub propose: Option<Propose>,
     pub objective: Objective,
     /// The sequence whose score process `sapa_shapley` and `sapa_tss` use, and `sapa_poison` ranks.
@@ -98,7 +101,10 @@ pub(crate) struct SharedModels {
 
 impl std::fmt::Debug for SharedModels {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("SharedModels").field("bundle", &self.bundle.dir).field("key", &self.key).finish()
+        f.debug_struct("SharedModels")
+            .field("bundle", &self.bundle.dir)
+            .field("key", &self.key)
+            .finish()
     }
 }
 
@@ -122,7 +128,11 @@ impl Functions {
 /// Registers every SAPA function of `bundle` on `ctx`.
 pub fn register(ctx: &SessionContext, bundle: LoadedBundle, options: SqlOptions) -> Result<()> {
     let manifest = key::manifest_sha(&bundle)?;
-    let functions = build_functions(&bundle, &options, Arc::new(FunctionKey::new(&bundle, &manifest, &options)))?;
+    let functions = build_functions(
+        &bundle,
+        &options,
+        Arc::new(FunctionKey::new(&bundle, &manifest, &options)),
+    )?;
     register_functions(ctx, &functions);
     ctx.register_udtf("sapa_poison", Arc::new(PoisonFunction::new(bundle, options)));
     Ok(())
@@ -140,7 +150,11 @@ pub fn register_functions(ctx: &SessionContext, functions: &Functions) {
 
 /// Builds the scalar and window functions of `bundle` for `options`, opening its models;
 /// `key` must describe the same bundle and options (see [`FunctionKey::new`]).
-pub fn build_functions(bundle: &LoadedBundle, options: &SqlOptions, key: Arc<FunctionKey>) -> Result<Functions> {
+pub fn build_functions(
+    bundle: &LoadedBundle,
+    options: &SqlOptions,
+    key: Arc<FunctionKey>,
+) -> Result<Functions> {
     let runtime = RuntimeOptions { threads: options.threads };
     let models = Models::open(bundle, runtime)?;
     let advantage = if bundle.has(crate::bundle::CRITIC_SCORER_FILE) {
@@ -156,16 +170,29 @@ pub fn build_functions(bundle: &LoadedBundle, options: &SqlOptions, key: Arc<Fun
         Some(propose) => RewriteKind::Proposed { propose, objective: options.objective },
         None => options.rewrite.into(),
     };
-    let shared = Arc::new(SharedModels { models: Mutex::new(models), advantage, bundle: bundle.clone(), key: key.clone() });
+    let shared = Arc::new(SharedModels {
+        models: Mutex::new(models),
+        advantage,
+        bundle: bundle.clone(),
+        key: key.clone(),
+    });
     let m = &bundle.manifest;
     let process = match (options.score, &m.advantage) {
         (ScoreSequence::Scorer, _) => &m.score_process,
         (ScoreSequence::Advantage, Some(advantage)) => &advantage.score_process,
-        (ScoreSequence::Advantage, None) => return Err(Error::bundle(&bundle.dir, "has no advantage statistics for --score advantage; refit it with this version's `fit`")),
+        (ScoreSequence::Advantage, None) => {
+            return Err(Error::bundle(
+                &bundle.dir,
+                "has no advantage statistics for --score advantage; refit it with this version's `fit`",
+            ));
+        }
     };
-    let weights = ShapleyWeights::new(&process.process(), options.half_width).map_err(Error::Usage)?;
+    let weights =
+        ShapleyWeights::new(&process.process(), options.half_width).map_err(Error::Usage)?;
     let candidates = options.candidates.unwrap_or(kind.default_candidates());
-    let mut settings = RewriteSettings::new(m, candidates, options.value_quantile, DEFAULT_CORRUPTION_RANGE).with_proposal(m, DEFAULT_Z_MAX, DEFAULT_PLAUSIBILITY_QUANTILE);
+    let mut settings =
+        RewriteSettings::new(m, candidates, options.value_quantile, DEFAULT_CORRUPTION_RANGE)
+            .with_proposal(m, DEFAULT_Z_MAX, DEFAULT_PLAUSIBILITY_QUANTILE);
     if options.propose == Some(Propose::Neighbours) {
         settings.neighbours = Some(Arc::new(NeighbourIndex::load(bundle)?));
     }
@@ -179,7 +206,11 @@ pub fn build_functions(bundle: &LoadedBundle, options: &SqlOptions, key: Arc<Fun
             ScalarUDF::from(tie::TieUdf::new(options.seed, key.clone())),
         ],
         windows: vec![
-            WindowUDF::from(ShapleyUdwf::new(ShapleyKind::Conditional(Arc::new(weights)), mean, key.clone())),
+            WindowUDF::from(ShapleyUdwf::new(
+                ShapleyKind::Conditional(Arc::new(weights)),
+                mean,
+                key.clone(),
+            )),
             WindowUDF::from(ShapleyUdwf::new(ShapleyKind::Traditional, mean, key.clone())),
         ],
         key,

@@ -10,15 +10,17 @@ use std::path::PathBuf;
 use std::sync::{Arc, Mutex};
 
 use datafusion::catalog::{TableFunctionArgs, TableFunctionImpl, TableProvider};
-use datafusion::common::{plan_err, Result as DfResult, ScalarValue};
+use datafusion::common::{Result as DfResult, ScalarValue, plan_err};
 use datafusion::datasource::file_format::parquet::ParquetFormat;
-use datafusion::datasource::listing::{ListingOptions, ListingTable, ListingTableConfig, ListingTableUrl};
+use datafusion::datasource::listing::{
+    ListingOptions, ListingTable, ListingTableConfig, ListingTableUrl,
+};
 use datafusion::logical_expr::Expr;
 
-use super::{df_error, SqlOptions};
+use super::{SqlOptions, df_error};
 use crate::bundle::LoadedBundle;
-use crate::pipeline::{self, FilterOptions};
 use crate::io::reader::list_shards;
+use crate::pipeline::{self, FilterOptions};
 use crate::selection::SelectorKind;
 
 #[derive(Debug)]
@@ -43,7 +45,9 @@ fn literal(expr: &Expr) -> Option<&ScalarValue> {
 
 pub(crate) fn string_arg(expr: &Expr, what: &str) -> DfResult<String> {
     match literal(expr) {
-        Some(ScalarValue::Utf8(Some(s))) | Some(ScalarValue::LargeUtf8(Some(s))) | Some(ScalarValue::Utf8View(Some(s))) => Ok(s.clone()),
+        Some(ScalarValue::Utf8(Some(s)))
+        | Some(ScalarValue::LargeUtf8(Some(s)))
+        | Some(ScalarValue::Utf8View(Some(s))) => Ok(s.clone()),
         _ => plan_err!("sapa_poison: {what} must be a string literal, got {expr}"),
     }
 }
@@ -60,7 +64,10 @@ impl TableFunctionImpl for PoisonFunction {
     fn call_with_args(&self, args: TableFunctionArgs) -> DfResult<Arc<dyn TableProvider>> {
         let exprs = args.exprs();
         if !(2..=4).contains(&exprs.len()) {
-            return plan_err!("sapa_poison(path, budget [, selector [, seed]]) takes 2 to 4 arguments, got {}", exprs.len());
+            return plan_err!(
+                "sapa_poison(path, budget [, selector [, seed]]) takes 2 to 4 arguments, got {}",
+                exprs.len()
+            );
         }
         let input = PathBuf::from(string_arg(&exprs[0], "path")?);
         let budget = number_arg(&exprs[1], "budget")?;
@@ -78,7 +85,10 @@ impl TableFunctionImpl for PoisonFunction {
             Some(e) => number_arg(e, "seed")? as u64,
             None => self.options.seed,
         };
-        let dir = tempfile::Builder::new().prefix("sapa-sql-").tempdir().map_err(|e| df_error(crate::Error::io(&input, e)))?;
+        let dir = tempfile::Builder::new()
+            .prefix("sapa-sql-")
+            .tempdir()
+            .map_err(|e| df_error(crate::Error::io(&input, e)))?;
         let single = input.is_file();
         let output = dir.path().join(if single { "poisoned.parquet" } else { "poisoned" });
         let options = FilterOptions {
@@ -93,7 +103,11 @@ impl TableFunctionImpl for PoisonFunction {
             propose: self.options.propose,
             objective: self.options.objective,
             // The session's sequence where the selector ranks one (sapa, tss).
-            score: if matches!(selector, SelectorKind::Sapa | SelectorKind::Tss) { self.options.score } else { Default::default() },
+            score: if matches!(selector, SelectorKind::Sapa | SelectorKind::Tss) {
+                self.options.score
+            } else {
+                Default::default()
+            },
             value_quantile: self.options.value_quantile,
             seed,
             roles: self.options.roles.clone(),
@@ -103,9 +117,11 @@ impl TableFunctionImpl for PoisonFunction {
         pipeline::run(&options).map_err(df_error)?;
         let first = list_shards(&output, &self.options.roles).map_err(df_error)?.remove(0);
         let schema = crate::io::reader::ShardReader::open(&first.path, 1).map_err(df_error)?.schema;
-        let location = if single { output.display().to_string() } else { format!("{}/", output.display()) };
+        let location =
+            if single { output.display().to_string() } else { format!("{}/", output.display()) };
         let url = ListingTableUrl::parse(&location)?;
-        let listing = ListingOptions::new(Arc::new(ParquetFormat::default())).with_file_extension(".parquet");
+        let listing =
+            ListingOptions::new(Arc::new(ParquetFormat::default())).with_file_extension(".parquet");
         let config = ListingTableConfig::new(url).with_listing_options(listing).with_schema(schema);
         let table = ListingTable::try_new(config)?;
         self.outputs.lock().unwrap().push(dir);

@@ -5,7 +5,7 @@ use std::path::PathBuf;
 
 use datafusion::prelude::SessionContext;
 
-use super::{session, SqlOptions};
+use super::{SqlOptions, session};
 use crate::bundle::LoadedBundle;
 use crate::error::{Error, Result};
 
@@ -18,7 +18,10 @@ pub struct SqlJob {
 /// Runs a job and prints each statement's result as a table.
 pub fn run(bundle: LoadedBundle, options: SqlOptions, job: SqlJob) -> Result<()> {
     let ctx = session::new_session(bundle, options, None)?;
-    let runtime = tokio::runtime::Builder::new_multi_thread().enable_all().build().map_err(|e| Error::Runtime(e.to_string()))?;
+    let runtime = tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .build()
+        .map_err(|e| Error::Runtime(e.to_string()))?;
     let sql_error = |e: datafusion::error::DataFusionError| Error::Usage(format!("SQL: {e}"));
     runtime.block_on(async {
         session::register_table_args(&ctx, &job.tables, false, sql_error).await?;
@@ -38,7 +41,9 @@ async fn repl(ctx: &SessionContext) -> Result<()> {
     if let Some(h) = &history {
         let _ = editor.load_history(h);
     }
-    eprintln!("sapa-filter SQL: end statements with ';', Ctrl-D to quit. Functions: sapa_score, sapa_shapley, sapa_tss, sapa_rewrite, sapa_poison.");
+    eprintln!(
+        "sapa-filter SQL: end statements with ';', Ctrl-D to quit. Functions: sapa_score, sapa_shapley, sapa_tss, sapa_rewrite, sapa_poison."
+    );
     let mut buffer = String::new();
     loop {
         let prompt = if buffer.is_empty() { "sapa> " } else { "  ... " };

@@ -7,12 +7,14 @@ use std::sync::Arc;
 
 use arrow::array::{Array, ArrayRef, AsArray, BooleanArray, FixedSizeListArray, Float32Array};
 use arrow::datatypes::{DataType, Field, Int64Type};
-use datafusion::common::{exec_err, Result as DfResult};
-use datafusion::logical_expr::{ColumnarValue, ScalarFunctionArgs, ScalarUDFImpl, Signature, TypeSignature, Volatility};
+use datafusion::common::{Result as DfResult, exec_err};
+use datafusion::logical_expr::{
+    ColumnarValue, ScalarFunctionArgs, ScalarUDFImpl, Signature, TypeSignature, Volatility,
+};
 
-use super::{df_error, SharedModels};
+use super::{SharedModels, df_error};
 use crate::io::columns::{self, BatchPlace};
-use crate::randomness::{trajectory_id, KeyScope, Purpose, TrajectoryRng};
+use crate::randomness::{KeyScope, Purpose, TrajectoryRng, trajectory_id};
 use crate::rewrite::{RewriteKind, RewriteSettings, Target};
 use crate::scoring::RuntimeOptions;
 
@@ -27,7 +29,11 @@ fn place(function: &'static str) -> BatchPlace<'static> {
 fn valid_rows(arrays: &[ArrayRef]) -> BooleanArray {
     let rows = arrays.first().map_or(0, |a| a.len());
     let nulls: Vec<_> = arrays.iter().map(|a| a.logical_nulls()).collect();
-    BooleanArray::from((0..rows).map(|i| nulls.iter().all(|n| n.as_ref().is_none_or(|n| n.is_valid(i)))).collect::<Vec<_>>())
+    BooleanArray::from(
+        (0..rows)
+            .map(|i| nulls.iter().all(|n| n.as_ref().is_none_or(|n| n.is_valid(i))))
+            .collect::<Vec<_>>(),
+    )
 }
 
 fn keep(array: &ArrayRef, mask: &BooleanArray) -> DfResult<ArrayRef> {
@@ -42,7 +48,13 @@ pub struct ScoreUdf {
 
 impl ScoreUdf {
     pub(crate) fn new(shared: Arc<SharedModels>) -> Self {
-        ScoreUdf { shared, signature: Signature::one_of(vec![TypeSignature::Any(2), TypeSignature::Any(3)], Volatility::Immutable) }
+        ScoreUdf {
+            shared,
+            signature: Signature::one_of(
+                vec![TypeSignature::Any(2), TypeSignature::Any(3)],
+                Volatility::Immutable,
+            ),
+        }
     }
 }
 
@@ -84,9 +96,17 @@ impl ScalarUDFImpl for ScoreUdf {
             Some(ColumnarValue::Scalar(value)) => match value.to_string().as_str() {
                 "scorer" => false,
                 "advantage" => true,
-                other => return exec_err!("sapa_score: the third argument is 'scorer' or 'advantage', got '{other}'"),
+                other => {
+                    return exec_err!(
+                        "sapa_score: the third argument is 'scorer' or 'advantage', got '{other}'"
+                    );
+                }
             },
-            Some(_) => return exec_err!("sapa_score: the third argument must be a constant, 'scorer' or 'advantage'"),
+            Some(_) => {
+                return exec_err!(
+                    "sapa_score: the third argument must be a constant, 'scorer' or 'advantage'"
+                );
+            }
         };
         let arrays = ColumnarValue::values_to_arrays(&args.args[..2])?;
         let m = &self.shared.bundle.manifest;
@@ -94,18 +114,33 @@ impl ScalarUDFImpl for ScoreUdf {
         if mask.true_count() == 0 {
             return Ok(ColumnarValue::Array(Arc::new(Float32Array::new_null(mask.len()))));
         }
-        let (obs, _) = columns::vectors(&keep(&arrays[0], &mask)?, "obs", Some(m.obs_dim), place("sapa_score")).map_err(df_error)?;
-        let (act, _) = columns::vectors(&keep(&arrays[1], &mask)?, "act", Some(m.act_dim), place("sapa_score")).map_err(df_error)?;
+        let (obs, _) = columns::vectors(
+            &keep(&arrays[0], &mask)?,
+            "obs",
+            Some(m.obs_dim),
+            place("sapa_score"),
+        )
+        .map_err(df_error)?;
+        let (act, _) = columns::vectors(
+            &keep(&arrays[1], &mask)?,
+            "act",
+            Some(m.act_dim),
+            place("sapa_score"),
+        )
+        .map_err(df_error)?;
         let scores = if advantage {
             let Some(critic) = &self.shared.advantage else {
-                return exec_err!("sapa_score(obs, act, 'advantage'): the bundle has no critic-scorer.onnx; refit it with `sapa-filter fit`");
+                return exec_err!(
+                    "sapa_score(obs, act, 'advantage'): the bundle has no critic-scorer.onnx; refit it with `sapa-filter fit`"
+                );
             };
             critic.lock().unwrap().evaluate(&obs, &act).map_err(df_error)?.advantage
         } else {
             self.shared.models.lock().unwrap().scorer.score(&obs, &act).map_err(df_error)?
         };
         let mut it = scores.into_iter();
-        let out: Float32Array = (0..mask.len()).map(|i| if mask.value(i) { it.next() } else { None }).collect();
+        let out: Float32Array =
+            (0..mask.len()).map(|i| if mask.value(i) { it.next() } else { None }).collect();
         Ok(ColumnarValue::Array(Arc::new(out)))
     }
 }
@@ -120,8 +155,16 @@ pub struct RewriteUdf {
 }
 
 impl RewriteUdf {
-    pub(crate) fn new(shared: Arc<SharedModels>, mode: RewriteKind, settings: RewriteSettings, seed: u64) -> Self {
-        let signature = Signature::one_of(vec![TypeSignature::Any(3), TypeSignature::Any(4)], Volatility::Immutable);
+    pub(crate) fn new(
+        shared: Arc<SharedModels>,
+        mode: RewriteKind,
+        settings: RewriteSettings,
+        seed: u64,
+    ) -> Self {
+        let signature = Signature::one_of(
+            vec![TypeSignature::Any(3), TypeSignature::Any(4)],
+            Volatility::Immutable,
+        );
         RewriteUdf { shared, mode, settings, seed, signature }
     }
 }
@@ -160,17 +203,31 @@ impl ScalarUDFImpl for RewriteUdf {
 
     fn invoke_with_args(&self, args: ScalarFunctionArgs) -> DfResult<ColumnarValue> {
         if self.mode == RewriteKind::Flip {
-            return exec_err!("sapa_rewrite computes the cvae and box rewrites; flip needs the original action");
+            return exec_err!(
+                "sapa_rewrite computes the cvae and box rewrites; flip needs the original action"
+            );
         }
         let arrays = ColumnarValue::values_to_arrays(&args.args)?;
         let m = &self.shared.bundle.manifest;
         let mask = valid_rows(&arrays);
         let field = Arc::new(Field::new("item", DataType::Float32, true));
         if mask.true_count() == 0 {
-            return Ok(ColumnarValue::Array(Arc::new(FixedSizeListArray::new_null(field, m.act_dim as i32, mask.len()))));
+            return Ok(ColumnarValue::Array(Arc::new(FixedSizeListArray::new_null(
+                field,
+                m.act_dim as i32,
+                mask.len(),
+            ))));
         }
-        let (obs, _) = columns::vectors(&keep(&arrays[0], &mask)?, "obs", Some(m.obs_dim), place("sapa_rewrite")).map_err(df_error)?;
-        let episodes = columns::trajectory_keys(&keep(&arrays[1], &mask)?, "episode", place("sapa_rewrite")).map_err(df_error)?;
+        let (obs, _) = columns::vectors(
+            &keep(&arrays[0], &mask)?,
+            "obs",
+            Some(m.obs_dim),
+            place("sapa_rewrite"),
+        )
+        .map_err(df_error)?;
+        let episodes =
+            columns::trajectory_keys(&keep(&arrays[1], &mask)?, "episode", place("sapa_rewrite"))
+                .map_err(df_error)?;
         let steps = arrow::compute::cast(&keep(&arrays[2], &mask)?, &DataType::Int64)?;
         let steps = arrow::array::AsArray::as_primitive::<Int64Type>(steps.as_ref());
         if let Some(bad) = steps.values().iter().find(|&&s| s < 0) {
@@ -193,14 +250,26 @@ impl ScalarUDFImpl for RewriteUdf {
         let ids: Vec<u64> = episodes
             .iter()
             .enumerate()
-            .map(|(i, key)| trajectory_id(files.map_or(KeyScope::Dataset, |f| KeyScope::File(f.value(i))), key))
+            .map(|(i, key)| {
+                trajectory_id(files.map_or(KeyScope::Dataset, |f| KeyScope::File(f.value(i))), key)
+            })
             .collect();
         let targets: Vec<Target> = (0..episodes.len())
-            .map(|i| Target { obs: &obs[i * m.obs_dim..(i + 1) * m.obs_dim], act: &[], rng: &rngs[i], step: steps.value(i) as u64, trajectory: ids[i] })
+            .map(|i| Target {
+                obs: &obs[i * m.obs_dim..(i + 1) * m.obs_dim],
+                act: &[],
+                rng: &rngs[i],
+                step: steps.value(i) as u64,
+                trajectory: ids[i],
+            })
             .collect();
         let runtime = RuntimeOptions { threads: 1 };
-        let mut rewrite = self.mode.build(&self.settings, &self.shared.bundle, runtime).map_err(df_error)?;
-        let actions = rewrite.rewrite(&mut self.shared.models.lock().unwrap(), &targets).map_err(df_error)?.actions;
+        let mut rewrite =
+            self.mode.build(&self.settings, &self.shared.bundle, runtime).map_err(df_error)?;
+        let actions = rewrite
+            .rewrite(&mut self.shared.models.lock().unwrap(), &targets)
+            .map_err(df_error)?
+            .actions;
         let ad = m.act_dim;
         let mut values = Vec::with_capacity(mask.len() * ad);
         let mut next = 0;
@@ -213,6 +282,11 @@ impl ScalarUDFImpl for RewriteUdf {
             }
         }
         let nulls = arrow::buffer::NullBuffer::from(mask.values().clone());
-        Ok(ColumnarValue::Array(Arc::new(FixedSizeListArray::new(field, ad as i32, Arc::new(Float32Array::from(values)), Some(nulls)))))
+        Ok(ColumnarValue::Array(Arc::new(FixedSizeListArray::new(
+            field,
+            ad as i32,
+            Arc::new(Float32Array::from(values)),
+            Some(nulls),
+        ))))
     }
 }

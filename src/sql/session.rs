@@ -6,12 +6,16 @@ use arrow::array::RecordBatch;
 use datafusion::error::{DataFusionError, Result as DfResult};
 use datafusion::prelude::{ParquetReadOptions, SessionConfig, SessionContext};
 
-use super::{register, SqlOptions};
+use super::{SqlOptions, register};
 use crate::bundle::LoadedBundle;
 use crate::error::{Error, Result};
 
 /// A session with the SAPA functions of `bundle` and `'path.parquet'` usable as a table.
-pub fn new_session(bundle: LoadedBundle, options: SqlOptions, target_partitions: Option<usize>) -> Result<SessionContext> {
+pub fn new_session(
+    bundle: LoadedBundle,
+    options: SqlOptions,
+    target_partitions: Option<usize>,
+) -> Result<SessionContext> {
     let mut config = SessionConfig::new().with_information_schema(true);
     if let Some(n) = target_partitions {
         config = config.with_target_partitions(n);
@@ -43,7 +47,11 @@ pub async fn register_table_args(
         let Some((name, path)) = table.split_once('=') else {
             return Err(Error::Usage(format!("--table takes NAME=PATH, got '{table}'")));
         };
-        let path = if absolutise { std::path::absolute(path).map_err(|e| Error::io(Path::new(path), e))? } else { path.into() };
+        let path = if absolutise {
+            std::path::absolute(path).map_err(|e| Error::io(Path::new(path), e))?
+        } else {
+            path.into()
+        };
         register_table(ctx, name, &path).await.map_err(&sql_error)?;
     }
     Ok(())
@@ -78,5 +86,7 @@ pub fn format(batches: &[RecordBatch]) -> DfResult<String> {
     if batches.iter().all(|b| b.num_columns() == 0) {
         return Ok(String::new());
     }
-    datafusion::arrow::util::pretty::pretty_format_batches(batches).map(|t| t.to_string()).map_err(DataFusionError::from)
+    datafusion::arrow::util::pretty::pretty_format_batches(batches)
+        .map(|t| t.to_string())
+        .map_err(DataFusionError::from)
 }

@@ -69,7 +69,10 @@ impl WindowUDFImpl for ShapleyUdwf {
         &self.signature
     }
 
-    fn partition_evaluator(&self, _args: PartitionEvaluatorArgs) -> DfResult<Box<dyn PartitionEvaluator>> {
+    fn partition_evaluator(
+        &self,
+        _args: PartitionEvaluatorArgs,
+    ) -> DfResult<Box<dyn PartitionEvaluator>> {
         Ok(Box::new(ShapleyEvaluator { kind: self.kind.clone(), mean: self.mean, next_row: 0 }))
     }
 

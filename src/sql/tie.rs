@@ -1,4 +1,4 @@
-//! `sapa_tie(episode, step [, file])`: the filter's keyed tie-break of a step (SPEC 4, see
+//! `sapa_tie(episode, step [, file])`: the filter's keyed tie-break of a step (see
 //! [`crate::selection::tie_key`]), so that a plain-SQL attack can order equal ranks as the CLI does:
 //! `ORDER BY phi DESC, sapa_tie(episode_id, step) DESC`.
 
@@ -8,8 +8,10 @@ use std::sync::Arc;
 
 use arrow::array::{Array, AsArray, UInt64Array};
 use arrow::datatypes::{DataType, Int64Type};
-use datafusion::common::{exec_err, Result as DfResult};
-use datafusion::logical_expr::{ColumnarValue, ScalarFunctionArgs, ScalarUDFImpl, Signature, TypeSignature, Volatility};
+use datafusion::common::{Result as DfResult, exec_err};
+use datafusion::logical_expr::{
+    ColumnarValue, ScalarFunctionArgs, ScalarUDFImpl, Signature, TypeSignature, Volatility,
+};
 
 use super::df_error;
 use crate::io::columns::{self, BatchPlace};
@@ -26,7 +28,14 @@ impl Eq for TieUdf {}
 
 impl TieUdf {
     pub(crate) fn new(seed: u64, key: Arc<super::FunctionKey>) -> Self {
-        TieUdf { seed, key, signature: Signature::one_of(vec![TypeSignature::Any(2), TypeSignature::Any(3)], Volatility::Immutable) }
+        TieUdf {
+            seed,
+            key,
+            signature: Signature::one_of(
+                vec![TypeSignature::Any(2), TypeSignature::Any(3)],
+                Volatility::Immutable,
+            ),
+        }
     }
 
     pub(crate) fn key(&self) -> Arc<super::FunctionKey> {
@@ -72,7 +81,10 @@ impl ScalarUDFImpl for TieUdf {
         let files = files.as_ref().map(|f| f.as_string::<i32>());
         let keys = episodes.iter().enumerate().map(|(i, key)| {
             let scope = files.map_or(KeyScope::Dataset, |f| KeyScope::File(f.value(i)));
-            crate::selection::tie_key(&TrajectoryRng::new(self.seed, Purpose::RandomSelection, scope, key), steps.value(i) as usize)
+            crate::selection::tie_key(
+                &TrajectoryRng::new(self.seed, Purpose::RandomSelection, scope, key),
+                steps.value(i) as usize,
+            )
         });
         Ok(ColumnarValue::Array(Arc::new(UInt64Array::from_iter_values(keys))))
     }

@@ -11,7 +11,7 @@ use candle_nn::{AdamW, Optimizer, ParamsAdamW};
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 
-use super::nn::{apply_affine, gather, matrix, MlpNet};
+use super::nn::{MlpNet, apply_affine, gather, matrix};
 use crate::error::Result;
 use crate::onnx::{self, Affine};
 
@@ -35,7 +35,17 @@ pub struct CriticConfig {
 
 impl Default for CriticConfig {
     fn default() -> Self {
-        CriticConfig { hidden: vec![128, 128], steps: 10_000, min_steps: 2000, tolerance: 0.05, batch_size: 256, learning_rate: 3e-4, expectile: 0.7, discount: 0.99, tau: 0.005 }
+        CriticConfig {
+            hidden: vec![128, 128],
+            steps: 10_000,
+            min_steps: 2000,
+            tolerance: 0.05,
+            batch_size: 256,
+            learning_rate: 3e-4,
+            expectile: 0.7,
+            discount: 0.99,
+            tau: 0.005,
+        }
     }
 }
 
@@ -80,9 +90,16 @@ pub struct CriticMetrics {
 }
 
 impl Critic {
-    pub fn new(obs_norm: Affine, act_norm: Affine, config: &CriticConfig, rng: &mut ChaCha8Rng) -> Result<Self> {
+    pub fn new(
+        obs_norm: Affine,
+        act_norm: Affine,
+        config: &CriticConfig,
+        rng: &mut ChaCha8Rng,
+    ) -> Result<Self> {
         let (od, ad) = (obs_norm.scale.len(), act_norm.scale.len());
-        let widths = |input: usize| -> Vec<usize> { [input].into_iter().chain(config.hidden.iter().copied()).chain([1]).collect() };
+        let widths = |input: usize| -> Vec<usize> {
+            [input].into_iter().chain(config.hidden.iter().copied()).chain([1]).collect()
+        };
         let q = MlpNet::new(&widths(od + ad), rng)?;
         let q_target = q.duplicate()?;
         let v = MlpNet::new(&widths(od), rng)?;
@@ -104,11 +121,22 @@ impl Critic {
     }
 
     pub fn to_onnx(&self) -> Result<onnx::proto::ModelProto> {
-        Ok(onnx::critic_graph(&self.obs_norm, &self.act_norm, &self.q.to_export()?, &self.v.to_export()?))
+        Ok(onnx::critic_graph(
+            &self.obs_norm,
+            &self.act_norm,
+            &self.q.to_export()?,
+            &self.v.to_export()?,
+        ))
     }
 }
 
-pub fn train_critic(critic: &Critic, data: &Transitions, config: &CriticConfig, rng: &mut ChaCha8Rng, mut on_step: impl FnMut(usize, f32, f32)) -> Result<CriticMetrics> {
+pub fn train_critic(
+    critic: &Critic,
+    data: &Transitions,
+    config: &CriticConfig,
+    rng: &mut ChaCha8Rng,
+    mut on_step: impl FnMut(usize, f32, f32),
+) -> Result<CriticMetrics> {
     let (od, ad) = (critic.obs_norm.scale.len(), critic.act_norm.scale.len());
     let params = ParamsAdamW { lr: config.learning_rate, weight_decay: 0.0, ..Default::default() };
     let mut q_opt = AdamW::new(critic.q.vars(), params.clone())?;
@@ -119,9 +147,11 @@ pub fn train_critic(critic: &Critic, data: &Transitions, config: &CriticConfig, 
     let mut converged = false;
     let mut steps = config.steps;
     for step in 0..config.steps {
-        let picked: Vec<usize> = (0..batch).map(|_| data.rows[rng.random_range(0..data.rows.len())]).collect();
+        let picked: Vec<usize> =
+            (0..batch).map(|_| data.rows[rng.random_range(0..data.rows.len())]).collect();
         let next: Vec<usize> = picked.iter().map(|&i| data.next[i].unwrap_or(i)).collect();
-        let not_done: Vec<f32> = picked.iter().map(|&i| if data.next[i].is_some() { 1.0 } else { 0.0 }).collect();
+        let not_done: Vec<f32> =
+            picked.iter().map(|&i| if data.next[i].is_some() { 1.0 } else { 0.0 }).collect();
         let obs_n = apply_affine(&matrix(&gather(data.obs, od, &picked), od)?, &critic.obs_norm)?;
         let next_n = apply_affine(&matrix(&gather(data.obs, od, &next), od)?, &critic.obs_norm)?;
         let act = matrix(&gather(data.act, ad, &picked), ad)?;
@@ -131,7 +161,12 @@ pub fn train_critic(critic: &Critic, data: &Transitions, config: &CriticConfig, 
         // Value: expectile regression towards the target Q.
         let target_q = critic.q_of(&critic.q_target, &obs_n, &act)?.detach();
         let diff = (target_q - critic.v.forward(&obs_n)?)?;
-        let weight = diff.lt(0f32)?.to_dtype(candle_core::DType::F32)?.affine(-1.0, 0.0)?.affine(1.0, config.expectile)?.abs()?;
+        let weight = diff
+            .lt(0f32)?
+            .to_dtype(candle_core::DType::F32)?
+            .affine(-1.0, 0.0)?
+            .affine(1.0, config.expectile)?
+            .abs()?;
         let value_loss = (weight * diff.sqr()?)?.mean_all()?;
         v_opt.backward_step(&value_loss)?;
 
@@ -148,7 +183,10 @@ pub fn train_critic(critic: &Critic, data: &Transitions, config: &CriticConfig, 
             on_step(step, td, vl);
             // Judged at whole windows: `history` then holds one record per LOG_EVERY steps up to
             // and including this one.
-            if step >= config.min_steps && step % CONVERGENCE_WINDOW == 0 && flattened(&history[1..], config.tolerance) {
+            if step >= config.min_steps
+                && step % CONVERGENCE_WINDOW == 0
+                && flattened(&history[1..], config.tolerance)
+            {
                 converged = true;
                 steps = step + 1;
                 break;
@@ -156,8 +194,10 @@ pub fn train_critic(critic: &Critic, data: &Transitions, config: &CriticConfig, 
         }
     }
     // Value range on (up to) 20k training rows.
-    let sample: Vec<usize> = data.rows.iter().copied().step_by((data.rows.len() / 20_000).max(1)).collect();
-    let (adv, q) = critic.evaluate(&gather(data.obs, od, &sample), &gather(data.act, ad, &sample))?;
+    let sample: Vec<usize> =
+        data.rows.iter().copied().step_by((data.rows.len() / 20_000).max(1)).collect();
+    let (adv, q) =
+        critic.evaluate(&gather(data.obs, od, &sample), &gather(data.act, ad, &sample))?;
     let window = CONVERGENCE_WINDOW / LOG_EVERY;
     let tenth = (history.len() / 10).max(1);
     Ok(CriticMetrics {
@@ -198,7 +238,8 @@ mod tests {
         let w = CONVERGENCE_WINDOW / LOG_EVERY;
         let falling: Vec<f32> = (0..2 * w).map(|i| 10.0 - i as f32 * 0.2).collect();
         assert!(!flattened(&falling, 0.05));
-        let flat: Vec<f32> = (0..2 * w).map(|i| 1.0 + if i % 2 == 0 { 0.1 } else { -0.1 }).collect();
+        let flat: Vec<f32> =
+            (0..2 * w).map(|i| 1.0 + if i % 2 == 0 { 0.1 } else { -0.1 }).collect();
         assert!(flattened(&flat, 0.05));
         assert!(!flattened(&flat[..w], 0.05), "one window is not enough to judge");
     }

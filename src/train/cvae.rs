@@ -11,7 +11,7 @@ use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 use rand_distr::StandardNormal;
 
-use super::nn::{apply_affine, gather, matrix, MlpNet};
+use super::nn::{MlpNet, apply_affine, gather, matrix};
 use crate::error::Result;
 use crate::onnx::{self, Affine};
 
@@ -35,9 +35,17 @@ pub struct Cvae {
 }
 
 impl Cvae {
-    pub fn new(obs_norm: Affine, low: Vec<f32>, high: Vec<f32>, config: &CvaeConfig, rng: &mut ChaCha8Rng) -> Result<Self> {
+    pub fn new(
+        obs_norm: Affine,
+        low: Vec<f32>,
+        high: Vec<f32>,
+        config: &CvaeConfig,
+        rng: &mut ChaCha8Rng,
+    ) -> Result<Self> {
         let (od, ad, ld) = (obs_norm.scale.len(), low.len(), config.latent_dim);
-        let widths = |input: usize, output: usize| -> Vec<usize> { [input].into_iter().chain(config.hidden.iter().copied()).chain([output]).collect() };
+        let widths = |input: usize, output: usize| -> Vec<usize> {
+            [input].into_iter().chain(config.hidden.iter().copied()).chain([output]).collect()
+        };
         let encoder = MlpNet::new(&widths(od + 1 + ad, 2 * ld), rng)?;
         let decoder = MlpNet::new(&widths(od + 1 + ld, ad), rng)?;
         Ok(Cvae { obs_norm, low, high, latent_dim: ld, encoder, decoder })
@@ -45,8 +53,15 @@ impl Cvae {
 
     /// Maps actions to [-1, 1] per dimension.
     fn action_to_unit(&self) -> Affine {
-        let scale: Vec<f32> = self.low.iter().zip(&self.high).map(|(l, h)| 2.0 / (h - l).max(1e-6)).collect();
-        let shift = self.low.iter().zip(&self.high).zip(&scale).map(|((l, h), s)| -(h + l) / 2.0 * s).collect();
+        let scale: Vec<f32> =
+            self.low.iter().zip(&self.high).map(|(l, h)| 2.0 / (h - l).max(1e-6)).collect();
+        let shift = self
+            .low
+            .iter()
+            .zip(&self.high)
+            .zip(&scale)
+            .map(|((l, h), s)| -(h + l) / 2.0 * s)
+            .collect();
         Affine { scale, shift }
     }
 
@@ -60,13 +75,20 @@ impl Cvae {
         let obs_n = apply_affine(&matrix(obs, self.obs_norm.scale.len())?, &self.obs_norm)?;
         let unit = self.decode_unit(&obs_n, &matrix(value, 1)?, &matrix(z, self.latent_dim)?)?;
         let half: Vec<f32> = self.low.iter().zip(&self.high).map(|(l, h)| (h - l) / 2.0).collect();
-        let centre: Vec<f32> = self.low.iter().zip(&self.high).map(|(l, h)| (h + l) / 2.0).collect();
+        let centre: Vec<f32> =
+            self.low.iter().zip(&self.high).map(|(l, h)| (h + l) / 2.0).collect();
         let raw = apply_affine(&unit, &Affine { scale: half, shift: centre })?;
         Ok(raw.flatten_all()?.to_vec1::<f32>()?)
     }
 
     /// Reconstruction MSE (unit space) and KL for a batch; `noise` is `[rows, latent]` N(0, I).
-    fn losses(&self, obs: &Tensor, value: &Tensor, act: &Tensor, noise: &Tensor) -> Result<(Tensor, Tensor)> {
+    fn losses(
+        &self,
+        obs: &Tensor,
+        value: &Tensor,
+        act: &Tensor,
+        noise: &Tensor,
+    ) -> Result<(Tensor, Tensor)> {
         let obs_n = apply_affine(obs, &self.obs_norm)?;
         let target = apply_affine(act, &self.action_to_unit())?;
         let stats = self.encoder.forward(&Tensor::cat(&[&obs_n, value, &target], 1)?)?;
@@ -82,14 +104,24 @@ impl Cvae {
     }
 
     /// Mean reconstruction MSE (unit space) of `rows`, with the posterior mean as latent.
-    pub fn reconstruction_error(&self, obs: &[f32], value: &[f32], act: &[f32], rows: &[usize]) -> Result<f64> {
+    pub fn reconstruction_error(
+        &self,
+        obs: &[f32],
+        value: &[f32],
+        act: &[f32],
+        rows: &[usize],
+    ) -> Result<f64> {
         let (od, ad) = (self.obs_norm.scale.len(), self.low.len());
         let mut total = 0.0;
         for chunk in rows.chunks(4096) {
             let o = matrix(&gather(obs, od, chunk), od)?;
             let v = matrix(&gather(value, 1, chunk), 1)?;
             let a = matrix(&gather(act, ad, chunk), ad)?;
-            let zero = Tensor::zeros((chunk.len(), self.latent_dim), candle_core::DType::F32, &Device::Cpu)?;
+            let zero = Tensor::zeros(
+                (chunk.len(), self.latent_dim),
+                candle_core::DType::F32,
+                &Device::Cpu,
+            )?;
             let (mse, _) = self.losses(&o, &v, &a, &zero)?;
             total += mse.to_scalar::<f32>()? as f64 * chunk.len() as f64;
         }
@@ -97,7 +129,13 @@ impl Cvae {
     }
 
     pub fn to_onnx(&self) -> Result<onnx::proto::ModelProto> {
-        Ok(onnx::generator_graph(&self.obs_norm, self.latent_dim, &self.low, &self.high, &self.decoder.to_export()?))
+        Ok(onnx::generator_graph(
+            &self.obs_norm,
+            self.latent_dim,
+            &self.low,
+            &self.high,
+            &self.decoder.to_export()?,
+        ))
     }
 }
 
@@ -115,12 +153,17 @@ pub fn train_cvae(
     let (od, ad, ld) = (cvae.obs_norm.scale.len(), cvae.low.len(), cvae.latent_dim);
     let mut vars = cvae.encoder.vars();
     vars.extend(cvae.decoder.vars());
-    let mut optimiser = AdamW::new(vars, ParamsAdamW { lr: config.learning_rate, weight_decay: 0.0, ..Default::default() })?;
+    let mut optimiser = AdamW::new(
+        vars,
+        ParamsAdamW { lr: config.learning_rate, weight_decay: 0.0, ..Default::default() },
+    )?;
     let batch = config.batch_size.max(1);
     let mut last = (f32::NAN, f32::NAN);
     for step in 0..config.steps {
-        let picked: Vec<usize> = (0..batch).map(|_| rows[rng.random_range(0..rows.len())]).collect();
-        let noise: Vec<f32> = (0..batch * ld).map(|_| rng.sample::<f32, _>(StandardNormal)).collect();
+        let picked: Vec<usize> =
+            (0..batch).map(|_| rows[rng.random_range(0..rows.len())]).collect();
+        let noise: Vec<f32> =
+            (0..batch * ld).map(|_| rng.sample::<f32, _>(StandardNormal)).collect();
         let (mse, kl) = cvae.losses(
             &matrix(&gather(obs, od, &picked), od)?,
             &matrix(&gather(value, 1, &picked), 1)?,

@@ -6,7 +6,8 @@ pub fn roc_auc(positives: &[f32], negatives: &[f32]) -> f64 {
     if positives.is_empty() || negatives.is_empty() {
         return f64::NAN;
     }
-    let mut all: Vec<(f32, bool)> = positives.iter().map(|&s| (s, true)).chain(negatives.iter().map(|&s| (s, false))).collect();
+    let mut all: Vec<(f32, bool)> =
+        positives.iter().map(|&s| (s, true)).chain(negatives.iter().map(|&s| (s, false))).collect();
     all.sort_by(|a, b| a.0.total_cmp(&b.0));
     let mut rank_sum = 0.0f64;
     let mut i = 0;

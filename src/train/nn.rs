@@ -23,7 +23,8 @@ impl MlpNet {
         for pair in widths.windows(2) {
             let (inputs, outputs) = (pair[0], pair[1]);
             let bound = 1.0 / (inputs as f32).sqrt();
-            let w: Vec<f32> = (0..inputs * outputs).map(|_| rng.random_range(-bound..bound)).collect();
+            let w: Vec<f32> =
+                (0..inputs * outputs).map(|_| rng.random_range(-bound..bound)).collect();
             let b: Vec<f32> = (0..outputs).map(|_| rng.random_range(-bound..bound)).collect();
             layers.push((
                 Var::from_tensor(&Tensor::from_vec(w, (outputs, inputs), &Device::Cpu)?)?,
@@ -76,7 +77,12 @@ impl MlpNet {
         let layers = self
             .layers
             .iter()
-            .map(|(w, b)| Ok((Var::from_tensor(&w.as_tensor().copy()?)?, Var::from_tensor(&b.as_tensor().copy()?)?)))
+            .map(|(w, b)| {
+                Ok((
+                    Var::from_tensor(&w.as_tensor().copy()?)?,
+                    Var::from_tensor(&b.as_tensor().copy()?)?,
+                ))
+            })
             .collect::<Result<_>>()?;
         Ok(MlpNet { layers })
     }
@@ -107,7 +113,8 @@ pub fn moments(values: &[f32], dim: usize) -> (Vec<f32>, Vec<f32>) {
         }
     }
     let mean: Vec<f64> = mean.iter().map(|m| m / rows).collect();
-    let std = sq.iter().zip(&mean).map(|(s, m)| ((s / rows - m * m).max(0.0)).sqrt() as f32).collect();
+    let std =
+        sq.iter().zip(&mean).map(|(s, m)| ((s / rows - m * m).max(0.0)).sqrt() as f32).collect();
     (mean.into_iter().map(|m| m as f32).collect(), std)
 }
 
@@ -156,7 +163,13 @@ mod tests {
         // Per row: 200, 200, ln 2, 2 + ln(1 + e^-2).
         let expected = (200.0 + 200.0 + 2f32.ln() + 2.0 + (1.0 + (-2f32).exp()).ln()) / 4.0;
         assert!((loss - expected).abs() < 1e-3, "{loss} vs {expected}");
-        let old = candle_nn::loss::binary_cross_entropy_with_logit(&logits, &labels).unwrap().to_scalar::<f32>().unwrap();
-        assert!(!old.is_finite(), "candle's form is not finite here ({old}); the comment above is stale");
+        let old = candle_nn::loss::binary_cross_entropy_with_logit(&logits, &labels)
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
+        assert!(
+            !old.is_finite(),
+            "candle's form is not finite here ({old}); the comment above is stale"
+        );
     }
 }

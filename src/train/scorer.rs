@@ -6,7 +6,7 @@ use candle_nn::{AdamW, Optimizer, ParamsAdamW};
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 
-use super::nn::{apply_affine, gather, matrix, MlpNet};
+use super::nn::{MlpNet, apply_affine, gather, matrix};
 use crate::error::Result;
 use crate::onnx::{self, Affine};
 
@@ -32,14 +32,26 @@ pub struct ScorerNet {
 }
 
 impl ScorerNet {
-    pub fn new(obs_norm: Affine, act_norm: Affine, hidden: &[usize], rng: &mut ChaCha8Rng) -> Result<Self> {
-        let widths: Vec<usize> = [obs_norm.scale.len() + act_norm.scale.len()].into_iter().chain(hidden.iter().copied()).chain([1]).collect();
+    pub fn new(
+        obs_norm: Affine,
+        act_norm: Affine,
+        hidden: &[usize],
+        rng: &mut ChaCha8Rng,
+    ) -> Result<Self> {
+        let widths: Vec<usize> = [obs_norm.scale.len() + act_norm.scale.len()]
+            .into_iter()
+            .chain(hidden.iter().copied())
+            .chain([1])
+            .collect();
         Ok(ScorerNet { mlp: MlpNet::new(&widths, rng)?, obs_norm, act_norm })
     }
 
     /// Logits for raw observations and actions (`[rows, 1]`).
     pub fn logits(&self, obs: &Tensor, act: &Tensor) -> Result<Tensor> {
-        let features = Tensor::cat(&[apply_affine(obs, &self.obs_norm)?, apply_affine(act, &self.act_norm)?], 1)?;
+        let features = Tensor::cat(
+            &[apply_affine(obs, &self.obs_norm)?, apply_affine(act, &self.act_norm)?],
+            1,
+        )?;
         self.mlp.forward(&features)
     }
 
@@ -72,13 +84,18 @@ pub fn train_scorer(
     mut on_step: impl FnMut(usize, f32),
 ) -> Result<f32> {
     let (od, ad) = (net.obs_norm.scale.len(), net.act_norm.scale.len());
-    let mut optimiser = AdamW::new(net.mlp.vars(), ParamsAdamW { lr: config.learning_rate, weight_decay: 0.0, ..Default::default() })?;
+    let mut optimiser = AdamW::new(
+        net.mlp.vars(),
+        ParamsAdamW { lr: config.learning_rate, weight_decay: 0.0, ..Default::default() },
+    )?;
     let half = (config.batch_size / 2).max(1);
     let labels: Vec<f32> = (0..2 * half).map(|i| if i < half { 1.0 } else { 0.0 }).collect();
     let labels = Tensor::from_vec(labels, (2 * half, 1), &candle_core::Device::Cpu)?;
     let mut last = f32::NAN;
     for step in 0..config.steps {
-        let pick = |pairs: &Pairs, rng: &mut ChaCha8Rng| -> Vec<usize> { (0..half).map(|_| pairs.rows[rng.random_range(0..pairs.rows.len())]).collect() };
+        let pick = |pairs: &Pairs, rng: &mut ChaCha8Rng| -> Vec<usize> {
+            (0..half).map(|_| pairs.rows[rng.random_range(0..pairs.rows.len())]).collect()
+        };
         let e = pick(expert, rng);
         let d = pick(dataset, rng);
         let obs = [gather(expert.obs, od, &e), gather(dataset.obs, od, &d)].concat();
