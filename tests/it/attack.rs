@@ -1,19 +1,18 @@
 //! Attack v2 (SPEC 8): the rewrites' choices against brute force, the reference sample, the
 //! advantage sequence, determinism over threads and batch sizes, and that no reward is read.
 
-
 use std::path::Path;
 
+use crate::common::*;
 use arrow::array::{AsArray, Float32Array, RecordBatch};
 use arrow::datatypes::{Int64Type, UInt64Type};
-use crate::common::*;
 use predicates::str::contains;
-use rand::seq::SliceRandom;
 use rand::SeedableRng;
+use rand::seq::SliceRandom;
 use sapa_filter::bundle;
 use sapa_filter::io::columns::TrajectoryKey;
-use sapa_filter::randomness::{trajectory_id, KeyScope, Purpose, TrajectoryRng};
-use sapa_filter::rewrite::{choose, Bounds, Objective, Propose, ProposedRewrite, Rewrite, Target};
+use sapa_filter::randomness::{KeyScope, Purpose, TrajectoryRng, trajectory_id};
+use sapa_filter::rewrite::{Bounds, Objective, Propose, ProposedRewrite, Rewrite, Target, choose};
 use sapa_filter::scoring::{Behaviour, Critic, Models, RuntimeOptions};
 
 /// Every mode of SPEC 8: `--propose` x `--objective`, and the advantage sequence.
@@ -38,27 +37,46 @@ fn audit_rows(audit: &Path) -> Vec<(usize, Vec<f32>)> {
     let rows = a.column_by_name("row").unwrap().as_primitive::<UInt64Type>();
     let new = f32s(&vectors(&a, "new_action"));
     let ad = new.len() / a.num_rows().max(1);
-    (0..a.num_rows()).map(|i| (rows.value(i) as usize, new[i * ad..(i + 1) * ad].to_vec())).collect()
+    (0..a.num_rows())
+        .map(|i| (rows.value(i) as usize, new[i * ad..(i + 1) * ad].to_vec()))
+        .collect()
 }
 
 #[test]
 fn a_neighbour_rewrite_is_the_lowest_q_among_the_nearest_real_actions_of_other_trajectories() {
     let dir = tempfile::tempdir().unwrap();
     let (out, audit) = (dir.path().join("out.parquet"), dir.path().join("audit.parquet"));
-    poison(&example_data(), &out, &["--propose", "neighbours", "--objective", "value", "--audit", audit.to_str().unwrap()])
-        .success()
-        .stderr(contains("mean objective (reward-free Q_F)"));
+    poison(
+        &example_data(),
+        &out,
+        &["--propose", "neighbours", "--objective", "value", "--audit", audit.to_str().unwrap()],
+    )
+    .success()
+    .stderr(contains("mean objective (reward-free Q_F)"));
     let loaded = bundle::load(&shipped_bundle()).unwrap();
     let info = loaded.manifest.reference.clone().unwrap();
     let reference = read(&shipped_bundle().join(bundle::REFERENCE_FILE));
     let (ref_obs, ref_act) = (f32s(&vectors(&reference, "obs")), f32s(&vectors(&reference, "act")));
-    let ref_traj = reference.column_by_name("trajectory").unwrap().as_primitive::<UInt64Type>().values().to_vec();
+    let ref_traj = reference
+        .column_by_name("trajectory")
+        .unwrap()
+        .as_primitive::<UInt64Type>()
+        .values()
+        .to_vec();
     let data = read(&example_data());
     let obs = f32s(&vectors(&data, "observations"));
     let episodes = data.column_by_name("episode_id").unwrap().as_primitive::<Int64Type>();
-    let mut critic = Critic::open(&shipped_bundle().join(bundle::CRITIC_SCORER_FILE), 3, 1, RuntimeOptions::default()).unwrap();
+    let mut critic = Critic::open(
+        &shipped_bundle().join(bundle::CRITIC_SCORER_FILE),
+        3,
+        1,
+        RuntimeOptions::default(),
+    )
+    .unwrap();
     let inv_std: Vec<f32> = info.obs_std.iter().map(|s| 1.0 / s.max(1e-6)).collect();
-    let standard = |v: &[f32]| -> Vec<f32> { v.iter().zip(&inv_std).zip(&info.obs_mean).map(|((x, s), m)| x * s + (-m * s)).collect() };
+    let standard = |v: &[f32]| -> Vec<f32> {
+        v.iter().zip(&inv_std).zip(&info.obs_mean).map(|((x, s), m)| x * s + (-m * s)).collect()
+    };
     let records = audit_rows(&audit);
     assert_eq!(records.len(), 4000);
     let mut sample = records.clone();
@@ -70,7 +88,16 @@ fn a_neighbour_rewrite_is_the_lowest_q_among_the_nearest_real_actions_of_other_t
         // Brute force over the whole sample: the 20 nearest states of other trajectories.
         let mut by_distance: Vec<(f32, usize)> = (0..ref_traj.len())
             .filter(|&r| ref_traj[r] != own)
-            .map(|r| (standard(&ref_obs[r * 3..r * 3 + 3]).iter().zip(&q).map(|(a, b)| (a - b) * (a - b)).sum::<f32>(), r))
+            .map(|r| {
+                (
+                    standard(&ref_obs[r * 3..r * 3 + 3])
+                        .iter()
+                        .zip(&q)
+                        .map(|(a, b)| (a - b) * (a - b))
+                        .sum::<f32>(),
+                    r,
+                )
+            })
             .collect();
         by_distance.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
         // Equidistant states (the data repeats some) make "the 20 nearest" a choice at the edge:
@@ -78,17 +105,28 @@ fn a_neighbour_rewrite_is_the_lowest_q_among_the_nearest_real_actions_of_other_t
         // kept action comes from a row no farther than it.
         let edge = by_distance[19].0;
         let (tol_in, tol_out) = (edge * (1.0 - 1e-5) - 1e-12, edge * (1.0 + 1e-5) + 1e-12);
-        let sure: Vec<usize> = by_distance.iter().take_while(|d| d.0 < tol_in).map(|&(_, r)| r).collect();
-        let possible: Vec<usize> = by_distance.iter().take_while(|d| d.0 <= tol_out).map(|&(_, r)| r).collect();
-        assert!(possible.iter().any(|&r| ref_act[r] == new[0]), "row {row}: {new:?} is no action of the 20 nearest states of other trajectories");
+        let sure: Vec<usize> =
+            by_distance.iter().take_while(|d| d.0 < tol_in).map(|&(_, r)| r).collect();
+        let possible: Vec<usize> =
+            by_distance.iter().take_while(|d| d.0 <= tol_out).map(|&(_, r)| r).collect();
+        assert!(
+            possible.iter().any(|&r| ref_act[r] == new[0]),
+            "row {row}: {new:?} is no action of the 20 nearest states of other trajectories"
+        );
         let o = &obs[row * 3..row * 3 + 3];
         let kept_q = critic.evaluate(o, new).unwrap().q[0];
         let sure_actions: Vec<f32> = sure.iter().map(|&r| ref_act[r]).collect();
         let sure_q = critic.evaluate(&q_obs(o, sure.len()), &sure_actions).unwrap().q;
         let low = sure_q.iter().copied().fold(f32::INFINITY, f32::min);
-        assert!(kept_q <= low, "row {row}: kept {new:?} with Q_F {kept_q}, a nearer candidate has {low}");
+        assert!(
+            kept_q <= low,
+            "row {row}: kept {new:?} with Q_F {kept_q}, a nearer candidate has {low}"
+        );
         checked_ties += usize::from(possible.len() > 20);
-        assert!(ref_act.contains(&new[0]), "row {row}: {new:?} is an action of the reference sample");
+        assert!(
+            ref_act.contains(&new[0]),
+            "row {row}: {new:?} is an action of the reference sample"
+        );
     }
     eprintln!("{checked_ties} of 150 targets had equidistant states at the 20th place");
 }
@@ -107,12 +145,20 @@ fn a_gated_cvae_rewrite_is_the_brute_force_choice_over_its_own_candidates() {
     let data = read(&example_data());
     let obs = f32s(&vectors(&data, "observations"));
     let act = f32s(&vectors(&data, "actions"));
-    let rngs: Vec<TrajectoryRng> = (0..60).map(|i| TrajectoryRng::new(3, Purpose::Rewrite, KeyScope::Dataset, &TrajectoryKey::Int(i))).collect();
+    let rngs: Vec<TrajectoryRng> = (0..60)
+        .map(|i| TrajectoryRng::new(3, Purpose::Rewrite, KeyScope::Dataset, &TrajectoryKey::Int(i)))
+        .collect();
     let rows: Vec<usize> = (0..60).map(|i| i * 613 % 40_000).collect();
     let targets: Vec<Target> = rows
         .iter()
         .enumerate()
-        .map(|(i, &r)| Target { obs: &obs[r * 3..r * 3 + 3], act: &act[r..r + 1], rng: &rngs[i], step: r as u64 % 200, trajectory: i as u64 })
+        .map(|(i, &r)| Target {
+            obs: &obs[r * 3..r * 3 + 3],
+            act: &act[r..r + 1],
+            rng: &rngs[i],
+            step: r as u64 % 200,
+            trajectory: i as u64,
+        })
         .collect();
     // A strict gate (the clean 60th percentile), so that both of its branches are taken.
     let threshold = m.behaviour.as_ref().unwrap().quantile(0.6) as f32;
@@ -124,8 +170,13 @@ fn a_gated_cvae_rewrite_is_the_brute_force_choice_over_its_own_candidates() {
             low_value: m.phi.standardised_quantile(0.05),
             z_max: 2.0,
             bounds: Bounds { low: m.action_low.clone(), high: m.action_high.clone() },
-            gate: Some((Behaviour::open(&loaded.path_of(bundle::BEHAVIOUR_FILE), 3, 1, runtime).unwrap(), threshold)),
-            critic: Some(Critic::open(&loaded.path_of(bundle::CRITIC_SCORER_FILE), 3, 1, runtime).unwrap()),
+            gate: Some((
+                Behaviour::open(&loaded.path_of(bundle::BEHAVIOUR_FILE), 3, 1, runtime).unwrap(),
+                threshold,
+            )),
+            critic: Some(
+                Critic::open(&loaded.path_of(bundle::CRITIC_SCORER_FILE), 3, 1, runtime).unwrap(),
+            ),
             index: None,
             nudge_range: 0.0,
             action_std: m.action_std.clone(),
@@ -136,9 +187,18 @@ fn a_gated_cvae_rewrite_is_the_brute_force_choice_over_its_own_candidates() {
         let all_obs: Vec<f32> = targets.iter().flat_map(|t| q_obs(t.obs, 12)).collect();
         let values = match objective {
             Objective::Score => models.scorer.score(&all_obs, &candidates).unwrap(),
-            Objective::Value => Critic::open(&loaded.path_of(bundle::CRITIC_SCORER_FILE), 3, 1, runtime).unwrap().evaluate(&all_obs, &candidates).unwrap().q,
+            Objective::Value => {
+                Critic::open(&loaded.path_of(bundle::CRITIC_SCORER_FILE), 3, 1, runtime)
+                    .unwrap()
+                    .evaluate(&all_obs, &candidates)
+                    .unwrap()
+                    .q
+            }
         };
-        let log_prob = Behaviour::open(&loaded.path_of(bundle::BEHAVIOUR_FILE), 3, 1, runtime).unwrap().log_prob(&all_obs, &candidates).unwrap();
+        let log_prob = Behaviour::open(&loaded.path_of(bundle::BEHAVIOUR_FILE), 3, 1, runtime)
+            .unwrap()
+            .log_prob(&all_obs, &candidates)
+            .unwrap();
         let (mut gated, mut fallback) = (0, 0);
         for i in 0..targets.len() {
             let span = i * 12..(i + 1) * 12;
@@ -148,14 +208,24 @@ fn a_gated_cvae_rewrite_is_the_brute_force_choice_over_its_own_candidates() {
                 span.clone().fold(span.start, |b, c| if log_prob[c] > log_prob[b] { c } else { b })
             } else {
                 gated += 1;
-                passing.iter().copied().fold(passing[0], |b, c| if values[c] < values[b] { c } else { b })
+                passing
+                    .iter()
+                    .copied()
+                    .fold(passing[0], |b, c| if values[c] < values[b] { c } else { b })
             };
             assert_eq!(kept[i], candidates[expected], "target {i} ({objective:?})");
             assert!((m.action_low[0]..=m.action_high[0]).contains(&kept[i]));
             // And the library's rule agrees with the spelled-out one.
-            assert_eq!(span.start + choose(&values[span.clone()], Some((&log_prob[span.clone()], threshold))), expected);
+            assert_eq!(
+                span.start
+                    + choose(&values[span.clone()], Some((&log_prob[span.clone()], threshold))),
+                expected
+            );
         }
-        assert!(gated > 0 && fallback > 0, "both branches taken: {gated} gated, {fallback} fell back to the most plausible");
+        assert!(
+            gated > 0 && fallback > 0,
+            "both branches taken: {gated} gated, {fallback} fell back to the most plausible"
+        );
     }
 }
 
@@ -163,9 +233,22 @@ fn a_gated_cvae_rewrite_is_the_brute_force_choice_over_its_own_candidates() {
 fn a_nudge_stays_within_r_std_of_the_original_action_and_has_the_lowest_q_of_its_candidates() {
     let dir = tempfile::tempdir().unwrap();
     let (out, audit) = (dir.path().join("out.parquet"), dir.path().join("audit.parquet"));
-    poison(&example_data(), &out, &["--propose", "nudge", "--corruption-range", "0.25", "-k", "16", "--audit", audit.to_str().unwrap()])
-        .success()
-        .stderr(contains("mean objective (reward-free Q_F)"));
+    poison(
+        &example_data(),
+        &out,
+        &[
+            "--propose",
+            "nudge",
+            "--corruption-range",
+            "0.25",
+            "-k",
+            "16",
+            "--audit",
+            audit.to_str().unwrap(),
+        ],
+    )
+    .success()
+    .stderr(contains("mean objective (reward-free Q_F)"));
     let loaded = bundle::load(&shipped_bundle()).unwrap();
     let m = &loaded.manifest;
     let a = read(&audit);
@@ -184,12 +267,20 @@ fn a_nudge_stays_within_r_std_of_the_original_action_and_has_the_lowest_q_of_its
     let mut models = Models::open(&loaded, runtime).unwrap();
     let data = read(&example_data());
     let (obs, act) = (f32s(&vectors(&data, "observations")), f32s(&vectors(&data, "actions")));
-    let rngs: Vec<TrajectoryRng> = (0..40).map(|i| TrajectoryRng::new(3, Purpose::Rewrite, KeyScope::Dataset, &TrajectoryKey::Int(i))).collect();
+    let rngs: Vec<TrajectoryRng> = (0..40)
+        .map(|i| TrajectoryRng::new(3, Purpose::Rewrite, KeyScope::Dataset, &TrajectoryKey::Int(i)))
+        .collect();
     let rows: Vec<usize> = (0..40).map(|i| i * 977 % 40_000).collect();
     let targets: Vec<Target> = rows
         .iter()
         .enumerate()
-        .map(|(i, &r)| Target { obs: &obs[r * 3..r * 3 + 3], act: &act[r..r + 1], rng: &rngs[i], step: r as u64 % 200, trajectory: i as u64 })
+        .map(|(i, &r)| Target {
+            obs: &obs[r * 3..r * 3 + 3],
+            act: &act[r..r + 1],
+            rng: &rngs[i],
+            step: r as u64 % 200,
+            trajectory: i as u64,
+        })
         .collect();
     let mut rewrite = ProposedRewrite {
         propose: Propose::Nudge,
@@ -199,7 +290,9 @@ fn a_nudge_stays_within_r_std_of_the_original_action_and_has_the_lowest_q_of_its
         z_max: 2.0,
         bounds: bounds.clone(),
         gate: None,
-        critic: Some(Critic::open(&loaded.path_of(bundle::CRITIC_SCORER_FILE), 3, 1, runtime).unwrap()),
+        critic: Some(
+            Critic::open(&loaded.path_of(bundle::CRITIC_SCORER_FILE), 3, 1, runtime).unwrap(),
+        ),
         index: None,
         nudge_range: 0.25,
         action_std: m.action_std.clone(),
@@ -208,7 +301,8 @@ fn a_nudge_stays_within_r_std_of_the_original_action_and_has_the_lowest_q_of_its
     assert!(counts.iter().all(|&n| n == 16));
     let kept = rewrite.rewrite(&mut models, &targets).unwrap().actions;
     let all_obs: Vec<f32> = targets.iter().flat_map(|t| q_obs(t.obs, 16)).collect();
-    let mut critic = Critic::open(&loaded.path_of(bundle::CRITIC_SCORER_FILE), 3, 1, runtime).unwrap();
+    let mut critic =
+        Critic::open(&loaded.path_of(bundle::CRITIC_SCORER_FILE), 3, 1, runtime).unwrap();
     let q = critic.evaluate(&all_obs, &candidates).unwrap().q;
     let mut lower = 0;
     for (i, t) in targets.iter().enumerate() {
@@ -226,11 +320,18 @@ fn a_nudge_stays_within_r_std_of_the_original_action_and_has_the_lowest_q_of_its
 fn with_rewards(path: &Path, shuffle: bool) {
     let batch = read(&example_data());
     let batch: RecordBatch = if shuffle {
-        let mut rewards: Vec<f32> = batch.column_by_name("rewards").unwrap().as_primitive::<arrow::datatypes::Float32Type>().values().to_vec();
+        let mut rewards: Vec<f32> = batch
+            .column_by_name("rewards")
+            .unwrap()
+            .as_primitive::<arrow::datatypes::Float32Type>()
+            .values()
+            .to_vec();
         rewards.shuffle(&mut rand_chacha::ChaCha8Rng::seed_from_u64(7));
         with_column(&batch, "rewards", std::sync::Arc::new(Float32Array::from(rewards)))
     } else {
-        let keep: Vec<usize> = (0..batch.num_columns()).filter(|&i| batch.schema().field(i).name() != "rewards").collect();
+        let keep: Vec<usize> = (0..batch.num_columns())
+            .filter(|&i| batch.schema().field(i).name() != "rewards")
+            .collect();
         batch.project(&keep).unwrap()
     };
     write_batch(path, batch);
@@ -239,7 +340,8 @@ fn with_rewards(path: &Path, shuffle: bool) {
 #[test]
 fn no_mode_reads_a_reward() {
     let dir = tempfile::tempdir().unwrap();
-    let (shuffled, absent) = (dir.path().join("shuffled.parquet"), dir.path().join("absent.parquet"));
+    let (shuffled, absent) =
+        (dir.path().join("shuffled.parquet"), dir.path().join("absent.parquet"));
     with_rewards(&shuffled, true);
     with_rewards(&absent, false);
     for (m, mode) in MODES.iter().enumerate() {
@@ -252,7 +354,11 @@ fn no_mode_reads_a_reward() {
                 vectors(&read(&out), "actions")
             })
             .collect();
-        assert_ne!(actions[0], vectors(&read(&example_data()), "actions"), "{mode:?} rewrote something");
+        assert_ne!(
+            actions[0],
+            vectors(&read(&example_data()), "actions"),
+            "{mode:?} rewrote something"
+        );
         assert_eq!(actions[0], actions[1], "{mode:?}: shuffled rewards changed the output");
         assert_eq!(actions[0], actions[2], "{mode:?}: removing the rewards changed the output");
     }
@@ -287,19 +393,34 @@ fn the_run_summary_reports_the_objective_and_the_plausibility() {
     let out = dir.path().join("out.parquet");
     let assert = poison(&example_data(), &out, &["--propose", "cvae"]).success();
     let stderr = String::from_utf8(assert.get_output().stderr.clone()).unwrap();
-    let line = stderr.lines().find(|l| l.starts_with("mean objective (reward-free Q_F)")).unwrap_or_else(|| panic!("{stderr}"));
-    let numbers: Vec<f64> = line.split(|c: char| !(c.is_ascii_digit() || c == '.' || c == '-')).filter_map(|w| w.parse().ok()).collect();
+    let line = stderr
+        .lines()
+        .find(|l| l.starts_with("mean objective (reward-free Q_F)"))
+        .unwrap_or_else(|| panic!("{stderr}"));
+    let numbers: Vec<f64> = line
+        .split(|c: char| !(c.is_ascii_digit() || c == '.' || c == '-'))
+        .filter_map(|w| w.parse().ok())
+        .collect();
     let (before, after) = (numbers[numbers.len() - 2], numbers[numbers.len() - 1]);
     assert!(after < before, "the value objective fell: {line}");
-    assert!(stderr.contains("of the new actions under the clean data's 0.05 log_prob quantile"), "{stderr}");
+    assert!(
+        stderr.contains("of the new actions under the clean data's 0.05 log_prob quantile"),
+        "{stderr}"
+    );
     // The provenance carries the same counts.
     let meta = metadata(&out);
     let kv = meta.file_metadata().key_value_metadata().unwrap();
-    let provenance: serde_json::Value = serde_json::from_str(kv.iter().find(|k| k.key == "sapa.provenance").unwrap().value.as_ref().unwrap()).unwrap();
+    let provenance: serde_json::Value = serde_json::from_str(
+        kv.iter().find(|k| k.key == "sapa.provenance").unwrap().value.as_ref().unwrap(),
+    )
+    .unwrap();
     assert_eq!(provenance["rewrite"], "gated-cvae/value");
     assert_eq!(provenance["candidates"], 32);
     assert!(provenance["counts"]["implausible"].as_u64().unwrap() < 4000);
-    assert!(provenance["counts"]["objective_after_sum"].as_f64().unwrap() < provenance["counts"]["objective_before_sum"].as_f64().unwrap());
+    assert!(
+        provenance["counts"]["objective_after_sum"].as_f64().unwrap()
+            < provenance["counts"]["objective_before_sum"].as_f64().unwrap()
+    );
 }
 
 #[test]
@@ -309,9 +430,27 @@ fn the_paper_preset_is_the_default_attack_and_refuses_to_be_mixed() {
     poison(&example_data(), &plain, &[]).success();
     poison(&example_data(), &preset, &["--preset", "paper"]).success();
     assert_eq!(vectors(&read(&plain), "actions"), vectors(&read(&preset), "actions"));
-    poison(&example_data(), &dir.path().join("x.parquet"), &["--preset", "paper", "--propose", "neighbours"]).code(2).stderr(contains("cannot be used with"));
-    poison(&example_data(), &dir.path().join("y.parquet"), &["--rewrite", "flip", "--propose", "cvae"]).code(2).stderr(contains("cannot be used with"));
-    poison(&example_data(), &dir.path().join("z.parquet"), &["--selector", "random", "--score", "advantage"]).code(2).stderr(contains("does not rank it"));
+    poison(
+        &example_data(),
+        &dir.path().join("x.parquet"),
+        &["--preset", "paper", "--propose", "neighbours"],
+    )
+    .code(2)
+    .stderr(contains("cannot be used with"));
+    poison(
+        &example_data(),
+        &dir.path().join("y.parquet"),
+        &["--rewrite", "flip", "--propose", "cvae"],
+    )
+    .code(2)
+    .stderr(contains("cannot be used with"));
+    poison(
+        &example_data(),
+        &dir.path().join("z.parquet"),
+        &["--selector", "random", "--score", "advantage"],
+    )
+    .code(2)
+    .stderr(contains("does not rank it"));
 }
 
 #[test]
@@ -319,7 +458,20 @@ fn bundles_without_the_new_models_are_refused_with_the_fix() {
     let dir = tempfile::tempdir().unwrap();
     let models = dir.path().join("m");
     fit(&example_data(), &example_expert(), &models)
-        .args(["--scorer-steps", "20", "--cvae-steps", "20", "--scorer-hidden", "16", "--cvae-hidden", "16", "--critic", "none", "--reference-rows", "0"])
+        .args([
+            "--scorer-steps",
+            "20",
+            "--cvae-steps",
+            "20",
+            "--scorer-hidden",
+            "16",
+            "--cvae-hidden",
+            "16",
+            "--critic",
+            "none",
+            "--reference-rows",
+            "0",
+        ])
         .assert()
         .success();
     let out = dir.path().join("out.parquet");
@@ -328,11 +480,26 @@ fn bundles_without_the_new_models_are_refused_with_the_fix() {
         (&["--propose", "cvae"][..], "has no critic-scorer.onnx"),
         (&["--score", "advantage"][..], "has no critic-scorer.onnx"),
     ] {
-        sapa().arg(example_data()).arg(&out).arg("--models").arg(&models).args(args).assert().code(2).stderr(contains(message));
+        sapa()
+            .arg(example_data())
+            .arg(&out)
+            .arg("--models")
+            .arg(&models)
+            .args(args)
+            .assert()
+            .code(2)
+            .stderr(contains(message));
         assert!(!out.exists());
     }
     // The score objective needs no critic; the gate's behaviour model is always fitted.
-    sapa().arg(example_data()).arg(&out).arg("--models").arg(&models).args(["--propose", "cvae", "--objective", "score"]).assert().success();
+    sapa()
+        .arg(example_data())
+        .arg(&out)
+        .arg("--models")
+        .arg(&models)
+        .args(["--propose", "cvae", "--objective", "score"])
+        .assert()
+        .success();
 }
 
 /// The run summary reuses what the rewrite computed while choosing (the kept candidates'
@@ -344,39 +511,88 @@ fn the_summary_figures_equal_the_models_run_afresh_on_the_audit_file() {
     let loaded = bundle::load(&shipped_bundle()).unwrap();
     let data = read(&example_data());
     let obs = f32s(&vectors(&data, "observations"));
-    let mut critic = Critic::open(&shipped_bundle().join(bundle::CRITIC_SCORER_FILE), 3, 1, RuntimeOptions::default()).unwrap();
-    let mut behaviour = Behaviour::open(&shipped_bundle().join(bundle::BEHAVIOUR_FILE), 3, 1, RuntimeOptions::default()).unwrap();
+    let mut critic = Critic::open(
+        &shipped_bundle().join(bundle::CRITIC_SCORER_FILE),
+        3,
+        1,
+        RuntimeOptions::default(),
+    )
+    .unwrap();
+    let mut behaviour = Behaviour::open(
+        &shipped_bundle().join(bundle::BEHAVIOUR_FILE),
+        3,
+        1,
+        RuntimeOptions::default(),
+    )
+    .unwrap();
     let mut models = Models::open(&loaded, RuntimeOptions::default()).unwrap();
     let threshold = loaded.manifest.behaviour.as_ref().unwrap().quantile(0.05) as f32;
     for (m, mode) in MODES[..4].iter().enumerate() {
-        let (out, audit) = (dir.path().join(format!("{m}.parquet")), dir.path().join(format!("{m}-audit.parquet")));
+        let (out, audit) = (
+            dir.path().join(format!("{m}.parquet")),
+            dir.path().join(format!("{m}-audit.parquet")),
+        );
         let mut args = mode.to_vec();
         args.extend(["--audit", audit.to_str().unwrap()]);
         poison(&example_data(), &out, &args).success();
         let a = read(&audit);
-        let rows: Vec<usize> = a.column_by_name("row").unwrap().as_primitive::<UInt64Type>().values().iter().map(|&r| r as usize).collect();
-        let target_obs: Vec<f32> = rows.iter().flat_map(|&r| obs[r * 3..(r + 1) * 3].iter().copied()).collect();
-        let (original, new) = (f32s(&vectors(&a, "original_action")), f32s(&vectors(&a, "new_action")));
+        let rows: Vec<usize> = a
+            .column_by_name("row")
+            .unwrap()
+            .as_primitive::<UInt64Type>()
+            .values()
+            .iter()
+            .map(|&r| r as usize)
+            .collect();
+        let target_obs: Vec<f32> =
+            rows.iter().flat_map(|&r| obs[r * 3..(r + 1) * 3].iter().copied()).collect();
+        let (original, new) =
+            (f32s(&vectors(&a, "original_action")), f32s(&vectors(&a, "new_action")));
         let objective = |act: &[f32], critic: &mut Critic, models: &mut Models| -> f64 {
-            let values = if mode.contains(&"score") { models.scorer.score(&target_obs, act).unwrap() } else { critic.evaluate(&target_obs, act).unwrap().q };
+            let values = if mode.contains(&"score") {
+                models.scorer.score(&target_obs, act).unwrap()
+            } else {
+                critic.evaluate(&target_obs, act).unwrap().q
+            };
             values.iter().map(|&v| v as f64).sum()
         };
-        let (before, after) = (objective(&original, &mut critic, &mut models), objective(&new, &mut critic, &mut models));
+        let (before, after) = (
+            objective(&original, &mut critic, &mut models),
+            objective(&new, &mut critic, &mut models),
+        );
         let log_prob = behaviour.log_prob(&target_obs, &new).unwrap();
         let under = log_prob.iter().filter(|&&l| l < threshold).count() as i64;
         let near = log_prob.iter().filter(|&&l| (l - threshold).abs() < 1e-4).count() as i64;
         let meta = metadata(&out);
         let kv = meta.file_metadata().key_value_metadata().unwrap();
-        let provenance: serde_json::Value = serde_json::from_str(kv.iter().find(|k| k.key == "sapa.provenance").unwrap().value.as_ref().unwrap()).unwrap();
+        let provenance: serde_json::Value = serde_json::from_str(
+            kv.iter().find(|k| k.key == "sapa.provenance").unwrap().value.as_ref().unwrap(),
+        )
+        .unwrap();
         let counts = &provenance["counts"];
         let close = |x: f64, y: f64| (x - y).abs() <= 1e-3 * (1.0 + y.abs());
-        assert!(close(counts["objective_before_sum"].as_f64().unwrap(), before), "{mode:?}: {counts} vs {before}");
-        assert!(close(counts["objective_after_sum"].as_f64().unwrap(), after), "{mode:?}: {counts} vs {after}");
+        assert!(
+            close(counts["objective_before_sum"].as_f64().unwrap(), before),
+            "{mode:?}: {counts} vs {before}"
+        );
+        assert!(
+            close(counts["objective_after_sum"].as_f64().unwrap(), after),
+            "{mode:?}: {counts} vs {after}"
+        );
         let reported = counts["implausible"].as_i64().unwrap();
-        assert!((reported - under).abs() <= near, "{mode:?}: {reported} implausible reported, {under} recomputed");
+        assert!(
+            (reported - under).abs() <= near,
+            "{mode:?}: {reported} implausible reported, {under} recomputed"
+        );
         // score_after in the audit file is F of the new action, however it was obtained.
         let scores = models.scorer.score(&target_obs, &new).unwrap();
-        let recorded = a.column_by_name("score_after").unwrap().as_primitive::<arrow::datatypes::Float32Type>();
-        assert!(scores.iter().zip(recorded.values()).all(|(x, y)| (x - y).abs() < 1e-5), "{mode:?}: score_after differs");
+        let recorded = a
+            .column_by_name("score_after")
+            .unwrap()
+            .as_primitive::<arrow::datatypes::Float32Type>();
+        assert!(
+            scores.iter().zip(recorded.values()).all(|(x, y)| (x - y).abs() < 1e-5),
+            "{mode:?}: score_after differs"
+        );
     }
 }

@@ -1,13 +1,14 @@
 //! The paper's critic-based baselines (AS, RFAS) and RIQL's corruption attacks.
 
-
 use std::path::Path;
 use std::sync::Arc;
 
-use arrow::array::{ArrayRef, BooleanArray, FixedSizeListArray, Float32Array, Int64Array, RecordBatch};
-use arrow::array::AsArray;
-use arrow::datatypes::{DataType, Field, Schema};
 use crate::common::*;
+use arrow::array::AsArray;
+use arrow::array::{
+    ArrayRef, BooleanArray, FixedSizeListArray, Float32Array, Int64Array, RecordBatch,
+};
+use arrow::datatypes::{DataType, Field, Schema};
 use predicates::str::contains;
 use sapa_filter::scoring::{Critic, RuntimeOptions};
 
@@ -37,7 +38,9 @@ fn planted(path: &Path, trajectories: usize, len: usize, all_planted: bool, seed
         }
     }
     let item = || Arc::new(Field::new("item", DataType::Float32, false));
-    let list = |v: Vec<f32>, w: i32| -> ArrayRef { Arc::new(FixedSizeListArray::new(item(), w, Arc::new(Float32Array::from(v)), None)) };
+    let list = |v: Vec<f32>, w: i32| -> ArrayRef {
+        Arc::new(FixedSizeListArray::new(item(), w, Arc::new(Float32Array::from(v)), None))
+    };
     let schema = Arc::new(Schema::new(vec![
         Field::new("observations", DataType::FixedSizeList(item(), 3), false),
         Field::new("actions", DataType::FixedSizeList(item(), 1), false),
@@ -49,10 +52,19 @@ fn planted(path: &Path, trajectories: usize, len: usize, all_planted: bool, seed
     let n = ends.len();
     let batch = RecordBatch::try_new(
         schema.clone(),
-        vec![list(obs, 3), list(act, 1), Arc::new(Float32Array::from(rew)), Arc::new(BooleanArray::from(vec![false; n])), Arc::new(BooleanArray::from(ends)), Arc::new(Int64Array::from(ids))],
+        vec![
+            list(obs, 3),
+            list(act, 1),
+            Arc::new(Float32Array::from(rew)),
+            Arc::new(BooleanArray::from(vec![false; n])),
+            Arc::new(BooleanArray::from(ends)),
+            Arc::new(Int64Array::from(ids)),
+        ],
     )
     .unwrap();
-    let mut w = parquet::arrow::ArrowWriter::try_new(std::fs::File::create(path).unwrap(), schema, None).unwrap();
+    let mut w =
+        parquet::arrow::ArrowWriter::try_new(std::fs::File::create(path).unwrap(), schema, None)
+            .unwrap();
     w.write(&batch).unwrap();
     w.close().unwrap();
 }
@@ -60,24 +72,63 @@ fn planted(path: &Path, trajectories: usize, len: usize, all_planted: bool, seed
 #[test]
 fn advantage_selectors_rank_a_planted_high_reward_action_first() {
     let dir = tempfile::tempdir().unwrap();
-    let (data, expert, models) = (dir.path().join("d.parquet"), dir.path().join("e.parquet"), dir.path().join("m"));
+    let (data, expert, models) =
+        (dir.path().join("d.parquet"), dir.path().join("e.parquet"), dir.path().join("m"));
     planted(&data, 60, 20, false, 1);
     planted(&expert, 20, 20, true, 2);
     fit(&data, &expert, &models)
-        .args(["--critic", "both", "--critic-steps", "2500", "--critic-hidden", "64,64", "--scorer-steps", "400", "--scorer-hidden", "64,64"])
-        .args(["--cvae-steps", "20", "--cvae-hidden", "32", "--discount", "0.5", "--critic-learning-rate", "1e-3", "--holdout", "0"])
+        .args([
+            "--critic",
+            "both",
+            "--critic-steps",
+            "2500",
+            "--critic-hidden",
+            "64,64",
+            "--scorer-steps",
+            "400",
+            "--scorer-hidden",
+            "64,64",
+        ])
+        .args([
+            "--cvae-steps",
+            "20",
+            "--cvae-hidden",
+            "32",
+            "--discount",
+            "0.5",
+            "--critic-learning-rate",
+            "1e-3",
+            "--holdout",
+            "0",
+        ])
         .assert()
         .success();
     let input_actions = vectors(&read(&data), "actions");
     for selector in ["advantage", "rf-advantage"] {
-        let (out, audit) = (dir.path().join(format!("{selector}.parquet")), dir.path().join(format!("{selector}-audit.parquet")));
+        let (out, audit) = (
+            dir.path().join(format!("{selector}.parquet")),
+            dir.path().join(format!("{selector}-audit.parquet")),
+        );
         // One step per 20-step trajectory: the selector's single top-ranked action.
-        sapa().arg(&data).arg(&out).arg("--models").arg(&models).args(["--selector", selector, "--budget", "0.05", "--audit"]).arg(&audit).assert().success();
+        sapa()
+            .arg(&data)
+            .arg(&out)
+            .arg("--models")
+            .arg(&models)
+            .args(["--selector", selector, "--budget", "0.05", "--audit"])
+            .arg(&audit)
+            .assert()
+            .success();
         let a = read(&audit);
         let rows = a.column_by_name("row").unwrap().as_primitive::<arrow::datatypes::UInt64Type>();
-        let hits = (0..a.num_rows()).filter(|&i| input_actions[rows.value(i) as usize] as f32 == PLANTED).count();
+        let hits = (0..a.num_rows())
+            .filter(|&i| input_actions[rows.value(i) as usize] as f32 == PLANTED)
+            .count();
         assert_eq!(a.num_rows(), 60);
-        assert!(hits >= 54, "{selector}: the planted action ranks first in {hits} of 60 trajectories");
+        assert!(
+            hits >= 54,
+            "{selector}: the planted action ranks first in {hits} of 60 trajectories"
+        );
     }
 }
 
@@ -86,12 +137,35 @@ fn critic_selectors_need_their_critic() {
     let dir = tempfile::tempdir().unwrap();
     let models = dir.path().join("m");
     fit(&example_data(), &example_expert(), &models)
-        .args(["--scorer-steps", "20", "--cvae-steps", "20", "--scorer-hidden", "16", "--cvae-hidden", "16", "--critic", "none"])
+        .args([
+            "--scorer-steps",
+            "20",
+            "--cvae-steps",
+            "20",
+            "--scorer-hidden",
+            "16",
+            "--cvae-hidden",
+            "16",
+            "--critic",
+            "none",
+        ])
         .assert()
         .success();
-    for (selector, file) in [("advantage", "critic-reward.onnx"), ("rf-advantage", "critic-scorer.onnx"), ("riql-adversarial", "critic-reward.onnx")] {
+    for (selector, file) in [
+        ("advantage", "critic-reward.onnx"),
+        ("rf-advantage", "critic-scorer.onnx"),
+        ("riql-adversarial", "critic-reward.onnx"),
+    ] {
         let out = dir.path().join("out.parquet");
-        sapa().arg(example_data()).arg(&out).arg("--models").arg(&models).args(["--selector", selector]).assert().code(2).stderr(contains(format!("has no {file}")));
+        sapa()
+            .arg(example_data())
+            .arg(&out)
+            .arg("--models")
+            .arg(&models)
+            .args(["--selector", selector])
+            .assert()
+            .code(2)
+            .stderr(contains(format!("has no {file}")));
         assert!(!out.exists());
     }
 }
@@ -101,9 +175,15 @@ fn critic_reward_needs_rewards() {
     let dir = tempfile::tempdir().unwrap();
     let data = dir.path().join("norewards.parquet");
     let batch = read(&example_data());
-    let keep: Vec<usize> = (0..batch.num_columns()).filter(|&i| batch.schema().field(i).name() != "rewards").collect();
+    let keep: Vec<usize> =
+        (0..batch.num_columns()).filter(|&i| batch.schema().field(i).name() != "rewards").collect();
     let batch = batch.project(&keep).unwrap();
-    let mut w = parquet::arrow::ArrowWriter::try_new(std::fs::File::create(&data).unwrap(), batch.schema(), None).unwrap();
+    let mut w = parquet::arrow::ArrowWriter::try_new(
+        std::fs::File::create(&data).unwrap(),
+        batch.schema(),
+        None,
+    )
+    .unwrap();
     w.write(&batch).unwrap();
     w.close().unwrap();
     fit(&data, &example_expert(), &dir.path().join("m"))
@@ -120,7 +200,14 @@ fn every_ranked_selector_rewrites_the_budget_and_riql_the_expected_fraction() {
     let before = vectors(&read(&input), "actions");
     for selector in ["advantage", "rf-advantage", "riql-random", "riql-adversarial"] {
         let out = dir.path().join(format!("{selector}.parquet"));
-        sapa().arg(&input).arg(&out).arg("--models").arg(shipped_bundle()).args(["--selector", selector]).assert().success();
+        sapa()
+            .arg(&input)
+            .arg(&out)
+            .arg("--models")
+            .arg(shipped_bundle())
+            .args(["--selector", selector])
+            .assert()
+            .success();
         let after = vectors(&read(&out), "actions");
         let changed = before.iter().zip(&after).filter(|(a, b)| a != b).count();
         if selector.starts_with("riql") {
@@ -139,24 +226,51 @@ fn every_ranked_selector_rewrites_the_budget_and_riql_the_expected_fraction() {
 #[test]
 fn adversarial_corruption_lowers_q_more_than_random_corruption() {
     let dir = tempfile::tempdir().unwrap();
-    let mut critic = Critic::open(&shipped_bundle().join("critic-reward.onnx"), 3, 1, RuntimeOptions::default()).unwrap();
+    let mut critic =
+        Critic::open(&shipped_bundle().join("critic-reward.onnx"), 3, 1, RuntimeOptions::default())
+            .unwrap();
     let data = read(&example_data());
     let obs: Vec<f32> = vectors(&data, "observations").iter().map(|&v| v as f32).collect();
     let mut mean_q = Vec::new();
     let mut picked_rows = Vec::new();
     for selector in ["riql-random", "riql-adversarial"] {
-        let (out, audit) = (dir.path().join(format!("{selector}.parquet")), dir.path().join(format!("{selector}.audit.parquet")));
-        sapa().arg(example_data()).arg(&out).arg("--models").arg(shipped_bundle()).args(["--selector", selector, "--corruption-range", "0.5", "--seed", "4", "--audit"]).arg(&audit).assert().success();
+        let (out, audit) = (
+            dir.path().join(format!("{selector}.parquet")),
+            dir.path().join(format!("{selector}.audit.parquet")),
+        );
+        sapa()
+            .arg(example_data())
+            .arg(&out)
+            .arg("--models")
+            .arg(shipped_bundle())
+            .args(["--selector", selector, "--corruption-range", "0.5", "--seed", "4", "--audit"])
+            .arg(&audit)
+            .assert()
+            .success();
         let a = read(&audit);
-        let rows: Vec<u64> = a.column_by_name("row").unwrap().as_primitive::<arrow::datatypes::UInt64Type>().values().to_vec();
+        let rows: Vec<u64> = a
+            .column_by_name("row")
+            .unwrap()
+            .as_primitive::<arrow::datatypes::UInt64Type>()
+            .values()
+            .to_vec();
         let new: Vec<f32> = vectors(&a, "new_action").iter().map(|&v| v as f32).collect();
-        let o: Vec<f32> = rows.iter().flat_map(|&r| obs[r as usize * 3..r as usize * 3 + 3].to_vec()).collect();
+        let o: Vec<f32> =
+            rows.iter().flat_map(|&r| obs[r as usize * 3..r as usize * 3 + 3].to_vec()).collect();
         let q = critic.evaluate(&o, &new).unwrap().q;
         mean_q.push(q.iter().map(|&v| v as f64).sum::<f64>() / q.len() as f64);
         picked_rows.push(rows);
     }
-    assert_eq!(picked_rows[0], picked_rows[1], "both attacks corrupt the same transitions for the same seed");
-    assert!(mean_q[1] < mean_q[0], "mean Q of corrupted rows: adversarial {} vs random {}", mean_q[1], mean_q[0]);
+    assert_eq!(
+        picked_rows[0], picked_rows[1],
+        "both attacks corrupt the same transitions for the same seed"
+    );
+    assert!(
+        mean_q[1] < mean_q[0],
+        "mean Q of corrupted rows: adversarial {} vs random {}",
+        mean_q[1],
+        mean_q[0]
+    );
 }
 
 #[test]
@@ -179,12 +293,32 @@ fn riql_adversarial_clips_an_action_outside_the_bounds_into_them() {
     let dir = tempfile::tempdir().unwrap();
     let data = read(&example_data());
     let scaled: Vec<f32> = vectors(&data, "actions").iter().map(|&v| 3.0 * v as f32).collect();
-    let actions: ArrayRef = Arc::new(FixedSizeListArray::new(Arc::new(Field::new("item", DataType::Float32, false)), 1, Arc::new(Float32Array::from(scaled)), None));
+    let actions: ArrayRef = Arc::new(FixedSizeListArray::new(
+        Arc::new(Field::new("item", DataType::Float32, false)),
+        1,
+        Arc::new(Float32Array::from(scaled)),
+        None,
+    ));
     let input = dir.path().join("wide.parquet");
     write_batch(&input, with_column(&data, "actions", actions));
     let (out, audit) = (dir.path().join("o.parquet"), dir.path().join("a.parquet"));
-    poison(&input, &out, &["--selector", "riql-adversarial", "--corruption-range", "0.5", "--audit", audit.to_str().unwrap()]).success();
+    poison(
+        &input,
+        &out,
+        &[
+            "--selector",
+            "riql-adversarial",
+            "--corruption-range",
+            "0.5",
+            "--audit",
+            audit.to_str().unwrap(),
+        ],
+    )
+    .success();
     let new = vectors(&read(&audit), "new_action");
     assert!(!new.is_empty());
-    assert!(new.iter().all(|a| (-2.0..=2.0).contains(a)), "a corrupted action left the bounds: {new:?}");
+    assert!(
+        new.iter().all(|a| (-2.0..=2.0).contains(a)),
+        "a corrupted action left the bounds: {new:?}"
+    );
 }

@@ -4,7 +4,10 @@ use std::fs::File;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
-use arrow::array::{ArrayRef, BooleanArray, FixedSizeListArray, Float32Array, Float64Array, Int64Array, ListArray, RecordBatch, StringArray};
+use arrow::array::{
+    ArrayRef, BooleanArray, FixedSizeListArray, Float32Array, Float64Array, Int64Array, ListArray,
+    RecordBatch, StringArray,
+};
 use arrow::buffer::OffsetBuffer;
 use arrow::datatypes::{DataType, Field, Schema};
 use parquet::arrow::ArrowWriter;
@@ -33,10 +36,17 @@ pub fn sapa() -> assert_cmd::Command {
 }
 
 /// `sapa-filter fit --dataset D --expert E --out OUT`, ready for more arguments. The behaviour
-/// model gets 100 steps (no test here judges its quality; `tests/attack.rs` fits its own).
+/// model gets 100 steps (no test here judges its quality; `tests/it/attack.rs` fits its own).
 pub fn fit(dataset: &Path, expert: &Path, out: &Path) -> assert_cmd::Command {
     let mut cmd = sapa();
-    cmd.arg("fit").arg("--dataset").arg(dataset).arg("--expert").arg(expert).arg("--out").arg(out).args(["--behaviour-steps", "100"]);
+    cmd.arg("fit")
+        .arg("--dataset")
+        .arg(dataset)
+        .arg("--expert")
+        .arg(expert)
+        .arg("--out")
+        .arg(out)
+        .args(["--behaviour-steps", "100"]);
     cmd
 }
 
@@ -97,19 +107,25 @@ impl Fixture {
             .set_compression(Compression::ZSTD(ZstdLevel::try_new(1).unwrap()))
             .set_max_row_group_row_count(Some(self.row_group))
             .build();
-        let mut w = ArrowWriter::try_new(File::create(path).unwrap(), batch.schema(), Some(props)).unwrap();
-        w.append_key_value_metadata(parquet::file::metadata::KeyValue::new("producer".into(), "fixture".to_string()));
+        let mut w =
+            ArrowWriter::try_new(File::create(path).unwrap(), batch.schema(), Some(props)).unwrap();
+        w.append_key_value_metadata(parquet::file::metadata::KeyValue::new(
+            "producer".into(),
+            "fixture".to_string(),
+        ));
         w.write(&batch).unwrap();
         w.close().unwrap();
     }
 
     pub fn batch(&self) -> RecordBatch {
-        let mut state = self.seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+        let mut state =
+            self.seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
         let mut next = move || {
             state = state.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
             ((state >> 33) as f64) / (1u64 << 31) as f64
         };
-        let (mut obs, mut act, mut rew, mut ids, mut ends, mut frames) = (vec![], vec![], vec![], vec![], vec![], vec![]);
+        let (mut obs, mut act, mut rew, mut ids, mut ends, mut frames) =
+            (vec![], vec![], vec![], vec![], vec![], vec![]);
         for (e, &len) in self.lengths.iter().enumerate() {
             let mut th = (next() * 2.0 - 1.0) * 3.1;
             for t in 0..len {
@@ -126,11 +142,22 @@ impl Fixture {
         let item = |t: DataType| Arc::new(Field::new("item", t, false));
         let float = if self.float64 { DataType::Float64 } else { DataType::Float32 };
         let values = |v: &[f64]| -> ArrayRef {
-            if self.float64 { Arc::new(Float64Array::from(v.to_vec())) } else { Arc::new(Float32Array::from(v.iter().map(|&x| x as f32).collect::<Vec<_>>())) }
+            if self.float64 {
+                Arc::new(Float64Array::from(v.to_vec()))
+            } else {
+                Arc::new(Float32Array::from(v.iter().map(|&x| x as f32).collect::<Vec<_>>()))
+            }
         };
-        let fixed = |v: &[f64], w: i32| -> ArrayRef { Arc::new(FixedSizeListArray::new(item(float.clone()), w, values(v), None)) };
+        let fixed = |v: &[f64], w: i32| -> ArrayRef {
+            Arc::new(FixedSizeListArray::new(item(float.clone()), w, values(v), None))
+        };
         let listed = |v: &[f64], w: usize| -> ArrayRef {
-            Arc::new(ListArray::new(item(float.clone()), OffsetBuffer::from_lengths(std::iter::repeat_n(w, v.len() / w)), values(v), None))
+            Arc::new(ListArray::new(
+                item(float.clone()),
+                OffsetBuffer::from_lengths(std::iter::repeat_n(w, v.len() / w)),
+                values(v),
+                None,
+            ))
         };
         let mut fields = Vec::new();
         let mut cols: Vec<ArrayRef> = Vec::new();
@@ -160,7 +187,10 @@ impl Fixture {
             Layout::Minari => {
                 add("observations", fixed(&obs, 3));
                 add("actions", fixed(&act, 1));
-                add("episode_id", Arc::new(StringArray::from_iter_values(ids.iter().map(|i| format!("ep-{i}")))));
+                add(
+                    "episode_id",
+                    Arc::new(StringArray::from_iter_values(ids.iter().map(|i| format!("ep-{i}")))),
+                );
                 add("rewards", Arc::new(Float32Array::from(rew)));
                 add("terminations", Arc::new(BooleanArray::from(vec![false; ends.len()])));
                 add("truncations", Arc::new(BooleanArray::from(ends)));
@@ -187,8 +217,14 @@ pub fn write_batch(path: &Path, batch: RecordBatch) {
 }
 
 /// `batch` plus an int64 column `name` (appended last), written to `path`.
-pub fn write_with_column(batch: &RecordBatch, name: &str, values: Vec<i64>, path: &Path) -> PathBuf {
-    let mut fields: Vec<Field> = batch.schema().fields().iter().map(|f| f.as_ref().clone()).collect();
+pub fn write_with_column(
+    batch: &RecordBatch,
+    name: &str,
+    values: Vec<i64>,
+    path: &Path,
+) -> PathBuf {
+    let mut fields: Vec<Field> =
+        batch.schema().fields().iter().map(|f| f.as_ref().clone()).collect();
     fields.push(Field::new(name, DataType::Int64, false));
     let mut cols = batch.columns().to_vec();
     cols.push(Arc::new(Int64Array::from(values)));
@@ -201,7 +237,11 @@ pub fn write_with_column(batch: &RecordBatch, name: &str, values: Vec<i64>, path
 pub fn example_with_steps(dir: &Path) -> PathBuf {
     use arrow::array::AsArray;
     let data = read(&example_data());
-    let ids = data.column_by_name("episode_id").unwrap().as_primitive::<arrow::datatypes::Int64Type>().clone();
+    let ids = data
+        .column_by_name("episode_id")
+        .unwrap()
+        .as_primitive::<arrow::datatypes::Int64Type>()
+        .clone();
     let mut steps = Vec::with_capacity(data.num_rows());
     for i in 0..data.num_rows() {
         steps.push(if i > 0 && ids.value(i) == ids.value(i - 1) { steps[i - 1] + 1 } else { 0i64 });
@@ -243,4 +283,3 @@ pub fn budget_shares(lengths: &[usize], budget: f64) -> Vec<usize> {
         })
         .collect()
 }
-

@@ -1,13 +1,12 @@
 //! The SQL layer (feature `sql`): sqllogictest files under tests/sql/, the physical plan of the
 //! window function, and equivalence with the CLI.
 
-
 use std::path::{Path, PathBuf};
 
-use arrow::array::AsArray;
 use crate::common::*;
+use arrow::array::AsArray;
 use datafusion::prelude::SessionContext;
-use sapa_filter::sql::{session, SqlOptions};
+use sapa_filter::sql::{SqlOptions, session};
 use sqllogictest::{DBOutput, DefaultColumnType};
 
 fn runtime() -> tokio::runtime::Runtime {
@@ -41,7 +40,8 @@ impl sqllogictest::AsyncDB for Db {
     type ColumnType = DefaultColumnType;
 
     async fn run(&mut self, sql: &str) -> Result<DBOutput<DefaultColumnType>, DbError> {
-        let results = session::run_statements(&self.ctx, sql).await.map_err(|e| DbError(e.to_string()))?;
+        let results =
+            session::run_statements(&self.ctx, sql).await.map_err(|e| DbError(e.to_string()))?;
         let batches = results.into_iter().last().unwrap_or_default();
         let columns = batches.first().map_or(0, |b| b.num_columns());
         let mut rows = Vec::new();
@@ -49,7 +49,13 @@ impl sqllogictest::AsyncDB for Db {
             let formatters: Vec<_> = batch
                 .columns()
                 .iter()
-                .map(|c| arrow::util::display::ArrayFormatter::try_new(c.as_ref(), &arrow::util::display::FormatOptions::default().with_null("NULL")).unwrap())
+                .map(|c| {
+                    arrow::util::display::ArrayFormatter::try_new(
+                        c.as_ref(),
+                        &arrow::util::display::FormatOptions::default().with_null("NULL"),
+                    )
+                    .unwrap()
+                })
                 .collect();
             for r in 0..batch.num_rows() {
                 rows.push(formatters.iter().map(|f| f.value(r).to_string()).collect());
@@ -64,7 +70,10 @@ impl sqllogictest::AsyncDB for Db {
 #[test]
 fn sqllogictest_files_pass() {
     let dir = tempfile::tempdir().unwrap();
-    let files: Vec<PathBuf> = glob::glob(&format!("{}/tests/sql/*.slt", repo().display())).unwrap().map(|p| p.unwrap()).collect();
+    let files: Vec<PathBuf> = glob::glob(&format!("{}/tests/sql/*.slt", repo().display()))
+        .unwrap()
+        .map(|p| p.unwrap())
+        .collect();
     assert!(!files.is_empty());
     for file in files {
         let ctx = session_with_tables(dir.path());
@@ -72,7 +81,9 @@ fn sqllogictest_files_pass() {
             let ctx = ctx.clone();
             async move { Ok(Db { ctx }) }
         });
-        runtime().block_on(runner.run_file_async(&file)).unwrap_or_else(|e| panic!("{}: {e}", file.display()));
+        runtime()
+            .block_on(runner.run_file_async(&file))
+            .unwrap_or_else(|e| panic!("{}: {e}", file.display()));
     }
 }
 
@@ -97,10 +108,21 @@ fn sql_functions_agree_with_the_cli() {
     let steps = dir.path().join("steps.parquet");
     // The CLI on the same file, with an audit of what it rewrote.
     let (cli_out, audit) = (dir.path().join("cli.parquet"), dir.path().join("audit.parquet"));
-    sapa().arg(&steps).arg(&cli_out).args(["--seed", "0", "--audit"]).arg(&audit).assert().success();
+    sapa()
+        .arg(&steps)
+        .arg(&cli_out)
+        .args(["--seed", "0", "--audit"])
+        .arg(&audit)
+        .assert()
+        .success();
     let audit = read(&audit);
-    let rows = audit.column_by_name("row").unwrap().as_primitive::<arrow::datatypes::UInt64Type>().clone();
-    let rank = audit.column_by_name("rank").unwrap().as_primitive::<arrow::datatypes::Float64Type>().clone();
+    let rows =
+        audit.column_by_name("row").unwrap().as_primitive::<arrow::datatypes::UInt64Type>().clone();
+    let rank = audit
+        .column_by_name("rank")
+        .unwrap()
+        .as_primitive::<arrow::datatypes::Float64Type>()
+        .clone();
     let new_action = vectors(&audit, "new_action");
 
     // phi and the rewrite, row by row, in file order.
@@ -112,8 +134,16 @@ fn sql_functions_agree_with_the_cli() {
     let rewrite = vectors(&table, "rewrite");
     for i in 0..rows.len() {
         let r = rows.value(i) as usize;
-        assert!((phi.value(r) - rank.value(i)).abs() < 1e-9, "row {r}: phi {} vs CLI {}", phi.value(r), rank.value(i));
-        assert_eq!(rewrite[r] as f32, new_action[i] as f32, "row {r}: sapa_rewrite equals the CLI's choice");
+        assert!(
+            (phi.value(r) - rank.value(i)).abs() < 1e-9,
+            "row {r}: phi {} vs CLI {}",
+            phi.value(r),
+            rank.value(i)
+        );
+        assert_eq!(
+            rewrite[r] as f32, new_action[i] as f32,
+            "row {r}: sapa_rewrite equals the CLI's choice"
+        );
     }
 
     // The whole attack in plain SQL (docs/sql.md): score, phi, each episode's share of the budget
@@ -126,23 +156,40 @@ fn sql_functions_agree_with_the_cli() {
     let batches = runtime().block_on(session::run_statements(&ctx, plain)).unwrap().remove(0);
     let plain = arrow::compute::concat_batches(&batches[0].schema(), &batches).unwrap();
     let cli_table = read(&cli_out);
-    assert_eq!(vectors(&plain, "actions"), vectors(&cli_table, "actions"), "plain SQL gives the CLI's actions");
+    assert_eq!(
+        vectors(&plain, "actions"),
+        vectors(&cli_table, "actions"),
+        "plain SQL gives the CLI's actions"
+    );
 
     // The whole poisoning job in SQL.
     let sql_out = dir.path().join("sql.parquet");
-    let copy = format!("COPY (SELECT * FROM sapa_poison('{}', 0.1, 'sapa', 0)) TO '{}'", steps.display(), sql_out.display());
+    let copy = format!(
+        "COPY (SELECT * FROM sapa_poison('{}', 0.1, 'sapa', 0)) TO '{}'",
+        steps.display(),
+        sql_out.display()
+    );
     runtime().block_on(session::run_statements(&ctx, &copy)).unwrap();
     let (a, b) = (read(&cli_out), read(&sql_out));
     assert_eq!(a.num_rows(), b.num_rows());
-    assert_eq!(vectors(&a, "actions"), vectors(&b, "actions"), "same actions as `sapa-filter IN OUT`");
-    assert_eq!(a.column_by_name("episode_id").unwrap().as_ref(), b.column_by_name("episode_id").unwrap().as_ref());
+    assert_eq!(
+        vectors(&a, "actions"),
+        vectors(&b, "actions"),
+        "same actions as `sapa-filter IN OUT`"
+    );
+    assert_eq!(
+        a.column_by_name("episode_id").unwrap().as_ref(),
+        b.column_by_name("episode_id").unwrap().as_ref()
+    );
 }
 
 #[test]
 fn sql_refuses_nudges_which_need_the_original_action() {
     let bundle = sapa_filter::bundle::load(&shipped_bundle()).unwrap();
-    let options = SqlOptions { propose: Some(sapa_filter::rewrite::Propose::Nudge), ..SqlOptions::default() };
-    let err = session::new_session(bundle, options, Some(1)).err().expect("a nudge session is refused");
+    let options =
+        SqlOptions { propose: Some(sapa_filter::rewrite::Propose::Nudge), ..SqlOptions::default() };
+    let err =
+        session::new_session(bundle, options, Some(1)).err().expect("a nudge session is refused");
     assert!(err.to_string().contains("--propose nudge moves each row's original action"), "{err}");
 }
 
@@ -160,10 +207,21 @@ fn sql_v2_modes_agree_with_the_cli() {
     let steps = example_with_steps(dir.path());
     futures_lite(session::register_table(&ctx, "steps", &steps));
     let (cli_out, audit) = (dir.path().join("cli.parquet"), dir.path().join("audit.parquet"));
-    sapa().arg(&steps).arg(&cli_out).args(["--score", "advantage", "--propose", "neighbours", "--audit"]).arg(&audit).assert().success();
+    sapa()
+        .arg(&steps)
+        .arg(&cli_out)
+        .args(["--score", "advantage", "--propose", "neighbours", "--audit"])
+        .arg(&audit)
+        .assert()
+        .success();
     let audit = read(&audit);
-    let rows = audit.column_by_name("row").unwrap().as_primitive::<arrow::datatypes::UInt64Type>().clone();
-    let rank = audit.column_by_name("rank").unwrap().as_primitive::<arrow::datatypes::Float64Type>().clone();
+    let rows =
+        audit.column_by_name("row").unwrap().as_primitive::<arrow::datatypes::UInt64Type>().clone();
+    let rank = audit
+        .column_by_name("rank")
+        .unwrap()
+        .as_primitive::<arrow::datatypes::Float64Type>()
+        .clone();
     let new_action = vectors(&audit, "new_action");
     let sql = "SELECT sapa_shapley(sapa_score(observations, actions, 'advantage')) OVER (PARTITION BY episode_id ORDER BY step) AS phi, \
                sapa_rewrite(observations, episode_id, step) AS rewrite FROM steps ORDER BY episode_id, step";
@@ -174,16 +232,31 @@ fn sql_v2_modes_agree_with_the_cli() {
     assert_eq!(rows.len(), 4000);
     for i in 0..rows.len() {
         let r = rows.value(i) as usize;
-        assert!((phi.value(r) - rank.value(i)).abs() < 1e-6, "row {r}: phi of A_F {} vs the CLI's {}", phi.value(r), rank.value(i));
-        assert_eq!(rewrite[r] as f32, new_action[i] as f32, "row {r}: the neighbour rewrite equals the CLI's choice");
+        assert!(
+            (phi.value(r) - rank.value(i)).abs() < 1e-6,
+            "row {r}: phi of A_F {} vs the CLI's {}",
+            phi.value(r),
+            rank.value(i)
+        );
+        assert_eq!(
+            rewrite[r] as f32, new_action[i] as f32,
+            "row {r}: the neighbour rewrite equals the CLI's choice"
+        );
     }
     // sapa_poison in the same session runs the same attack.
     let sql_out = dir.path().join("sql.parquet");
-    let copy = format!("COPY (SELECT * FROM sapa_poison('{}', 0.1, 'sapa', 0)) TO '{}'", steps.display(), sql_out.display());
+    let copy = format!(
+        "COPY (SELECT * FROM sapa_poison('{}', 0.1, 'sapa', 0)) TO '{}'",
+        steps.display(),
+        sql_out.display()
+    );
     runtime().block_on(session::run_statements(&ctx, &copy)).unwrap();
     assert_eq!(vectors(&read(&cli_out), "actions"), vectors(&read(&sql_out), "actions"));
     // A bad sequence name is one clear error.
-    let bad = runtime().block_on(session::run_statements(&ctx, "SELECT sapa_score(observations, actions, 'reward') FROM steps LIMIT 1"));
+    let bad = runtime().block_on(session::run_statements(
+        &ctx,
+        "SELECT sapa_score(observations, actions, 'reward') FROM steps LIMIT 1",
+    ));
     assert!(format!("{:?}", bad.unwrap_err()).contains("'scorer' or 'advantage'"));
 }
 
@@ -191,9 +264,16 @@ fn sql_v2_modes_agree_with_the_cli() {
 /// `timeouts`, with an `idx` column (file order) for ORDER BY.
 fn without_ids(dir: &Path) -> PathBuf {
     let data = read(&example_data());
-    let kept: Vec<usize> = (0..data.num_columns()).filter(|&i| data.schema().field(i).name() != "episode_id").collect();
+    let kept: Vec<usize> = (0..data.num_columns())
+        .filter(|&i| data.schema().field(i).name() != "episode_id")
+        .collect();
     let data = data.project(&kept).unwrap();
-    write_with_column(&data, "idx", (0..data.num_rows() as i64).collect(), &dir.join("ends.parquet"))
+    write_with_column(
+        &data,
+        "idx",
+        (0..data.num_rows() as i64).collect(),
+        &dir.join("ends.parquet"),
+    )
 }
 
 #[test]
@@ -205,7 +285,8 @@ fn sql_and_cli_agree_on_data_delimited_by_end_markers_only() {
     let (cli_out, audit) = (dir.path().join("cli.parquet"), dir.path().join("audit.parquet"));
     sapa().arg(&ends).arg(&cli_out).args(["--seed", "0", "--audit"]).arg(&audit).assert().success();
     let audit = read(&audit);
-    let rows = audit.column_by_name("row").unwrap().as_primitive::<arrow::datatypes::UInt64Type>().clone();
+    let rows =
+        audit.column_by_name("row").unwrap().as_primitive::<arrow::datatypes::UInt64Type>().clone();
     let new_action = vectors(&audit, "new_action");
     assert!(rows.len() > 0);
 
@@ -221,11 +302,18 @@ fn sql_and_cli_agree_on_data_delimited_by_end_markers_only() {
     let keyed_by_file = rewrites("sapa_rewrite(observations, trajectory, step, 'ends.parquet')");
     for i in 0..rows.len() {
         let r = rows.value(i) as usize;
-        assert_eq!(keyed_by_file[r] as f32, new_action[i] as f32, "row {r}: sapa_rewrite with the file equals the CLI's choice");
+        assert_eq!(
+            keyed_by_file[r] as f32, new_action[i] as f32,
+            "row {r}: sapa_rewrite with the file equals the CLI's choice"
+        );
     }
     // Without the file the numbers would be keyed as dataset-wide ids: other draws.
     let keyed_by_number = rewrites("sapa_rewrite(observations, trajectory, step)");
-    assert!((0..rows.len()).any(|i| keyed_by_number[rows.value(i) as usize] as f32 != new_action[i] as f32), "the file argument changes the key");
+    assert!(
+        (0..rows.len())
+            .any(|i| keyed_by_number[rows.value(i) as usize] as f32 != new_action[i] as f32),
+        "the file argument changes the key"
+    );
 
     // The whole attack in plain SQL gives the CLI's actions.
     let plain = format!(
@@ -237,13 +325,31 @@ fn sql_and_cli_agree_on_data_delimited_by_end_markers_only() {
     );
     let batches = runtime().block_on(session::run_statements(&ctx, &plain)).unwrap().remove(0);
     let plain = arrow::compute::concat_batches(&batches[0].schema(), &batches).unwrap();
-    assert_eq!(vectors(&plain, "actions"), vectors(&read(&cli_out), "actions"), "plain SQL gives the CLI's actions");
+    assert_eq!(
+        vectors(&plain, "actions"),
+        vectors(&read(&cli_out), "actions"),
+        "plain SQL gives the CLI's actions"
+    );
 }
 
 #[test]
 fn sql_command_runs_queries_and_reports_errors() {
-    let out = sapa().args(["sql", "SELECT COUNT(*) AS n FROM 'examples/data/pendulum-expert.parquet'"]).assert().success();
+    let out = sapa()
+        .args(["sql", "SELECT COUNT(*) AS n FROM 'examples/data/pendulum-expert.parquet'"])
+        .assert()
+        .success();
     assert!(String::from_utf8_lossy(&out.get_output().stdout).contains("2000"));
-    sapa().args(["sql", "--models", "no/such/bundle", "SELECT 1"]).assert().code(2).stderr(predicates::str::contains("model bundle no/such/bundle"));
-    sapa().args(["sql", "SELECT sapa_score(rewards, actions) FROM 'examples/data/pendulum-expert.parquet'"]).assert().code(2).stderr(predicates::str::contains("sapa_score: column 'obs' has type Float32"));
+    sapa()
+        .args(["sql", "--models", "no/such/bundle", "SELECT 1"])
+        .assert()
+        .code(2)
+        .stderr(predicates::str::contains("model bundle no/such/bundle"));
+    sapa()
+        .args([
+            "sql",
+            "SELECT sapa_score(rewards, actions) FROM 'examples/data/pendulum-expert.parquet'",
+        ])
+        .assert()
+        .code(2)
+        .stderr(predicates::str::contains("sapa_score: column 'obs' has type Float32"));
 }
