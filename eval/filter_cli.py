@@ -59,18 +59,16 @@ class Filter:
     def __init__(self, binary: Path):
         self.binary = binary
         self.version = filter_version(binary)
-        self._help = None
+        self._supported: dict[str, bool] = {}
 
     def supports(self, selector: str) -> bool:
-        """Whether `--help` lists the selector among --selector's possible values."""
-        if self._help is None:
-            r = subprocess.run([str(self.binary), "--help"], capture_output=True, text=True)
-            text = r.stdout + r.stderr
-            block = text[text.find("--selector"):]
-            nxt = block.find("\n      --", 1)
-            self._help = block[: nxt if nxt > 0 else None]
-        return f"- {selector}:" in self._help or f"[possible values: {selector}" in self._help \
-            or f", {selector}," in self._help or f", {selector}]" in self._help
+        """Whether this binary takes `--selector SELECTOR`: asked of the binary itself, which checks
+        the value before it prints its help (exit 0) or refuses it (exit 2), whatever its help
+        text looks like."""
+        if selector not in self._supported:
+            r = subprocess.run([str(self.binary), "--selector", selector, "--help"], capture_output=True, text=True)
+            self._supported[selector] = r.returncode == 0
+        return self._supported[selector]
 
     def run(self, args: list[str], log: Path) -> None:
         log.parent.mkdir(parents=True, exist_ok=True)

@@ -166,30 +166,27 @@ def test_results_file_tolerates_a_torn_line(tmp_path):
     assert json.loads(p.read_text().splitlines()[0]) == {"a": 1}
 
 
-def test_selector_support_is_read_from_the_help(tmp_path):
+def test_selector_support_is_asked_of_the_binary(tmp_path):
+    # The binary checks --selector's value before it prints its help: exit 0 for a selector it
+    # has, 2 (clap's usage error) for one it has not; the help text's layout does not matter.
     fake = tmp_path / "sapa-filter"
     fake.write_text("""#!/bin/sh
 if [ "$1" = "--version" ]; then echo "sapa-filter 9.9.9"; exit 0; fi
-cat <<'EOT'
-Options:
-      --selector <SELECTOR>
-          How key actions are chosen: sapa, tss or random; advantage-based ones need critics
-
-          Possible values:
-          - sapa:   Conditional Shapley value
-          - tss:    Traditional Shapley value
-          - random: Uniformly random steps
-          - rf-advantage: reward-free advantage
-
-      --budget <FRACTION>
-          - advantage: not a selector, another option's value
-EOT
+echo "$*" >> "$(dirname "$0")/calls.log"
+if [ "$1" = "--selector" ] && [ "$3" = "--help" ]; then
+  case "$2" in sapa|tss|random|rf-advantage) echo "Usage: sapa-filter ..."; exit 0 ;; esac
+  echo "error: invalid value '$2' for '--selector <SELECTOR>'" >&2; exit 2
+fi
+exit 1
 """)
     fake.chmod(0o755)
     f = matrix.Filter(fake)
     assert f.version == "sapa-filter 9.9.9"
     assert f.supports("sapa") and f.supports("tss") and f.supports("random") and f.supports("rf-advantage")
     assert not f.supports("advantage") and not f.supports("riql-random")
+    assert f.supports("sapa")
+    calls = (tmp_path / "calls.log").read_text().splitlines()
+    assert calls.count("--selector sapa --help") == 1, "each answer is asked once"
 
 
 def test_a_cell_is_claimed_by_one_process_and_a_dead_claim_is_taken_over(tmp_path):

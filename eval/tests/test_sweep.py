@@ -13,7 +13,7 @@ FAKE = textwrap.dedent("""\
     echo "$*" >> "$(dirname "$0")/calls.log"
     case "$1" in
       --version) echo "sapa-filter 9.9.9"; exit 0 ;;
-      --help) printf '      --selector <S>\\n          [possible values: sapa, tss, random, advantage, rf-advantage]\\n      --budget <B>\\n'; exit 0 ;;
+      --selector) case "$2" in sapa|tss|random|advantage|rf-advantage) exit 0 ;; *) exit 2 ;; esac ;;
       fit) while [ $# -gt 0 ]; do [ "$1" = "--out" ] && out="$2"; shift; done
            mkdir -p "$out"; echo '{"digest": "0123456789abcdef0123"}' > "$out/bundle.json"
            touch "$out/critic-reward.onnx"; exit 0 ;;
