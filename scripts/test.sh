@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # The project's test command (README "Set-up"): the Rust tests, then the evaluation harness's
-# fast tests (eval/tests) and the tests against the real dataset producers (tests/producers/),
-# each Python suite in a venv outside the clone that its install script creates or reuses.
+# fast tests (eval/tests), the tests against the real dataset producers (tests/producers/) and
+# the Python package's (python/tests), each Python suite in a venv outside the clone that its
+# install script creates or reuses.
 set -euo pipefail
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 cd "$root"
@@ -46,3 +47,7 @@ writers_venv="$(tail -n 1 "$logs/producers.out")"
 # Files from every Parquet writer's settings (pyarrow, polars, DuckDB, the parquet crate): the
 # output reads back in pyarrow, polars and DuckDB alike, and restores byte for byte.
 "$writers_venv/bin/python" -m pytest -q tests/producers/test_writers.py
+# The Python package (python/): maturin builds it into its own venv (after the Rust build, whose
+# target directory it shares), and its tests compare it with the debug binary.
+python_venv="$(scripts/install-python.sh | tail -n 1)"
+"$python_venv/bin/python" -m pytest -q python/tests

@@ -55,6 +55,18 @@ pub fn check(output: &Path) -> Result<()> {
     }
 }
 
+/// Stops the running work as if `signal` had arrived, for a host that handles signals itself
+/// (the Python module turns Ctrl-C into this): the next [`check`] returns `Err(Interrupted)`.
+pub fn request(signal: i32) {
+    received().store(signal as usize, Ordering::SeqCst);
+}
+
+/// Forgets a [`request`] once the interrupted work has stopped, so that the host's next run
+/// starts afresh. (A real signal ends the process, which never needs this.)
+pub fn clear() {
+    received().store(0, Ordering::SeqCst);
+}
+
 /// A signal's conventional name, for messages.
 pub fn signal_name(signal: i32) -> String {
     signal_hook::low_level::signal_name(signal)

@@ -9,7 +9,13 @@ static SILENT: AtomicBool = AtomicBool::new(false);
 
 /// From now on every bar of this process is hidden.
 pub fn silence() {
-    SILENT.store(true, Ordering::Relaxed);
+    set_silent(true);
+}
+
+/// Hides (or shows again) the bars drawn from now on: an embedding host's switch (the Python
+/// module's `progress=`).
+pub fn set_silent(silent: bool) {
+    SILENT.store(silent, Ordering::Relaxed);
 }
 
 fn bar(len: u64) -> ProgressBar {

@@ -80,8 +80,8 @@ pub fn locate_library() -> Option<PathBuf> {
     None
 }
 
-/// Keeps peak memory independent of the length of a run (call once, before any other thread
-/// exists; `main` does for the streaming commands, not for `fit` and `audit`, which train networks).
+/// Keeps peak memory independent of the length of a run (call once, early: `main` does for the
+/// streaming commands, not for `fit` and `audit`, which train networks; the Python module on import).
 ///
 /// glibc serves large allocations with `mmap` and returns them on `free`, but after each such
 /// free it raises its mmap threshold (up to 32 MiB), so later large buffers (the Parquet
@@ -98,7 +98,7 @@ pub const PINNED_MMAP_THRESHOLD: i32 = 1024 * 1024;
 pub fn bound_heap_growth() {
     #[cfg(all(target_os = "linux", target_env = "gnu"))]
     if std::env::var_os("MALLOC_MMAP_THRESHOLD_").is_none() {
-        // SAFETY: mallopt only sets an allocator parameter; called before other threads exist.
+        // SAFETY: mallopt only sets an allocator parameter, under glibc's own lock (MT-Safe).
         unsafe {
             libc::mallopt(libc::M_MMAP_THRESHOLD, PINNED_MMAP_THRESHOLD);
         }

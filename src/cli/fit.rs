@@ -139,7 +139,7 @@ pub(super) fn set_training_threads(threads: usize) {
     }
 }
 
-pub(super) fn run_fit(args: FitArgs, report: super::report::Report) -> Result<()> {
+pub(super) fn run_fit(args: FitArgs, report: super::report::Report) -> Result<serde_json::Value> {
     set_training_threads(args.train_threads);
     let started = std::time::Instant::now();
     let roles = args.roles.roles();
@@ -202,7 +202,7 @@ pub(super) fn run_fit(args: FitArgs, report: super::report::Report) -> Result<()
         &fitted.digest[..12],
         started.elapsed().as_secs_f64()
     ));
-    report.summary(serde_json::json!({
+    Ok(serde_json::json!({
         "command": "fit",
         "out": args.out,
         "bundle_digest": fitted.digest,
@@ -210,6 +210,5 @@ pub(super) fn run_fit(args: FitArgs, report: super::report::Report) -> Result<()
         "cvae_reconstruction_mse": fitted.cvae_reconstruction_mse,
         "stage_seconds": fitted.seconds,
         "seconds": super::report::seconds(started),
-    }));
-    Ok(())
+    }))
 }

@@ -304,8 +304,30 @@ impl PanelArgs {
     }
 }
 
-/// Runs a parsed command line.
+/// Runs a parsed command line as the binary does: signal handlers for the commands that write a
+/// dataset, then [`execute`], then its summary on stdout with `--json`.
 pub fn run(cli: Cli) -> Result<()> {
+    let report = cli.report();
+    if matches!(cli.command, None | Some(Command::Restore(_) | Command::Defend(_))) {
+        crate::interrupt::install()?;
+    }
+    let pretty = matches!(cli.command, Some(Command::Audit(_)));
+    let summary = execute(cli)?;
+    if report.json && !summary.is_null() {
+        let text = if pretty {
+            serde_json::to_string_pretty(&summary)
+        } else {
+            serde_json::to_string(&summary)
+        };
+        report::print_stdout(&text.expect("a summary serialises"));
+    }
+    Ok(())
+}
+
+/// Runs a parsed command and returns its summary: what `--json` prints (null for `sql` and
+/// `cluster`, which print their own results). Installs no signal handler: a host that embeds the
+/// library (the Python module) stops a run with [`crate::interrupt::request`].
+pub fn execute(cli: Cli) -> Result<serde_json::Value> {
     let report = cli.report();
     match cli.command {
         Some(Command::Fit(args)) => fit::run_fit(args, report),
@@ -313,15 +335,16 @@ pub fn run(cli: Cli) -> Result<()> {
         Some(Command::Audit(args)) => run_audit(args, report),
         Some(Command::Defend(args)) => run_defend(args, report),
         #[cfg(feature = "sql")]
-        Some(Command::Sql(args)) => run_sql(args),
+        Some(Command::Sql(args)) => run_sql(args).map(|()| serde_json::Value::Null),
         #[cfg(feature = "ballista")]
-        Some(Command::Cluster(args)) => cluster::run_cluster(args),
+        Some(Command::Cluster(args)) => {
+            cluster::run_cluster(args).map(|()| serde_json::Value::Null)
+        }
         None => poison::run_poison(cli.poison, report),
     }
 }
 
-fn run_restore(args: RestoreArgs, report: Report) -> Result<()> {
-    crate::interrupt::install()?;
+fn run_restore(args: RestoreArgs, report: Report) -> Result<serde_json::Value> {
     let started = std::time::Instant::now();
     let restored = crate::audit::restore(
         &args.poisoned,
@@ -350,7 +373,7 @@ fn run_restore(args: RestoreArgs, report: Report) -> Result<()> {
             report.line(format!("{} shard{} restored by value (the action column re-encoded): no matching record in {}", restored.value_shards, if restored.value_shards == 1 { "" } else { "s" }, companion.display()));
         }
     }
-    report.summary(json!({
+    Ok(json!({
         "command": "restore",
         "poisoned": args.poisoned,
         "audit": args.audit,
@@ -360,11 +383,10 @@ fn run_restore(args: RestoreArgs, report: Report) -> Result<()> {
         "value_shards": restored.value_shards,
         "in_place_files": restored.in_place_files,
         "seconds": report::seconds(started),
-    }));
-    Ok(())
+    }))
 }
 
-fn run_audit(args: AuditArgs, report: Report) -> Result<()> {
+fn run_audit(args: AuditArgs, report: Report) -> Result<serde_json::Value> {
     fit::set_training_threads(1);
     let (truth, poisoned) = match (args.second, args.audit_file) {
         (Some(poisoned), _) => (crate::covertness::TruthSource::Clean(args.first), poisoned),
@@ -392,17 +414,14 @@ fn run_audit(args: AuditArgs, report: Report) -> Result<()> {
         force: args.force,
     })?;
     // The report is audit's result: printed whatever -q says (as JSON with --json).
-    if report.json {
-        report::print_stdout(&serde_json::to_string_pretty(&audited).expect("report serialises"));
-    } else {
+    if !report.json {
         report::print_stdout(audited.to_text().trim_end());
     }
-    Ok(())
+    Ok(serde_json::to_value(&audited).expect("report serialises"))
 }
 
-fn run_defend(args: DefendArgs, report: Report) -> Result<()> {
+fn run_defend(args: DefendArgs, report: Report) -> Result<serde_json::Value> {
     fit::set_training_threads(1);
-    crate::interrupt::install()?;
     let started = std::time::Instant::now();
     let defended = crate::defend::defend(&crate::defend::DefendOptions {
         input: args.input.clone(),
@@ -421,7 +440,7 @@ fn run_defend(args: DefendArgs, report: Report) -> Result<()> {
         args.detector.name(),
         args.output.display()
     ));
-    report.summary(json!({
+    Ok(json!({
         "command": "defend",
         "input": args.input,
         "output": args.output,
@@ -433,8 +452,7 @@ fn run_defend(args: DefendArgs, report: Report) -> Result<()> {
         "dropped": defended.dropped,
         "shards": defended.shards,
         "seconds": report::seconds(started),
-    }));
-    Ok(())
+    }))
 }
 
 #[cfg(feature = "sql")]

@@ -230,7 +230,7 @@ pub struct PoisonArgs {
     pub batch_size: usize,
 }
 
-pub(super) fn run_poison(args: PoisonArgs, report: Report) -> Result<()> {
+pub(super) fn run_poison(args: PoisonArgs, report: Report) -> Result<serde_json::Value> {
     let (Some(input), Some(output)) = (args.input, args.output) else {
         return Err(Error::Usage("IN and OUT are required".into()));
     };
@@ -264,7 +264,6 @@ pub(super) fn run_poison(args: PoisonArgs, report: Report) -> Result<()> {
     if let Some(preset) = args.preset {
         preset.apply(&mut options);
     }
-    crate::interrupt::install()?;
     let started = std::time::Instant::now();
     let s = pipeline::run(&options)?;
     let secs = started.elapsed().as_secs_f64();
@@ -331,8 +330,7 @@ pub(super) fn run_poison(args: PoisonArgs, report: Report) -> Result<()> {
     });
     // The settings every output shard records in sapa.provenance (selector, budget, scope,
     // rewrite, seed, bundle digest, ...), under the same names.
-    report.summary(report::merged(summary, s.provenance.clone()));
-    Ok(())
+    Ok(report::merged(summary, s.provenance.clone()))
 }
 
 fn objective_name(options: &FilterOptions) -> &'static str {

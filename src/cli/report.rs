@@ -19,13 +19,6 @@ impl Report {
             eprintln!("{}", text.as_ref());
         }
     }
-
-    /// The run's summary as one JSON object on stdout, with `--json`.
-    pub fn summary(&self, summary: Value) {
-        if self.json {
-            print_stdout(&summary.to_string());
-        }
-    }
 }
 
 /// One line on stdout. A closed pipe (`| head`) ends the output quietly: whoever closed it has
