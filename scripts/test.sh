@@ -9,8 +9,12 @@ cd "$root"
 export CARGO_TARGET_DIR="${CARGO_TARGET_DIR:-$HOME/.cache/sapa-filter/target}"
 scripts/install-system-deps.sh
 scripts/install-onnxruntime.sh
-# The tree is rustfmt's (rustfmt.toml): a diff fails the run before anything is built.
+# The tree is rustfmt's (rustfmt.toml): a diff fails the run before anything is built. Then
+# clippy with warnings denied, on the tests' feature set and on the Python module (both check
+# builds: about 8 and 1 minutes the first time on 2 cores, seconds after).
 cargo fmt --check
+cargo clippy --locked --features ballista --lib --bins --tests -- -D warnings
+cargo clippy --locked -p sapa-filter-python -- -D warnings
 
 # The three venvs install beside the Rust build: a first install is mostly download (about
 # 2.9 GB for eval's torch, 4.6 GB for LeRobot's), which the build's CPU work does not slow.

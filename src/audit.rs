@@ -140,10 +140,16 @@ pub fn merge_parts(
     output::replace_path(&path, dest, force)
 }
 
+/// One rewritten row of an audit file: `(row, original action, new action)`.
+pub type RewrittenRow = (u64, Vec<f64>, Vec<f64>);
+
+/// An audit file's rows by shard (relative name), each shard's in file order.
+pub type RewritesByShard = BTreeMap<String, Vec<RewrittenRow>>;
+
 /// Reads an audit file, grouped by shard: `(row, original, new)` in file order.
-pub fn read(path: &Path) -> Result<BTreeMap<String, Vec<(u64, Vec<f64>, Vec<f64>)>>> {
+pub fn read(path: &Path) -> Result<RewritesByShard> {
     let mut reader = ShardReader::open(path, DEFAULT_BATCH_ROWS)?;
-    let mut by_shard: BTreeMap<String, Vec<(u64, Vec<f64>, Vec<f64>)>> = BTreeMap::new();
+    let mut by_shard = RewritesByShard::new();
     while let Some((batch, first_row)) = reader.next_batch()? {
         let place = BatchPlace { path, first_row };
         let shard = column_of(&batch, "shard", place)?

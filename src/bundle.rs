@@ -249,16 +249,15 @@ impl Bundle {
                 "{BEHAVIOUR_FILE} and the 'behaviour' log_prob quantiles come together"
             ));
         }
-        if let Some(reference) = &self.reference {
-            if !self.files.contains_key(REFERENCE_FILE)
+        if let Some(reference) = &self.reference
+            && (!self.files.contains_key(REFERENCE_FILE)
                 || reference.obs_mean.len() != self.obs_dim
-                || reference.obs_std.len() != self.obs_dim
-            {
-                return fail(format!(
-                    "'reference' needs {REFERENCE_FILE} and obs_dim = {} means and deviations",
-                    self.obs_dim
-                ));
-            }
+                || reference.obs_std.len() != self.obs_dim)
+        {
+            return fail(format!(
+                "'reference' needs {REFERENCE_FILE} and obs_dim = {} means and deviations",
+                self.obs_dim
+            ));
         }
         Ok(())
     }

@@ -14,6 +14,7 @@ pub mod bundle;
 pub mod cli;
 #[cfg(feature = "ballista")]
 pub mod cluster;
+pub mod console;
 pub mod covertness;
 pub mod defend;
 pub mod defenders;

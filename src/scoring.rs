@@ -39,10 +39,9 @@ fn open(path: &Path) -> Result<Session> {
     let builder = Session::builder(env)?;
     // One intra-op thread, no spinning: parallelism comes from the lanes, and between model calls
     // the pipeline does its own work (decoding, patching, encoding) on the same cores.
-    let mut builder = builder
-        .with_intra_threads(1)
-        .and_then(|b| b.with_intra_op_spinning(false))
-        .map_err(|e| Error::Runtime(e.to_string()))?;
+    let builder = builder.with_intra_threads(1).map_err(|e| Error::Runtime(e.to_string()))?;
+    let mut builder =
+        builder.with_intra_op_spinning(false).map_err(|e| Error::Runtime(e.to_string()))?;
     builder.commit_from_file(path).map_err(|e| {
         Error::bundle(
             path.parent().unwrap_or(path),

@@ -56,11 +56,11 @@ fn interruptible<T: Send>(
         let mut interruption: Option<PyErr> = None;
         while !done.load(Ordering::SeqCst) {
             py.detach(|| wait_until(&done, SIGNAL_POLL));
-            if interruption.is_none() {
-                if let Err(raised) = py.check_signals() {
-                    sapa_filter::interrupt::request(SIGINT);
-                    interruption = Some(raised);
-                }
+            if interruption.is_none()
+                && let Err(raised) = py.check_signals()
+            {
+                sapa_filter::interrupt::request(SIGINT);
+                interruption = Some(raised);
             }
         }
         // Joined without the GIL: dropping the work's Arrow stream may call back into Python.

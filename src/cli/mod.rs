@@ -89,6 +89,8 @@ impl Cli {
     }
 }
 
+// The variants are parsed flags, built once per process: boxing the large ones buys nothing.
+#[allow(clippy::large_enum_variant)]
 #[derive(Debug, Subcommand)]
 pub enum Command {
     /// Train a model bundle (scorer, CVAE generator, statistics) on a dataset and expert data.

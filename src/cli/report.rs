@@ -1,8 +1,6 @@
 //! How a command tells what it did: lines for people on stderr, or (`--json`) one JSON object on
 //! stdout for scripts and job schedulers; with `-q`, nothing but errors.
 
-use std::io::Write;
-
 use serde_json::Value;
 
 /// The reporting mode every command shares (the global `--json` and `-q` flags).
@@ -21,16 +19,7 @@ impl Report {
     }
 }
 
-/// One line on stdout. A closed pipe (`| head`) ends the output quietly: whoever closed it has
-/// read what they wanted.
-pub fn print_stdout(text: &str) {
-    let mut out = std::io::stdout().lock();
-    if let Err(e) = writeln!(out, "{text}").and_then(|_| out.flush()) {
-        if e.kind() != std::io::ErrorKind::BrokenPipe {
-            eprintln!("error: writing to stdout: {e}");
-        }
-    }
-}
+pub use crate::console::print_line as print_stdout;
 
 /// `extra`'s keys added to `summary` where it has none of its own.
 pub fn merged(mut summary: Value, extra: Option<Value>) -> Value {

@@ -65,12 +65,12 @@ pub fn run_executor(options: ExecutorOptions) -> Result<()> {
         override_physical_codec: Some(Arc::new(SapaPhysicalCodec::new(catalog.clone()))),
         ..ExecutorProcessConfig::default()
     };
-    println!(
+    crate::console::print_line(&format!(
         "{TAG} executor {} starting ({bind}, task port {}, bundle {})",
         options.id,
         options.grpc_port,
         catalog.bundle.dir.display()
-    );
+    ));
     runtime()?
         .block_on(start_executor_process(Arc::new(config)))
         .map_err(|e| Error::Runtime(format!("{TAG} executor {}: {e}", options.id)))

@@ -167,7 +167,7 @@ impl ScalarUDFImpl for DelayedUdf {
 
     fn invoke_with_args(&self, args: ScalarFunctionArgs) -> DfResult<ColumnarValue> {
         if !self.announced.swap(true, Ordering::SeqCst) {
-            println!("{} {} evaluating", super::TAG, self.executor);
+            crate::console::print_line(&format!("{} {} evaluating", super::TAG, self.executor));
         }
         std::thread::sleep(self.delay);
         self.inner.invoke_with_args(args)

@@ -63,7 +63,7 @@ pub fn run_scheduler(options: SchedulerOptions) -> Result<()> {
         let jobs = InMemoryJobState::new(config.scheduler_id.clone(), share_file_statistics_cache(Arc::new(default_session_builder)), Arc::new(default_config_producer));
         let cluster = BallistaCluster::new(Arc::new(InMemoryClusterState::default()), Arc::new(StrictJobState::new(Arc::new(jobs), ledger.clone())));
         let scheduler = create_scheduler::<LogicalPlanNode, PhysicalPlanNode>(cluster, Arc::new(config)).await.map_err(cluster_error)?;
-        println!("{TAG} scheduler listening on {addr} (bundle {})", catalog.bundle.dir.display());
+        crate::console::print_line(&format!("{TAG} scheduler listening on {addr} (bundle {})", catalog.bundle.dir.display()));
         let watcher = tokio::spawn(watch_losses(scheduler.clone(), ledger, options.recover));
         tokio::select! {
             served = start_grpc_service_with_listener(listener, scheduler) => served.map_err(cluster_error)?,

@@ -87,10 +87,10 @@ impl JobState for StrictJobState {
 
     async fn get_job_status(&self, job_id: &JobId) -> Result<Option<JobStatus>> {
         let mut status = self.inner.get_job_status(job_id).await?;
-        if let (Some(s), Some(message)) = (status.as_mut(), self.ledger.message(job_id)) {
-            if let Some(job_status::Status::Failed(failed)) = s.status.as_mut() {
-                failed.error = message;
-            }
+        if let (Some(s), Some(message)) = (status.as_mut(), self.ledger.message(job_id))
+            && let Some(job_status::Status::Failed(failed)) = s.status.as_mut()
+        {
+            failed.error = message;
         }
         Ok(status)
     }
@@ -164,13 +164,15 @@ pub async fn watch_losses(
                     Ok(m) => format!("{}:{}", m.host, m.port),
                     Err(_) => "address unknown".into(),
                 };
-                println!("{TAG} executor {executor_id} registered ({addr})");
+                crate::console::print_line(&format!(
+                    "{TAG} executor {executor_id} registered ({addr})"
+                ));
                 addresses.insert(executor_id, addr);
             }
             ClusterStateEvent::RemovedExecutor { executor_id } => {
                 let addr =
                     addresses.remove(&executor_id).unwrap_or_else(|| "address unknown".into());
-                println!("{TAG} executor {executor_id} lost ({addr})");
+                crate::console::print_line(&format!("{TAG} executor {executor_id} lost ({addr})"));
                 if recover {
                     continue;
                 }

@@ -113,7 +113,8 @@ impl DefenderReport {
     fn of_seeds(defender: &str, runs: &[(Vec<f32>, Vec<f32>)], unscored_rows: usize) -> Self {
         let aucs: Vec<f64> = runs.iter().map(|(p, n)| roc_auc(p, n)).collect();
         let auc = aucs.iter().sum::<f64>() / aucs.len() as f64;
-        let higher = !(auc < 0.5);
+        // NaN (no scores) counts as "higher", the reading that needs no flip.
+        let higher = auc >= 0.5 || auc.is_nan();
         let tpr = |fpr: f64| -> f64 {
             let per_run = runs.iter().map(|(p, n)| {
                 if higher {
@@ -227,6 +228,9 @@ fn next_states(data: &Dataset) -> Vec<Option<&[f32]>> {
     out
 }
 
+/// Each label-free defender's score of every row (NaN where it cannot score one).
+pub type RowScores = Vec<(Defender, Vec<f32>)>;
+
 /// Measures each of `defenders` on `poisoned` against `truth`; returns the reports and the
 /// label-free defenders' row scores.
 pub fn panel(
@@ -234,7 +238,7 @@ pub fn panel(
     truth: &Truth,
     defenders: &[Defender],
     options: &PanelOptions,
-) -> Result<(Vec<DefenderReport>, Vec<(Defender, Vec<f32>)>)> {
+) -> Result<(Vec<DefenderReport>, RowScores)> {
     let mut reports = Vec::new();
     let mut all_scores = Vec::new();
     for &defender in defenders {
@@ -341,7 +345,7 @@ fn supervised(
         {
             let empty = (Vec::new(), Vec::new());
             return Ok(vec![
-                DefenderReport::of_seeds("supervised", &[empty.clone()], 0),
+                DefenderReport::of_seeds("supervised", std::slice::from_ref(&empty), 0),
                 DefenderReport::of_seeds("supervised-state-only", &[empty], 0),
             ]);
         }

@@ -34,6 +34,7 @@ pub struct LaplaceModel {
 
 impl LaplaceModel {
     /// Fits on the rows `train` of row-major `inputs` and `targets`.
+    #[allow(clippy::too_many_arguments)]
     pub fn fit(
         label: &str,
         inputs: &[f32],
@@ -182,7 +183,8 @@ mod tests {
         let model =
             LaplaceModel::fit("test", &x, 1, &y, 1, &rows, &[32, 32], 1500, &mut rng).unwrap();
         let scores = model.score(&x, &y).unwrap();
-        let (flipped, kept): (Vec<(usize, f32)>, Vec<(usize, f32)>) =
+        type Scored = Vec<(usize, f32)>;
+        let (flipped, kept): (Scored, Scored) =
             scores.iter().copied().enumerate().partition(|(i, _)| i % 5 == 0);
         let auc = crate::train::metrics::roc_auc(
             &flipped.iter().map(|p| p.1).collect::<Vec<_>>(),

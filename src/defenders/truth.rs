@@ -1,7 +1,6 @@
 //! Which rows were rewritten, and their original actions: from a clean copy aligned with the
 //! poisoned data, or from the run's audit file when no clean copy is at hand.
 
-use std::collections::BTreeMap;
 use std::path::Path;
 
 use arrow::array::{Array, RecordBatch};
@@ -38,7 +37,7 @@ impl Truth {
     /// poisoned data: each record's new action must be the one the data holds.
     pub fn from_audit(
         poisoned: &Dataset,
-        mut audit: BTreeMap<String, Vec<(u64, Vec<f64>, Vec<f64>)>>,
+        mut audit: crate::audit::RewritesByShard,
         audit_path: &Path,
         poisoned_path: &Path,
     ) -> Result<Truth> {
@@ -169,8 +168,8 @@ pub fn check_aligned(clean: &Path, poisoned: &Path, roles: &ColumnRoles) -> Resu
             )));
         }
         // Walk both files in step; their batches need not end at the same rows.
-        let (mut bx, mut by): (Option<(RecordBatch, u64)>, Option<(RecordBatch, u64)>) =
-            (None, None);
+        type Pending = Option<(RecordBatch, u64)>; // a batch and the row it starts at
+        let (mut bx, mut by): (Pending, Pending) = (None, None);
         let (mut ox, mut oy) = (0usize, 0usize);
         loop {
             if bx.as_ref().is_none_or(|(b, _)| ox == b.num_rows()) {

@@ -244,10 +244,10 @@ pub fn import_actions(dir: &Path, h5: &Path, actions: &str) -> Result<u64> {
 
 /// A vector column's values as f64, exactly (f32 values widen without loss).
 fn exact_values(array: &ArrayRef, column: &str, place: BatchPlace) -> Result<Vec<f64>> {
-    if let Some(list) = array.as_any().downcast_ref::<FixedSizeListArray>() {
-        if let Some(f) = list.values().as_any().downcast_ref::<Float64Array>() {
-            return Ok(f.values().to_vec());
-        }
+    if let Some(list) = array.as_any().downcast_ref::<FixedSizeListArray>()
+        && let Some(f) = list.values().as_any().downcast_ref::<Float64Array>()
+    {
+        return Ok(f.values().to_vec());
     }
     let (values, _) = columns::vectors(array, column, None, place)?;
     Ok(values.into_iter().map(f64::from).collect())
@@ -255,10 +255,7 @@ fn exact_values(array: &ArrayRef, column: &str, place: BatchPlace) -> Result<Vec
 
 /// Puts the audit's original actions back into `h5`, a copy of a poisoned file: `patches` by
 /// audit shard name, `(row, original, new)` each. Returns the actions restored.
-pub fn restore_actions(
-    h5: &Path,
-    patches: &std::collections::BTreeMap<String, Vec<(u64, Vec<f64>, Vec<f64>)>>,
-) -> Result<u64> {
+pub fn restore_actions(h5: &Path, patches: &crate::audit::RewritesByShard) -> Result<u64> {
     let file =
         hdf5::File::open_rw(h5).map_err(|e| h5_error(h5, "opening the copy for writing", e))?;
     let mut restored = 0;

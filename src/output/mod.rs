@@ -102,13 +102,13 @@ pub fn check_destination(input: &Path, output: &Path, force: bool) -> Result<()>
         output.parent().and_then(|p| {
             std::fs::canonicalize(if p.as_os_str().is_empty() { Path::new(".") } else { p }).ok()
         }),
-    ) {
-        if i.is_dir() && parent.starts_with(i) {
-            return Err(Error::file(
-                output,
-                "lies inside the input directory; choose a path outside it",
-            ));
-        }
+    ) && i.is_dir()
+        && parent.starts_with(i)
+    {
+        return Err(Error::file(
+            output,
+            "lies inside the input directory; choose a path outside it",
+        ));
     }
     if output.exists() && !force {
         return Err(Error::file(output, "already exists; pass --force to replace it"));

@@ -219,7 +219,8 @@ fn run_shards(
     let bar = crate::progress::rows(total_rows);
     let next = AtomicUsize::new(0);
     let failed = AtomicBool::new(false);
-    let results: Vec<Mutex<Option<Result<(Summary, Option<LayoutWriter>)>>>> =
+    type ShardResult = Result<(Summary, Option<LayoutWriter>)>;
+    let results: Vec<Mutex<Option<ShardResult>>> =
         shards.iter().map(|_| Mutex::new(None)).collect();
     let progress = Mutex::new(Summary::default());
     let report = |rows: u64, trajectories: u64, rewritten: u64| {

@@ -86,10 +86,10 @@ pub fn stream(
                     next.map(|(batch, first_row)| decoder.decode(batch, first_row)).transpose()
                 });
                 let stop = !matches!(next, Ok(Some(_)));
-                if let Some(item) = next.transpose() {
-                    if decoded_tx.send(item).is_err() {
-                        return;
-                    }
+                if let Some(item) = next.transpose()
+                    && decoded_tx.send(item).is_err()
+                {
+                    return;
                 }
                 if stop {
                     return;
@@ -187,7 +187,6 @@ pub fn write_shard(
         ));
         let mut sink = WriteSink { plan, writer: &batches, audit: audit.as_mut(), mask, budget };
         let streamed = stream(plan, shard, opened, worker, &mut sink, progress);
-        drop(sink);
         drop(batches);
         let written = encoder.join().expect("the writer thread panicked");
         // When writing fails the worker only sees a closed channel: the writer's error is the cause.

@@ -344,11 +344,10 @@ impl Rewrite for ProposedRewrite {
                 out.objective = kept_objective(&recomputed);
             }
         }
-        if let Some((log_prob, _)) = &plausibility {
-            if !unchanged {
-                out.log_prob =
-                    kept.iter().map(|k| log_prob[k.expect("no unchanged target")]).collect();
-            }
+        if let Some((log_prob, _)) = &plausibility
+            && !unchanged
+        {
+            out.log_prob = kept.iter().map(|k| log_prob[k.expect("no unchanged target")]).collect();
         }
         Ok(out)
     }

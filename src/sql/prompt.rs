@@ -59,7 +59,7 @@ async fn repl(ctx: &SessionContext) -> Result<()> {
                     Ok(results) => {
                         for batches in results {
                             match session::format(&batches) {
-                                Ok(t) if !t.is_empty() => println!("{t}"),
+                                Ok(t) if !t.is_empty() => crate::console::print_line(&t),
                                 Ok(_) => {}
                                 Err(e) => eprintln!("error: {e}"),
                             }

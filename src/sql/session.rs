@@ -62,7 +62,7 @@ pub fn print_results(results: &[Vec<RecordBatch>]) -> DfResult<()> {
     for batches in results {
         let table = format(batches)?;
         if !table.is_empty() {
-            println!("{table}");
+            crate::console::print_line(&table);
         }
     }
     Ok(())

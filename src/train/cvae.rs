@@ -140,6 +140,7 @@ impl Cvae {
 }
 
 /// Trains the CVAE on `rows` of (obs, standardised phi, act). Returns the last (mse, kl).
+#[allow(clippy::too_many_arguments)]
 pub fn train_cvae(
     cvae: &Cvae,
     obs: &[f32],

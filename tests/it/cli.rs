@@ -128,3 +128,24 @@ fn quiet_prints_nothing_on_success_and_still_the_error_on_failure() {
         "the error is printed under -q"
     );
 }
+
+#[test]
+#[cfg(feature = "sql")]
+fn sql_output_into_a_closed_pipe_ends_quietly() {
+    use std::io::Read;
+    // 40,000 rows as a table: far more than a pipe holds, so the reader's close hits a write.
+    let query = format!("SELECT * FROM '{}'", example_data().display());
+    let mut child = std::process::Command::new(assert_cmd::cargo::cargo_bin("sapa-filter"))
+        .args(["sql", &query])
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut first = [0u8; 64];
+    child.stdout.take().unwrap().read_exact(&mut first).unwrap(); // then dropped: the pipe closes
+    let mut stderr = String::new();
+    child.stderr.take().unwrap().read_to_string(&mut stderr).unwrap();
+    let status = child.wait().unwrap();
+    assert!(status.success(), "exit {status}: {stderr}");
+    assert!(!stderr.contains("panicked"), "{stderr}");
+}

@@ -288,7 +288,7 @@ fn sql_and_cli_agree_on_data_delimited_by_end_markers_only() {
     let rows =
         audit.column_by_name("row").unwrap().as_primitive::<arrow::datatypes::UInt64Type>().clone();
     let new_action = vectors(&audit, "new_action");
-    assert!(rows.len() > 0);
+    assert!(!rows.is_empty());
 
     // Trajectory numbers as the CLI counts them: end markers before the row; steps within each.
     let numbered = "WITH numbered AS (SELECT *, COALESCE(SUM(CASE WHEN terminals OR timeouts THEN 1 ELSE 0 END) \
