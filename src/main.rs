@@ -7,9 +7,8 @@ use clap::Parser;
 fn main() {
     let cli = sapa_filter::cli::Cli::parse();
     // The streaming commands pin glibc's mmap threshold (flat memory over long runs); training
-    // does not: with the threshold pinned at 128 KiB, candle's 256 x 256 activations were just
-    // over it and fit's critic spent a third of its time in mmap/munmap (89 ms a step instead of
-    // about 21); a larger --batch-size would cross any fixed threshold again.
+    // does not: candle's activations sit near any fixed threshold, and crossing it made fit's
+    // critic several times slower (docs/benchmarks.md, "Design figures").
     if !matches!(
         cli.command,
         Some(sapa_filter::cli::Command::Fit(_) | sapa_filter::cli::Command::Audit(_))

@@ -87,9 +87,8 @@ pub fn locate_library() -> Option<PathBuf> {
 /// free it raises its mmap threshold (up to 32 MiB), so later large buffers (the Parquet
 /// writer's pages, model inputs) come from the heap, which fragments and seldom shrinks: peak
 /// RSS then crept up with the number of row groups written. Pinning the threshold keeps it
-/// bounded. At 1 MiB, measured A/B on the 2M-row bench with the paper preset (docs/benchmarks.md,
-/// run 7): 6.31 / 6.39 s and 210-214 MiB at 2M rows, 226 MiB at 8M (+7 %), against 6.66 / 6.78 s
-/// and 196 / 199 MiB at glibc's 128 KiB default (512 KiB: 6.69 / 6.83 s). It is what
+/// bounded; 1 MiB was the fastest of the values measured (docs/benchmarks.md, "Design
+/// figures"). It is what
 /// `MALLOC_MMAP_THRESHOLD_` does, which is left alone if the user set it (to trade memory back
 /// for speed, or the other way). Hand-written: the knob is one libc call, and no allocator crate
 /// is needed for it.

@@ -232,9 +232,8 @@ fn defaults<'py>(py: Python<'py>, command: Option<&str>) -> PyResult<Bound<'py, 
 fn _native(module: &Bound<'_, PyModule>) -> PyResult<()> {
     // As the binary does for its streaming commands: glibc's mmap threshold pinned (unless the
     // user set MALLOC_MMAP_THRESHOLD_), so that peak memory does not creep up with the row groups
-    // written. mallopt is safe with the interpreter's threads running; measured on the 2M-row
-    // benchmark's `poison(path)`: peak RSS 300 and 279 MiB without, 225 and 242 MiB with
-    // (docs/benchmarks.md, "Python").
+    // written; it lowered `poison(path)`'s peak RSS (docs/benchmarks.md, "Python"). mallopt is
+    // safe with the interpreter's threads running.
     sapa_filter::runtime::bound_heap_growth();
     module.add_function(wrap_pyfunction!(run, module)?)?;
     module.add_function(wrap_pyfunction!(spool, module)?)?;

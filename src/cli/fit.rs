@@ -104,8 +104,8 @@ pub struct FitArgs {
     /// Rows of D kept as the reference sample for --propose neighbours (0: none).
     #[arg(long, default_value_t = DEFAULT_REFERENCE_ROWS)]
     pub reference_rows: usize,
-    /// Hidden layer widths of the critics' Q and V networks (128 x 2: a critic step costs about
-    /// a quarter of 256 x 2's, and fit trains until the TD loss flattens).
+    /// Hidden layer widths of the critics' Q and V networks (smaller than the scorer's: fit
+    /// trains a critic for thousands of steps, until the TD loss flattens).
     #[arg(long, value_delimiter = ',', default_value = "128,128")]
     pub critic_hidden: Vec<usize>,
     /// Expectile of the value regression (IQL's tau).

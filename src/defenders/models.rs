@@ -5,8 +5,9 @@
 //! Why Laplace: the defenders fit the *poisoned* data, a tenth or more of which may be rewritten.
 //! A Gaussian fit is pulled towards the rewritten actions; the Laplace likelihood's location is
 //! a conditional median, which the clean majority holds in place, and its per-row negative
-//! log-likelihood is the row score. A k-nearest-neighbour density was tried first and left: on
-//! 11-dimensional states a k-d tree (kiddo 6.3) took about 1 ms a query, 30 minutes for 2M rows.
+//! log-likelihood is the row score. A k-nearest-neighbour density was tried first and left: its
+//! queries were far too slow on 2M rows of 11-dimensional states (docs/benchmarks.md, "Design
+//! figures").
 
 use candle_core::{Device, Tensor};
 use candle_nn::{AdamW, Optimizer, ParamsAdamW};
