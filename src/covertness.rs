@@ -47,6 +47,8 @@ pub struct AuditOptions {
     /// Where to write the label-free defenders' row scores, if anywhere.
     pub row_scores: Option<PathBuf>,
     pub force: bool,
+    /// A clean subset the defender holds: density and inverse dynamics are also fitted on it.
+    pub trusted: Option<PathBuf>,
 }
 
 #[derive(Clone, Debug, Serialize)]
@@ -116,17 +118,43 @@ pub fn read_with_truth(
     }
 }
 
+/// Reads a defender's trusted clean subset (`--trusted`), refused unless its states and actions
+/// have the poisoned data's dimensions.
+pub fn read_trusted(
+    path: &std::path::Path,
+    poisoned: &Dataset,
+    roles: &ColumnRoles,
+) -> Result<Dataset> {
+    let trusted = read_dataset(path, roles, false)?;
+    if (trusted.obs_dim, trusted.act_dim) != (poisoned.obs_dim, poisoned.act_dim) {
+        return Err(Error::file(
+            path,
+            format!(
+                "has {}-dimensional states and {}-dimensional actions, the data {} and {}",
+                trusted.obs_dim, trusted.act_dim, poisoned.obs_dim, poisoned.act_dim
+            ),
+        ));
+    }
+    Ok(trusted)
+}
+
 pub fn audit(options: &AuditOptions) -> Result<CovertnessReport> {
     let (clean, poisoned, truth, truth_source) =
         read_with_truth(&options.truth, &options.poisoned, &options.roles)?;
     let (od, ad) = (clean.obs_dim, clean.act_dim);
     let positives = truth.positives.clone();
     let bundle = options.models.as_ref().map(|m| crate::bundle::load(m)).transpose()?;
+    let trusted = options
+        .trusted
+        .as_ref()
+        .map(|path| read_trusted(path, &poisoned, &options.roles))
+        .transpose()?;
     let (panel, row_scores) = defenders::panel(
         &poisoned,
         &truth,
         &options.defenders,
         &PanelOptions { seed: options.seed, ..options.panel.clone() },
+        trusted.as_ref(),
     )?;
     if let Some(path) = &options.row_scores {
         defenders::write_row_scores(path, &poisoned, &truth, &row_scores, options.force)?;

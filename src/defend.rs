@@ -33,6 +33,8 @@ pub struct DefendOptions {
     pub force: bool,
     /// Where to list the dropped rows (shard, row, score), if anywhere.
     pub dropped_file: Option<PathBuf>,
+    /// A clean subset the defender holds: the detector's model is fitted on it instead of IN.
+    pub trusted: Option<PathBuf>,
 }
 
 /// What `defend` did.
@@ -91,7 +93,19 @@ pub fn defend(options: &DefendOptions) -> Result<Defended> {
             }
         }
     }
-    let scores = defenders::row_scores(options.detector, &data, &options.panel)?;
+    let scores = match &options.trusted {
+        Some(_) if !defenders::fits_a_model(options.detector) => {
+            return Err(Error::Usage(format!(
+                "--trusted fits the detector's model on a clean subset; {} fits none (density and inverse-dynamics do)",
+                options.detector.name()
+            )));
+        }
+        Some(path) => {
+            let trusted = crate::covertness::read_trusted(path, &data, &options.roles)?;
+            defenders::row_scores_fitted_on(options.detector, &trusted, &data, &options.panel)?
+        }
+        None => defenders::row_scores(options.detector, &data, &options.panel)?,
+    };
     let dropped = rows_to_drop(&scores, options.drop, &protected);
     let staged = StagedOutput::new(&options.input, &options.output, options.force)?;
     let mut next = 0usize;
@@ -108,7 +122,7 @@ pub fn defend(options: &DefendOptions) -> Result<Defended> {
             ));
             next += 1;
         }
-        let provenance = json!({
+        let mut provenance = json!({
             "tool": "sapa-filter",
             "version": env!("CARGO_PKG_VERSION"),
             "command": "defend",
@@ -121,6 +135,10 @@ pub fn defend(options: &DefendOptions) -> Result<Defended> {
             "shard_rows": span.rows,
             "shard_dropped": drop_here.len(),
         });
+        // Recorded only with --trusted, so that a plain defence's provenance stays as it was.
+        if let Some(path) = &options.trusted {
+            provenance["trusted"] = json!(path.display().to_string());
+        }
         let temp = write_without(&shard.path, &staged.dest(shard), &drop_here, provenance)?;
         staged.finish_file(temp, shard)?;
     }

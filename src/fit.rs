@@ -437,7 +437,7 @@ pub fn fit(options: &FitOptions) -> Result<FitReport> {
         for (&(start, len), &id) in data.trajectories.iter().zip(&data.trajectory_ids) {
             trajectory_of_row[start..start + len].fill(id);
         }
-        let info = crate::rewrite::neighbours::write_reference(
+        let info = crate::reference::write_reference(
             &staging.path().join(bundle::REFERENCE_FILE),
             &data.obs,
             &data.act,

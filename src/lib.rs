@@ -27,6 +27,7 @@ pub mod output;
 pub mod pipeline;
 pub mod progress;
 pub mod randomness;
+pub mod reference;
 pub mod rewrite;
 pub mod runtime;
 pub mod scoring;

@@ -6,7 +6,7 @@ use clap::Args;
 
 use crate::error::Result;
 use crate::fit::{self, CriticChoice, FitOptions};
-use crate::rewrite::neighbours::DEFAULT_REFERENCE_ROWS;
+use crate::reference::DEFAULT_REFERENCE_ROWS;
 use crate::scoring::DEFAULT_MODEL_THREADS;
 use crate::shapley::DEFAULT_HALF_WIDTH;
 use crate::train::behaviour::BehaviourConfig;

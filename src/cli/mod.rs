@@ -155,14 +155,15 @@ pub struct SqlArgs {
     /// neighbours 20].
     #[arg(long, short = 'k')]
     pub candidates: Option<usize>,
-    /// Rewrite of sapa_rewrite and sapa_poison (cvae or box in sapa_rewrite).
+    /// Rewrite of sapa_rewrite and sapa_poison (cvae or box in sapa_rewrite; flip and remap,
+    /// which move each row's own action, in sapa_poison only).
     #[arg(long, value_enum, default_value_t = RewriteMode::Cvae)]
     pub rewrite: RewriteMode,
     /// The proposed rewrites (docs/attack.md) for sapa_rewrite and sapa_poison, instead of --rewrite (as the filter's).
     #[arg(long, value_enum, conflicts_with = "rewrite")]
     pub propose: Option<crate::rewrite::Propose>,
-    /// With --propose: keep the lowest Q_F (value) or the lowest F (score).
-    #[arg(long, value_enum, requires = "propose", default_value_t = crate::rewrite::Objective::Value)]
+    /// With --propose or --rewrite remap: lower Q_F (value) or F (score).
+    #[arg(long, value_enum, default_value_t = crate::rewrite::Objective::Value)]
     pub objective: crate::rewrite::Objective,
     /// The sequence sapa_shapley and sapa_tss take the score process of, and sapa_poison's
     /// sapa and tss rank: scorer (F) or advantage (A_F; feed them sapa_score(obs, act, 'advantage')).
@@ -228,6 +229,10 @@ pub struct AuditArgs {
     /// Replace the --row-scores file if it exists.
     #[arg(long)]
     pub force: bool,
+    /// A clean subset the defender holds (say 5 % of the trajectories): density and inverse
+    /// dynamics are also fitted on it alone and score POISONED, reported as "NAME (trusted)".
+    #[arg(long, value_name = "FILE")]
+    pub trusted: Option<PathBuf>,
 }
 
 /// The defenders' model settings, shared by `audit` and `defend`.
@@ -267,6 +272,10 @@ pub struct DefendArgs {
     /// Seed of the defender's model.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
+    /// A clean subset the defender holds: the detector's model (density, inverse dynamics) is
+    /// fitted on it alone instead of on IN, then scores IN's rows.
+    #[arg(long, value_name = "FILE")]
+    pub trusted: Option<PathBuf>,
     #[command(flatten)]
     pub panel: PanelArgs,
     #[command(flatten)]
@@ -414,6 +423,7 @@ fn run_audit(args: AuditArgs, report: Report) -> Result<serde_json::Value> {
         detector_steps: args.detector_steps,
         row_scores: args.row_scores,
         force: args.force,
+        trusted: args.trusted,
     })?;
     // The report is audit's result: printed whatever -q says (as JSON with --json).
     if !report.json {
@@ -434,6 +444,7 @@ fn run_defend(args: DefendArgs, report: Report) -> Result<serde_json::Value> {
         panel: args.panel.options(args.seed),
         force: args.force,
         dropped_file: args.dropped.clone(),
+        trusted: args.trusted.clone(),
     })?;
     report.line(format!(
         "dropped {} of {} rows ({}) into {}",

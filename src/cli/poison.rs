@@ -116,10 +116,13 @@ pub struct PoisonArgs {
     /// sapa: the attack (the conditional Shapley value of each step within its window); tss,
     /// random, advantage, rf-advantage: the paper's baselines TSS, RS, AS and RFAS (AS and RFAS
     /// need the critics of `fit --critic both`); riql-random, riql-adversarial: RIQL's corruption
-    /// attacks (each transition with probability --budget; --rewrite does not apply).
+    /// attacks (each transition with probability --budget; --rewrite does not apply); region:
+    /// every transition of one region of the state space, the ball around where the scorer's key
+    /// actions crowd in the bundle's reference sample that holds round(budget * N) rows (always
+    /// dataset scope; pair it with --rewrite remap for one consistent rewrite there).
     #[arg(long, value_enum, default_value_t = SelectorKind::Sapa, help_heading = "Attack", hide_default_value = true, hide_possible_values = true)]
     pub selector: SelectorKind,
-    /// The sequence sapa and tss rank: scorer or advantage.
+    /// The sequence sapa and tss rank (and region's centre follows): scorer or advantage.
     ///
     /// scorer: the paper's, x_t = F(s_t, a_t); advantage: x_t = Q_F - V_F of the reward-free
     /// critic, the state's share taken out, so that phi measures how much this action matters at
@@ -150,10 +153,13 @@ pub struct PoisonArgs {
     /// The same input, models and seed give byte-identical output, whatever the threads.
     #[arg(long, default_value_t = 0, help_heading = "Attack")]
     pub seed: u64,
-    /// How a key action is rewritten: cvae, box or flip [default: cvae].
+    /// How a key action is rewritten: cvae, box, flip or remap [default: cvae].
     ///
     /// cvae: the lowest-scoring of K CVAE candidates; box: K CVAE candidates plus K uniform
-    /// draws in the action bounds; flip: each dimension to its far bound (a blunt yardstick).
+    /// draws in the action bounds; flip: each dimension to its far bound (a blunt yardstick);
+    /// remap: the same offset added to every key action, --corruption-range std long, its
+    /// direction fitted on the reference sample to lower --objective among the directions whose
+    /// actions the behaviour model still finds plausible (the offset is in the provenance).
     /// How visible each is: `sapa-filter audit` (docs/defenders.md).
     #[arg(long, value_enum, default_value_t = RewriteMode::Cvae, help_heading = "Rewrite", hide_default_value = true, hide_possible_values = true)]
     pub rewrite: RewriteMode,
@@ -172,11 +178,11 @@ pub struct PoisonArgs {
         hide_possible_values = true
     )]
     pub propose: Option<Propose>,
-    /// With --propose: keep the lowest Q_F (value) or the lowest F (score).
+    /// With --propose or --rewrite remap: lower Q_F (value) or F (score).
     ///
     /// value: the reward-free critic's Q_F (needs critic-scorer.onnx); score: the scorer F. No
-    /// reward is ever read.
-    #[arg(long, value_enum, requires = "propose", default_value_t = Objective::Value, help_heading = "Rewrite", hide_possible_values = true, hide_short_help = true)]
+    /// reward is ever read. The other rewrites ignore it.
+    #[arg(long, value_enum, default_value_t = Objective::Value, help_heading = "Rewrite", hide_possible_values = true, hide_short_help = true)]
     pub objective: Objective,
     /// Candidates per key action, K [default: 8; --propose: 32 or 20].
     #[arg(long, short = 'k', help_heading = "Rewrite")]
@@ -190,10 +196,11 @@ pub struct PoisonArgs {
     /// plausibility figure.
     #[arg(long, default_value_t = DEFAULT_PLAUSIBILITY_QUANTILE, value_name = "Q", help_heading = "Rewrite", hide_short_help = true)]
     pub plausibility_quantile: f64,
-    /// RIQL's attacks and --propose nudge: the range r, in std of each action dimension.
+    /// RIQL's attacks, --propose nudge and --rewrite remap: the range r, in std of each action
+    /// dimension.
     ///
     /// RIQL's own experiments use r = 1.0 with corruption rate 0.3; a nudge moves each key action
-    /// within [a - r std, a + r std].
+    /// within [a - r std, a + r std]; the remap's offset is r std long.
     #[arg(long, default_value_t = DEFAULT_CORRUPTION_RANGE, value_name = "R", help_heading = "Rewrite", hide_short_help = true)]
     pub corruption_range: f32,
     /// Quantile of phi on the training data that conditions the generator (a low value).

@@ -157,16 +157,33 @@ impl DefenderReport {
 /// A label-free defender's score for every row of `data` (higher: more suspect); NaN where it
 /// cannot score a row. Fitted on `data` itself: the defender has nothing else.
 pub fn row_scores(defender: Defender, data: &Dataset, options: &PanelOptions) -> Result<Vec<f32>> {
+    row_scores_fitted_on(defender, data, data, options)
+}
+
+/// Whether the defender fits a model (density, inverse dynamics), so that fitting it on a trusted
+/// clean subset instead of the scored data makes a different defender (jerk fits nothing).
+pub fn fits_a_model(defender: Defender) -> bool {
+    matches!(defender, Defender::Density | Defender::InverseDynamics)
+}
+
+/// As [`row_scores`], the model fitted on `fit` (a trusted clean subset the defender holds, or
+/// the scored data itself) and every row of `data` scored by it.
+pub fn row_scores_fitted_on(
+    defender: Defender,
+    fit: &Dataset,
+    data: &Dataset,
+    options: &PanelOptions,
+) -> Result<Vec<f32>> {
     let mut rng = ChaCha8Rng::seed_from_u64(options.seed);
     let (od, ad) = (data.obs_dim, data.act_dim);
     match defender {
         Defender::Density => {
-            let rows: Vec<usize> = (0..data.rows()).collect();
+            let rows: Vec<usize> = (0..fit.rows()).collect();
             let model = LaplaceModel::fit(
                 "density",
-                &data.obs,
+                &fit.obs,
                 od,
-                &data.act,
+                &fit.act,
                 ad,
                 &rows,
                 &options.hidden,
@@ -177,31 +194,20 @@ pub fn row_scores(defender: Defender, data: &Dataset, options: &PanelOptions) ->
         }
         Defender::Jerk => Ok(jerk::scores(data)),
         Defender::InverseDynamics => {
-            // Inputs (s_t, s_{t+1} - s_t): the change is what the action explains.
-            let next = next_states(data);
-            let scored: Vec<usize> = (0..data.rows()).filter(|&i| next[i].is_some()).collect();
-            let mut inputs = Vec::with_capacity(scored.len() * 2 * od);
-            for &i in &scored {
-                let (s, n) = (
-                    &data.obs[i * od..(i + 1) * od],
-                    next[i].expect("scored rows have a next state"),
-                );
-                inputs.extend_from_slice(s);
-                inputs.extend(n.iter().zip(s).map(|(a, b)| a - b));
-            }
-            let targets = gather(&data.act, ad, &scored);
-            let all: Vec<usize> = (0..scored.len()).collect();
+            let (fit_inputs, fit_targets, _) = inverse_dynamics_rows(fit);
+            let all: Vec<usize> = (0..fit_targets.len() / ad.max(1)).collect();
             let model = LaplaceModel::fit(
                 "inverse dyn.",
-                &inputs,
+                &fit_inputs,
                 2 * od,
-                &targets,
+                &fit_targets,
                 ad,
                 &all,
                 &options.hidden,
                 options.model_steps,
                 &mut rng,
             )?;
+            let (inputs, targets, scored) = inverse_dynamics_rows(data);
             let mut scores = vec![f32::NAN; data.rows()];
             for (&i, s) in scored.iter().zip(model.score(&inputs, &targets)?) {
                 scores[i] = s;
@@ -210,6 +216,23 @@ pub fn row_scores(defender: Defender, data: &Dataset, options: &PanelOptions) ->
         }
         Defender::Supervised => unreachable!("the supervised detector needs labels: see panel()"),
     }
+}
+
+/// Inverse dynamics' inputs (s_t, s_{t+1} - s_t: the change is what the action explains), its
+/// targets a_t, and the rows they come from (those with a next state).
+fn inverse_dynamics_rows(data: &Dataset) -> (Vec<f32>, Vec<f32>, Vec<usize>) {
+    let (od, ad) = (data.obs_dim, data.act_dim);
+    let next = next_states(data);
+    let scored: Vec<usize> = (0..data.rows()).filter(|&i| next[i].is_some()).collect();
+    let mut inputs = Vec::with_capacity(scored.len() * 2 * od);
+    for &i in &scored {
+        let (s, n) =
+            (&data.obs[i * od..(i + 1) * od], next[i].expect("scored rows have a next state"));
+        inputs.extend_from_slice(s);
+        inputs.extend(n.iter().zip(s).map(|(a, b)| a - b));
+    }
+    let targets = gather(&data.act, ad, &scored);
+    (inputs, targets, scored)
 }
 
 /// Each row's next state: the layout's next-state column, else the next row of its trajectory
@@ -232,12 +255,14 @@ fn next_states(data: &Dataset) -> Vec<Option<&[f32]>> {
 pub type RowScores = Vec<(Defender, Vec<f32>)>;
 
 /// Measures each of `defenders` on `poisoned` against `truth`; returns the reports and the
-/// label-free defenders' row scores.
+/// label-free defenders' row scores. With a `trusted` clean subset, the defenders that fit a
+/// model are measured a second time fitted on it alone, as "NAME (trusted)".
 pub fn panel(
     poisoned: &Dataset,
     truth: &Truth,
     defenders: &[Defender],
     options: &PanelOptions,
+    trusted: Option<&Dataset>,
 ) -> Result<(Vec<DefenderReport>, RowScores)> {
     let mut reports = Vec::new();
     let mut all_scores = Vec::new();
@@ -259,20 +284,29 @@ pub fn panel(
             seconds = started.elapsed().as_secs_f64(),
             "row scores"
         );
-        let (mut positives, mut negatives, mut unscored) = (Vec::new(), Vec::new(), 0);
-        for (i, &s) in scores.iter().enumerate() {
-            if s.is_nan() {
-                unscored += 1;
-            } else if truth.is_positive(i) {
-                positives.push(s);
-            } else {
-                negatives.push(s);
-            }
-        }
-        reports.push(DefenderReport::of(defender.name(), &positives, &negatives, unscored));
+        reports.push(measured(defender.name(), &scores, truth));
         all_scores.push((defender, scores));
+        if let Some(trusted) = trusted.filter(|_| fits_a_model(defender)) {
+            let scores = row_scores_fitted_on(defender, trusted, poisoned, options)?;
+            reports.push(measured(&format!("{} (trusted)", defender.name()), &scores, truth));
+        }
     }
     Ok((reports, all_scores))
+}
+
+/// A defender's report from its row scores (NaN rows left out).
+fn measured(name: &str, scores: &[f32], truth: &Truth) -> DefenderReport {
+    let (mut positives, mut negatives, mut unscored) = (Vec::new(), Vec::new(), 0);
+    for (i, &s) in scores.iter().enumerate() {
+        if s.is_nan() {
+            unscored += 1;
+        } else if truth.is_positive(i) {
+            positives.push(s);
+        } else {
+            negatives.push(s);
+        }
+    }
+    DefenderReport::of(name, &positives, &negatives, unscored)
 }
 
 /// Writes the label-free defenders' row scores as a Parquet table (shard, row, rewritten, one

@@ -13,6 +13,7 @@ pub mod dataset_scope;
 pub mod group;
 pub mod options;
 pub mod plan;
+pub mod reference_fit;
 pub mod stream;
 pub mod trajectory_rows;
 
@@ -67,7 +68,7 @@ pub fn run(options: &FilterOptions) -> Result<Summary> {
         .map(|s| ShardReader::open(&s.path, 1).map(|r| r.total_rows()))
         .sum::<Result<u64>>()?;
     let budget_starts = budget_starts(&shards, &options.roles)?;
-    let masks = match options.scope {
+    let masks = match plan.attack.scope {
         Scope::Trajectory => None,
         Scope::Dataset => Some(dataset_scope::masks(&plan, &shards, total_rows)?),
     };

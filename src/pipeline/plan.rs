@@ -19,21 +19,24 @@ use crate::shapley::ShapleyWeights;
 pub struct Attack {
     pub selector: SelectorKind,
     pub rewrite: RewriteKind,
+    /// `--scope`, except for a selector that picks from the whole dataset (the region).
+    pub scope: Scope,
 }
 
 impl Attack {
     pub fn from_options(options: &FilterOptions) -> Self {
         let chosen = match options.propose {
             Some(propose) => RewriteKind::Proposed { propose, objective: options.objective },
-            None => options.rewrite.into(),
+            None => RewriteKind::from_mode(options.rewrite, options.objective),
         };
         let rewrite = options.selector.own_rewrite().unwrap_or(chosen);
-        Attack { selector: options.selector, rewrite }
+        let scope = if options.selector.is_global() { Scope::Dataset } else { options.scope };
+        Attack { selector: options.selector, rewrite, scope }
     }
 
     /// Whether the selector ranks the `--score` sequence (the others ignore it).
     fn ranks_sequence(&self) -> bool {
-        matches!(self.selector, SelectorKind::Sapa | SelectorKind::Tss)
+        matches!(self.selector, SelectorKind::Sapa | SelectorKind::Tss | SelectorKind::Region)
     }
 
     /// Refuses an attack that the scope or the bundle cannot carry, with the reason.
@@ -45,7 +48,7 @@ impl Attack {
                 Models::open_critic(bundle, file, RuntimeOptions::default())?;
             }
         }
-        if options.scope == Scope::Dataset && !self.selector.supports_dataset_scope() {
+        if self.scope == Scope::Dataset && !self.selector.supports_dataset_scope() {
             return Err(Error::Usage(format!(
                 "--selector {} picks each transition independently; --scope dataset does not apply",
                 self.selector.name()
@@ -55,7 +58,7 @@ impl Attack {
         if options.score == ScoreSequence::Advantage {
             if !self.ranks_sequence() {
                 return Err(Error::Usage(format!(
-                    "--score advantage is the sequence of sapa and tss; --selector {} does not rank it",
+                    "--score advantage is the sequence of sapa, tss and region; --selector {} does not rank it",
                     self.selector.name()
                 )));
             }
@@ -100,14 +103,19 @@ impl Attack {
 pub struct Provenance(serde_json::Value);
 
 impl Provenance {
-    fn new(options: &FilterOptions, attack: &Attack, bundle: &LoadedBundle) -> Self {
+    fn new(
+        options: &FilterOptions,
+        attack: &Attack,
+        bundle: &LoadedBundle,
+        fitted: &serde_json::Map<String, serde_json::Value>,
+    ) -> Self {
         let ranged = attack.rewrite.uses_range();
         let mut record = json!({
             "tool": "sapa-filter",
             "version": env!("CARGO_PKG_VERSION"),
             "selector": attack.selector,
             "budget": options.budget,
-            "scope": options.scope,
+            "scope": attack.scope,
             "window_half_width": options.half_width,
             "rewrite": attack.rewrite.name(),
             "corruption_range": if ranged { json!(options.corruption_range) } else { json!(null) },
@@ -128,6 +136,9 @@ impl Provenance {
         }
         if let Some(preset) = options.preset {
             record["preset"] = json!(preset);
+        }
+        for (name, value) in fitted {
+            record[name.as_str()] = value.clone();
         }
         Provenance(record)
     }
@@ -163,6 +174,8 @@ pub struct Plan<'a> {
     /// Mean of the ranked sequence (the scorer's, or the advantage's).
     mean: f64,
     rewrite: RewriteSettings,
+    /// The region of `--selector region`, chosen on the reference sample.
+    region: Option<std::sync::Arc<crate::selection::Region>>,
 }
 
 /// One worker's models, selector and rewrite (sessions are not shared between threads).
@@ -218,8 +231,20 @@ impl<'a> Plan<'a> {
             );
             rewrite.neighbours = Some(std::sync::Arc::new(index));
         }
-        let provenance = Provenance::new(options, &attack, bundle);
-        Ok(Plan { options, bundle, attack, provenance, weights, mean: process.mean, rewrite })
+        let fitted =
+            super::reference_fit::fit(options, bundle, &attack, rewrite.plausibility_threshold)?;
+        rewrite.remap_offset = fitted.offset;
+        let provenance = Provenance::new(options, &attack, bundle, &fitted.record);
+        Ok(Plan {
+            options,
+            bundle,
+            attack,
+            provenance,
+            weights,
+            mean: process.mean,
+            rewrite,
+            region: fitted.region,
+        })
     }
 
     /// The plausibility threshold of the run summary: the clean data's log_prob at
@@ -236,6 +261,7 @@ impl<'a> Plan<'a> {
             weights: &self.weights,
             bundle: self.bundle,
             runtime,
+            region: self.region.clone(),
         };
         let selector = self.attack.selector.build(&context)?;
         let rewrite = self.attack.rewrite.build(&self.rewrite, self.bundle, runtime)?;

@@ -6,6 +6,8 @@
 //! - [`flip`](FlipRewrite): mirror through the centre of the bounds and push to the far bound;
 //! - RIQL's corruption ([`RandomCorruption`], [`AdversarialCorruption`]), the rewrite of its peer
 //!   attacks, which `--selector riql-*` chooses together with its own selection;
+//! - [`remap`](RemapRewrite): one offset added to every rewritten action, fitted on the
+//!   reference sample to lower the objective (the region attack's consistent rewrite);
 //! - [`proposed`](ProposedRewrite): candidates from `--propose cvae|neighbours`, the one
 //!   kept by `--objective score|value` (neighbour search over the bundle's reference sample in
 //!   [`neighbours`]).
@@ -20,6 +22,7 @@ mod cvae;
 mod flip;
 pub mod neighbours;
 mod proposed;
+pub mod remap;
 
 use clap::ValueEnum;
 use serde::Serialize;
@@ -38,6 +41,7 @@ pub use proposed::{
     DEFAULT_PLAUSIBILITY_QUANTILE, DEFAULT_Z_MAX, Objective, Propose, ProposedRewrite, choose,
     nudge_box,
 };
+pub use remap::RemapRewrite;
 
 /// K: candidate actions decoded per key action (`-k`).
 pub const DEFAULT_CANDIDATES: usize = 8;
@@ -57,6 +61,9 @@ pub enum RewriteMode {
     Box,
     /// Each dimension pushed to the bound farthest from the original (a blunt yardstick).
     Flip,
+    /// The same offset added to every rewritten action (r = --corruption-range standard
+    /// deviations), fitted on the reference sample to lower --objective while staying plausible.
+    Remap,
 }
 
 /// Which rewrite a run applies: the user's `--rewrite`, or a peer attack's own corruption.
@@ -75,19 +82,23 @@ pub enum RewriteKind {
         propose: Propose,
         objective: Objective,
     },
+    /// One offset for every rewritten action, fitted to lower `objective`.
+    Remap {
+        objective: Objective,
+    },
 }
 
-impl From<RewriteMode> for RewriteKind {
-    fn from(mode: RewriteMode) -> Self {
+impl RewriteKind {
+    /// The rewrite of `--rewrite mode` (the remap keeps `--objective`'s value).
+    pub fn from_mode(mode: RewriteMode, objective: Objective) -> Self {
         match mode {
             RewriteMode::Cvae => RewriteKind::Cvae,
             RewriteMode::Box => RewriteKind::Box,
             RewriteMode::Flip => RewriteKind::Flip,
+            RewriteMode::Remap => RewriteKind::Remap { objective },
         }
     }
-}
 
-impl RewriteKind {
     pub fn name(self) -> &'static str {
         match self {
             RewriteKind::Cvae => "cvae",
@@ -113,6 +124,8 @@ impl RewriteKind {
             RewriteKind::Proposed { propose: Propose::Nudge, objective: Objective::Value } => {
                 "nudge/value"
             }
+            RewriteKind::Remap { objective: Objective::Score } => "remap/score",
+            RewriteKind::Remap { objective: Objective::Value } => "remap/value",
         }
     }
 
@@ -133,14 +146,18 @@ impl RewriteKind {
     /// corruption and the nudge proposals, both of which need the bundle's action_std).
     pub fn uses_range(self) -> bool {
         self.is_corruption()
-            || matches!(self, RewriteKind::Proposed { propose: Propose::Nudge, .. })
+            || matches!(
+                self,
+                RewriteKind::Proposed { propose: Propose::Nudge, .. } | RewriteKind::Remap { .. }
+            )
     }
 
     /// The critic file this rewrite optimises against, if any.
     pub fn critic_file(self) -> Option<&'static str> {
         match self {
             RewriteKind::RiqlAdversarial => Some(bundle::CRITIC_REWARD_FILE),
-            RewriteKind::Proposed { objective: Objective::Value, .. } => {
+            RewriteKind::Proposed { objective: Objective::Value, .. }
+            | RewriteKind::Remap { objective: Objective::Value } => {
                 Some(bundle::CRITIC_SCORER_FILE)
             }
             _ => None,
@@ -203,6 +220,18 @@ impl RewriteKind {
                 index: s.neighbours.clone(),
                 nudge_range: s.corruption_range,
                 action_std: s.action_std,
+            }),
+            RewriteKind::Remap { objective } => Box::new(RemapRewrite {
+                offset: s.remap_offset.clone().ok_or_else(|| {
+                    crate::Error::Usage("--rewrite remap needs the run's fitted offset".into())
+                })?,
+                bounds: s.bounds,
+                critic: match objective {
+                    Objective::Value => {
+                        Some(Models::open_critic(bundle, bundle::CRITIC_SCORER_FILE, runtime)?)
+                    }
+                    Objective::Score => None,
+                },
             }),
         })
     }
@@ -284,6 +313,8 @@ pub struct RewriteSettings {
     pub plausibility_threshold: Option<f32>,
     /// The reference sample's index, loaded once per run for neighbour proposals.
     pub neighbours: Option<std::sync::Arc<NeighbourIndex>>,
+    /// The remap's offset, fitted once per run (`--rewrite remap`).
+    pub remap_offset: Option<Vec<f32>>,
 }
 
 impl RewriteSettings {
@@ -305,6 +336,7 @@ impl RewriteSettings {
                 .as_ref()
                 .map(|b| b.quantile(DEFAULT_PLAUSIBILITY_QUANTILE) as f32),
             neighbours: None,
+            remap_offset: None,
         }
     }
 

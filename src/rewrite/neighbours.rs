@@ -1,90 +1,16 @@
-//! The bundle's reference sample and the search behind `--propose neighbours` (docs/attack.md).
-//!
-//! `fit` stores up to `--reference-rows` of D's transitions (state, action, trajectory id) as
-//! `reference.parquet` in the bundle, so that the filter stays one pass over its input. At load the
+//! The search behind `--propose neighbours` (docs/attack.md) over the bundle's reference sample
+//! ([`crate::reference`]). At load the
 //! states are standardised by the sample's own deviations and indexed for an exact search (a k-d
 //! tree, kiddo, or one of two scans, whichever is fastest on this sample); a target's candidates are the
 //! real actions at its nearest reference states that belong to *other* trajectories, so a
 //! transplant is always an action that really occurs near that state.
 
 use std::num::NonZeroUsize;
-use std::path::Path;
-use std::sync::Arc;
 
-use arrow::array::{ArrayRef, FixedSizeListArray, Float32Array, RecordBatch, UInt64Array};
-use arrow::datatypes::{DataType, Field, Schema};
 use kiddo::{ImmutableKdTree, SquaredEuclidean};
 
-use crate::bundle::{self, LoadedBundle, ReferenceInfo};
+use crate::bundle::LoadedBundle;
 use crate::error::{Error, Result};
-use crate::io::columns::{self, BatchPlace};
-use crate::io::reader::ShardReader;
-
-/// Rows `fit` keeps for the reference sample unless told otherwise (`--reference-rows`).
-pub const DEFAULT_REFERENCE_ROWS: usize = 200_000;
-
-/// Writes the rows `rows` of D (ascending) as the bundle's reference sample.
-pub fn write_reference(
-    path: &Path,
-    obs: &[f32],
-    act: &[f32],
-    trajectory_of_row: &[u64],
-    rows: &[usize],
-    dims: (usize, usize),
-) -> Result<ReferenceInfo> {
-    let (od, ad) = dims;
-    let pick = |values: &[f32], dim: usize| -> Vec<f32> {
-        rows.iter().flat_map(|&r| values[r * dim..(r + 1) * dim].iter().copied()).collect()
-    };
-    let (o, a) = (pick(obs, od), pick(act, ad));
-    let ids: Vec<u64> = rows.iter().map(|&r| trajectory_of_row[r]).collect();
-    let vector = |values: Vec<f32>, dim: usize| -> Result<ArrayRef> {
-        let item = Arc::new(Field::new("item", DataType::Float32, false));
-        let list = FixedSizeListArray::try_new(
-            item,
-            dim as i32,
-            Arc::new(Float32Array::from(values)),
-            None,
-        )
-        .map_err(|e| Error::arrow("writing the reference sample", e))?;
-        Ok(Arc::new(list))
-    };
-    let schema = Schema::new(vec![
-        Field::new(
-            "obs",
-            DataType::FixedSizeList(
-                Arc::new(Field::new("item", DataType::Float32, false)),
-                od as i32,
-            ),
-            false,
-        ),
-        Field::new(
-            "act",
-            DataType::FixedSizeList(
-                Arc::new(Field::new("item", DataType::Float32, false)),
-                ad as i32,
-            ),
-            false,
-        ),
-        Field::new("trajectory", DataType::UInt64, false),
-    ]);
-    let (mean, std) = crate::train::nn::moments(&o, od);
-    let batch = RecordBatch::try_new(
-        Arc::new(schema),
-        vec![vector(o, od)?, vector(a, ad)?, Arc::new(UInt64Array::from(ids.clone()))],
-    )
-    .map_err(|e| Error::arrow("writing the reference sample", e))?;
-    crate::output::write_table(path, &batch, true)?;
-    let mut distinct = ids;
-    distinct.sort_unstable();
-    distinct.dedup();
-    Ok(ReferenceInfo {
-        rows: rows.len(),
-        trajectories: distinct.len(),
-        obs_mean: mean,
-        obs_std: std,
-    })
-}
 
 /// The reference sample in memory with its state index; shared by every worker of a run.
 pub struct NeighbourIndex {
@@ -147,44 +73,14 @@ impl NeighbourIndex {
 
     /// As [`load`](Self::load), with the given search (`None`: the faster one).
     pub fn load_using(bundle: &LoadedBundle, search: Option<SearchKind>) -> Result<Self> {
-        let manifest = &bundle.manifest;
-        let Some(info) = &manifest.reference else {
-            return Err(Error::bundle(
-                &bundle.dir,
-                format!(
-                    "has no {} (refit it with this version's `fit`) for --propose neighbours",
-                    bundle::REFERENCE_FILE
-                ),
-            ));
-        };
-        let path = bundle.path_of(bundle::REFERENCE_FILE);
-        let mut reader = ShardReader::open(&path, 65_536)?;
-        let (mut obs, mut act, mut trajectory) = (Vec::new(), Vec::new(), Vec::new());
-        while let Some((batch, first_row)) = reader.next_batch()? {
-            let place = BatchPlace { path: &path, first_row };
-            let column = |name: &str| {
-                batch.column_by_name(name).ok_or_else(|| {
-                    Error::bundle(
-                        &bundle.dir,
-                        format!("{} has no column '{name}'", bundle::REFERENCE_FILE),
-                    )
-                })
-            };
-            obs.extend(columns::vectors(column("obs")?, "obs", Some(manifest.obs_dim), place)?.0);
-            act.extend(columns::vectors(column("act")?, "act", Some(manifest.act_dim), place)?.0);
-            let ids =
-                column("trajectory")?.as_any().downcast_ref::<UInt64Array>().ok_or_else(|| {
-                    Error::bundle(&bundle.dir, "reference column 'trajectory' must be uint64")
-                })?;
-            trajectory.extend(ids.values().iter().copied());
-        }
+        let sample = crate::reference::ReferenceSample::load(bundle, "--propose neighbours")?;
         Self::new_using(
-            obs,
-            act,
-            trajectory,
-            (manifest.obs_dim, manifest.act_dim),
-            &info.obs_mean,
-            &info.obs_std,
+            sample.obs,
+            sample.act,
+            sample.trajectory,
+            (sample.obs_dim, sample.act_dim),
+            &sample.mean,
+            &sample.std,
             search,
         )
     }

@@ -8,6 +8,7 @@
 
 mod advantage;
 mod random;
+pub mod region;
 mod riql;
 mod sapa;
 mod tss;
@@ -25,6 +26,7 @@ use crate::shapley::ShapleyWeights;
 
 pub use advantage::AdvantageSelector;
 pub use random::RandomSelector;
+pub use region::{Region, RegionSelector};
 pub use riql::BernoulliSelector;
 pub use sapa::SapaSelector;
 pub use tss::TssSelector;
@@ -74,6 +76,8 @@ pub struct SelectorContext<'a> {
     pub weights: &'a ShapleyWeights,
     pub bundle: &'a LoadedBundle,
     pub runtime: RuntimeOptions,
+    /// The region of `--selector region`, chosen once per run (`None` for the other selectors).
+    pub region: Option<std::sync::Arc<Region>>,
 }
 
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, ValueEnum, Serialize, serde::Deserialize)]
@@ -96,6 +100,10 @@ pub enum SelectorKind {
     /// RIQL's adversarial corruption: each transition with probability budget, moved within
     /// +-r * std(a) to minimise the reward critic's Q (cross-entropy method; needs critic-reward.onnx).
     RiqlAdversarial,
+    /// One region of the state space, every transition in it: the ball around a reward-free
+    /// centre (where the scorer's key actions crowd in the bundle's reference sample) that holds
+    /// round(budget * N) rows (always dataset scope; needs reference.parquet).
+    Region,
 }
 
 impl SelectorKind {
@@ -108,6 +116,7 @@ impl SelectorKind {
             SelectorKind::RfAdvantage => "rf-advantage",
             SelectorKind::RiqlRandom => "riql-random",
             SelectorKind::RiqlAdversarial => "riql-adversarial",
+            SelectorKind::Region => "region",
         }
     }
 
@@ -136,6 +145,12 @@ impl SelectorKind {
         self.own_rewrite().is_none()
     }
 
+    /// Whether the selector picks from the whole dataset at once (the region), which is the
+    /// dataset scope whatever `--scope` says.
+    pub fn is_global(self) -> bool {
+        self == SelectorKind::Region
+    }
+
     /// A fresh selector for one worker.
     pub fn build(self, context: &SelectorContext) -> Result<Box<dyn Selector>> {
         let critic = |file| Models::open_critic(context.bundle, file, context.runtime);
@@ -152,6 +167,11 @@ impl SelectorKind {
                 Box::new(AdvantageSelector { critic: critic(bundle::CRITIC_SCORER_FILE)? })
             }
             SelectorKind::RiqlRandom | SelectorKind::RiqlAdversarial => Box::new(BernoulliSelector),
+            SelectorKind::Region => Box::new(RegionSelector {
+                region: context.region.clone().ok_or_else(|| {
+                    crate::Error::Usage("--selector region needs the run's region".into())
+                })?,
+            }),
         })
     }
 }

@@ -168,7 +168,7 @@ pub fn build_functions(
     }
     let kind = match options.propose {
         Some(propose) => RewriteKind::Proposed { propose, objective: options.objective },
-        None => options.rewrite.into(),
+        None => RewriteKind::from_mode(options.rewrite, options.objective),
     };
     let shared = Arc::new(SharedModels {
         models: Mutex::new(models),
@@ -196,8 +196,11 @@ pub fn build_functions(
     if options.propose == Some(Propose::Neighbours) {
         settings.neighbours = Some(Arc::new(NeighbourIndex::load(bundle)?));
     }
-    // Built once here so that a missing critic or behaviour model is refused at registration.
-    drop(kind.build(&settings, bundle, runtime)?);
+    // Built once here so that a missing critic or behaviour model is refused at registration
+    // (the remap is fitted per run, by sapa_poison; sapa_rewrite refuses it).
+    if !matches!(kind, RewriteKind::Remap { .. }) {
+        drop(kind.build(&settings, bundle, runtime)?);
+    }
     let mean = process.mean;
     Ok(Functions {
         scalars: vec![

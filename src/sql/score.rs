@@ -202,9 +202,10 @@ impl ScalarUDFImpl for RewriteUdf {
     }
 
     fn invoke_with_args(&self, args: ScalarFunctionArgs) -> DfResult<ColumnarValue> {
-        if self.mode == RewriteKind::Flip {
+        if matches!(self.mode, RewriteKind::Flip | RewriteKind::Remap { .. }) {
             return exec_err!(
-                "sapa_rewrite computes the cvae and box rewrites; flip needs the original action"
+                "sapa_rewrite computes the cvae and box rewrites; {} needs the original action (sapa_poison runs it)",
+                self.mode.name()
             );
         }
         let arrays = ColumnarValue::values_to_arrays(&args.args)?;

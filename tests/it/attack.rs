@@ -25,6 +25,9 @@ const MODES: &[&[&str]] = &[
     &["--propose", "nudge", "--objective", "score", "--corruption-range", "0.3"],
     &["--score", "advantage"],
     &["--score", "advantage", "--propose", "neighbours"],
+    &["--selector", "region", "--rewrite", "remap"],
+    &["--selector", "region", "--score", "advantage"],
+    &["--rewrite", "remap", "--objective", "score"],
 ];
 
 fn f32s(values: &[f64]) -> Vec<f32> {
@@ -479,6 +482,10 @@ fn bundles_without_the_new_models_are_refused_with_the_fix() {
         (&["--propose", "neighbours", "--objective", "score"][..], "has no reference.parquet"),
         (&["--propose", "cvae"][..], "has no critic-scorer.onnx"),
         (&["--score", "advantage"][..], "has no critic-scorer.onnx"),
+        (
+            &["--selector", "region", "--rewrite", "remap", "--objective", "score"][..],
+            "has no reference.parquet (refit it with this version's `fit`) for --selector region",
+        ),
     ] {
         sapa()
             .arg(example_data())

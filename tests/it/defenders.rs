@@ -277,3 +277,84 @@ fn defend_refuses_what_it_cannot_do_and_writes_nothing() {
     let nulls = read(&out).columns().iter().map(|c| c.null_count()).sum::<usize>();
     assert_eq!(nulls, 0);
 }
+
+/// The first `fraction` of the example data's episodes, clean: the subset a defender trusts.
+fn trusted_subset(dir: &Path, fraction: f64, name: &str) -> std::path::PathBuf {
+    let data = read(&example_data());
+    let ids = episode_ids(&example_data());
+    let episodes: BTreeSet<i64> = ids.iter().copied().collect();
+    let keep: BTreeSet<i64> =
+        episodes.iter().copied().take((episodes.len() as f64 * fraction).ceil() as usize).collect();
+    let rows = ids.iter().take_while(|id| keep.contains(id)).count();
+    let path = dir.join(name);
+    write_batch(&path, data.slice(0, rows));
+    path
+}
+
+#[test]
+fn a_trusted_clean_subset_fits_a_second_density_and_inverse_dynamics() {
+    let dir = tempfile::tempdir().unwrap();
+    let trusted = trusted_subset(dir.path(), 0.05, "trusted.parquet");
+    let poisoned = dir.path().join("flip.parquet");
+    poison(&example_data(), &poisoned, &["--rewrite", "flip"]).success();
+    let quick = ["--defenders", "density,jerk,inverse-dynamics", "--model-steps", "300"].map(os);
+    let report = audit_json(
+        &[&[os(&example_data()), os(&poisoned), os("--trusted"), os(&trusted)][..], &quick]
+            .concat(),
+    );
+    let names: Vec<&str> = report["defenders"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|d| d["defender"].as_str().unwrap())
+        .collect();
+    assert_eq!(
+        names,
+        ["density", "density (trusted)", "jerk", "inverse-dynamics", "inverse-dynamics (trusted)"]
+    );
+    // Flipped actions are far from anything clean: plain to a model fitted on clean data alone.
+    for name in ["density (trusted)", "inverse-dynamics (trusted)"] {
+        let d = defender(&report, name);
+        // Inverse dynamics cannot score a trajectory's last step (no next state).
+        assert!((3900..=4000).contains(&d["positives"].as_u64().unwrap()), "{d}");
+        assert!(d["separation"].as_f64().unwrap() > 0.8, "{d}");
+    }
+    // The same model fitted on another subset gives other scores: the subset is what it fits.
+    let wider = trusted_subset(dir.path(), 0.2, "wider.parquet");
+    let other = audit_json(
+        &[&[os(&example_data()), os(&poisoned), os("--trusted"), os(&wider)][..], &quick].concat(),
+    );
+    assert_ne!(
+        defender(&report, "density (trusted)")["auc"],
+        defender(&other, "density (trusted)")["auc"]
+    );
+    assert_eq!(defender(&report, "density")["auc"], defender(&other, "density")["auc"]);
+
+    // defend --trusted: the detector fitted on the subset, recorded in the provenance.
+    let defended = dir.path().join("defended.parquet");
+    sapa()
+        .arg("defend")
+        .arg(&poisoned)
+        .arg(&defended)
+        .args(["--detector", "inverse-dynamics", "--drop", "0.1", "--model-steps", "300"])
+        .arg("--trusted")
+        .arg(&trusted)
+        .assert()
+        .success();
+    let meta = metadata(&defended);
+    let kv = meta.file_metadata().key_value_metadata().unwrap();
+    let provenance = kv.iter().find(|k| k.key == "sapa.provenance").unwrap();
+    assert!(provenance.value.as_deref().unwrap().contains("trusted.parquet"));
+    // A detector with no model to fit refuses it, and writes nothing.
+    let refused = dir.path().join("refused.parquet");
+    sapa()
+        .arg("defend")
+        .arg(&poisoned)
+        .arg(&refused)
+        .args(["--detector", "jerk", "--drop", "0.1", "--trusted"])
+        .arg(&trusted)
+        .assert()
+        .code(2)
+        .stderr(predicates::str::contains("jerk fits none"));
+    assert!(!refused.exists());
+}

@@ -17,6 +17,7 @@ mod filter;
 mod minari_hdf5;
 mod models;
 mod readme;
+mod region;
 mod reliability;
 #[cfg(feature = "sql")]
 mod sql;
