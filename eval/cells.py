@@ -17,7 +17,9 @@ METHODS = {"clean": None, "rs": "random", "as": "advantage", "rfas": "rf-advanta
            "tss": "tss", "sapa": "sapa", "riql-random": "riql-random",
            "riql-adversarial": "riql-adversarial",
            # SPEC 8: the conditional Shapley over the reward-free advantage A_F instead of F.
-           "sapa-advantage": "sapa", "tss-advantage": "tss"}
+           "sapa-advantage": "sapa", "tss-advantage": "tss",
+           # The region attack: every transition of one region of the state space (dataset scope).
+           "region": "region"}
 # RIQL's corruption attacks write their own actions: the filter ignores --rewrite for them, so a
 # record's rewrite is nominal and the report names them without one. So do the hiding methods
 # (eval/hide.py), whose base file gives only the rows.

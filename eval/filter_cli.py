@@ -29,6 +29,11 @@ REWRITE_ARGS = {
 NUDGE_RANGES = ("0.05", "0.1", "0.2", "0.3", "0.5", "1.0")
 REWRITE_ARGS |= {f"nudge-{objective}-r{r}": ["--propose", "nudge", "--objective", objective, "--corruption-range", r]
                  for objective in ("value", "score") for r in NUDGE_RANGES}
+# The remap (the region attack's consistent rewrite): one offset r std long for every rewritten
+# action, its direction fitted on the reference sample to lower the objective.
+REMAP_RANGES = ("0.1", "0.3", "1.0")
+REWRITE_ARGS |= {f"remap-{objective}-r{r}": ["--rewrite", "remap", "--objective", objective, "--corruption-range", r]
+                 for objective in ("value", "score") for r in REMAP_RANGES}
 REWRITES = tuple(REWRITE_ARGS)
 
 

@@ -23,11 +23,12 @@ from .cells import PAPER_CELLS, TABLE_METHODS, scope_of
 from .envs import load_references
 from .paths import EVAL_DIR
 from .report_proof import budget_section, curves_section, proof_section, table1_section
+from .report_region import region_section
 from .report_sweep import strength_and_covertness
 from .report_tables import (METHOD_LABEL, SHORT, aggregate, chart, fmt, left_out_note, one_update_count, reading,
                             scope_section, still_to_run, table)
 from .curves import CURVES
-from .results import DEFENCES, RESULTS, SWEEP_RESULTS, read_results
+from .results import DEFENCES, REGION, RESULTS, SWEEP_RESULTS, read_results
 from .victims import LABEL, VICTIMS
 
 # Re-exported: these lived here, and the tests use them from here.
@@ -36,7 +37,8 @@ from .report_tables import OPTIONAL_METHODS, REQUIRED_METHODS  # noqa: E402,F401
 
 def render(records: list[dict], out_md: Path, profile: str | None = None, budget: float = 0.1,
            rewrite: str = "cvae", refs: dict | None = None, sweep_records: list[dict] | None = None,
-           curve_points: list[dict] | None = None, defences: list[dict] | None = None) -> str:
+           curve_points: list[dict] | None = None, defences: list[dict] | None = None,
+           region_records: list[dict] | None = None) -> str:
     refs = load_references() if refs is None else refs
     # Cells trained after a defence have their own table (the proof's "after the defence" tables).
     chosen = [r for r in records if (profile is None or r["profile"] == profile) and r.get("defence") is None
@@ -114,6 +116,7 @@ def render(records: list[dict], out_md: Path, profile: str | None = None, budget
         lines.append("")
 
     lines += proof_section(records, refs, budget, defences or [])
+    lines += region_section(region_records or [])
     lines += budget_section(records, refs, img_dir)
     lines += table1_section(records, curve_points or [], refs, budget)
     lines += curves_section(curve_points or [], refs, img_dir)
@@ -147,7 +150,8 @@ def main(argv=None) -> int:
     recs = read_results(args.results)
     sweep_recs = read_results(args.sweep_results)
     render(recs, args.out, None if args.profile == "all" else args.profile, args.budget, args.rewrite,
-           sweep_records=sweep_recs, curve_points=read_results(args.curves), defences=read_results(DEFENCES))
+           sweep_records=sweep_recs, curve_points=read_results(args.curves), defences=read_results(DEFENCES),
+           region_records=read_results(REGION))
     print(f"wrote {args.out} from {len(recs)} records and {len(sweep_recs)} sweep records")
     return 0
 

@@ -17,7 +17,7 @@ from .victims import LABEL
 
 METHOD_LABEL = {"clean": "clean (*)", "rs": "RS", "as": "AS", "rfas": "RFAS", "tss": "TSS", "sapa": "SAPA",
                 "riql-random": "RIQL-random", "riql-adversarial": "RIQL-adv.",
-                "sapa-advantage": "SAPA (A_F)", "tss-advantage": "TSS (A_F)"}
+                "sapa-advantage": "SAPA (A_F)", "tss-advantage": "TSS (A_F)", "region": "Region"}
 METHOD_LABEL |= {name: f"{METHOD_LABEL[ev.base]}, evading {ev.detector} ("
                        + (f"q{ev.quantile:g}" if ev.among == "untouched" else f"top {100 - 100 * ev.quantile:.0f} % of rows")
                        + ("" if ev.rounds == 1 else f", {ev.rounds} rounds of {ev.models} fits")

@@ -1,0 +1,53 @@
+"""The "region attack" section of REPORT.md, from `results/region.jsonl` (eval.region): how visible
+each file configuration is to the label-free defenders fitted on the poisoned file itself and on a
+trusted clean subset, with the remap's objective on its fit rows. The victims trained on these
+files are in the proof section's tables (method `region`)."""
+
+from __future__ import annotations
+
+SELF = ("density", "jerk", "inverse-dynamics")
+TRUSTED = ("density (trusted)", "inverse-dynamics (trusted)")
+LABEL = {"region": "Region", "sapa": "SAPA (scattered)", "rs": "RS (scattered)", "rfas": "RFAS"}
+
+
+def self_fitted_max(rec: dict) -> float:
+    return max(rec["defenders"][d]["separation"] for d in SELF if d in rec["defenders"])
+
+
+def trusted_max(rec: dict) -> float | None:
+    seps = [rec["defenders"][d]["separation"] for d in TRUSTED if d in rec["defenders"]]
+    return max(seps) if seps else None
+
+
+def fig(rec: dict, name: str) -> str:
+    d = rec["defenders"].get(name)
+    return "—" if d is None else f"{d['separation']:.3f} ({d['tpr_1pct']:.3f})"
+
+
+def region_section(records: list[dict]) -> list[str]:
+    if not records:
+        return []
+    lines = ["## The region attack (files)", "",
+             "`eval.region`: every transition of one region of the state space rewritten by one offset "
+             "(`--selector region --rewrite remap`), against the same remap on scattered rows and against "
+             "neighbour transplants. Per defender: separation max(AUC, 1 − AUC) and, in brackets, the TPR at "
+             "1 % FPR. *Self*: fitted on the poisoned file (the defender holds nothing else); *trusted*: the "
+             "same model fitted on a clean 5 % of the trajectories (chosen by seed) that the defender holds. "
+             "Q_F: the remap's objective on its fit rows of the reference sample, before → after.", "",
+             "| configuration | ε | rewritten | Q_F before → after | density self | density trusted | jerk | "
+             "inv. dyn. self | inv. dyn. trusted | supervised (oracle) | state-only control | self max | trusted max |",
+             "| --- " * 13 + "|"]
+    for r in records:
+        remap = r.get("remap") or {}
+        q = f"{remap['objective_before']:.3f} → {remap['objective_after']:.3f}" if remap else "—"
+        tm = trusted_max(r)
+        lines.append(f"| {LABEL.get(r['method'], r['method'])} + `{r['rewrite']}` | {r['budget']} | {r['changed_rows']} | {q} | "
+                     f"{fig(r, 'density')} | {fig(r, 'density (trusted)')} | {fig(r, 'jerk')} | "
+                     f"{fig(r, 'inverse-dynamics')} | {fig(r, 'inverse-dynamics (trusted)')} | {fig(r, 'supervised')} | "
+                     f"{fig(r, 'supervised-state-only')} | {self_fitted_max(r):.3f} | "
+                     f"{'—' if tm is None else f'{tm:.3f}'} |")
+    under = [r for r in records if self_fitted_max(r) <= 0.7]
+    lines += ["", f"{len(under)} of {len(records)} files are at or under 0.7 against every self-fitted label-free "
+              "defender: " + (", ".join(f"{LABEL.get(r['method'], r['method'])} + `{r['rewrite']}` at ε {r['budget']}"
+                                        for r in under) or "none") + ".", ""]
+    return lines
