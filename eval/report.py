@@ -22,7 +22,8 @@ from pathlib import Path
 from .cells import PAPER_CELLS, TABLE_METHODS, scope_of
 from .envs import load_references
 from .paths import EVAL_DIR
-from .report_proof import budget_section, curves_section, proof_section, table1_section
+from .report_curves import budget_section, curves_section, table1_section
+from .report_proof import proof_section
 from .report_region import region_section
 from .report_sweep import strength_and_covertness
 from .report_tables import (METHOD_LABEL, SHORT, aggregate, chart, fmt, left_out_note, one_update_count, reading,

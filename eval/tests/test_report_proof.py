@@ -125,7 +125,7 @@ def test_the_curves_section_reads_the_plateau_and_draws(tmp_path):
 
 
 def test_table1_under_the_protocol_measures_or_says_why_not():
-    from eval.report_proof import table1_section
+    from eval.report_curves import table1_section
 
     # Hopper's expert at 93 % of D4RL's (scores: return / 30), Walker2d's at 19 %, HalfCheetah's at 91 %.
     refs = {"Hopper-v5": {"random": {"mean": 0.0, "std": 1.0}, "expert": {"mean": 3000.0, "std": 5.0}},
@@ -152,7 +152,7 @@ def test_table1_under_the_protocol_measures_or_says_why_not():
 
 
 def test_the_budget_curve_pairs_each_eps_with_clean_and_says_where_half_is_reached(tmp_path):
-    from eval.report_proof import budget_section
+    from eval.report_curves import budget_section
 
     recs = [rec("clean", s, 1000 - 10 * s) for s in range(3)]
     recs += [rec("sapa", s, 700 + s) for s in range(3)]  # eps 0.1: 70 % of clean
