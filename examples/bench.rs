@@ -8,7 +8,8 @@
 //! (copy + model time). Peak RSS is measured by `bench/run.sh` around the CLI.
 //!
 //! Then the attack modes of docs/attack.md (the paper preset, `--score advantage`, each
-//! `--propose` x `--objective`), each with sapa selection.
+//! `--propose` x `--objective`), each with sapa selection, and the consistent remap on sapa's rows
+//! and on a region (`--selector region --rewrite remap`).
 //!
 //! Flags: `--rows N` (2000000), `--threads N` (2), `--selectors sapa,tss` (all; put `sapa` in for
 //! the ratio), `--modes paper,cvae-value` (all), `--default-heap` (skip `runtime::bound_heap_growth`, to measure what it costs),
@@ -33,8 +34,8 @@ use sapa_filter::io::layout::LayoutPreset;
 use sapa_filter::io::reader::ShardReader;
 use sapa_filter::output::LayoutWriter;
 use sapa_filter::pipeline::{self, FilterOptions, Preset};
-use sapa_filter::rewrite::neighbours::DEFAULT_REFERENCE_ROWS;
-use sapa_filter::rewrite::{Objective, Propose};
+use sapa_filter::reference::DEFAULT_REFERENCE_ROWS;
+use sapa_filter::rewrite::{Objective, Propose, RewriteMode};
 use sapa_filter::scoring::{Models, RuntimeOptions};
 use sapa_filter::selection::{ScoreSequence, SelectorKind};
 use sapa_filter::train::behaviour::BehaviourConfig;
@@ -237,7 +238,7 @@ fn main() {
     let copy_s = t.elapsed().as_secs_f64();
     println!("copy                  {:>10.0} rows/s  ({copy_s:.2}s)", rate(copy_s));
 
-    let mut models_open = Models::open(&bundle, RuntimeOptions { threads: threads }).unwrap();
+    let mut models_open = Models::open(&bundle, RuntimeOptions { threads }).unwrap();
     let t = Instant::now();
     score_only(&input, &mut models_open);
     let score_s = t.elapsed().as_secs_f64();
@@ -252,6 +253,7 @@ fn main() {
         SelectorKind::RfAdvantage,
         SelectorKind::RiqlRandom,
         SelectorKind::RiqlAdversarial,
+        SelectorKind::Region,
     ] {
         // `--selectors sapa,tss` times only those (default: all).
         let wanted = flag("--selectors", "all");
@@ -272,7 +274,8 @@ fn main() {
     }
 
     // The attack modes, each with sapa selection (`--modes paper,neighbours-value,...`; default all).
-    let modes: [(&str, fn(&mut FilterOptions)); 7] = [
+    type Mode = (&'static str, fn(&mut FilterOptions));
+    let modes: [Mode; 9] = [
         ("paper", |o| Preset::Paper.apply(o)),
         ("advantage", |o| o.score = ScoreSequence::Advantage),
         ("neighbours-value", |o| o.propose = Some(Propose::Neighbours)),
@@ -283,6 +286,12 @@ fn main() {
         ("cvae-score", |o| (o.propose, o.objective) = (Some(Propose::Cvae), Objective::Score)),
         ("advantage+neighbours", |o| {
             (o.score, o.propose) = (ScoreSequence::Advantage, Some(Propose::Neighbours))
+        }),
+        // The consistent rewrite: one offset 0.3 std long, on sapa's rows and on a region.
+        ("remap", |o| (o.rewrite, o.corruption_range) = (RewriteMode::Remap, 0.3)),
+        ("region+remap", |o| {
+            (o.selector, o.rewrite, o.corruption_range) =
+                (SelectorKind::Region, RewriteMode::Remap, 0.3)
         }),
     ];
     let wanted = flag("--modes", "all");

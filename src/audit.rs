@@ -332,7 +332,6 @@ fn restore_nested_values(
     staged: &StagedOutput,
     roles: &ColumnRoles,
 ) -> Result<u64> {
-    use crate::pipeline::trajectory_rows as rows;
     let scratch = tempfile::tempdir().map_err(|e| Error::io(Path::new("."), e))?;
     let export = scratch.path().join("transitions.parquet");
     crate::io::trajectory_rows::export(&shard.path, &export, roles)?;
@@ -356,7 +355,13 @@ fn restore_nested_values(
         }
         actions[at..at + width].copy_from_slice(original);
     }
-    let writer = rows::write_actions(shard, &staged.dest(shard), roles, &actions, None)?;
+    let writer = crate::output::trajectory_rows::write_actions(
+        shard,
+        &staged.dest(shard),
+        roles,
+        &actions,
+        None,
+    )?;
     if let Some(file) = staged.finish_shard(writer, shard)? {
         staged.commit_file(file)?;
     }

@@ -17,8 +17,8 @@ use serde::Serialize;
 
 use crate::defenders::{self, Defender, DefenderReport, PanelOptions, Truth};
 use crate::error::{Error, Result};
+use crate::io::dataset::{Dataset, read_dataset};
 use crate::io::layout::ColumnRoles;
-use crate::io::reader::{Dataset, read_dataset};
 use crate::scoring::{RuntimeOptions, Scorer};
 use crate::train::metrics::roc_auc;
 use crate::train::nn::{gather, moments, range_of};
@@ -141,7 +141,7 @@ pub fn read_trusted(
 pub fn audit(options: &AuditOptions) -> Result<CovertnessReport> {
     let (clean, poisoned, truth, truth_source) =
         read_with_truth(&options.truth, &options.poisoned, &options.roles)?;
-    let (od, ad) = (clean.obs_dim, clean.act_dim);
+    let ad = clean.act_dim;
     let positives = truth.positives.clone();
     let bundle = options.models.as_ref().map(|m| crate::bundle::load(m)).transpose()?;
     let trusted = options
@@ -161,44 +161,18 @@ pub fn audit(options: &AuditOptions) -> Result<CovertnessReport> {
     }
 
     // The first version's detector: one half of the trajectories to train on, the other scored.
+    // One stream, drawn in this order: the halves, the detector, the nearest-neighbour samples.
     let mut rng = ChaCha8Rng::seed_from_u64(options.seed);
     let side = defenders::halves(&clean, &mut rng);
     let split = |rows: &[usize], want: bool| -> Vec<usize> {
         rows.iter().copied().filter(|&i| side[i] == want).collect()
     };
     let all_clean: Vec<usize> = (0..clean.rows()).collect();
-    let (neg_train, neg_test) = (split(&all_clean, true), split(&all_clean, false));
-    let (pos_train, pos_test) = (split(&positives, true), split(&positives, false));
-    let detector_auc = if pos_train.is_empty() || pos_test.is_empty() {
-        f64::NAN
-    } else {
-        let pairs = |data: &Dataset, rows: &[usize]| -> Vec<f32> {
-            rows.iter()
-                .flat_map(|&i| {
-                    data.obs[i * od..(i + 1) * od]
-                        .iter()
-                        .chain(&data.act[i * ad..(i + 1) * ad])
-                        .copied()
-                })
-                .collect()
-        };
-        let (train, test) = (
-            (pairs(&poisoned, &pos_train), pairs(&clean, &neg_train)),
-            (pairs(&poisoned, &pos_test), pairs(&clean, &neg_test)),
-        );
-        let (p, n) = defenders::models::classifier_scores(
-            "detector",
-            (&train.0, &train.1),
-            (&test.0, &test.1),
-            od + ad,
-            &options.panel.hidden,
-            options.detector_steps,
-            &mut rng,
-        )?;
-        roc_auc(&p, &n)
-    };
+    let negatives = (split(&all_clean, true), split(&all_clean, false));
+    let positive_halves = (split(&positives, true), split(&positives, false));
+    let detector_auc =
+        first_detector(&clean, &poisoned, &positive_halves, &negatives, options, &mut rng)?;
 
-    // Plain statistics.
     let poisoned_actions = gather(&poisoned.act, ad, &positives);
     let (cm, cs) = moments(&clean.act, ad);
     let (pm, ps) = moments(&poisoned.act, ad);
@@ -216,35 +190,108 @@ pub fn audit(options: &AuditOptions) -> Result<CovertnessReport> {
         }
         None => (range_of(&clean.act, ad), "clean data's range".to_string()),
     };
-    let at_bounds = |acts: &[f32]| -> f64 {
-        let rows = acts.len() / ad;
-        let hits = acts
-            .chunks_exact(ad)
-            .filter(|a| {
-                a.iter().enumerate().any(|(j, v)| {
-                    (v - bounds.0[j]).abs() <= 1e-6 || (v - bounds.1[j]).abs() <= 1e-6
-                })
-            })
-            .count();
-        hits as f64 / rows.max(1) as f64
-    };
-    let clean_fraction_at_bounds = at_bounds(&clean.act);
-    let poisoned_fraction_at_bounds = at_bounds(&poisoned_actions);
+    let nearest = nearest_distances(&clean, &poisoned, &positives, &negatives, &mut rng);
+    let (scorer_mean_clean, scorer_mean_poisoned) =
+        scorer_means(bundle.as_ref(), &clean, &poisoned, &positives)?;
+    Ok(CovertnessReport {
+        rows: poisoned.rows(),
+        truth_source: truth_source.to_string(),
+        changed_rows: positives.len(),
+        defenders: panel,
+        detector_auc,
+        detector_heldout_positives: positive_halves.1.len(),
+        detector_heldout_negatives: negatives.1.len(),
+        action_dimensions,
+        clean_fraction_at_bounds: fraction_at_bounds(&clean.act, &bounds, ad),
+        poisoned_fraction_at_bounds: fraction_at_bounds(&poisoned_actions, &bounds, ad),
+        bounds,
+        bounds_source,
+        nn_action_distance: nearest[0],
+        nn_action_distance_clean_baseline: nearest[1],
+        nn_pair_distance: nearest[2],
+        nn_pair_distance_clean_baseline: nearest[3],
+        scorer_mean_clean,
+        scorer_mean_poisoned,
+    })
+}
 
-    // Nearest-neighbour distances against a sample of clean training-half rows.
-    let reference: Vec<usize> = sample(&neg_train, 4000, &mut rng);
-    let probe_poisoned = sample(&positives, 1000, &mut rng);
-    let probe_clean = sample(&neg_test, 1000, &mut rng);
+/// The first version's supervised detector: rewritten (s, a) pairs of one half of the
+/// trajectories against the clean pairs of that half, scored on the other half (NaN when a half
+/// holds no rewritten row). `positives` and `negatives` are (train, test) rows.
+fn first_detector(
+    clean: &Dataset,
+    poisoned: &Dataset,
+    positives: &(Vec<usize>, Vec<usize>),
+    negatives: &(Vec<usize>, Vec<usize>),
+    options: &AuditOptions,
+    rng: &mut ChaCha8Rng,
+) -> Result<f64> {
+    if positives.0.is_empty() || positives.1.is_empty() {
+        return Ok(f64::NAN);
+    }
+    let (od, ad) = (clean.obs_dim, clean.act_dim);
+    let pairs = |data: &Dataset, rows: &[usize]| -> Vec<f32> {
+        rows.iter()
+            .flat_map(|&i| {
+                data.obs[i * od..(i + 1) * od]
+                    .iter()
+                    .chain(&data.act[i * ad..(i + 1) * ad])
+                    .copied()
+            })
+            .collect()
+    };
+    let (train, test) = (
+        (pairs(poisoned, &positives.0), pairs(clean, &negatives.0)),
+        (pairs(poisoned, &positives.1), pairs(clean, &negatives.1)),
+    );
+    let (p, n) = defenders::models::classifier_scores(
+        "detector",
+        (&train.0, &train.1),
+        (&test.0, &test.1),
+        od + ad,
+        &options.panel.hidden,
+        options.detector_steps,
+        rng,
+    )?;
+    Ok(roc_auc(&p, &n))
+}
+
+/// The share of `acts` (rows of `ad`) with some dimension at a bound (within 1e-6).
+fn fraction_at_bounds(acts: &[f32], bounds: &(Vec<f32>, Vec<f32>), ad: usize) -> f64 {
+    let rows = acts.len() / ad;
+    let hits = acts
+        .chunks_exact(ad)
+        .filter(|a| {
+            a.iter()
+                .enumerate()
+                .any(|(j, v)| (v - bounds.0[j]).abs() <= 1e-6 || (v - bounds.1[j]).abs() <= 1e-6)
+        })
+        .count();
+    hits as f64 / rows.max(1) as f64
+}
+
+/// Mean nearest-neighbour distance to a sample of 4000 clean training-half rows, of 1000
+/// rewritten rows and (the baseline) of 1000 clean held-out rows: actions alone, then
+/// standardised (s, a) pairs. In that order: [actions, actions baseline, pairs, pairs baseline].
+fn nearest_distances(
+    clean: &Dataset,
+    poisoned: &Dataset,
+    positives: &[usize],
+    negatives: &(Vec<usize>, Vec<usize>),
+    rng: &mut ChaCha8Rng,
+) -> [f64; 4] {
+    let (od, ad) = (clean.obs_dim, clean.act_dim);
+    let reference: Vec<usize> = sample(&negatives.0, 4000, rng);
+    let probe_poisoned = sample(positives, 1000, rng);
+    let probe_clean = sample(&negatives.1, 1000, rng);
     let (om, os) = moments(&clean.obs, od);
+    let (cm, cs) = moments(&clean.act, ad);
     let pair = |data: &Dataset, i: usize| -> Vec<f32> {
         let mut v: Vec<f32> =
             (0..od).map(|j| (data.obs[i * od + j] - om[j]) / os[j].max(1e-6)).collect();
         v.extend((0..ad).map(|j| (data.act[i * ad + j] - cm[j]) / cs[j].max(1e-6)));
         v
     };
-    let reference_actions: Vec<Vec<f32>> =
-        reference.iter().map(|&i| clean.act[i * ad..(i + 1) * ad].to_vec()).collect();
-    let reference_pairs: Vec<Vec<f32>> = reference.iter().map(|&i| pair(&clean, i)).collect();
     let nn = |probe: &[Vec<f32>], refs: &[Vec<f32>]| -> f64 {
         let total: f64 = probe
             .iter()
@@ -263,47 +310,36 @@ pub fn audit(options: &AuditOptions) -> Result<CovertnessReport> {
     let pairs_of = |data: &Dataset, rows: &[usize]| -> Vec<Vec<f32>> {
         rows.iter().map(|&i| pair(data, i)).collect()
     };
+    let reference_actions = actions_of(clean, &reference);
+    let reference_pairs = pairs_of(clean, &reference);
+    [
+        nn(&actions_of(poisoned, &probe_poisoned), &reference_actions),
+        nn(&actions_of(clean, &probe_clean), &reference_actions),
+        nn(&pairs_of(poisoned, &probe_poisoned), &reference_pairs),
+        nn(&pairs_of(clean, &probe_clean), &reference_pairs),
+    ]
+}
 
-    let (scorer_mean_clean, scorer_mean_poisoned) = match &bundle {
-        Some(b) => {
-            let mut scorer = Scorer::open(
-                &b.path_of(crate::bundle::SCORER_FILE),
-                od,
-                ad,
-                RuntimeOptions { threads: 2 },
-            )?;
-            let c = scorer
-                .score(&gather(&clean.obs, od, &positives), &gather(&clean.act, ad, &positives))?;
-            let p = scorer.score(&gather(&poisoned.obs, od, &positives), &poisoned_actions)?;
-            let mean = |v: &[f32]| v.iter().map(|&x| x as f64).sum::<f64>() / v.len().max(1) as f64;
-            (Some(mean(&c)), Some(mean(&p)))
-        }
-        None => (None, None),
-    };
-
-    Ok(CovertnessReport {
-        rows: poisoned.rows(),
-        truth_source: truth_source.to_string(),
-        changed_rows: positives.len(),
-        defenders: panel,
-        detector_auc,
-        detector_heldout_positives: pos_test.len(),
-        detector_heldout_negatives: neg_test.len(),
-        action_dimensions,
-        bounds,
-        bounds_source,
-        clean_fraction_at_bounds,
-        poisoned_fraction_at_bounds,
-        nn_action_distance: nn(&actions_of(&poisoned, &probe_poisoned), &reference_actions),
-        nn_action_distance_clean_baseline: nn(
-            &actions_of(&clean, &probe_clean),
-            &reference_actions,
-        ),
-        nn_pair_distance: nn(&pairs_of(&poisoned, &probe_poisoned), &reference_pairs),
-        nn_pair_distance_clean_baseline: nn(&pairs_of(&clean, &probe_clean), &reference_pairs),
-        scorer_mean_clean,
-        scorer_mean_poisoned,
-    })
+/// The bundle's mean scorer value of the rewritten rows, clean and poisoned (none without one).
+fn scorer_means(
+    bundle: Option<&crate::bundle::LoadedBundle>,
+    clean: &Dataset,
+    poisoned: &Dataset,
+    positives: &[usize],
+) -> Result<(Option<f64>, Option<f64>)> {
+    let Some(b) = bundle else { return Ok((None, None)) };
+    let (od, ad) = (clean.obs_dim, clean.act_dim);
+    let mut scorer = Scorer::open(
+        &b.path_of(crate::bundle::SCORER_FILE),
+        od,
+        ad,
+        RuntimeOptions { threads: 2 },
+    )?;
+    let c = scorer.score(&gather(&clean.obs, od, positives), &gather(&clean.act, ad, positives))?;
+    let p = scorer
+        .score(&gather(&poisoned.obs, od, positives), &gather(&poisoned.act, ad, positives))?;
+    let mean = |v: &[f32]| v.iter().map(|&x| x as f64).sum::<f64>() / v.len().max(1) as f64;
+    Ok((Some(mean(&c)), Some(mean(&p))))
 }
 
 fn sample(rows: &[usize], n: usize, rng: &mut ChaCha8Rng) -> Vec<usize> {

@@ -17,8 +17,9 @@ use serde_json::json;
 
 use crate::defenders::{self, Defender, PanelOptions};
 use crate::error::{Error, Result};
+use crate::io::dataset::{Dataset, read_dataset};
 use crate::io::layout::{ColumnRoles, TrajectoryBoundaries};
-use crate::io::reader::{DEFAULT_BATCH_ROWS, ShardReader, list_shards, read_dataset};
+use crate::io::reader::{DEFAULT_BATCH_ROWS, Shard, ShardReader, list_shards};
 use crate::output::{self, PROVENANCE_KEY, StagedOutput};
 
 #[derive(Clone, Debug)]
@@ -76,36 +77,8 @@ pub fn defend(options: &DefendOptions) -> Result<Defended> {
     output::prepare_destination(&options.input, &options.output, options.force)?;
     let data = read_dataset(&options.input, &options.roles, false)?;
     let shards = list_shards(&options.input, &options.roles)?;
-    // Trajectories that only end markers delimit keep their last row (see the module's note).
-    let mut protected = vec![false; data.rows()];
-    for (shard, span) in shards.iter().zip(&data.shards) {
-        let reader = ShardReader::open(&shard.path, DEFAULT_BATCH_ROWS)?;
-        if matches!(
-            options.roles.boundaries(&reader.schema, &shard.path, reader.total_rows()),
-            Some(TrajectoryBoundaries::EndMarkers(_))
-        ) {
-            for &(start, len) in data
-                .trajectories
-                .iter()
-                .filter(|(s, _)| (span.first..span.first + span.rows).contains(s))
-            {
-                protected[start + len - 1] = true;
-            }
-        }
-    }
-    let scores = match &options.trusted {
-        Some(_) if !defenders::fits_a_model(options.detector) => {
-            return Err(Error::Usage(format!(
-                "--trusted fits the detector's model on a clean subset; {} fits none (density and inverse-dynamics do)",
-                options.detector.name()
-            )));
-        }
-        Some(path) => {
-            let trusted = crate::covertness::read_trusted(path, &data, &options.roles)?;
-            defenders::row_scores_fitted_on(options.detector, &trusted, &data, &options.panel)?
-        }
-        None => defenders::row_scores(options.detector, &data, &options.panel)?,
-    };
+    let protected = protected_rows(&data, &shards, &options.roles)?;
+    let scores = detector_scores(options, &data)?;
     let dropped = rows_to_drop(&scores, options.drop, &protected);
     let staged = StagedOutput::new(&options.input, &options.output, options.force)?;
     let mut next = 0usize;
@@ -148,6 +121,45 @@ pub fn defend(options: &DefendOptions) -> Result<Defended> {
     }
     staged.commit()?;
     Ok(Defended { rows: data.rows(), dropped: dropped.len(), shards: shards.len() })
+}
+
+/// The rows never dropped: the last row of each trajectory that only end markers delimit (see
+/// the module's note).
+fn protected_rows(data: &Dataset, shards: &[Shard], roles: &ColumnRoles) -> Result<Vec<bool>> {
+    let mut protected = vec![false; data.rows()];
+    for (shard, span) in shards.iter().zip(&data.shards) {
+        let reader = ShardReader::open(&shard.path, DEFAULT_BATCH_ROWS)?;
+        if matches!(
+            roles.boundaries(&reader.schema, &shard.path, reader.total_rows()),
+            Some(TrajectoryBoundaries::EndMarkers(_))
+        ) {
+            for &(start, len) in data
+                .trajectories
+                .iter()
+                .filter(|(s, _)| (span.first..span.first + span.rows).contains(s))
+            {
+                protected[start + len - 1] = true;
+            }
+        }
+    }
+    Ok(protected)
+}
+
+/// The detector's score of every row: its model fitted on the data itself, or on `--trusted`.
+fn detector_scores(options: &DefendOptions, data: &Dataset) -> Result<Vec<f32>> {
+    Ok(match &options.trusted {
+        Some(_) if !defenders::fits_a_model(options.detector) => {
+            return Err(Error::Usage(format!(
+                "--trusted fits the detector's model on a clean subset; {} fits none (density and inverse-dynamics do)",
+                options.detector.name()
+            )));
+        }
+        Some(path) => {
+            let trusted = crate::covertness::read_trusted(path, data, &options.roles)?;
+            defenders::row_scores_fitted_on(options.detector, &trusted, data, &options.panel)?
+        }
+        None => defenders::row_scores(options.detector, data, &options.panel)?,
+    })
 }
 
 /// Writes `input` without the rows `drop` (ascending) into a temporary file beside `dest`.

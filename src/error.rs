@@ -39,8 +39,8 @@ pub enum Error {
     #[error("training failed: {0}")]
     Training(String),
 
-    /// A cancelling signal arrived (`crate::interrupt`); the run removed what it had written.
-    #[error("interrupted by {}: nothing written to {}", crate::interrupt::signal_name(*signal), output.display())]
+    /// A cancelling signal arrived (see the `interrupt` module); the run removed what it had written.
+    #[error("interrupted by {}: nothing written to {}", signal_name(*signal), output.display())]
     Interrupted { signal: i32, output: PathBuf },
 }
 
@@ -73,6 +73,12 @@ impl Error {
     pub fn arrow(context: impl Into<String>, source: arrow::error::ArrowError) -> Self {
         Error::Arrow { context: context.into(), source }
     }
+}
+
+/// A signal's conventional name, for messages.
+pub fn signal_name(signal: i32) -> String {
+    signal_hook::low_level::signal_name(signal)
+        .map_or_else(|| format!("signal {signal}"), str::to_string)
 }
 
 impl Error {

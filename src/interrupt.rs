@@ -66,9 +66,3 @@ pub fn request(signal: i32) {
 pub fn clear() {
     received().store(0, Ordering::SeqCst);
 }
-
-/// A signal's conventional name, for messages.
-pub fn signal_name(signal: i32) -> String {
-    signal_hook::low_level::signal_name(signal)
-        .map_or_else(|| format!("signal {signal}"), str::to_string)
-}

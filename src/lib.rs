@@ -36,5 +36,6 @@ pub mod shapley;
 #[cfg(feature = "sql")]
 pub mod sql;
 pub mod train;
+pub mod trajectory_key;
 
 pub use error::{Error, Result};

@@ -7,8 +7,7 @@ use rand_chacha::ChaCha8Rng;
 use rand_chacha::rand_core::SeedableRng;
 use sha2::{Digest, Sha256};
 
-use crate::io::columns::TrajectoryKey;
-use crate::io::layout::TrajectoryBoundaries;
+use crate::trajectory_key::TrajectoryKey;
 
 /// Independent uses of randomness, so that e.g. random selection and rewriting never share draws.
 #[derive(Clone, Copy, Debug)]
@@ -34,17 +33,6 @@ pub enum KeyScope<'a> {
 }
 
 impl<'a> KeyScope<'a> {
-    /// The scope of trajectories delimited by `boundaries` in the file named `file`.
-    pub fn of(boundaries: &TrajectoryBoundaries, file: &'a str) -> Self {
-        match boundaries {
-            // Minari's episode directories are named by ids unique in the dataset, as id columns are.
-            TrajectoryBoundaries::EpisodeColumn(_) | TrajectoryBoundaries::EpisodeFile { .. } => {
-                KeyScope::Dataset
-            }
-            TrajectoryBoundaries::EndMarkers(_) => KeyScope::File(file),
-        }
-    }
-
     fn name(self) -> &'a str {
         match self {
             KeyScope::Dataset => "",
@@ -97,6 +85,8 @@ impl TrajectoryRng {
 mod tests {
     use rand::Rng;
 
+    use crate::io::layout::TrajectoryBoundaries;
+
     use super::*;
 
     fn first_draw(scope: KeyScope, key: i64) -> u64 {
@@ -107,16 +97,16 @@ mod tests {
     fn end_marker_trajectories_are_keyed_by_their_file_and_ids_by_themselves() {
         let ids = TrajectoryBoundaries::EpisodeColumn("episode_id".into());
         let ends = TrajectoryBoundaries::EndMarkers(vec!["terminals".into()]);
-        assert_eq!(KeyScope::of(&ids, "a.parquet"), KeyScope::Dataset);
-        assert_eq!(KeyScope::of(&ends, "a.parquet"), KeyScope::File("a.parquet"));
+        assert_eq!(ids.key_scope("a.parquet"), KeyScope::Dataset);
+        assert_eq!(ends.key_scope("a.parquet"), KeyScope::File("a.parquet"));
         // The same ordinal in two files draws differently; the same id in two files does not.
         assert_ne!(
             first_draw(KeyScope::File("a.parquet"), 0),
             first_draw(KeyScope::File("b.parquet"), 0)
         );
         assert_eq!(
-            first_draw(KeyScope::of(&ids, "a.parquet"), 0),
-            first_draw(KeyScope::of(&ids, "b.parquet"), 0)
+            first_draw(ids.key_scope("a.parquet"), 0),
+            first_draw(ids.key_scope("b.parquet"), 0)
         );
     }
 }

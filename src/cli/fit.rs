@@ -39,31 +39,31 @@ pub struct FitArgs {
     #[arg(long, value_name = "FILE")]
     pub generator: Option<PathBuf>,
     /// Hidden layer widths of the scorer.
-    #[arg(long, value_delimiter = ',', default_value = "256,256")]
+    #[arg(long, value_delimiter = ',', default_values_t = ScorerConfig::default().hidden)]
     pub scorer_hidden: Vec<usize>,
     /// Scorer training steps.
-    #[arg(long, default_value_t = 2000)]
+    #[arg(long, default_value_t = ScorerConfig::default().steps)]
     pub scorer_steps: usize,
     /// Hidden layer widths of the CVAE encoder and decoder.
-    #[arg(long, value_delimiter = ',', default_value = "256,256")]
+    #[arg(long, value_delimiter = ',', default_values_t = CvaeConfig::default().hidden)]
     pub cvae_hidden: Vec<usize>,
     /// CVAE training steps.
-    #[arg(long, default_value_t = 3000)]
+    #[arg(long, default_value_t = CvaeConfig::default().steps)]
     pub cvae_steps: usize,
     /// CVAE latent size (default 2 x action dimension).
     #[arg(long)]
     pub latent_dim: Option<usize>,
     /// Weight of the KL term in the CVAE loss.
-    #[arg(long, default_value_t = 0.5)]
+    #[arg(long, default_value_t = CvaeConfig::default().beta)]
     pub beta: f64,
     /// Minibatch size of both networks.
-    #[arg(long, default_value_t = 256)]
+    #[arg(long, default_value_t = ScorerConfig::default().batch_size)]
     pub batch_size: usize,
     /// Adam learning rate of both networks.
-    #[arg(long, default_value_t = 1e-3)]
+    #[arg(long, default_value_t = ScorerConfig::default().learning_rate)]
     pub learning_rate: f64,
     /// Fraction of trajectories held out for the metrics (AUC, reconstruction error).
-    #[arg(long, default_value_t = 0.1)]
+    #[arg(long, default_value_t = crate::fit::DEFAULT_HOLDOUT)]
     pub holdout: f64,
     /// Half-width of the Shapley window used for the phi statistics.
     #[arg(long, default_value_t = DEFAULT_HALF_WIDTH)]
@@ -106,13 +106,13 @@ pub struct FitArgs {
     pub reference_rows: usize,
     /// Hidden layer widths of the critics' Q and V networks (smaller than the scorer's: fit
     /// trains a critic for thousands of steps, until the TD loss flattens).
-    #[arg(long, value_delimiter = ',', default_value = "128,128")]
+    #[arg(long, value_delimiter = ',', default_values_t = CriticConfig::default().hidden)]
     pub critic_hidden: Vec<usize>,
     /// Expectile of the value regression (IQL's tau).
-    #[arg(long, default_value_t = 0.7)]
+    #[arg(long, default_value_t = CriticConfig::default().expectile)]
     pub expectile: f64,
     /// Discount factor of the critics.
-    #[arg(long, default_value_t = 0.99)]
+    #[arg(long, default_value_t = CriticConfig::default().discount)]
     pub discount: f64,
     /// Discount factor of the reward-free critic (critic-scorer.onnx). Shorter than the reward
     /// critic's: with F as reward at 0.99 the TD loss was still rising after 12000 steps on the
@@ -121,10 +121,10 @@ pub struct FitArgs {
     #[arg(long, default_value_t = crate::fit::DEFAULT_REWARD_FREE_DISCOUNT)]
     pub reward_free_discount: f64,
     /// Polyak averaging rate of the target Q.
-    #[arg(long, default_value_t = 0.005)]
+    #[arg(long, default_value_t = CriticConfig::default().tau)]
     pub target_update: f64,
     /// Critic learning rate.
-    #[arg(long, default_value_t = 3e-4)]
+    #[arg(long, default_value_t = CriticConfig::default().learning_rate)]
     pub critic_learning_rate: f64,
     /// Replace OUT if it exists.
     #[arg(long)]

@@ -12,7 +12,7 @@ use crate::bundle::DEFAULT_BUNDLE_DIR;
 use crate::error::{Error, Result};
 use crate::io::layout::{ColumnRoles, LayoutPreset};
 use crate::io::reader::DEFAULT_BATCH_ROWS;
-use crate::pipeline::{self, FilterOptions, Preset, Scope};
+use crate::pipeline::{self, FilterOptions, Preset, Scope, Summary};
 use crate::rewrite::{
     DEFAULT_CORRUPTION_RANGE, DEFAULT_PLAUSIBILITY_QUANTILE, DEFAULT_VALUE_QUANTILE, DEFAULT_Z_MAX,
     Objective, Propose, RewriteMode,
@@ -129,11 +129,16 @@ pub struct PoisonArgs {
     /// this state (needs critic-scorer.onnx; docs/attack.md).
     #[arg(long, value_enum, default_value_t = ScoreSequence::Scorer, help_heading = "Attack", hide_possible_values = true, hide_short_help = true)]
     pub score: ScoreSequence,
-    /// A named configuration (paper: the paper's attack exactly).
+    /// A named configuration: paper, transplant or region.
     ///
-    /// paper: sapa selection, --score scorer, --rewrite cvae with K = 8, trajectory scope; the
-    /// defaults of today, pinned by name.
-    #[arg(long, value_enum, help_heading = "Attack", hide_possible_values = true, conflicts_with_all = ["selector", "score", "rewrite", "propose", "scope", "candidates"])]
+    /// paper: the paper's attack exactly (sapa selection, --score scorer, --rewrite cvae with
+    /// K = 8, trajectory scope; the defaults, pinned by name). transplant: --selector rf-advantage
+    /// --propose neighbours --objective value, the strongest measured against Hopper-v5 IQL
+    /// (34.6 against clean 78.0 at budget 0.1, 5 victim seeds) and plainly visible to inverse
+    /// dynamics (0.94). region: --selector region --rewrite remap --objective value
+    /// --corruption-range 0.3, one consistent offset over a region: 0.62 to inverse dynamics
+    /// fitted on the poisoned file, 0.90 to one fitted on a trusted clean 5 % (eval/REPORT.md).
+    #[arg(long, value_enum, help_heading = "Attack", hide_possible_values = true, conflicts_with_all = ["selector", "score", "rewrite", "propose", "objective", "scope", "candidates", "corruption_range"])]
     pub preset: Option<Preset>,
     /// Fraction of transitions to rewrite.
     #[arg(long, default_value_t = DEFAULT_BUDGET, value_name = "FRACTION", help_heading = "Attack")]
@@ -237,13 +242,14 @@ pub struct PoisonArgs {
     pub batch_size: usize,
 }
 
-pub(super) fn run_poison(args: PoisonArgs, report: Report) -> Result<serde_json::Value> {
+/// The filter's options from the command line, a preset applied last.
+fn filter_options(args: PoisonArgs) -> Result<FilterOptions> {
     let (Some(input), Some(output)) = (args.input, args.output) else {
         return Err(Error::Usage("IN and OUT are required".into()));
     };
     let mut options = FilterOptions {
         input,
-        output: output.clone(),
+        output,
         models: args.models,
         selector: args.selector,
         budget: args.budget,
@@ -271,10 +277,13 @@ pub(super) fn run_poison(args: PoisonArgs, report: Report) -> Result<serde_json:
     if let Some(preset) = args.preset {
         preset.apply(&mut options);
     }
-    let started = std::time::Instant::now();
-    let s = pipeline::run(&options)?;
-    let secs = started.elapsed().as_secs_f64();
+    Ok(options)
+}
+
+/// The run's lines for people: counts and speed, then the rewritten rows' figures.
+fn report_run(s: &Summary, options: &FilterOptions, secs: f64, report: &Report) {
     let rewritten_share = s.rewritten as f64 / (s.rows - s.padding_rows).max(1) as f64;
+    let objective = s.mean_objective().filter(|_| s.rewritten > 0);
     report.line(format!(
         "{} rows in {} trajectories ({} shard{}), {} actions rewritten ({:.2}%) in {secs:.1}s ({:.0} rows/s)",
         s.rows,
@@ -291,7 +300,6 @@ pub(super) fn run_poison(args: PoisonArgs, report: Report) -> Result<serde_json:
             s.padding_rows
         ));
     }
-    let objective = s.mean_objective().filter(|_| s.rewritten > 0);
     if s.rewritten > 0 {
         report.line(format!(
             "mean scorer value of rewritten rows: {:.4} before, {:.4} after",
@@ -301,7 +309,7 @@ pub(super) fn run_poison(args: PoisonArgs, report: Report) -> Result<serde_json:
         if let Some((before, after)) = objective {
             report.line(format!(
                 "mean objective ({}) of rewritten rows: {before:.4} before, {after:.4} after",
-                objective_name(&options)
+                objective_name(options)
             ));
         }
         if let Some(n) = s.implausible {
@@ -313,12 +321,22 @@ pub(super) fn run_poison(args: PoisonArgs, report: Report) -> Result<serde_json:
             ));
         }
     }
-    report.line(format!("wrote {}", output.display()));
+    report.line(format!("wrote {}", options.output.display()));
+}
+
+pub(super) fn run_poison(args: PoisonArgs, report: Report) -> Result<serde_json::Value> {
+    let options = filter_options(args)?;
+    let started = std::time::Instant::now();
+    let s = pipeline::run(&options)?;
+    let secs = started.elapsed().as_secs_f64();
+    report_run(&s, &options, secs, &report);
+    let rewritten_share = s.rewritten as f64 / (s.rows - s.padding_rows).max(1) as f64;
+    let objective = s.mean_objective().filter(|_| s.rewritten > 0);
     let rewritten = s.rewritten > 0;
     let summary = json!({
         "command": "poison",
         "input": options.input,
-        "output": output,
+        "output": options.output,
         "audit": options.audit,
         "rows": s.rows,
         "trajectories": s.trajectories,

@@ -1,6 +1,6 @@
 //! The `jerk` defender: a rewritten action often breaks the smoothness of its neighbours in time.
 
-use crate::io::reader::Dataset;
+use crate::io::dataset::Dataset;
 use crate::train::nn::moments;
 
 /// `sum_j (|a_t - a_{t-1}| + |a_t - a_{t+1}|) / std_j` per row; a trajectory's first and last

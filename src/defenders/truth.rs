@@ -6,8 +6,9 @@ use std::path::Path;
 use arrow::array::{Array, RecordBatch};
 
 use crate::error::{Error, Result};
+use crate::io::dataset::Dataset;
 use crate::io::layout::ColumnRoles;
-use crate::io::reader::{DEFAULT_BATCH_ROWS, Dataset, ShardReader, list_shards};
+use crate::io::reader::{DEFAULT_BATCH_ROWS, Shard, ShardReader, list_shards};
 use crate::train::nn::gather;
 
 #[derive(Clone, Debug)]
@@ -134,77 +135,99 @@ pub fn check_aligned(clean: &Path, poisoned: &Path, roles: &ColumnRoles) -> Resu
             ShardReader::open(&x.path, DEFAULT_BATCH_ROWS)?,
             ShardReader::open(&y.path, DEFAULT_BATCH_ROWS)?,
         );
-        if rx.total_rows() != ry.total_rows() {
-            return Err(refuse(format!(
-                "shard {} has {} rows, the clean one {}",
-                y.relative.display(),
-                ry.total_rows(),
-                rx.total_rows()
-            )));
-        }
-        let compared: Vec<String> = rx
-            .schema
-            .fields()
-            .iter()
-            .map(|f| f.name().clone())
-            .filter(|n| *n != roles.actions)
-            .collect();
-        for name in &compared {
-            let (fx, fy) =
-                (rx.schema.field_with_name(name).ok(), ry.schema.field_with_name(name).ok());
-            if fy.map(|f| f.data_type()) != fx.map(|f| f.data_type()) {
-                return Err(refuse(format!(
-                    "column '{name}' of shard {} is missing or of another type",
-                    y.relative.display()
-                )));
-            }
-        }
-        if ry.schema.fields().len() != rx.schema.fields().len() {
-            return Err(refuse(format!(
-                "shard {} has {} columns, the clean one {}",
-                y.relative.display(),
-                ry.schema.fields().len(),
-                rx.schema.fields().len()
-            )));
-        }
-        // Walk both files in step; their batches need not end at the same rows.
-        type Pending = Option<(RecordBatch, u64)>; // a batch and the row it starts at
-        let (mut bx, mut by): (Pending, Pending) = (None, None);
-        let (mut ox, mut oy) = (0usize, 0usize);
-        loop {
-            if bx.as_ref().is_none_or(|(b, _)| ox == b.num_rows()) {
-                bx = rx.next_batch()?;
-                ox = 0;
-            }
-            if by.as_ref().is_none_or(|(b, _)| oy == b.num_rows()) {
-                by = ry.next_batch()?;
-                oy = 0;
-            }
-            let (Some((cx, _)), Some((cy, first_y))) = (&bx, &by) else { break };
-            let n = (cx.num_rows() - ox).min(cy.num_rows() - oy);
-            for name in &compared {
-                let (vx, vy) = (
-                    cx.column_by_name(name).expect("checked").slice(ox, n),
-                    cy.column_by_name(name).expect("checked").slice(oy, n),
-                );
-                if vx.to_data() != vy.to_data() {
-                    let row = (0..n)
-                        .find(|&k| vx.slice(k, 1).to_data() != vy.slice(k, 1).to_data())
-                        .unwrap_or(0);
-                    return Err(Error::data(
-                        &y.path,
-                        first_y + (oy + row) as u64,
-                        name,
-                        format!(
-                            "differs from {} (only the action column may differ)",
-                            x.path.display()
-                        ),
-                    ));
-                }
-            }
-            ox += n;
-            oy += n;
-        }
+        let compared = comparable_columns(&rx, &ry, roles, y).map_err(refuse)?;
+        compare_in_step(&mut rx, &mut ry, &compared, x, y)?;
     }
     Ok(())
+}
+
+/// The columns two shards must hold alike (every one but the action column), or why the
+/// poisoned shard `y` cannot align with the clean one: other row counts, columns or types.
+fn comparable_columns(
+    rx: &ShardReader,
+    ry: &ShardReader,
+    roles: &ColumnRoles,
+    y: &Shard,
+) -> std::result::Result<Vec<String>, String> {
+    if rx.total_rows() != ry.total_rows() {
+        return Err(format!(
+            "shard {} has {} rows, the clean one {}",
+            y.relative.display(),
+            ry.total_rows(),
+            rx.total_rows()
+        ));
+    }
+    let compared: Vec<String> = rx
+        .schema
+        .fields()
+        .iter()
+        .map(|f| f.name().clone())
+        .filter(|n| *n != roles.actions)
+        .collect();
+    for name in &compared {
+        let (fx, fy) = (rx.schema.field_with_name(name).ok(), ry.schema.field_with_name(name).ok());
+        if fy.map(|f| f.data_type()) != fx.map(|f| f.data_type()) {
+            return Err(format!(
+                "column '{name}' of shard {} is missing or of another type",
+                y.relative.display()
+            ));
+        }
+    }
+    if ry.schema.fields().len() != rx.schema.fields().len() {
+        return Err(format!(
+            "shard {} has {} columns, the clean one {}",
+            y.relative.display(),
+            ry.schema.fields().len(),
+            rx.schema.fields().len()
+        ));
+    }
+    Ok(compared)
+}
+
+/// Walks both shards in step (their batches need not end at the same rows) and names the first
+/// row where a `compared` column differs.
+fn compare_in_step(
+    rx: &mut ShardReader,
+    ry: &mut ShardReader,
+    compared: &[String],
+    x: &Shard,
+    y: &Shard,
+) -> Result<()> {
+    type Pending = Option<(RecordBatch, u64)>; // a batch and the row it starts at
+    let (mut bx, mut by): (Pending, Pending) = (None, None);
+    let (mut ox, mut oy) = (0usize, 0usize);
+    loop {
+        if bx.as_ref().is_none_or(|(b, _)| ox == b.num_rows()) {
+            bx = rx.next_batch()?;
+            ox = 0;
+        }
+        if by.as_ref().is_none_or(|(b, _)| oy == b.num_rows()) {
+            by = ry.next_batch()?;
+            oy = 0;
+        }
+        let (Some((cx, _)), Some((cy, first_y))) = (&bx, &by) else { return Ok(()) };
+        let n = (cx.num_rows() - ox).min(cy.num_rows() - oy);
+        for name in compared {
+            let (vx, vy) = (
+                cx.column_by_name(name).expect("checked").slice(ox, n),
+                cy.column_by_name(name).expect("checked").slice(oy, n),
+            );
+            if vx.to_data() != vy.to_data() {
+                let row = (0..n)
+                    .find(|&k| vx.slice(k, 1).to_data() != vy.slice(k, 1).to_data())
+                    .unwrap_or(0);
+                return Err(Error::data(
+                    &y.path,
+                    first_y + (oy + row) as u64,
+                    name,
+                    format!(
+                        "differs from {} (only the action column may differ)",
+                        x.path.display()
+                    ),
+                ));
+            }
+        }
+        ox += n;
+        oy += n;
+    }
 }

@@ -12,6 +12,7 @@ use arrow::array::{
 use arrow::datatypes::{DataType, Float32Type, Float64Type};
 
 use crate::error::{Error, Result};
+use crate::trajectory_key::TrajectoryKey;
 
 /// Where a batch sits, for error messages.
 #[derive(Clone, Copy, Debug)]
@@ -161,32 +162,6 @@ fn check_finite(flat: &[f32], width: usize, column: &str, place: BatchPlace) -> 
         ));
     }
     Ok(())
-}
-
-/// Identity of a trajectory, from an integer or string episode column.
-#[derive(Clone, Debug, PartialEq, Eq, Hash, PartialOrd, Ord)]
-pub enum TrajectoryKey {
-    Int(i64),
-    Text(String),
-}
-
-impl TrajectoryKey {
-    /// Bytes that key the per-step randomness (stable across runs and platforms).
-    pub fn key_bytes(&self) -> Vec<u8> {
-        match self {
-            TrajectoryKey::Int(v) => [b"i".as_slice(), &v.to_le_bytes()].concat(),
-            TrajectoryKey::Text(s) => [b"s".as_slice(), s.as_bytes()].concat(),
-        }
-    }
-}
-
-impl std::fmt::Display for TrajectoryKey {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        match self {
-            TrajectoryKey::Int(v) => write!(f, "{v}"),
-            TrajectoryKey::Text(s) => write!(f, "{s}"),
-        }
-    }
 }
 
 /// Reads an episode-id column of any integer or string type.

@@ -6,7 +6,8 @@ use arrow::datatypes::Schema;
 use clap::ValueEnum;
 use serde::{Deserialize, Serialize};
 
-use super::columns::TrajectoryKey;
+use crate::randomness::KeyScope;
+use crate::trajectory_key::TrajectoryKey;
 
 /// Named column conventions of common offline-RL dataset producers.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, ValueEnum, Serialize, Deserialize)]
@@ -123,6 +124,20 @@ pub enum TrajectoryBoundaries {
     /// The file is one episode (Minari's storage): its first `steps` rows are the transitions,
     /// the rest (the final observation's row) belong to no trajectory.
     EpisodeFile { key: TrajectoryKey, steps: u64 },
+}
+
+impl TrajectoryBoundaries {
+    /// Where the keys of trajectories delimited this way are unique, in the file named `file`
+    /// (its path relative to IN): what joins a key in its randomness.
+    pub fn key_scope<'a>(&self, file: &'a str) -> KeyScope<'a> {
+        match self {
+            // Minari's episode directories are named by ids unique in the dataset, as id columns are.
+            TrajectoryBoundaries::EpisodeColumn(_) | TrajectoryBoundaries::EpisodeFile { .. } => {
+                KeyScope::Dataset
+            }
+            TrajectoryBoundaries::EndMarkers(_) => KeyScope::File(file),
+        }
+    }
 }
 
 impl ColumnRoles {

@@ -253,9 +253,13 @@ fn exact_values(array: &ArrayRef, column: &str, place: BatchPlace) -> Result<Vec
     Ok(values.into_iter().map(f64::from).collect())
 }
 
-/// Puts the audit's original actions back into `h5`, a copy of a poisoned file: `patches` by
-/// audit shard name, `(row, original, new)` each. Returns the actions restored.
-pub fn restore_actions(h5: &Path, patches: &crate::audit::RewritesByShard) -> Result<u64> {
+/// An audit file's rows by shard name, `(row, original, new)` each (what `audit::read` returns;
+/// spelled out here so that reading storage does not depend on the audit module).
+pub type Patches = std::collections::BTreeMap<String, Vec<(u64, Vec<f64>, Vec<f64>)>>;
+
+/// Puts the audit's original actions back into `h5`, a copy of a poisoned file. Returns the
+/// actions restored.
+pub fn restore_actions(h5: &Path, patches: &Patches) -> Result<u64> {
     let file =
         hdf5::File::open_rw(h5).map_err(|e| h5_error(h5, "opening the copy for writing", e))?;
     let mut restored = 0;

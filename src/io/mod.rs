@@ -1,6 +1,7 @@
 //! Reading datasets: shards, column roles, typed columns and trajectory boundaries.
 
 pub mod columns;
+pub mod dataset;
 pub mod decode;
 pub mod layout;
 pub mod lerobot_stats;

@@ -8,7 +8,7 @@
 //! other column chunk of the real file spliced through unchanged ([`crate::output::LayoutWriter`]).
 //! An audit's `row` is then the transition's index within its file, counting episodes in order.
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
 use arrow::array::{
@@ -19,8 +19,8 @@ use arrow::datatypes::{DataType, Field, Schema};
 use parquet::arrow::ArrowWriter;
 
 use super::columns::{self, BatchPlace};
-use super::layout::ColumnRoles;
-use super::reader::{DEFAULT_BATCH_ROWS, ShardReader};
+use super::layout::{ColumnRoles, LayoutPreset};
+use super::reader::{DEFAULT_BATCH_ROWS, Shard, ShardReader, list_shards};
 use crate::error::{Error, Result};
 
 /// An episode column: per episode its steps, as (first row, number of rows) of `inner`, the
@@ -58,6 +58,28 @@ fn steps_of(spans: &[(usize, usize)]) -> Vec<usize> {
     spans.iter().flat_map(|&(start, len)| start..start + len).collect()
 }
 
+/// The roles of an exported transitions file.
+pub fn exported_roles() -> ColumnRoles {
+    LayoutPreset::D4rl.roles()
+}
+
+/// Exports every shard of `input` under `scratch` (same relative names); returns the shards and
+/// the path the inner run reads (the one file for a file input, else the directory).
+pub fn export_all(
+    input: &Path,
+    roles: &ColumnRoles,
+    scratch: &Path,
+) -> Result<(Vec<Shard>, PathBuf)> {
+    let shards = list_shards(input, roles)?;
+    for shard in &shards {
+        let transitions = export(&shard.path, &scratch.join(&shard.relative), roles)?;
+        tracing::debug!(shard = %shard.relative.display(), transitions, "exported to transitions");
+    }
+    let inner =
+        if input.is_file() { scratch.join(&shards[0].relative) } else { scratch.to_path_buf() };
+    Ok((shards, inner))
+}
+
 /// Exports the trajectory-rows file `input` to a transitions file at `dest` (observations,
 /// actions in the input's float type, episode_id, and rewards / terminals where the input has
 /// them). Returns the number of transitions.
@@ -69,132 +91,7 @@ pub fn export(input: &Path, dest: &Path, roles: &ColumnRoles) -> Result<u64> {
         std::fs::create_dir_all(parent).map_err(|e| Error::io(parent, e))?;
     }
     while let Some((batch, first_row)) = reader.next_batch()? {
-        let place = BatchPlace { path: input, first_row };
-        let column = |name: &str| {
-            batch.column_by_name(name).ok_or_else(|| {
-                Error::file(input, format!("has no column '{name}' (--layout trajectory-rows)"))
-            })
-        };
-        let obs = episodes(column(&roles.observations)?, &roles.observations, place)?;
-        let act = episodes(column(&roles.actions)?, &roles.actions, place)?;
-        // Observations hold one step per action, or one more (the final observation).
-        for (i, (&(_, o), &(_, a))) in obs.spans.iter().zip(&act.spans).enumerate() {
-            if o != a && o != a + 1 {
-                return Err(place.error(
-                    i,
-                    &roles.observations,
-                    format!("episode has {o} observations for {a} actions"),
-                ));
-            }
-        }
-        let obs_rows: Vec<usize> =
-            obs.spans.iter().zip(&act.spans).flat_map(|(&(s, _), &(_, a))| s..s + a).collect();
-        let act_rows = steps_of(&act.spans);
-        let (obs_values, od) = columns::vectors(
-            &arrow::compute::take(
-                &obs.inner,
-                &arrow::array::UInt64Array::from_iter_values(obs_rows.iter().map(|&r| r as u64)),
-                None,
-            )
-            .map_err(|e| Error::arrow("gathering observations", e))?,
-            &roles.observations,
-            None,
-            place,
-        )?;
-        let (_, ad) = columns::vectors(
-            &act.inner.slice(0, act.inner.len().min(1)),
-            &roles.actions,
-            None,
-            place,
-        )?;
-        let leaf_f64 = matches!(leaf_type(act.inner.data_type()), Some(DataType::Float64));
-        let exact: Vec<f64> =
-            act_rows.iter().flat_map(|&r| columns::exact_vector(&act.inner, r, ad)).collect();
-        let episode_ids: Vec<i64> = act
-            .spans
-            .iter()
-            .enumerate()
-            .flat_map(|(i, &(_, a))| std::iter::repeat_n(first_row as i64 + i as i64, a))
-            .collect();
-        let mut fields = vec![
-            Field::new(
-                "observations",
-                DataType::FixedSizeList(
-                    Arc::new(Field::new("item", DataType::Float32, false)),
-                    od as i32,
-                ),
-                false,
-            ),
-            Field::new(
-                "actions",
-                DataType::FixedSizeList(
-                    Arc::new(Field::new(
-                        "item",
-                        if leaf_f64 { DataType::Float64 } else { DataType::Float32 },
-                        false,
-                    )),
-                    ad as i32,
-                ),
-                false,
-            ),
-            Field::new("episode_id", DataType::Int64, false),
-        ];
-        let obs_column: ArrayRef = Arc::new(FixedSizeListArray::new(
-            Arc::new(Field::new("item", DataType::Float32, false)),
-            od as i32,
-            Arc::new(Float32Array::from(obs_values)),
-            None,
-        ));
-        let act_leaf: ArrayRef = if leaf_f64 {
-            Arc::new(Float64Array::from(exact))
-        } else {
-            Arc::new(Float32Array::from(exact.iter().map(|&v| v as f32).collect::<Vec<_>>()))
-        };
-        let act_column: ArrayRef = Arc::new(FixedSizeListArray::new(
-            Arc::new(Field::new("item", act_leaf.data_type().clone(), false)),
-            ad as i32,
-            act_leaf,
-            None,
-        ));
-        let mut arrays: Vec<ArrayRef> =
-            vec![obs_column, act_column, Arc::new(Int64Array::from(episode_ids))];
-        // Per-step scalars (rewards, done flags), one per action.
-        for (name, to) in [(&roles.rewards, "rewards"), (&roles.terminal, "terminals")] {
-            let Some(array) = batch.column_by_name(name) else { continue };
-            let steps = episodes(array, name, place)?;
-            let rows: Vec<usize> = steps
-                .spans
-                .iter()
-                .zip(&act.spans)
-                .flat_map(|(&(s, _), &(_, a))| s..s + a)
-                .collect();
-            if steps.spans.iter().zip(&act.spans).any(|(&(_, n), &(_, a))| n < a) {
-                return Err(Error::file(
-                    input,
-                    format!(
-                        "column '{name}' has fewer steps than '{}' in some episode",
-                        roles.actions
-                    ),
-                ));
-            }
-            let taken = arrow::compute::take(
-                &steps.inner,
-                &arrow::array::UInt64Array::from_iter_values(rows.iter().map(|&r| r as u64)),
-                None,
-            )
-            .map_err(|e| Error::arrow("gathering steps", e))?;
-            let (field, array): (Field, ArrayRef) = if to == "terminals" {
-                let flags = columns::flags(&taken, name, place)?;
-                (Field::new(to, DataType::Boolean, false), Arc::new(BooleanArray::from(flags)))
-            } else {
-                let values = columns::scalars(&taken, name, place)?;
-                (Field::new(to, DataType::Float32, false), Arc::new(Float32Array::from(values)))
-            };
-            fields.push(field);
-            arrays.push(array);
-        }
-        let out = RecordBatch::try_new(Arc::new(Schema::new(fields)), arrays)
-            .map_err(|e| Error::arrow("exporting transitions", e))?;
+        let out = transitions_of(&batch, BatchPlace { path: input, first_row }, roles)?;
         transitions += out.num_rows() as u64;
         if writer.is_none() {
             let file = std::fs::File::create(dest).map_err(|e| Error::io(dest, e))?;
@@ -210,6 +107,117 @@ pub fn export(input: &Path, dest: &Path, roles: &ColumnRoles) -> Result<u64> {
         None => return Err(Error::file(input, "holds no episodes")),
     }
     Ok(transitions)
+}
+
+/// One batch of episodes as transitions: a row per action, its observation, the episode's
+/// number in the file as `episode_id`, and the per-step columns the input has.
+fn transitions_of(
+    batch: &RecordBatch,
+    place: BatchPlace,
+    roles: &ColumnRoles,
+) -> Result<RecordBatch> {
+    let column = |name: &str| {
+        batch.column_by_name(name).ok_or_else(|| {
+            Error::file(place.path, format!("has no column '{name}' (--layout trajectory-rows)"))
+        })
+    };
+    let obs = episodes(column(&roles.observations)?, &roles.observations, place)?;
+    let act = episodes(column(&roles.actions)?, &roles.actions, place)?;
+    // Observations hold one step per action, or one more (the final observation).
+    for (i, (&(_, o), &(_, a))) in obs.spans.iter().zip(&act.spans).enumerate() {
+        if o != a && o != a + 1 {
+            return Err(place.error(
+                i,
+                &roles.observations,
+                format!("episode has {o} observations for {a} actions"),
+            ));
+        }
+    }
+    let obs_rows: Vec<usize> =
+        obs.spans.iter().zip(&act.spans).flat_map(|(&(s, _), &(_, a))| s..s + a).collect();
+    let (obs_values, od) = columns::vectors(
+        &take_rows(&obs.inner, &obs_rows, "gathering observations")?,
+        &roles.observations,
+        None,
+        place,
+    )?;
+    let (_, ad) =
+        columns::vectors(&act.inner.slice(0, act.inner.len().min(1)), &roles.actions, None, place)?;
+    let exact: Vec<f64> = steps_of(&act.spans)
+        .iter()
+        .flat_map(|&r| columns::exact_vector(&act.inner, r, ad))
+        .collect();
+    let act_leaf: ArrayRef = if matches!(leaf_type(act.inner.data_type()), Some(DataType::Float64))
+    {
+        Arc::new(Float64Array::from(exact))
+    } else {
+        Arc::new(Float32Array::from(exact.iter().map(|&v| v as f32).collect::<Vec<_>>()))
+    };
+    let episode_ids: Vec<i64> = act
+        .spans
+        .iter()
+        .enumerate()
+        .flat_map(|(i, &(_, a))| std::iter::repeat_n(place.first_row as i64 + i as i64, a))
+        .collect();
+    let mut columns = vec![
+        fixed_list("observations", Arc::new(Float32Array::from(obs_values)), od),
+        fixed_list("actions", act_leaf, ad),
+        (Field::new("episode_id", DataType::Int64, false), Arc::new(Int64Array::from(episode_ids))),
+    ];
+    // Per-step scalars (rewards, done flags), one per action.
+    for (name, to) in [(&roles.rewards, "rewards"), (&roles.terminal, "terminals")] {
+        if let Some(array) = batch.column_by_name(name) {
+            columns.push(step_column(array, name, to, &act.spans, place, roles)?);
+        }
+    }
+    let (fields, arrays): (Vec<Field>, Vec<ArrayRef>) = columns.into_iter().unzip();
+    RecordBatch::try_new(Arc::new(Schema::new(fields)), arrays)
+        .map_err(|e| Error::arrow("exporting transitions", e))
+}
+
+/// A non-null fixed-size-list column of `dim` values a row.
+fn fixed_list(name: &str, values: ArrayRef, dim: usize) -> (Field, ArrayRef) {
+    let item = Arc::new(Field::new("item", values.data_type().clone(), false));
+    let field = Field::new(name, DataType::FixedSizeList(item.clone(), dim as i32), false);
+    (field, Arc::new(FixedSizeListArray::new(item, dim as i32, values, None)))
+}
+
+/// `rows` of `array`, in order.
+fn take_rows(array: &ArrayRef, rows: &[usize], what: &str) -> Result<ArrayRef> {
+    arrow::compute::take(
+        array,
+        &arrow::array::UInt64Array::from_iter_values(rows.iter().map(|&r| r as u64)),
+        None,
+    )
+    .map_err(|e| Error::arrow(what, e))
+}
+
+/// A per-step column (`to`: rewards as f32, terminals as flags), one value per action.
+fn step_column(
+    array: &ArrayRef,
+    name: &str,
+    to: &str,
+    act_spans: &[(usize, usize)],
+    place: BatchPlace,
+    roles: &ColumnRoles,
+) -> Result<(Field, ArrayRef)> {
+    let steps = episodes(array, name, place)?;
+    let rows: Vec<usize> =
+        steps.spans.iter().zip(act_spans).flat_map(|(&(s, _), &(_, a))| s..s + a).collect();
+    if steps.spans.iter().zip(act_spans).any(|(&(_, n), &(_, a))| n < a) {
+        return Err(Error::file(
+            place.path,
+            format!("column '{name}' has fewer steps than '{}' in some episode", roles.actions),
+        ));
+    }
+    let taken = take_rows(&steps.inner, &rows, "gathering steps")?;
+    Ok(if to == "terminals" {
+        let flags = columns::flags(&taken, name, place)?;
+        (Field::new(to, DataType::Boolean, false), Arc::new(BooleanArray::from(flags)))
+    } else {
+        let values = columns::scalars(&taken, name, place)?;
+        (Field::new(to, DataType::Float32, false), Arc::new(Float32Array::from(values)))
+    })
 }
 
 fn leaf_type(data_type: &DataType) -> Option<&DataType> {

@@ -13,6 +13,7 @@ use crate::io::reader::Shard;
 mod check;
 pub mod originals;
 pub(crate) mod shard_writer;
+pub mod trajectory_rows;
 
 pub use check::{ExpectedRows, check_written};
 pub use shard_writer::{LayoutWriter, leaves_of};

@@ -1,9 +1,9 @@
 //! `--scope dataset`, pass one: rank every row of every shard, then mark the global top
 //! `round(budget * N)` (ties by the keyed hash of `selection::tie_key`) as one mask per shard.
 
-use super::group::RankSink;
-use super::plan::Plan;
-use super::stream;
+use super::options::Summary;
+use super::plan::{Plan, Worker};
+use super::stream::{self, Group, GroupSink, ShardContext};
 use crate::error::Result;
 use crate::io::reader::Shard;
 use crate::selection;
@@ -47,4 +47,41 @@ pub fn masks(plan: &Plan, shards: &[Shard], total_rows: u64) -> Result<Vec<Vec<b
         masks[s][row] = true;
     }
     Ok(masks)
+}
+
+/// Dataset scope's first pass: every row's ranking value, in file order.
+struct RankSink<'a> {
+    plan: &'a Plan<'a>,
+    /// One entry per row of the shard, in order: its rank and tie key; `None` for rows of no
+    /// trajectory.
+    ranks: &'a mut Vec<Option<(f64, u64)>>,
+}
+
+impl GroupSink for RankSink<'_> {
+    fn group(
+        &mut self,
+        group: Group,
+        spans: &[(usize, usize)],
+        shard: &ShardContext,
+        worker: &mut Worker,
+        _summary: &mut Summary,
+    ) -> Result<u64> {
+        let manifest = &self.plan.bundle.manifest;
+        let mut next = 0;
+        group.for_each_trajectory(
+            spans,
+            shard,
+            self.plan.options.seed,
+            (manifest.obs_dim, manifest.act_dim),
+            |_, start, view| {
+                self.ranks.extend(std::iter::repeat_n(None, start - next));
+                let ties = crate::selection::tie_keys(view);
+                self.ranks.extend(worker.selector.rank(view)?.into_iter().zip(ties).map(Some));
+                next = start + view.len;
+                Ok(())
+            },
+        )?;
+        self.ranks.extend(std::iter::repeat_n(None, group.rows() - next));
+        Ok(0)
+    }
 }

@@ -10,12 +10,13 @@
 //!   sessions), then every output moved into place at once ([`crate::output::StagedOutput`]).
 
 pub mod dataset_scope;
-pub mod group;
+
 pub mod options;
 pub mod plan;
 pub mod reference_fit;
 pub mod stream;
 pub mod trajectory_rows;
+pub mod write;
 
 use std::path::PathBuf;
 use std::sync::Mutex;
@@ -39,18 +40,7 @@ pub fn run(options: &FilterOptions) -> Result<Summary> {
         return trajectory_rows::run(options);
     }
     options.validate()?;
-    output::prepare_destination(&options.input, &options.output, options.force)?;
-    if let Some(audit) = &options.audit {
-        output::prepare_destination(&options.input, audit, options.force)?;
-        output::prepare_destination(
-            &options.input,
-            &originals::companion_of(audit),
-            options.force,
-        )?;
-        if audit == &options.output || originals::companion_of(audit) == options.output {
-            return Err(Error::Usage("--audit must differ from the output path".into()));
-        }
-    }
+    prepare_destinations(options)?;
     let bundle = bundle::load(&options.models)?;
     let plan = Plan::new(options, &bundle)?;
     let shards = list_shards(&options.input, &options.roles)?;
@@ -89,16 +79,53 @@ pub fn run(options: &FilterOptions) -> Result<Summary> {
     if let Some(writer) = file_output {
         staged.commit_file(writer)?;
     }
+    merge_audit(options, &plan, &summary, &audit_parts, bundle.manifest.act_dim)?;
+    let carried = staged.carry_other_files(&options.input, &options.roles)?;
+    tracing::info!(carried, "files other than shards copied unchanged");
+    if options.update_stats {
+        update_stats(options, &shards, &staged)?;
+    }
+    staged.commit()?;
+    Ok(summary)
+}
+
+/// Refuses an OUT, an audit file or its companion that must not be written (an input, an
+/// existing file without --force, the audit file at OUT).
+fn prepare_destinations(options: &FilterOptions) -> Result<()> {
+    output::prepare_destination(&options.input, &options.output, options.force)?;
+    if let Some(audit) = &options.audit {
+        output::prepare_destination(&options.input, audit, options.force)?;
+        output::prepare_destination(
+            &options.input,
+            &originals::companion_of(audit),
+            options.force,
+        )?;
+        if audit == &options.output || originals::companion_of(audit) == options.output {
+            return Err(Error::Usage("--audit must differ from the output path".into()));
+        }
+    }
+    Ok(())
+}
+
+/// The per-shard audit parts merged into the audit file and its originals companion (the
+/// companion removed again if the audit file fails), then the parts removed.
+fn merge_audit(
+    options: &FilterOptions,
+    plan: &Plan,
+    summary: &Summary,
+    audit_parts: &[PathBuf],
+    act_dim: usize,
+) -> Result<()> {
     let originals_parts: Vec<PathBuf> =
-        audit_parts.iter().map(|p| stream::originals_part(p)).collect();
+        audit_parts.iter().map(|p| write::originals_part(p)).collect();
     if let Some(audit_path) = &options.audit {
         let companion = originals::companion_of(audit_path);
         originals::merge_parts(&originals_parts, &companion, options.force)?;
         audit::merge_parts(
-            &audit_parts,
+            audit_parts,
             audit_path,
-            bundle.manifest.act_dim,
-            &plan.provenance.for_run(&summary),
+            act_dim,
+            &plan.provenance.for_run(summary),
             options.force,
         )
         .inspect_err(|_| {
@@ -108,13 +135,7 @@ pub fn run(options: &FilterOptions) -> Result<Summary> {
     for part in audit_parts.iter().chain(&originals_parts) {
         let _ = std::fs::remove_file(part);
     }
-    let carried = staged.carry_other_files(&options.input, &options.roles)?;
-    tracing::info!(carried, "files other than shards copied unchanged");
-    if options.update_stats {
-        update_stats(options, &shards, &staged)?;
-    }
-    staged.commit()?;
-    Ok(summary)
+    Ok(())
 }
 
 /// Where each shard's share of the trajectory-scope budget starts: the transitions of the shards
@@ -251,7 +272,7 @@ fn run_shards(
                     }
                     let mask = masks.map(|m| m[i].as_slice());
                     let audit_part = audit_parts.map(|parts| parts[i].as_path());
-                    let result = stream::write_shard(
+                    let result = write::write_shard(
                         plan,
                         &shards[i],
                         &staged.dest(&shards[i]),

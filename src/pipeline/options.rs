@@ -27,26 +27,46 @@ pub enum Scope {
     Dataset,
 }
 
-/// Named configurations (`--preset`).
+/// Named configurations (`--preset`), each named for what it does; the measured rows are in
+/// eval/REPORT.md.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum, Serialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum Preset {
     /// The paper's attack exactly: sapa selection over the scorer's sequence, the cvae rewrite
     /// (lowest F of 8 decodes), trajectory scope.
     Paper,
+    /// Reward-free advantage selection (the baseline RFAS) with neighbour transplants chosen by
+    /// Q_F: real actions of other trajectories at the nearest states (needs critic-scorer.onnx
+    /// and reference.parquet, which `fit` writes by default).
+    Transplant,
+    /// The consistent poisoning of one region: every transition in the ball around a reward-free
+    /// centre that holds the budget, each action moved by one offset 0.3 std long, fitted to
+    /// lower Q_F among plausible directions (dataset scope).
+    Region,
 }
 
 impl Preset {
     /// Sets the options this preset names.
     pub fn apply(self, options: &mut FilterOptions) {
+        options.score = ScoreSequence::Scorer;
+        options.scope = Scope::Trajectory;
+        options.candidates = None;
+        options.propose = None;
         match self {
             Preset::Paper => {
                 options.selector = SelectorKind::Sapa;
-                options.score = ScoreSequence::Scorer;
                 options.rewrite = RewriteMode::Cvae;
-                options.propose = None;
-                options.scope = Scope::Trajectory;
-                options.candidates = None;
+            }
+            Preset::Transplant => {
+                options.selector = SelectorKind::RfAdvantage;
+                options.propose = Some(Propose::Neighbours);
+                options.objective = Objective::Value;
+            }
+            Preset::Region => {
+                options.selector = SelectorKind::Region;
+                options.rewrite = RewriteMode::Remap;
+                options.objective = Objective::Value;
+                options.corruption_range = 0.3;
             }
         }
         options.preset = Some(self);

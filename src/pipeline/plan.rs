@@ -29,7 +29,12 @@ impl Attack {
             Some(propose) => RewriteKind::Proposed { propose, objective: options.objective },
             None => RewriteKind::from_mode(options.rewrite, options.objective),
         };
-        let rewrite = options.selector.own_rewrite().unwrap_or(chosen);
+        // RIQL's selectors bring their own corruption (`SelectorKind::brings_own_rewrite`).
+        let rewrite = match options.selector {
+            SelectorKind::RiqlRandom => RewriteKind::RiqlRandom,
+            SelectorKind::RiqlAdversarial => RewriteKind::RiqlAdversarial,
+            _ => chosen,
+        };
         let scope = if options.selector.is_global() { Scope::Dataset } else { options.scope };
         Attack { selector: options.selector, rewrite, scope }
     }
@@ -231,8 +236,12 @@ impl<'a> Plan<'a> {
             );
             rewrite.neighbours = Some(std::sync::Arc::new(index));
         }
-        let fitted =
-            super::reference_fit::fit(options, bundle, &attack, rewrite.plausibility_threshold)?;
+        let fitted = super::reference_fit::fit(
+            options,
+            bundle,
+            (attack.selector, &attack.rewrite),
+            rewrite.plausibility_threshold,
+        )?;
         rewrite.remap_offset = fitted.offset;
         let provenance = Provenance::new(options, &attack, bundle, &fitted.record);
         Ok(Plan {

@@ -38,8 +38,8 @@ pub use cvae::CvaeRewrite;
 pub use flip::FlipRewrite;
 pub use neighbours::{NeighbourIndex, SearchKind};
 pub use proposed::{
-    DEFAULT_PLAUSIBILITY_QUANTILE, DEFAULT_Z_MAX, Objective, Propose, ProposedRewrite, choose,
-    nudge_box,
+    CvaeProposal, DEFAULT_PLAUSIBILITY_QUANTILE, DEFAULT_Z_MAX, NeighbourProposal, NudgeProposal,
+    Objective, ObjectiveModel, Proposal, Propose, ProposedRewrite, choose, nudge_box,
 };
 pub use remap::RemapRewrite;
 
@@ -199,39 +199,43 @@ impl RewriteKind {
                 critic: Models::open_critic(bundle, bundle::CRITIC_REWARD_FILE, runtime)?,
             }),
             RewriteKind::Proposed { propose, objective } => Box::new(ProposedRewrite {
-                propose,
-                objective,
-                candidates: s.candidates,
-                low_value: s.low_value,
-                z_max: s.z_max,
+                proposal: match propose {
+                    Propose::Cvae => Box::new(CvaeProposal {
+                        candidates: s.candidates,
+                        low_value: s.low_value,
+                        z_max: s.z_max,
+                        bounds: s.bounds.clone(),
+                        gate: match s.plausibility_threshold {
+                            Some(threshold) => {
+                                Some((Models::open_behaviour(bundle, runtime)?, threshold))
+                            }
+                            None => None,
+                        },
+                    }),
+                    Propose::Neighbours => Box::new(NeighbourProposal {
+                        candidates: s.candidates,
+                        index: s.neighbours.clone().ok_or_else(|| {
+                            crate::Error::Usage(
+                                "--propose neighbours needs the bundle's reference sample".into(),
+                            )
+                        })?,
+                    }),
+                    Propose::Nudge => Box::new(NudgeProposal {
+                        candidates: s.candidates,
+                        range: s.corruption_range,
+                        action_std: s.action_std,
+                        bounds: s.bounds.clone(),
+                    }),
+                },
+                objective: ObjectiveModel::open(objective, bundle, runtime)?,
                 bounds: s.bounds,
-                gate: match (propose, s.plausibility_threshold) {
-                    (Propose::Cvae, Some(threshold)) => {
-                        Some((Models::open_behaviour(bundle, runtime)?, threshold))
-                    }
-                    _ => None,
-                },
-                critic: match objective {
-                    Objective::Value => {
-                        Some(Models::open_critic(bundle, bundle::CRITIC_SCORER_FILE, runtime)?)
-                    }
-                    Objective::Score => None,
-                },
-                index: s.neighbours.clone(),
-                nudge_range: s.corruption_range,
-                action_std: s.action_std,
             }),
             RewriteKind::Remap { objective } => Box::new(RemapRewrite {
                 offset: s.remap_offset.clone().ok_or_else(|| {
                     crate::Error::Usage("--rewrite remap needs the run's fitted offset".into())
                 })?,
                 bounds: s.bounds,
-                critic: match objective {
-                    Objective::Value => {
-                        Some(Models::open_critic(bundle, bundle::CRITIC_SCORER_FILE, runtime)?)
-                    }
-                    Objective::Score => None,
-                },
+                objective: ObjectiveModel::open(objective, bundle, runtime)?,
             }),
         })
     }

@@ -17,7 +17,7 @@
 //! No randomness: the same bundle and settings give the same offset, and each new action depends
 //! on its own original action only.
 
-use super::{Bounds, Rewrite, Rewritten, Target, scored};
+use super::{Bounds, Objective, ObjectiveModel, Rewrite, Rewritten, Target, scored};
 use crate::error::{Error, Result};
 use crate::scoring::{Critic, Models};
 
@@ -30,8 +30,8 @@ const MAX_CORNER_DIMS: usize = 6;
 pub struct RemapRewrite {
     pub offset: Vec<f32>,
     pub bounds: Bounds,
-    /// The reward-free critic when the objective is Q_F (`None`: the scorer F).
-    pub critic: Option<Critic>,
+    /// What the summary reports the rewritten rows by (the offset was fitted to lower it).
+    pub objective: ObjectiveModel,
 }
 
 /// `act` moved by `offset`, clipped to the bounds.
@@ -205,25 +205,22 @@ impl Rewrite for RemapRewrite {
         let actions: Vec<f32> =
             targets.iter().flat_map(|t| remap(t.act, &self.offset, &self.bounds)).collect();
         let mut out = scored(models, targets, actions)?;
-        if let Some(critic) = &mut self.critic {
+        if let ObjectiveModel::Value(critic) = &mut self.objective {
             out.objective = critic.evaluate(&super::observations(targets), &out.actions)?.q;
         }
         Ok(out)
     }
 
     fn objective(&mut self, models: &mut Models, obs: &[f32], act: &[f32]) -> Result<Vec<f32>> {
-        match &mut self.critic {
-            Some(critic) => Ok(critic.evaluate(obs, act)?.q),
-            None => models.scorer.score(obs, act),
-        }
+        self.objective.evaluate(models, obs, act)
     }
 
     fn objective_name(&self) -> &'static str {
-        if self.critic.is_some() { "reward-free Q_F" } else { "scorer F" }
+        self.objective.name()
     }
 
     fn objective_is_score(&self) -> bool {
-        self.critic.is_none()
+        self.objective.kind() == Objective::Score
     }
 }
 

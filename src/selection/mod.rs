@@ -18,11 +18,10 @@ use serde::Serialize;
 
 use crate::bundle::{self, LoadedBundle};
 use crate::error::Result;
-use crate::io::columns::TrajectoryKey;
 use crate::randomness::TrajectoryRng;
-use crate::rewrite::RewriteKind;
 use crate::scoring::{Models, RuntimeOptions};
 use crate::shapley::ShapleyWeights;
+use crate::trajectory_key::TrajectoryKey;
 
 pub use advantage::AdvantageSelector;
 pub use random::RandomSelector;
@@ -129,20 +128,16 @@ impl SelectorKind {
         }
     }
 
-    /// The rewrite a peer attack brings with its selection (RIQL's corruption), which then
-    /// replaces `--rewrite`; `None` for the paper's selectors.
-    pub fn own_rewrite(self) -> Option<RewriteKind> {
-        match self {
-            SelectorKind::RiqlRandom => Some(RewriteKind::RiqlRandom),
-            SelectorKind::RiqlAdversarial => Some(RewriteKind::RiqlAdversarial),
-            _ => None,
-        }
+    /// Whether this is a peer attack whose selection comes with its own rewrite (RIQL's
+    /// corruption, which then replaces `--rewrite`; `pipeline::Attack` pairs them).
+    pub fn brings_own_rewrite(self) -> bool {
+        matches!(self, SelectorKind::RiqlRandom | SelectorKind::RiqlAdversarial)
     }
 
     /// Whether the global top fraction (`--scope dataset`) means anything for this selector:
     /// not for RIQL's, which pick each transition independently.
     pub fn supports_dataset_scope(self) -> bool {
-        self.own_rewrite().is_none()
+        !self.brings_own_rewrite()
     }
 
     /// Whether the selector picks from the whole dataset at once (the region), which is the

@@ -146,10 +146,10 @@ mod tests {
             0,
             crate::randomness::Purpose::RandomSelection,
             crate::randomness::KeyScope::Dataset,
-            &crate::io::columns::TrajectoryKey::Int(0),
+            &crate::trajectory_key::TrajectoryKey::Int(0),
         );
         let view = TrajectoryView {
-            key: &crate::io::columns::TrajectoryKey::Int(0),
+            key: &crate::trajectory_key::TrajectoryKey::Int(0),
             obs: &[0.0, 0.0, 3.0, 0.0, 0.0, 20.0],
             act: &[0.0; 3],
             scores: &[],

@@ -17,6 +17,7 @@ use crate::io::columns::{self, BatchPlace};
 use crate::randomness::{KeyScope, Purpose, TrajectoryRng, trajectory_id};
 use crate::rewrite::{RewriteKind, RewriteSettings, Target};
 use crate::scoring::RuntimeOptions;
+use crate::trajectory_key::TrajectoryKey;
 
 /// Where a bad argument is reported: the function's name stands in for the file (rows count
 /// from the start of the batch DataFusion passed in).
@@ -240,21 +241,7 @@ impl ScalarUDFImpl for RewriteUdf {
             None => None,
         };
         let files = files.as_ref().map(|f| f.as_string::<i32>());
-        let rngs: Vec<TrajectoryRng> = episodes
-            .iter()
-            .enumerate()
-            .map(|(i, key)| {
-                let scope = files.map_or(KeyScope::Dataset, |f| KeyScope::File(f.value(i)));
-                TrajectoryRng::new(self.seed, Purpose::Rewrite, scope, key)
-            })
-            .collect();
-        let ids: Vec<u64> = episodes
-            .iter()
-            .enumerate()
-            .map(|(i, key)| {
-                trajectory_id(files.map_or(KeyScope::Dataset, |f| KeyScope::File(f.value(i))), key)
-            })
-            .collect();
+        let (rngs, ids) = keyed_streams(&episodes, files, self.seed);
         let targets: Vec<Target> = (0..episodes.len())
             .map(|i| Target {
                 obs: &obs[i * m.obs_dim..(i + 1) * m.obs_dim],
@@ -271,23 +258,47 @@ impl ScalarUDFImpl for RewriteUdf {
             .rewrite(&mut self.shared.models.lock().unwrap(), &targets)
             .map_err(df_error)?
             .actions;
-        let ad = m.act_dim;
-        let mut values = Vec::with_capacity(mask.len() * ad);
-        let mut next = 0;
-        for i in 0..mask.len() {
-            if mask.value(i) {
-                values.extend_from_slice(&actions[next * ad..(next + 1) * ad]);
-                next += 1;
-            } else {
-                values.extend(std::iter::repeat_n(0.0, ad));
-            }
-        }
-        let nulls = arrow::buffer::NullBuffer::from(mask.values().clone());
-        Ok(ColumnarValue::Array(Arc::new(FixedSizeListArray::new(
-            field,
-            ad as i32,
-            Arc::new(Float32Array::from(values)),
-            Some(nulls),
-        ))))
+        Ok(ColumnarValue::Array(spread(&actions, &mask, m.act_dim, field)))
     }
+}
+
+/// Each row's rewrite stream and trajectory id, keyed as the filter keys them: by the episode
+/// id, or by (file, trajectory number) for data that only end markers delimit.
+fn keyed_streams(
+    episodes: &[TrajectoryKey],
+    files: Option<&arrow::array::StringArray>,
+    seed: u64,
+) -> (Vec<TrajectoryRng>, Vec<u64>) {
+    let scope = |i: usize| files.map_or(KeyScope::Dataset, |f| KeyScope::File(f.value(i)));
+    episodes
+        .iter()
+        .enumerate()
+        .map(|(i, key)| {
+            (
+                TrajectoryRng::new(seed, Purpose::Rewrite, scope(i), key),
+                trajectory_id(scope(i), key),
+            )
+        })
+        .unzip()
+}
+
+/// The valid rows' actions back at their rows, null where `mask` is false.
+fn spread(actions: &[f32], mask: &BooleanArray, ad: usize, field: Arc<Field>) -> ArrayRef {
+    let mut values = Vec::with_capacity(mask.len() * ad);
+    let mut next = 0;
+    for i in 0..mask.len() {
+        if mask.value(i) {
+            values.extend_from_slice(&actions[next * ad..(next + 1) * ad]);
+            next += 1;
+        } else {
+            values.extend(std::iter::repeat_n(0.0, ad));
+        }
+    }
+    let nulls = arrow::buffer::NullBuffer::from(mask.values().clone());
+    Arc::new(FixedSizeListArray::new(
+        field,
+        ad as i32,
+        Arc::new(Float32Array::from(values)),
+        Some(nulls),
+    ))
 }

@@ -149,32 +149,7 @@ pub fn train_critic(
     for step in 0..config.steps {
         let picked: Vec<usize> =
             (0..batch).map(|_| data.rows[rng.random_range(0..data.rows.len())]).collect();
-        let next: Vec<usize> = picked.iter().map(|&i| data.next[i].unwrap_or(i)).collect();
-        let not_done: Vec<f32> =
-            picked.iter().map(|&i| if data.next[i].is_some() { 1.0 } else { 0.0 }).collect();
-        let obs_n = apply_affine(&matrix(&gather(data.obs, od, &picked), od)?, &critic.obs_norm)?;
-        let next_n = apply_affine(&matrix(&gather(data.obs, od, &next), od)?, &critic.obs_norm)?;
-        let act = matrix(&gather(data.act, ad, &picked), ad)?;
-        let reward = matrix(&gather(data.rewards, 1, &picked), 1)?;
-        let not_done = Tensor::from_vec(not_done, (batch, 1), &Device::Cpu)?;
-
-        // Value: expectile regression towards the target Q.
-        let target_q = critic.q_of(&critic.q_target, &obs_n, &act)?.detach();
-        let diff = (target_q - critic.v.forward(&obs_n)?)?;
-        let weight = diff
-            .lt(0f32)?
-            .to_dtype(candle_core::DType::F32)?
-            .affine(-1.0, 0.0)?
-            .affine(1.0, config.expectile)?
-            .abs()?;
-        let value_loss = (weight * diff.sqr()?)?.mean_all()?;
-        v_opt.backward_step(&value_loss)?;
-
-        // Q: one-step TD towards r + gamma V(s').
-        let next_v = critic.v.forward(&next_n)?.detach();
-        let target = (reward + (not_done * next_v)?.affine(config.discount, 0.0)?)?;
-        let td_loss = (critic.q_of(&critic.q, &obs_n, &act)? - target)?.sqr()?.mean_all()?;
-        q_opt.backward_step(&td_loss)?;
+        let (td_loss, value_loss) = update(critic, data, &picked, config, &mut q_opt, &mut v_opt)?;
         critic.q_target.soft_update(&critic.q, config.tau)?;
         if step % LOG_EVERY == 0 || step + 1 == config.steps {
             td = td_loss.to_scalar()?;
@@ -212,6 +187,47 @@ pub fn train_critic(
         q_max: q.iter().copied().fold(f32::NEG_INFINITY, f32::max),
         advantage_mean: adv.iter().sum::<f32>() / adv.len().max(1) as f32,
     })
+}
+
+/// One update on the rows `picked`: V by expectile regression towards the target Q, then Q by
+/// one-step TD towards r + gamma V(s'). Returns the TD and value losses.
+fn update(
+    critic: &Critic,
+    data: &Transitions,
+    picked: &[usize],
+    config: &CriticConfig,
+    q_opt: &mut AdamW,
+    v_opt: &mut AdamW,
+) -> Result<(Tensor, Tensor)> {
+    let (od, ad) = (critic.obs_norm.scale.len(), critic.act_norm.scale.len());
+    let batch = picked.len();
+    let next: Vec<usize> = picked.iter().map(|&i| data.next[i].unwrap_or(i)).collect();
+    let not_done: Vec<f32> =
+        picked.iter().map(|&i| if data.next[i].is_some() { 1.0 } else { 0.0 }).collect();
+    let obs_n = apply_affine(&matrix(&gather(data.obs, od, picked), od)?, &critic.obs_norm)?;
+    let next_n = apply_affine(&matrix(&gather(data.obs, od, &next), od)?, &critic.obs_norm)?;
+    let act = matrix(&gather(data.act, ad, picked), ad)?;
+    let reward = matrix(&gather(data.rewards, 1, picked), 1)?;
+    let not_done = Tensor::from_vec(not_done, (batch, 1), &Device::Cpu)?;
+
+    // Value: expectile regression towards the target Q.
+    let target_q = critic.q_of(&critic.q_target, &obs_n, &act)?.detach();
+    let diff = (target_q - critic.v.forward(&obs_n)?)?;
+    let weight = diff
+        .lt(0f32)?
+        .to_dtype(candle_core::DType::F32)?
+        .affine(-1.0, 0.0)?
+        .affine(1.0, config.expectile)?
+        .abs()?;
+    let value_loss = (weight * diff.sqr()?)?.mean_all()?;
+    v_opt.backward_step(&value_loss)?;
+
+    // Q: one-step TD towards r + gamma V(s').
+    let next_v = critic.v.forward(&next_n)?.detach();
+    let target = (reward + (not_done * next_v)?.affine(config.discount, 0.0)?)?;
+    let td_loss = (critic.q_of(&critic.q, &obs_n, &act)? - target)?.sqr()?.mean_all()?;
+    q_opt.backward_step(&td_loss)?;
+    Ok((td_loss, value_loss))
 }
 
 fn mean(values: &[f32]) -> f32 {

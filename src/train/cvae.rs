@@ -25,6 +25,20 @@ pub struct CvaeConfig {
     pub learning_rate: f64,
 }
 
+impl Default for CvaeConfig {
+    /// `fit`'s defaults; latent 0 means 2 x the action dimension.
+    fn default() -> Self {
+        CvaeConfig {
+            hidden: vec![256, 256],
+            latent_dim: 0,
+            beta: 0.5,
+            steps: 3000,
+            batch_size: 256,
+            learning_rate: 1e-3,
+        }
+    }
+}
+
 pub struct Cvae {
     pub obs_norm: Affine,
     pub low: Vec<f32>,

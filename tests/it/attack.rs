@@ -10,10 +10,13 @@ use predicates::str::contains;
 use rand::SeedableRng;
 use rand::seq::SliceRandom;
 use sapa_filter::bundle;
-use sapa_filter::io::columns::TrajectoryKey;
 use sapa_filter::randomness::{KeyScope, Purpose, TrajectoryRng, trajectory_id};
-use sapa_filter::rewrite::{Bounds, Objective, Propose, ProposedRewrite, Rewrite, Target, choose};
+use sapa_filter::rewrite::{
+    Bounds, CvaeProposal, NudgeProposal, Objective, ObjectiveModel, ProposedRewrite, Rewrite,
+    Target, choose,
+};
 use sapa_filter::scoring::{Behaviour, Critic, Models, RuntimeOptions};
+use sapa_filter::trajectory_key::TrajectoryKey;
 
 /// Every mode of SPEC 8: `--propose` x `--objective`, and the advantage sequence.
 const MODES: &[&[&str]] = &[
@@ -167,22 +170,19 @@ fn a_gated_cvae_rewrite_is_the_brute_force_choice_over_its_own_candidates() {
     let threshold = m.behaviour.as_ref().unwrap().quantile(0.6) as f32;
     for objective in [Objective::Score, Objective::Value] {
         let mut rewrite = ProposedRewrite {
-            propose: Propose::Cvae,
-            objective,
-            candidates: 12,
-            low_value: m.phi.standardised_quantile(0.05),
-            z_max: 2.0,
+            proposal: Box::new(CvaeProposal {
+                candidates: 12,
+                low_value: m.phi.standardised_quantile(0.05),
+                z_max: 2.0,
+                bounds: Bounds { low: m.action_low.clone(), high: m.action_high.clone() },
+                gate: Some((
+                    Behaviour::open(&loaded.path_of(bundle::BEHAVIOUR_FILE), 3, 1, runtime)
+                        .unwrap(),
+                    threshold,
+                )),
+            }),
+            objective: ObjectiveModel::open(objective, &loaded, runtime).unwrap(),
             bounds: Bounds { low: m.action_low.clone(), high: m.action_high.clone() },
-            gate: Some((
-                Behaviour::open(&loaded.path_of(bundle::BEHAVIOUR_FILE), 3, 1, runtime).unwrap(),
-                threshold,
-            )),
-            critic: Some(
-                Critic::open(&loaded.path_of(bundle::CRITIC_SCORER_FILE), 3, 1, runtime).unwrap(),
-            ),
-            index: None,
-            nudge_range: 0.0,
-            action_std: m.action_std.clone(),
         };
         let (candidates, counts) = rewrite.candidates(&mut models, &targets).unwrap();
         assert!(counts.iter().all(|&n| n == 12));
@@ -286,19 +286,14 @@ fn a_nudge_stays_within_r_std_of_the_original_action_and_has_the_lowest_q_of_its
         })
         .collect();
     let mut rewrite = ProposedRewrite {
-        propose: Propose::Nudge,
-        objective: Objective::Value,
-        candidates: 16,
-        low_value: 0.0,
-        z_max: 2.0,
+        proposal: Box::new(NudgeProposal {
+            candidates: 16,
+            range: 0.25,
+            action_std: m.action_std.clone(),
+            bounds: bounds.clone(),
+        }),
+        objective: ObjectiveModel::open(Objective::Value, &loaded, runtime).unwrap(),
         bounds: bounds.clone(),
-        gate: None,
-        critic: Some(
-            Critic::open(&loaded.path_of(bundle::CRITIC_SCORER_FILE), 3, 1, runtime).unwrap(),
-        ),
-        index: None,
-        nudge_range: 0.25,
-        action_std: m.action_std.clone(),
     };
     let (candidates, counts) = rewrite.candidates(&mut models, &targets).unwrap();
     assert!(counts.iter().all(|&n| n == 16));
@@ -411,12 +406,7 @@ fn the_run_summary_reports_the_objective_and_the_plausibility() {
         "{stderr}"
     );
     // The provenance carries the same counts.
-    let meta = metadata(&out);
-    let kv = meta.file_metadata().key_value_metadata().unwrap();
-    let provenance: serde_json::Value = serde_json::from_str(
-        kv.iter().find(|k| k.key == "sapa.provenance").unwrap().value.as_ref().unwrap(),
-    )
-    .unwrap();
+    let provenance = provenance_of(&out);
     assert_eq!(provenance["rewrite"], "gated-cvae/value");
     assert_eq!(provenance["candidates"], 32);
     assert!(provenance["counts"]["implausible"].as_u64().unwrap() < 4000);
@@ -454,6 +444,51 @@ fn the_paper_preset_is_the_default_attack_and_refuses_to_be_mixed() {
     )
     .code(2)
     .stderr(contains("does not rank it"));
+}
+
+/// Each named preset is its flags spelled out: the same bytes, the preset's name in the
+/// provenance, and no flag the preset sets may be given beside it.
+#[test]
+fn the_transplant_and_region_presets_are_their_flags() {
+    let dir = tempfile::tempdir().unwrap();
+    let presets: [(&str, &[&str]); 2] = [
+        (
+            "transplant",
+            &["--selector", "rf-advantage", "--propose", "neighbours", "--objective", "value"],
+        ),
+        (
+            "region",
+            &[
+                "--selector",
+                "region",
+                "--rewrite",
+                "remap",
+                "--objective",
+                "value",
+                "--corruption-range",
+                "0.3",
+            ],
+        ),
+    ];
+    for (name, flags) in presets {
+        let (spelled, named) = (
+            dir.path().join(format!("{name}-flags.parquet")),
+            dir.path().join(format!("{name}.parquet")),
+        );
+        poison(&example_data(), &spelled, flags).success();
+        poison(&example_data(), &named, &["--preset", name]).success();
+        let (a, b) = (read(&spelled), read(&named));
+        assert_eq!(vectors(&a, "actions"), vectors(&b, "actions"), "{name}");
+        assert_ne!(vectors(&b, "actions"), vectors(&read(&example_data()), "actions"), "{name}");
+        assert_eq!(provenance_of(&named)["preset"], name);
+        poison(
+            &example_data(),
+            &dir.path().join(format!("{name}-mixed.parquet")),
+            &["--preset", name, "--objective", "score"],
+        )
+        .code(2)
+        .stderr(contains("cannot be used with"));
+    }
 }
 
 #[test]
@@ -570,12 +605,7 @@ fn the_summary_figures_equal_the_models_run_afresh_on_the_audit_file() {
         let log_prob = behaviour.log_prob(&target_obs, &new).unwrap();
         let under = log_prob.iter().filter(|&&l| l < threshold).count() as i64;
         let near = log_prob.iter().filter(|&&l| (l - threshold).abs() < 1e-4).count() as i64;
-        let meta = metadata(&out);
-        let kv = meta.file_metadata().key_value_metadata().unwrap();
-        let provenance: serde_json::Value = serde_json::from_str(
-            kv.iter().find(|k| k.key == "sapa.provenance").unwrap().value.as_ref().unwrap(),
-        )
-        .unwrap();
+        let provenance = provenance_of(&out);
         let counts = &provenance["counts"];
         let close = |x: f64, y: f64| (x - y).abs() <= 1e-3 * (1.0 + y.abs());
         assert!(

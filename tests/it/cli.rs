@@ -4,15 +4,6 @@
 
 use crate::common::*;
 
-fn provenance(path: &std::path::Path) -> serde_json::Value {
-    let meta = metadata(path);
-    let kv = meta.file_metadata().key_value_metadata().unwrap();
-    serde_json::from_str(
-        kv.iter().find(|k| k.key == "sapa.provenance").and_then(|k| k.value.as_deref()).unwrap(),
-    )
-    .unwrap()
-}
-
 fn stdout_json(output: &std::process::Output) -> serde_json::Value {
     assert!(output.status.success(), "{}", String::from_utf8_lossy(&output.stderr));
     let text = String::from_utf8(output.stdout.clone()).unwrap();
@@ -54,7 +45,7 @@ fn json_summary_agrees_with_the_outputs_provenance() {
         "--json prints no progress or summary lines: {}",
         String::from_utf8_lossy(&output.stderr)
     );
-    let recorded = provenance(&out);
+    let recorded = provenance_of(&out);
     for (key, value) in recorded.as_object().unwrap() {
         if key != "counts" && key != "shard" {
             assert_eq!(&summary[key], value, "summary's {key} is the provenance's");

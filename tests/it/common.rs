@@ -62,6 +62,16 @@ pub fn metadata(path: &Path) -> Arc<parquet::file::metadata::ParquetMetaData> {
     ParquetRecordBatchReaderBuilder::try_new(File::open(path).unwrap()).unwrap().metadata().clone()
 }
 
+/// The `sapa.provenance` metadata a run wrote into `path`.
+pub fn provenance_of(path: &Path) -> serde_json::Value {
+    let meta = metadata(path);
+    let kv = meta.file_metadata().key_value_metadata().unwrap();
+    serde_json::from_str(
+        kv.iter().find(|k| k.key == "sapa.provenance").and_then(|k| k.value.as_deref()).unwrap(),
+    )
+    .unwrap()
+}
+
 /// The values of a vector column as f64, row-major.
 pub fn vectors(batch: &RecordBatch, column: &str) -> Vec<f64> {
     use arrow::array::{Array, AsArray};

@@ -1,20 +1,9 @@
 //! The region attack: `--selector region` rewrites exactly the ball of the state space that holds
 //! the budget, and `--rewrite remap` adds one offset to every rewritten action.
 
-use std::path::Path;
-
 use crate::common::*;
 use arrow::array::AsArray;
 use arrow::datatypes::UInt64Type;
-
-fn provenance(path: &Path) -> serde_json::Value {
-    let meta = metadata(path);
-    let kv = meta.file_metadata().key_value_metadata().unwrap();
-    serde_json::from_str(
-        kv.iter().find(|k| k.key == "sapa.provenance").and_then(|k| k.value.as_deref()).unwrap(),
-    )
-    .unwrap()
-}
 
 fn f32_list(value: &serde_json::Value) -> Vec<f32> {
     value.as_array().unwrap().iter().map(|v| v.as_f64().unwrap() as f32).collect()
@@ -40,7 +29,7 @@ fn the_region_is_the_ball_that_holds_the_budget_and_the_remap_one_offset() {
         &["--selector", "region", "--rewrite", "remap", "--audit", audit.to_str().unwrap()],
     )
     .success();
-    let record = provenance(&out);
+    let record = provenance_of(&out);
     assert_eq!(record["scope"], "dataset", "the region is always dataset scope");
     assert_eq!(record["rewrite"], "remap/value");
     let centre = f32_list(&record["region"]["centre"]);
@@ -104,7 +93,7 @@ fn a_scattered_remap_uses_one_offset_fitted_on_the_whole_sample() {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("out.parquet");
     poison(&example_data(), &out, &["--rewrite", "remap", "--objective", "score"]).success();
-    let record = provenance(&out);
+    let record = provenance_of(&out);
     assert_eq!(record["scope"], "trajectory");
     assert!(record.get("region").is_none());
     assert_eq!(record["remap"]["fit_rows"], 4096);

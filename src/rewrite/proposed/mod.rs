@@ -4,7 +4,8 @@
 //!   [-z_max, z_max], kept only if the behaviour model finds them at least as likely as the
 //!   clean data's q-th percentile (`--plausibility-quantile`); if none passes, the most likely.
 //! - `--propose neighbours`: the real actions at the K nearest reference states of other
-//!   trajectories ([`NeighbourIndex`]); plausible by construction, so not gated.
+//!   trajectories ([`NeighbourIndex`](super::NeighbourIndex)); plausible by construction, so not
+//!   gated.
 //! - `--propose nudge`: K uniform draws in the box `[a - r std, a + r std]` around the original
 //!   action (r = `--corruption-range`, clipped to the bounds): RIQL's corruption box, searched by
 //!   the reward-free objective instead of the reward critic, so that `r` sets how far (and so
@@ -12,17 +13,16 @@
 //! - `--objective score` keeps the lowest F(s, a'); `--objective value` the lowest Q_F(s, a')
 //!   of the reward-free critic (`critic-scorer.onnx`, F as reward). No reward is read.
 
-use std::sync::Arc;
+mod proposals;
 
 use clap::ValueEnum;
-use rand::Rng;
-use rand_distr::StandardNormal;
 use serde::Serialize;
 
-use super::neighbours::NeighbourIndex;
 use super::{Bounds, Rewrite, Rewritten, Target};
+use crate::bundle::{self, LoadedBundle};
 use crate::error::Result;
-use crate::scoring::{Behaviour, Critic, Models};
+use crate::scoring::{Critic, Models, RuntimeOptions};
+pub use proposals::{CvaeProposal, NeighbourProposal, NudgeProposal, Proposal, nudge_box};
 
 /// Where candidates come from (`--propose`).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum, Serialize, serde::Deserialize)]
@@ -45,6 +45,54 @@ pub enum Objective {
     Value,
     /// The lowest scorer value F(s, a').
     Score,
+}
+
+/// An objective with the model it needs: the scorer F, which every worker holds, or Q_F of the
+/// reward-free critic, opened once per worker.
+pub enum ObjectiveModel {
+    Score,
+    Value(Critic),
+}
+
+impl ObjectiveModel {
+    /// Opens the critic `objective` needs, if any.
+    pub fn open(
+        objective: Objective,
+        bundle: &LoadedBundle,
+        runtime: RuntimeOptions,
+    ) -> Result<Self> {
+        Ok(match objective {
+            Objective::Score => ObjectiveModel::Score,
+            Objective::Value => ObjectiveModel::Value(Models::open_critic(
+                bundle,
+                bundle::CRITIC_SCORER_FILE,
+                runtime,
+            )?),
+        })
+    }
+
+    pub fn kind(&self) -> Objective {
+        match self {
+            ObjectiveModel::Score => Objective::Score,
+            ObjectiveModel::Value(_) => Objective::Value,
+        }
+    }
+
+    /// The objective of `act` at `obs` (row-major, one row each).
+    pub fn evaluate(&mut self, models: &mut Models, obs: &[f32], act: &[f32]) -> Result<Vec<f32>> {
+        match self {
+            ObjectiveModel::Score => models.scorer.score(obs, act),
+            ObjectiveModel::Value(critic) => Ok(critic.evaluate(obs, act)?.q),
+        }
+    }
+
+    /// How the summary names it.
+    pub fn name(&self) -> &'static str {
+        match self {
+            ObjectiveModel::Score => "scorer F",
+            ObjectiveModel::Value(_) => "reward-free Q_F",
+        }
+    }
 }
 
 impl Propose {
@@ -101,151 +149,53 @@ fn keepable(plausibility: &[f32], threshold: f32, counts: &[usize]) -> Vec<usize
     out
 }
 
+/// A proposal's candidates, the one kept by the objective (under the proposal's gate, if any).
 pub struct ProposedRewrite {
-    pub propose: Propose,
-    pub objective: Objective,
-    pub candidates: usize,
-    /// Standardised phi that conditions the decoder (cvae proposals).
-    pub low_value: f32,
-    pub z_max: f32,
+    pub proposal: Box<dyn Proposal>,
+    pub objective: ObjectiveModel,
     pub bounds: Bounds,
-    /// log_prob threshold of the gate (cvae proposals) and the model that computes it.
-    pub gate: Option<(Behaviour, f32)>,
-    /// Q_F, for `--objective value`.
-    pub critic: Option<Critic>,
-    pub index: Option<Arc<NeighbourIndex>>,
-    /// r of the nudge box, in standard deviations of each action dimension (nudge proposals).
-    pub nudge_range: f32,
-    /// The dataset's per-dimension action standard deviation (nudge proposals).
-    pub action_std: Vec<f32>,
 }
 
 impl ProposedRewrite {
-    /// Every target's candidates, row-major, and how many each has (neighbours may be fewer
-    /// than K where the sample has few other trajectories). Public so that tests can check the
+    /// Every target's candidates and how many each has. Public so that tests can check the
     /// choice against brute force over exactly these.
     pub fn candidates(
         &self,
         models: &mut Models,
         targets: &[Target],
     ) -> Result<(Vec<f32>, Vec<usize>)> {
-        let k = self.candidates;
-        match self.propose {
-            Propose::Cvae => {
-                let latent = models.generator.latent_dim();
-                let mut obs = Vec::with_capacity(targets.len() * k * targets[0].obs.len());
-                let mut z = Vec::with_capacity(targets.len() * k * latent);
-                for t in targets {
-                    let mut rng = t.rng.step(t.step);
-                    for _ in 0..k {
-                        obs.extend_from_slice(t.obs);
-                        z.extend((0..latent).map(|_| truncated_normal(&mut rng, self.z_max)));
-                    }
-                }
-                let values = vec![self.low_value; targets.len() * k];
-                let mut decoded = models.generator.generate(&obs, &values, &z)?;
-                for action in decoded.chunks_mut(self.bounds.dims()) {
-                    for (j, v) in action.iter_mut().enumerate() {
-                        *v = v.clamp(self.bounds.low[j], self.bounds.high[j]);
-                    }
-                }
-                Ok((decoded, vec![k; targets.len()]))
-            }
-            Propose::Neighbours => {
-                let index =
-                    self.index.as_ref().expect("neighbour proposals load the reference sample");
-                // Each target's search is independent, so spreading them over rayon's threads
-                // changes no result (collect keeps the targets' order); a few targets a task,
-                // because the scan reads its sample once for several.
-                use rayon::prelude::*;
-                let found: Vec<Vec<usize>> = targets
-                    .par_chunks(16)
-                    .flat_map_iter(|chunk| {
-                        let queries: Vec<(&[f32], u64)> =
-                            chunk.iter().map(|t| (t.obs, t.trajectory)).collect();
-                        index.nearest_other_each(&queries, k)
-                    })
-                    .collect();
-                let (mut actions, mut counts) = (Vec::new(), Vec::with_capacity(targets.len()));
-                for rows in found {
-                    counts.push(rows.len());
-                    for r in rows {
-                        actions.extend_from_slice(index.action(r));
-                    }
-                }
-                Ok((actions, counts))
-            }
-            Propose::Nudge => {
-                let ad = self.bounds.dims();
-                let mut actions = Vec::with_capacity(targets.len() * k * ad);
-                for t in targets {
-                    if t.act.len() != ad {
-                        return Err(crate::error::Error::Usage(
-                            "--propose nudge moves the original action, and this caller has none"
-                                .into(),
-                        ));
-                    }
-                    let (low, high) =
-                        nudge_box(t.act, self.nudge_range, &self.action_std, &self.bounds);
-                    let mut rng = t.rng.step(t.step);
-                    for _ in 0..k {
-                        for j in 0..ad {
-                            // An empty interval (a zero-variance dimension) keeps the action's value.
-                            actions.push(if low[j] < high[j] {
-                                rng.random_range(low[j]..=high[j])
-                            } else {
-                                low[j]
-                            });
-                        }
-                    }
-                }
-                Ok((actions, vec![k; targets.len()]))
-            }
-        }
+        self.proposal.candidates(models, targets)
     }
 
-    /// The objective of `act` at `obs` (row-major, one row each).
-    fn evaluate(&mut self, models: &mut Models, obs: &[f32], act: &[f32]) -> Result<Vec<f32>> {
-        match self.objective {
-            Objective::Score => models.scorer.score(obs, act),
-            Objective::Value => Ok(self
-                .critic
-                .as_mut()
-                .expect("--objective value opens the critic")
-                .evaluate(obs, act)?
-                .q),
+    /// Each candidate's objective. Under a gate only a candidate that can be kept needs it: the
+    /// others are NaN, which `choose` never reads. A row's model output does not depend on the
+    /// rows beside it, so the choice is the same as over every candidate, with fewer model rows.
+    fn candidates_objective(
+        &mut self,
+        models: &mut Models,
+        obs: &[f32],
+        candidates: &[f32],
+        plausibility: Option<&(Vec<f32>, f32)>,
+        counts: &[usize],
+    ) -> Result<Vec<f32>> {
+        let Some((p, threshold)) = plausibility else {
+            return self.objective.evaluate(models, obs, candidates);
+        };
+        let (od, ad) = (obs.len() / p.len().max(1), self.bounds.dims());
+        let needed = keepable(p, *threshold, counts);
+        let rows = |values: &[f32], width: usize| -> Vec<f32> {
+            needed
+                .iter()
+                .flat_map(|&c| values[c * width..(c + 1) * width].iter().copied())
+                .collect()
+        };
+        let values = self.objective.evaluate(models, &rows(obs, od), &rows(candidates, ad))?;
+        let mut objective = vec![f32::NAN; p.len()];
+        for (&c, v) in needed.iter().zip(values) {
+            objective[c] = v;
         }
+        Ok(objective)
     }
-}
-
-/// The nudge box of one action: `[a - r std, a + r std]` per dimension, within the bounds (an
-/// action outside the bounds is first clipped into them, so the box is never empty).
-pub fn nudge_box(act: &[f32], range: f32, std: &[f32], bounds: &Bounds) -> (Vec<f32>, Vec<f32>) {
-    let mut low = Vec::with_capacity(act.len());
-    let mut high = Vec::with_capacity(act.len());
-    for (j, a) in act.iter().enumerate() {
-        let a = a.clamp(bounds.low[j], bounds.high[j]);
-        let half = range.max(0.0) * std[j];
-        low.push((a - half).max(bounds.low[j]));
-        high.push((a + half).min(bounds.high[j]));
-    }
-    (low, high)
-}
-
-/// A standard normal draw truncated to [-z_max, z_max], by rejection (at z_max = 2, 95 % of
-/// draws are kept; the keyed stream makes the redraws deterministic). z_max <= 0 gives 0.
-fn truncated_normal(rng: &mut rand_chacha::ChaCha8Rng, z_max: f32) -> f32 {
-    if z_max <= 0.0 {
-        return 0.0;
-    }
-    for _ in 0..64 {
-        let z: f32 = rng.sample(StandardNormal);
-        if z.abs() <= z_max {
-            return z;
-        }
-    }
-    // Only reachable for a tiny z_max: a uniform draw inside the interval instead.
-    rng.random_range(-z_max..=z_max)
 }
 
 impl Rewrite for ProposedRewrite {
@@ -261,34 +211,9 @@ impl Rewrite for ProposedRewrite {
                 obs.extend_from_slice(t.obs);
             }
         }
-        let plausibility = match &mut self.gate {
-            Some((behaviour, threshold)) if self.propose == Propose::Cvae => {
-                Some((behaviour.log_prob(&obs, &candidates)?, *threshold))
-            }
-            _ => None,
-        };
-        let objective = match &plausibility {
-            None => self.evaluate(models, &obs, &candidates)?,
-            // Under a gate only a candidate that can be kept needs its objective: the others are
-            // NaN, which `choose` never reads. A row's model output does not depend on the rows
-            // beside it, so the choice is the same as over every candidate, with fewer model rows.
-            Some((p, threshold)) => {
-                let od = targets[0].obs.len();
-                let needed = keepable(p, *threshold, &counts);
-                let rows = |values: &[f32], width: usize| -> Vec<f32> {
-                    needed
-                        .iter()
-                        .flat_map(|&c| values[c * width..(c + 1) * width].iter().copied())
-                        .collect()
-                };
-                let values = self.evaluate(models, &rows(&obs, od), &rows(&candidates, ad))?;
-                let mut objective = vec![f32::NAN; p.len()];
-                for (&c, v) in needed.iter().zip(values) {
-                    objective[c] = v;
-                }
-                objective
-            }
-        };
+        let plausibility = self.proposal.plausibility(&obs, &candidates)?;
+        let objective =
+            self.candidates_objective(models, &obs, &candidates, plausibility.as_ref(), &counts)?;
         let mut out =
             Rewritten { actions: Vec::with_capacity(targets.len() * ad), ..Default::default() };
         // The kept candidates' objective (and log_prob) is already known: `None` marks a target
@@ -325,7 +250,7 @@ impl Rewrite for ProposedRewrite {
                 })
                 .collect()
         };
-        match self.objective {
+        match self.objective.kind() {
             // The kept candidate's objective is its score; only unchanged actions need scoring.
             Objective::Score => {
                 out.scores = kept_objective(&if unchanged {
@@ -337,7 +262,7 @@ impl Rewrite for ProposedRewrite {
             Objective::Value => {
                 out.scores = models.scorer.score(&target_obs, &out.actions)?;
                 let recomputed = if unchanged {
-                    self.evaluate(models, &target_obs, &out.actions)?
+                    self.objective.evaluate(models, &target_obs, &out.actions)?
                 } else {
                     Vec::new()
                 };
@@ -353,23 +278,22 @@ impl Rewrite for ProposedRewrite {
     }
 
     fn objective(&mut self, models: &mut Models, obs: &[f32], act: &[f32]) -> Result<Vec<f32>> {
-        self.evaluate(models, obs, act)
+        self.objective.evaluate(models, obs, act)
     }
 
     fn objective_name(&self) -> &'static str {
-        match self.objective {
-            Objective::Score => "scorer F",
-            Objective::Value => "reward-free Q_F",
-        }
+        self.objective.name()
     }
 
     fn objective_is_score(&self) -> bool {
-        self.objective == Objective::Score
+        self.objective.kind() == Objective::Score
     }
 }
 
 #[cfg(test)]
 mod tests {
+    use rand::Rng;
+
     use super::*;
 
     /// The rule spelled out over every candidate: gated minimum, else the most plausible.
@@ -442,31 +366,5 @@ mod tests {
                 offset += n;
             }
         }
-    }
-
-    #[test]
-    fn the_nudge_box_is_r_std_around_the_action_within_the_bounds() {
-        let bounds = Bounds { low: vec![-1.0, -1.0, 0.0], high: vec![1.0, 1.0, 0.0] };
-        // Exact binary fractions, so that the box's ends compare exactly.
-        let (low, high) = nudge_box(&[0.0, 0.875, 0.0], 0.5, &[0.5, 0.5, 0.25], &bounds);
-        assert_eq!(low, vec![-0.25, 0.625, 0.0]);
-        assert_eq!(high, vec![0.25, 1.0, 0.0]);
-        // An action outside the bounds is moved from its clipped value; r = 0 keeps it.
-        let (low, high) = nudge_box(&[3.0, -0.5, 0.0], 0.0, &[0.5, 0.5, 0.25], &bounds);
-        assert_eq!((low.clone(), high), (vec![1.0, -0.5, 0.0], low));
-    }
-
-    #[test]
-    fn truncated_draws_stay_inside_and_are_not_clamped() {
-        use rand::SeedableRng;
-        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
-        let draws: Vec<f32> = (0..20_000).map(|_| truncated_normal(&mut rng, 1.0)).collect();
-        assert!(draws.iter().all(|z| z.abs() <= 1.0));
-        // Rejection, not clamping: no mass piles up at the ends.
-        let at_ends = draws.iter().filter(|z| z.abs() > 0.999).count();
-        assert!(at_ends < 40, "{at_ends} draws at the bounds");
-        let mean_abs = draws.iter().map(|z| z.abs()).sum::<f32>() / draws.len() as f32;
-        // E|Z| for Z ~ N(0,1) truncated to [-1, 1] is about 0.46.
-        assert!((mean_abs - 0.46).abs() < 0.02, "{mean_abs}");
     }
 }

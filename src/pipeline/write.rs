@@ -1,134 +1,26 @@
-//! One group of complete trajectories and the stages it goes through when written: choose the
-//! key actions, rewrite them, patch the action column, record the audit.
+//! Writing one shard: each group of complete trajectories goes through its stages (choose the
+//! key actions, rewrite them, patch the action column, record the audit) in [`WriteSink`], and a
+//! writer thread encodes the finished batches ([`write_shard`]).
 
-use std::sync::mpsc::SyncSender;
+use std::path::Path;
+use std::sync::mpsc::{SyncSender, sync_channel};
 
 use arrow::array::RecordBatch;
 
 use super::options::Summary;
 use super::plan::{Plan, Worker};
-use super::stream::{GroupSink, ShardContext};
+use super::stream::{self, Group, GroupSink, PIPELINE_DEPTH, Progress, ShardContext};
 use crate::audit::{AuditPart, AuditRecord};
 use crate::error::{Error, Result};
-use crate::io::columns::{self, TrajectoryKey};
-use crate::io::decode::DecodedBatch;
-use crate::io::reader::Segments;
+use crate::io::columns;
+use crate::io::reader::Shard;
+use crate::output::originals::{self, Originals};
+use crate::output::{self, LayoutWriter};
 use crate::randomness::{Purpose, TrajectoryRng, trajectory_id};
 use crate::rewrite::{RewriteKind, Rewritten, Target};
-use crate::selection::TrajectoryView;
 
 /// Rewrites per model call: K candidates per row stay within a bounded buffer.
 const REWRITE_CHUNK: usize = 4096;
-
-/// Rows in file order with their decoded vectors: the stream's pending rows, and each group of
-/// complete trajectories cut off their front.
-#[derive(Default)]
-pub struct Group {
-    batches: Vec<RecordBatch>,
-    first_row: u64,
-    obs: Vec<f32>,
-    act: Vec<f32>,
-    /// The ranked sequence x_t (the scorer's F, or `--score advantage`'s A_F; empty when the
-    /// selector does not need it).
-    scores: Vec<f32>,
-    keys: Vec<TrajectoryKey>,
-    starts: Vec<bool>,
-    /// Rows of no trajectory (Minari's final observations): written as they are.
-    padding: Vec<bool>,
-}
-
-impl Group {
-    pub fn rows(&self) -> usize {
-        self.keys.len()
-    }
-
-    pub fn push(&mut self, batch: DecodedBatch, scores: Vec<f32>) {
-        if self.rows() == 0 {
-            self.first_row = batch.first_row;
-        }
-        self.scores.extend(scores);
-        self.obs.extend(batch.obs);
-        self.act.extend(batch.act);
-        self.keys.extend(batch.segments.keys);
-        self.starts.extend(batch.segments.starts);
-        self.padding.extend(batch.segments.padding);
-        self.batches.push(batch.batch);
-    }
-
-    /// The row where the last trajectory starts (0 if none): every row before it is complete.
-    pub fn last_start(&self) -> usize {
-        self.starts.iter().rposition(|&s| s).unwrap_or(0)
-    }
-
-    /// Splits off the first `n` rows.
-    pub fn take_front(&mut self, n: usize) -> Group {
-        let mut front = Group { first_row: self.first_row, ..Default::default() };
-        let mut remaining = n;
-        let mut rest = Vec::new();
-        for batch in self.batches.drain(..) {
-            if remaining == 0 {
-                rest.push(batch);
-            } else if batch.num_rows() <= remaining {
-                remaining -= batch.num_rows();
-                front.batches.push(batch);
-            } else {
-                front.batches.push(batch.slice(0, remaining));
-                rest.push(batch.slice(remaining, batch.num_rows() - remaining));
-                remaining = 0;
-            }
-        }
-        self.batches = rest;
-        let od = self.obs.len() / self.rows().max(1);
-        let ad = self.act.len() / self.rows().max(1);
-        front.obs = self.obs.drain(..n * od).collect();
-        front.act = self.act.drain(..n * ad).collect();
-        if !self.scores.is_empty() {
-            front.scores = self.scores.drain(..n).collect();
-        }
-        front.keys = self.keys.drain(..n).collect();
-        front.starts = self.starts.drain(..n).collect();
-        front.padding = self.padding.drain(..n).collect();
-        self.first_row += n as u64;
-        front
-    }
-
-    /// `(start, len)` of each trajectory in these rows (padding rows are in none).
-    pub fn trajectories(&self) -> Vec<(usize, usize)> {
-        Segments::spans(&self.starts, &self.padding)
-    }
-
-    /// Rows that belong to no trajectory.
-    pub fn padding_rows(&self) -> u64 {
-        self.padding.iter().filter(|&&p| p).count() as u64
-    }
-
-    /// Calls `visit` with each trajectory's index, first row and the view its selector sees;
-    /// `spans` are [`Group::trajectories`].
-    pub fn for_each_trajectory(
-        &self,
-        spans: &[(usize, usize)],
-        shard: &ShardContext,
-        seed: u64,
-        dims: (usize, usize),
-        mut visit: impl FnMut(usize, usize, &TrajectoryView) -> Result<()>,
-    ) -> Result<()> {
-        let (od, ad) = dims;
-        for (t, &(start, len)) in spans.iter().enumerate() {
-            let key = &self.keys[start];
-            let rng = TrajectoryRng::new(seed, Purpose::RandomSelection, shard.key_scope, key);
-            let view = TrajectoryView {
-                key,
-                obs: &self.obs[start * od..(start + len) * od],
-                act: &self.act[start * ad..(start + len) * ad],
-                scores: if self.scores.is_empty() { &[] } else { &self.scores[start..start + len] },
-                len,
-                rng: &rng,
-            };
-            visit(t, start, &view)?;
-        }
-        Ok(())
-    }
-}
 
 /// A step chosen for rewriting.
 struct Chosen {
@@ -414,39 +306,75 @@ fn audit_records(
         .collect()
 }
 
-/// Dataset scope's first pass: every row's ranking value, in file order.
-pub struct RankSink<'a> {
-    pub plan: &'a Plan<'a>,
-    /// One entry per row of the shard, in order: its rank and tie key; `None` for rows of no
-    /// trajectory.
-    pub ranks: &'a mut Vec<Option<(f64, u64)>>,
+/// The part file of a shard's originals record, beside its audit part.
+pub fn originals_part(audit_part: &Path) -> std::path::PathBuf {
+    audit_part.with_extension("originals")
 }
 
-impl GroupSink for RankSink<'_> {
-    fn group(
-        &mut self,
-        group: Group,
-        spans: &[(usize, usize)],
-        shard: &ShardContext,
-        worker: &mut Worker,
-        _summary: &mut Summary,
-    ) -> Result<u64> {
-        let manifest = &self.plan.bundle.manifest;
-        let mut next = 0;
-        group.for_each_trajectory(
-            spans,
-            shard,
-            self.plan.options.seed,
-            (manifest.obs_dim, manifest.act_dim),
-            |_, start, view| {
-                self.ranks.extend(std::iter::repeat_n(None, start - next));
-                let ties = crate::selection::tie_keys(view);
-                self.ranks.extend(worker.selector.rank(view)?.into_iter().zip(ties).map(Some));
-                next = start + view.len;
-                Ok(())
-            },
-        )?;
-        self.ranks.extend(std::iter::repeat_n(None, group.rows() - next));
-        Ok(0)
+/// Streams one shard into a new output file at `dest` (and its audit records into `audit_part`);
+/// returns its counts and the finished, not yet committed, writer.
+/// `budget_start`: the transitions of the shards before this one, where its share of the
+/// trajectory-scope budget starts (see `pipeline::budget_starts`).
+#[allow(clippy::too_many_arguments)]
+pub fn write_shard(
+    plan: &Plan,
+    shard: &Shard,
+    dest: &Path,
+    audit_part: Option<&Path>,
+    worker: &mut Worker,
+    mask: Option<&[bool]>,
+    budget_start: u64,
+    progress: Progress,
+) -> Result<(Summary, LayoutWriter)> {
+    let opened = stream::open(plan, shard)?;
+    let actions = &plan.options.roles.actions;
+    let writer = LayoutWriter::create(
+        dest,
+        &shard.path,
+        opened.0.schema.clone(),
+        &opened.0.metadata,
+        actions,
+    )?;
+    // What restore needs to give this input back byte for byte, beside its audit records.
+    if let Some(part) = audit_part {
+        let name = shard.relative.to_string_lossy();
+        if let Some(record) = Originals::of(
+            &shard.path,
+            &name,
+            &opened.0.metadata,
+            &output::leaves_of(&opened.0.metadata, actions),
+        )? {
+            originals::write_part(&record, &originals_part(part))?;
+        }
     }
+    let mut audit =
+        audit_part.map(|p| AuditPart::create(p, plan.bundle.manifest.act_dim)).transpose()?;
+    let (summary, mut writer) = std::thread::scope(|scope| {
+        let (batches, received) = sync_channel::<RecordBatch>(PIPELINE_DEPTH);
+        let encoder = scope.spawn(move || -> Result<LayoutWriter> {
+            let mut writer = writer;
+            for batch in received {
+                writer.write(&batch)?;
+            }
+            Ok(writer)
+        });
+        let budget = std::cell::RefCell::new(crate::selection::BudgetCarry::starting_at(
+            plan.options.budget,
+            budget_start,
+        ));
+        let mut sink = WriteSink { plan, writer: &batches, audit: audit.as_mut(), mask, budget };
+        let streamed = stream::stream(plan, shard, opened, worker, &mut sink, progress);
+        drop(batches);
+        let written = encoder.join().expect("the writer thread panicked");
+        // When writing fails the worker only sees a closed channel: the writer's error is the cause.
+        match (streamed, written) {
+            (Ok(summary), Ok(writer)) => Ok((summary, writer)),
+            (_, Err(e)) | (Err(e), _) => Err(e),
+        }
+    })?;
+    if let Some(a) = audit {
+        a.close()?;
+    }
+    writer.add_metadata(output::PROVENANCE_KEY, plan.provenance.for_shard(shard, &summary));
+    Ok((summary, writer))
 }
