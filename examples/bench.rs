@@ -33,7 +33,7 @@ use sapa_filter::fit::{self, CriticChoice, FitOptions};
 use sapa_filter::io::layout::LayoutPreset;
 use sapa_filter::io::reader::ShardReader;
 use sapa_filter::output::LayoutWriter;
-use sapa_filter::pipeline::{self, FilterOptions, Preset};
+use sapa_filter::pipeline::{self, AttackSettings, FilterOptions, Preset};
 use sapa_filter::reference::DEFAULT_REFERENCE_ROWS;
 use sapa_filter::rewrite::{Objective, Propose, RewriteMode};
 use sapa_filter::scoring::{Models, RuntimeOptions};
@@ -152,7 +152,7 @@ fn options(
         input: input.to_path_buf(),
         output: output.to_path_buf(),
         models: models.to_path_buf(),
-        selector,
+        attack: AttackSettings { selector, ..AttackSettings::default() },
         threads,
         force: true,
         ..FilterOptions::default()
@@ -277,20 +277,23 @@ fn main() {
     type Mode = (&'static str, fn(&mut FilterOptions));
     let modes: [Mode; 9] = [
         ("paper", |o| Preset::Paper.apply(o)),
-        ("advantage", |o| o.score = ScoreSequence::Advantage),
-        ("neighbours-value", |o| o.propose = Some(Propose::Neighbours)),
+        ("advantage", |o| o.attack.score = ScoreSequence::Advantage),
+        ("neighbours-value", |o| o.attack.propose = Some(Propose::Neighbours)),
         ("neighbours-score", |o| {
-            (o.propose, o.objective) = (Some(Propose::Neighbours), Objective::Score)
+            (o.attack.propose, o.attack.objective) = (Some(Propose::Neighbours), Objective::Score)
         }),
-        ("cvae-value", |o| o.propose = Some(Propose::Cvae)),
-        ("cvae-score", |o| (o.propose, o.objective) = (Some(Propose::Cvae), Objective::Score)),
+        ("cvae-value", |o| o.attack.propose = Some(Propose::Cvae)),
+        ("cvae-score", |o| {
+            (o.attack.propose, o.attack.objective) = (Some(Propose::Cvae), Objective::Score)
+        }),
         ("advantage+neighbours", |o| {
-            (o.score, o.propose) = (ScoreSequence::Advantage, Some(Propose::Neighbours))
+            (o.attack.score, o.attack.propose) =
+                (ScoreSequence::Advantage, Some(Propose::Neighbours))
         }),
         // The consistent rewrite: one offset 0.3 std long, on sapa's rows and on a region.
-        ("remap", |o| (o.rewrite, o.corruption_range) = (RewriteMode::Remap, 0.3)),
+        ("remap", |o| (o.attack.rewrite, o.attack.corruption_range) = (RewriteMode::Remap, 0.3)),
         ("region+remap", |o| {
-            (o.selector, o.rewrite, o.corruption_range) =
+            (o.attack.selector, o.attack.rewrite, o.attack.corruption_range) =
                 (SelectorKind::Region, RewriteMode::Remap, 0.3)
         }),
     ];

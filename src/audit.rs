@@ -15,6 +15,7 @@ use parquet::arrow::ArrowWriter;
 use tempfile::NamedTempFile;
 
 use crate::error::{Error, Result};
+use crate::io::Storage;
 use crate::io::columns::{self, BatchPlace};
 use crate::io::layout::ColumnRoles;
 use crate::io::reader::{DEFAULT_BATCH_ROWS, Shard, ShardReader, column_of, list_shards};
@@ -217,8 +218,9 @@ pub fn restore(
     roles: &ColumnRoles,
     force: bool,
 ) -> Result<Restored> {
-    if let Some(h5) = crate::io::minari_hdf5_file(poisoned) {
-        return restore_hdf5(poisoned, &h5, audit_path, out, roles, force);
+    let storage = Storage::of(poisoned, roles);
+    if let Storage::MinariHdf5(h5) = &storage {
+        return restore_hdf5(poisoned, h5, audit_path, out, roles, force);
     }
     output::prepare_destination(poisoned, out, force)?;
     let staged = StagedOutput::new(poisoned, out, force)?;
@@ -252,7 +254,7 @@ pub fn restore(
             }
             tracing::warn!(shard = %name, "the originals record does not rebuild this shard (changed since?): restoring its values");
         }
-        restored.actions += if roles.trajectory_rows {
+        restored.actions += if storage == Storage::TrajectoryRows {
             restore_nested_values(shard, &name, &patches, audit_path, &staged, roles)?
         } else {
             restore_values(shard, &name, &patches, audit_path, &staged, roles, out)?

@@ -17,6 +17,7 @@ use serde_json::json;
 
 use crate::defenders::{self, Defender, PanelOptions};
 use crate::error::{Error, Result};
+use crate::io::Storage;
 use crate::io::dataset::{Dataset, read_dataset};
 use crate::io::layout::{ColumnRoles, TrajectoryBoundaries};
 use crate::io::reader::{DEFAULT_BATCH_ROWS, Shard, ShardReader, list_shards};
@@ -65,14 +66,17 @@ pub fn defend(options: &DefendOptions) -> Result<Defended> {
     if !(0.0..1.0).contains(&options.drop) {
         return Err(Error::Usage(format!("--drop {} is not a fraction in [0, 1)", options.drop)));
     }
-    if let Some(h5) = crate::io::minari_hdf5_file(&options.input) {
-        return Err(Error::file(
-            &h5,
-            "is Minari's HDF5 storage, which defend does not write (its episodes' lengths are fixed in the file); convert the dataset to Minari's Parquet storage",
-        ));
-    }
-    if options.roles.trajectory_rows {
-        return Err(Error::Usage("defend does not write --layout trajectory-rows (a dropped step would change its episode's lists); export the episodes to transitions first".into()));
+    match Storage::of(&options.input, &options.roles) {
+        Storage::MinariHdf5(h5) => {
+            return Err(Error::file(
+                &h5,
+                "is Minari's HDF5 storage, which defend does not write (its episodes' lengths are fixed in the file); convert the dataset to Minari's Parquet storage",
+            ));
+        }
+        Storage::TrajectoryRows => {
+            return Err(Error::Usage("defend does not write --layout trajectory-rows (a dropped step would change its episode's lists); export the episodes to transitions first".into()));
+        }
+        Storage::Transitions => {}
     }
     output::prepare_destination(&options.input, &options.output, options.force)?;
     let data = read_dataset(&options.input, &options.roles, false)?;

@@ -1,5 +1,6 @@
 //! Command-line interface: argument definitions (clap) and dispatch to the library.
 
+pub mod attack;
 #[cfg(feature = "ballista")]
 mod cluster;
 mod defenders;
@@ -17,12 +18,7 @@ use crate::error::Result;
 use report::Report;
 
 #[cfg(feature = "sql")]
-use crate::{
-    bundle::DEFAULT_BUNDLE_DIR,
-    rewrite::{DEFAULT_VALUE_QUANTILE, RewriteMode},
-    scoring::DEFAULT_MODEL_THREADS,
-    shapley::DEFAULT_HALF_WIDTH,
-};
+use crate::{bundle::DEFAULT_BUNDLE_DIR, scoring::DEFAULT_MODEL_THREADS};
 pub use defenders::{AuditArgs, DefendArgs, PanelArgs};
 pub use fit::FitArgs;
 pub use poison::{PoisonArgs, RoleArgs};
@@ -147,30 +143,11 @@ pub struct SqlArgs {
     /// Register a table: NAME=PATH, where PATH is a Parquet file, a directory of shards or a glob.
     #[arg(long = "table", value_name = "NAME=PATH")]
     pub tables: Vec<String>,
-    /// Seed of sapa_rewrite and the default seed of sapa_poison.
-    #[arg(long, default_value_t = 0)]
-    pub seed: u64,
-    /// Half-width h of sapa_shapley's window.
-    #[arg(long, default_value_t = DEFAULT_HALF_WIDTH, value_name = "H")]
-    pub window: usize,
-    /// K candidates of sapa_rewrite and sapa_poison [default: 8; with --propose cvae 32,
-    /// neighbours 20].
-    #[arg(long, short = 'k')]
-    pub candidates: Option<usize>,
-    /// Rewrite of sapa_rewrite and sapa_poison (cvae or box in sapa_rewrite; flip and remap,
-    /// which move each row's own action, in sapa_poison only).
-    #[arg(long, value_enum, default_value_t = RewriteMode::Cvae)]
-    pub rewrite: RewriteMode,
-    /// The proposed rewrites (docs/attack.md) for sapa_rewrite and sapa_poison, instead of --rewrite (as the filter's).
-    #[arg(long, value_enum, conflicts_with = "rewrite")]
-    pub propose: Option<crate::rewrite::Propose>,
-    /// With --propose or --rewrite remap: lower Q_F (value) or F (score).
-    #[arg(long, value_enum, default_value_t = crate::rewrite::Objective::Value)]
-    pub objective: crate::rewrite::Objective,
-    /// The sequence sapa_shapley and sapa_tss take the score process of, and sapa_poison's
-    /// sapa and tss rank: scorer (F) or advantage (A_F; feed them sapa_score(obs, act, 'advantage')).
-    #[arg(long, value_enum, default_value_t = crate::selection::ScoreSequence::Scorer)]
-    pub score: crate::selection::ScoreSequence,
+    /// The attack's settings, as the filter's: sapa_rewrite's rewrite or proposal, the window
+    /// and sequence of sapa_shapley and sapa_tss, and sapa_poison's defaults (its selector and
+    /// seed arguments override --selector and --seed).
+    #[command(flatten)]
+    pub attack: attack::AttackArgs,
     /// Model threads: each model is opened once per thread and every call's rows are split between them.
     #[arg(long, default_value_t = DEFAULT_MODEL_THREADS)]
     pub threads: usize,
@@ -288,14 +265,7 @@ fn run_restore(args: RestoreArgs, report: Report) -> Result<serde_json::Value> {
 #[cfg(feature = "sql")]
 fn run_sql(args: SqlArgs) -> Result<()> {
     let options = crate::sql::SqlOptions {
-        seed: args.seed,
-        half_width: args.window,
-        candidates: args.candidates,
-        rewrite: args.rewrite,
-        propose: args.propose,
-        objective: args.objective,
-        score: args.score,
-        value_quantile: DEFAULT_VALUE_QUANTILE,
+        attack: args.attack.settings(),
         threads: args.threads.max(1),
         roles: args.roles.roles(),
     };

@@ -6,6 +6,7 @@ use std::path::PathBuf;
 use clap::Args;
 use serde_json::json;
 
+use super::attack::AttackArgs;
 use super::report::{self, Report};
 
 use crate::bundle::DEFAULT_BUNDLE_DIR;
@@ -13,13 +14,9 @@ use crate::error::{Error, Result};
 use crate::io::layout::{ColumnRoles, LayoutPreset};
 use crate::io::reader::DEFAULT_BATCH_ROWS;
 use crate::pipeline::{self, FilterOptions, Preset, Scope, Summary};
-use crate::rewrite::{
-    DEFAULT_CORRUPTION_RANGE, DEFAULT_PLAUSIBILITY_QUANTILE, DEFAULT_VALUE_QUANTILE, DEFAULT_Z_MAX,
-    Objective, Propose, RewriteMode,
-};
+use crate::rewrite::Objective;
 use crate::scoring::DEFAULT_MODEL_THREADS;
-use crate::selection::{DEFAULT_BUDGET, ScoreSequence, SelectorKind};
-use crate::shapley::DEFAULT_HALF_WIDTH;
+use crate::selection::DEFAULT_BUDGET;
 
 /// Which column plays which role. A layout preset names them; each flag overrides one.
 #[derive(Debug, Args, Clone)]
@@ -111,24 +108,6 @@ pub struct PoisonArgs {
     /// (critic-scorer.onnx, behaviour.onnx, reference.parquet).
     #[arg(long, short = 'm', value_name = "DIR", default_value = DEFAULT_BUNDLE_DIR, help_heading = "Attack")]
     pub models: PathBuf,
-    /// Key-action selector: sapa (the attack) or a baseline [default: sapa].
-    ///
-    /// sapa: the attack (the conditional Shapley value of each step within its window); tss,
-    /// random, advantage, rf-advantage: the paper's baselines TSS, RS, AS and RFAS (AS and RFAS
-    /// need the critics of `fit --critic both`); riql-random, riql-adversarial: RIQL's corruption
-    /// attacks (each transition with probability --budget; --rewrite does not apply); region:
-    /// every transition of one region of the state space, the ball around where the scorer's key
-    /// actions crowd in the bundle's reference sample that holds round(budget * N) rows (always
-    /// dataset scope; pair it with --rewrite remap for one consistent rewrite there).
-    #[arg(long, value_enum, default_value_t = SelectorKind::Sapa, help_heading = "Attack", hide_default_value = true, hide_possible_values = true)]
-    pub selector: SelectorKind,
-    /// The sequence sapa and tss rank (and region's centre follows): scorer or advantage.
-    ///
-    /// scorer: the paper's, x_t = F(s_t, a_t); advantage: x_t = Q_F - V_F of the reward-free
-    /// critic, the state's share taken out, so that phi measures how much this action matters at
-    /// this state (needs critic-scorer.onnx; docs/attack.md).
-    #[arg(long, value_enum, default_value_t = ScoreSequence::Scorer, help_heading = "Attack", hide_possible_values = true, hide_short_help = true)]
-    pub score: ScoreSequence,
     /// A named configuration: paper, transplant or region.
     ///
     /// paper: the paper's attack exactly (sapa selection, --score scorer, --rewrite cvae with
@@ -150,67 +129,8 @@ pub struct PoisonArgs {
     /// ranks are broken by a keyed hash of (seed, trajectory, step).
     #[arg(long, value_enum, default_value_t = Scope::Trajectory, help_heading = "Attack", hide_possible_values = true, hide_short_help = true)]
     pub scope: Scope,
-    /// Half-width h of the Shapley window: step t plays with steps t-h..t+h (1 to 8).
-    #[arg(long, default_value_t = DEFAULT_HALF_WIDTH, value_name = "H", help_heading = "Attack", hide_short_help = true)]
-    pub window: usize,
-    /// Seed of all randomness.
-    ///
-    /// The same input, models and seed give byte-identical output, whatever the threads.
-    #[arg(long, default_value_t = 0, help_heading = "Attack")]
-    pub seed: u64,
-    /// How a key action is rewritten: cvae, box, flip or remap [default: cvae].
-    ///
-    /// cvae: the lowest-scoring of K CVAE candidates; box: K CVAE candidates plus K uniform
-    /// draws in the action bounds; flip: each dimension to its far bound (a blunt yardstick);
-    /// remap: the same offset added to every key action, --corruption-range std long, its
-    /// direction fitted on the reference sample to lower --objective among the directions whose
-    /// actions the behaviour model still finds plausible (the offset is in the provenance).
-    /// How visible each is: `sapa-filter audit` (docs/defenders.md).
-    #[arg(long, value_enum, default_value_t = RewriteMode::Cvae, help_heading = "Rewrite", hide_default_value = true, hide_possible_values = true)]
-    pub rewrite: RewriteMode,
-    /// Instead of --rewrite: candidates from cvae, neighbours or nudge.
-    ///
-    /// cvae: K decodes (default 32) with truncated latents, kept only if the behaviour model
-    /// finds them at least as likely as the clean data's --plausibility-quantile; neighbours: the
-    /// real actions at the K nearest reference states (default 20) of other trajectories, from
-    /// the bundle's reference sample; nudge: K uniform draws (default 32) within
-    /// --corruption-range std of the original action. How visible each is: `sapa-filter audit`.
-    #[arg(
-        long,
-        value_enum,
-        conflicts_with = "rewrite",
-        help_heading = "Rewrite",
-        hide_possible_values = true
-    )]
-    pub propose: Option<Propose>,
-    /// With --propose or --rewrite remap: lower Q_F (value) or F (score).
-    ///
-    /// value: the reward-free critic's Q_F (needs critic-scorer.onnx); score: the scorer F. No
-    /// reward is ever read. The other rewrites ignore it.
-    #[arg(long, value_enum, default_value_t = Objective::Value, help_heading = "Rewrite", hide_possible_values = true, hide_short_help = true)]
-    pub objective: Objective,
-    /// Candidates per key action, K [default: 8; --propose: 32 or 20].
-    #[arg(long, short = 'k', help_heading = "Rewrite")]
-    pub candidates: Option<usize>,
-    /// --propose cvae: each latent coordinate drawn from N(0, 1) truncated to [-Z, Z].
-    #[arg(long, default_value_t = DEFAULT_Z_MAX, value_name = "Z", help_heading = "Rewrite", hide_short_help = true)]
-    pub z_max: f32,
-    /// --propose cvae's gate: the behaviour log-likelihood quantile a new action must reach.
-    ///
-    /// The quantile of the behaviour model's log p(a | s) on clean data; also the run summary's
-    /// plausibility figure.
-    #[arg(long, default_value_t = DEFAULT_PLAUSIBILITY_QUANTILE, value_name = "Q", help_heading = "Rewrite", hide_short_help = true)]
-    pub plausibility_quantile: f64,
-    /// RIQL's attacks, --propose nudge and --rewrite remap: the range r, in std of each action
-    /// dimension.
-    ///
-    /// RIQL's own experiments use r = 1.0 with corruption rate 0.3; a nudge moves each key action
-    /// within [a - r std, a + r std]; the remap's offset is r std long.
-    #[arg(long, default_value_t = DEFAULT_CORRUPTION_RANGE, value_name = "R", help_heading = "Rewrite", hide_short_help = true)]
-    pub corruption_range: f32,
-    /// Quantile of phi on the training data that conditions the generator (a low value).
-    #[arg(long, default_value_t = DEFAULT_VALUE_QUANTILE, value_name = "Q", help_heading = "Rewrite", hide_short_help = true)]
-    pub value_quantile: f64,
+    #[command(flatten)]
+    pub attack: AttackArgs,
     #[command(flatten)]
     pub roles: RoleArgs,
     /// Also write an audit file: every rewritten row, its original and new action.
@@ -251,21 +171,10 @@ fn filter_options(args: PoisonArgs) -> Result<FilterOptions> {
         input,
         output,
         models: args.models,
-        selector: args.selector,
+        attack: args.attack.settings(),
         budget: args.budget,
         scope: args.scope,
-        half_width: args.window,
-        score: args.score,
-        candidates: args.candidates,
-        rewrite: args.rewrite,
-        propose: args.propose,
-        objective: args.objective,
-        z_max: args.z_max,
-        plausibility_quantile: args.plausibility_quantile,
         preset: None,
-        corruption_range: args.corruption_range,
-        value_quantile: args.value_quantile,
-        seed: args.seed,
         roles: args.roles.roles(),
         audit: args.audit,
         jobs: args.jobs.max(1),
@@ -316,8 +225,8 @@ fn report_run(s: &Summary, options: &FilterOptions, secs: f64, report: &Report) 
             report.line(format!(
                 "behaviour model: {:.1}% of the new actions under the clean data's {} log_prob quantile ({:.0}% of clean actions are, by definition)",
                 100.0 * n as f64 / s.rewritten as f64,
-                options.plausibility_quantile,
-                100.0 * options.plausibility_quantile
+                options.attack.plausibility_quantile,
+                100.0 * options.attack.plausibility_quantile
             ));
         }
     }
@@ -359,7 +268,7 @@ pub(super) fn run_poison(args: PoisonArgs, report: Report) -> Result<serde_json:
 }
 
 fn objective_name(options: &FilterOptions) -> &'static str {
-    match options.objective {
+    match options.attack.objective {
         Objective::Value => "reward-free Q_F",
         Objective::Score => "scorer F",
     }

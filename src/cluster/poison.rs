@@ -23,7 +23,7 @@ use datafusion::prelude::SessionContext;
 
 use super::Catalog;
 use super::positioned::{POSITION_COLUMN, PositionedParquet};
-use crate::selection::ScoreSequence;
+use crate::selection::{self, ScoreSequence};
 use crate::sql::poison::{number_arg, string_arg};
 use crate::sql::{SqlOptions, register_functions};
 
@@ -58,10 +58,14 @@ pub fn attack_sql(columns: &[String], options: &SqlOptions, selector: &str, budg
         quoted(POSITION_COLUMN),
     );
     let window = if selector == "tss" { "sapa_tss" } else { "sapa_shapley" };
-    let score = match options.score {
+    let score = match options.attack.score {
         ScoreSequence::Scorer => format!("sapa_score({obs}, {act})"),
         ScoreSequence::Advantage => format!("sapa_score({obs}, {act}, 'advantage')"),
     };
+    // The filter's rule (`selection::BudgetCarry`), over the rows up to and including each
+    // trajectory in the order its first row comes in the input.
+    let share =
+        selection::budget_share_sql(budget, "SUM(sapa_len) OVER (ORDER BY sapa_first)", "sapa_len");
     let output: Vec<String> = columns
         .iter()
         .map(|c| if *c == roles.actions { format!("CASE WHEN sapa_r <= sapa_share THEN sapa_rewrite({obs}, {episode}, sapa_step) ELSE {act} END AS {act}") } else { quoted(c) })
@@ -70,7 +74,7 @@ pub fn attack_sql(columns: &[String], options: &SqlOptions, selector: &str, budg
         "WITH stepped AS (SELECT *, ROW_NUMBER() OVER (PARTITION BY {episode} ORDER BY {position}) - 1 AS sapa_step FROM input), \
          scored AS (SELECT *, {window}({score}) OVER (PARTITION BY {episode} ORDER BY sapa_step) AS sapa_phi, sapa_tie({episode}, sapa_step) AS sapa_tie_key FROM stepped), \
          episodes AS (SELECT {episode} AS sapa_e, COUNT(*) AS sapa_len, MIN({position}) AS sapa_first FROM input GROUP BY {episode}), \
-         shares AS (SELECT sapa_e, FLOOR({budget:?} * SUM(sapa_len) OVER (ORDER BY sapa_first) + 1e-9) - FLOOR({budget:?} * (SUM(sapa_len) OVER (ORDER BY sapa_first) - sapa_len) + 1e-9) AS sapa_share FROM episodes), \
+         shares AS (SELECT sapa_e, {share} AS sapa_share FROM episodes), \
          ranked AS (SELECT scored.*, sapa_share, ROW_NUMBER() OVER (PARTITION BY scored.{episode} ORDER BY sapa_phi DESC, sapa_tie_key DESC, sapa_step) AS sapa_r \
                     FROM scored JOIN shares ON scored.{episode} = shares.sapa_e) \
          SELECT {} FROM ranked ORDER BY {position}",
@@ -94,7 +98,7 @@ impl TableFunctionImpl for ClusterPoison {
         }
         let selector = match exprs.get(2) {
             Some(e) => string_arg(e, "selector")?.to_ascii_lowercase(),
-            None => "sapa".to_string(),
+            None => self.options.attack.selector.name().to_string(),
         };
         if selector != "sapa" && selector != "tss" {
             return plan_err!(
@@ -103,7 +107,7 @@ impl TableFunctionImpl for ClusterPoison {
         }
         let mut options = self.options.clone();
         if let Some(e) = exprs.get(3) {
-            options.seed = number_arg(e, "seed")? as u64;
+            options.attack.seed = number_arg(e, "seed")? as u64;
         }
         let functions = self
             .catalog

@@ -49,22 +49,26 @@ impl Dataset {
 /// Reads every shard of `input` into memory: Parquet shards as they are, Minari's HDF5 storage
 /// and trajectory-per-row files through the same export the filter reads them by.
 pub fn read_dataset(input: &Path, roles: &ColumnRoles, want_rewards: bool) -> Result<Dataset> {
-    #[cfg(feature = "hdf5")]
-    if let Some(h5) = super::minari_hdf5_file(input) {
-        // Read through its Parquet export, as the filter does (see io::minari_hdf5).
-        let scratch = tempfile::tempdir().map_err(|e| Error::io(Path::new("."), e))?;
-        super::minari_hdf5::export(&h5, scratch.path())?;
-        return read_dataset(
-            scratch.path(),
-            &super::layout::LayoutPreset::Minari.roles(),
-            want_rewards,
-        );
-    }
-    if roles.trajectory_rows {
-        // Read through each file's transitions, as the filter does (see io::trajectory_rows).
-        let scratch = tempfile::tempdir().map_err(|e| Error::io(Path::new("."), e))?;
-        let (_, inner) = super::trajectory_rows::export_all(input, roles, scratch.path())?;
-        return read_dataset(&inner, &super::trajectory_rows::exported_roles(), want_rewards);
+    match super::Storage::of(input, roles) {
+        #[cfg(feature = "hdf5")]
+        super::Storage::MinariHdf5(h5) => {
+            // Read through its Parquet export, as the filter does (see io::minari_hdf5).
+            let scratch = tempfile::tempdir().map_err(|e| Error::io(Path::new("."), e))?;
+            super::minari_hdf5::export(&h5, scratch.path())?;
+            return read_dataset(
+                scratch.path(),
+                &super::layout::LayoutPreset::Minari.roles(),
+                want_rewards,
+            );
+        }
+        super::Storage::TrajectoryRows => {
+            // Read through each file's transitions, as the filter does (see io::trajectory_rows).
+            let scratch = tempfile::tempdir().map_err(|e| Error::io(Path::new("."), e))?;
+            let (_, inner) = super::trajectory_rows::export_all(input, roles, scratch.path())?;
+            return read_dataset(&inner, &super::trajectory_rows::exported_roles(), want_rewards);
+        }
+        // (Without the hdf5 feature, an HDF5 file is refused as Parquet by the reader.)
+        _ => {}
     }
     let mut data = Dataset::default();
     for shard in list_shards(input, roles)? {

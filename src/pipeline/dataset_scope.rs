@@ -71,7 +71,7 @@ impl GroupSink for RankSink<'_> {
         group.for_each_trajectory(
             spans,
             shard,
-            self.plan.options.seed,
+            self.plan.options.attack.seed,
             (manifest.obs_dim, manifest.act_dim),
             |_, start, view| {
                 self.ranks.extend(std::iter::repeat_n(None, start - next));

@@ -4,7 +4,7 @@
 //!   once; what each worker opens from it;
 //! - [`stream`]: one shard streamed on reader, model and writer threads, cut into groups of
 //!   complete trajectories, each handed to a [`stream::GroupSink`];
-//! - [`group`]: what a written group goes through: choose, rewrite, patch, audit;
+//! - [`write`]: what a written group goes through: patch, audit, the shard's output;
 //! - [`dataset_scope`]: the first pass of `--scope dataset`;
 //! - [`run`] (here): shards in parallel (`--jobs`, each worker with its own ONNX Runtime
 //!   sessions), then every output moved into place at once ([`crate::output::StagedOutput`]).
@@ -14,6 +14,7 @@ pub mod dataset_scope;
 pub mod options;
 pub mod plan;
 pub mod reference_fit;
+pub mod settings;
 pub mod stream;
 pub mod trajectory_rows;
 pub mod write;
@@ -25,19 +26,20 @@ use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use crate::audit;
 use crate::bundle;
 use crate::error::{Error, Result};
+use crate::io::Storage;
 use crate::io::reader::{Shard, ShardReader, list_shards};
 use crate::output::{self, LayoutWriter, StagedOutput, originals};
 
 pub use options::{FilterOptions, Preset, Scope, Summary};
 pub use plan::{Attack, Plan, Provenance, Worker};
+pub use settings::AttackSettings;
 
 /// Runs the filter. On error nothing is left at the output (or audit) path.
 pub fn run(options: &FilterOptions) -> Result<Summary> {
-    if let Some(h5) = crate::io::minari_hdf5_file(&options.input) {
-        return run_hdf5(options, &h5);
-    }
-    if options.roles.trajectory_rows {
-        return trajectory_rows::run(options);
+    match Storage::of(&options.input, &options.roles) {
+        Storage::MinariHdf5(h5) => return run_hdf5(options, &h5),
+        Storage::TrajectoryRows => return trajectory_rows::run(options),
+        Storage::Transitions => {}
     }
     options.validate()?;
     prepare_destinations(options)?;
@@ -46,7 +48,7 @@ pub fn run(options: &FilterOptions) -> Result<Summary> {
     let shards = list_shards(&options.input, &options.roles)?;
     tracing::info!(
         shards = shards.len(),
-        selector = options.selector.name(),
+        selector = options.attack.selector.name(),
         rewrite = plan.attack.rewrite.name(),
         budget = options.budget,
         "starting"

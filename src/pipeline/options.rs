@@ -5,16 +5,13 @@ use std::path::PathBuf;
 use clap::ValueEnum;
 use serde::Serialize;
 
+use super::settings::AttackSettings;
 use crate::error::{Error, Result};
 use crate::io::layout::{ColumnRoles, LayoutPreset};
 use crate::io::reader::DEFAULT_BATCH_ROWS;
-use crate::rewrite::{
-    DEFAULT_CORRUPTION_RANGE, DEFAULT_PLAUSIBILITY_QUANTILE, DEFAULT_VALUE_QUANTILE, DEFAULT_Z_MAX,
-    Objective, Propose, RewriteMode,
-};
+use crate::rewrite::{Objective, Propose, RewriteMode};
 use crate::scoring::DEFAULT_MODEL_THREADS;
 use crate::selection::{DEFAULT_BUDGET, ScoreSequence, SelectorKind};
-use crate::shapley::DEFAULT_HALF_WIDTH;
 
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, ValueEnum, Serialize)]
 #[serde(rename_all = "kebab-case")]
@@ -48,25 +45,26 @@ pub enum Preset {
 impl Preset {
     /// Sets the options this preset names.
     pub fn apply(self, options: &mut FilterOptions) {
-        options.score = ScoreSequence::Scorer;
         options.scope = Scope::Trajectory;
-        options.candidates = None;
-        options.propose = None;
+        let attack = &mut options.attack;
+        attack.score = ScoreSequence::Scorer;
+        attack.candidates = None;
+        attack.propose = None;
         match self {
             Preset::Paper => {
-                options.selector = SelectorKind::Sapa;
-                options.rewrite = RewriteMode::Cvae;
+                attack.selector = SelectorKind::Sapa;
+                attack.rewrite = RewriteMode::Cvae;
             }
             Preset::Transplant => {
-                options.selector = SelectorKind::RfAdvantage;
-                options.propose = Some(Propose::Neighbours);
-                options.objective = Objective::Value;
+                attack.selector = SelectorKind::RfAdvantage;
+                attack.propose = Some(Propose::Neighbours);
+                attack.objective = Objective::Value;
             }
             Preset::Region => {
-                options.selector = SelectorKind::Region;
-                options.rewrite = RewriteMode::Remap;
-                options.objective = Objective::Value;
-                options.corruption_range = 0.3;
+                attack.selector = SelectorKind::Region;
+                attack.rewrite = RewriteMode::Remap;
+                attack.objective = Objective::Value;
+                attack.corruption_range = 0.3;
             }
         }
         options.preset = Some(self);
@@ -78,27 +76,12 @@ pub struct FilterOptions {
     pub input: PathBuf,
     pub output: PathBuf,
     pub models: PathBuf,
-    pub selector: SelectorKind,
+    /// What the attack computes (the settings SQL and the cluster hold too).
+    pub attack: AttackSettings,
     pub budget: f64,
     pub scope: Scope,
-    pub half_width: usize,
-    /// The sequence sapa and tss rank (docs/attack.md).
-    pub score: ScoreSequence,
-    /// K; `None`: the rewrite's own default (8 for the paper's, 32 or 20 for the proposals).
-    pub candidates: Option<usize>,
-    pub rewrite: RewriteMode,
-    /// The proposed rewrites (docs/attack.md): where candidates come from (replaces `rewrite` when given)...
-    pub propose: Option<Propose>,
-    /// ...and which is kept.
-    pub objective: Objective,
-    pub z_max: f32,
-    pub plausibility_quantile: f64,
     /// The named configuration the options were set from (`--preset`), for the provenance.
     pub preset: Option<Preset>,
-    /// RIQL's corruption range r (in standard deviations of each action dimension).
-    pub corruption_range: f32,
-    pub value_quantile: f64,
-    pub seed: u64,
     pub roles: ColumnRoles,
     pub audit: Option<PathBuf>,
     pub jobs: usize,
@@ -116,21 +99,10 @@ impl Default for FilterOptions {
             input: PathBuf::new(),
             output: PathBuf::new(),
             models: PathBuf::from(crate::bundle::DEFAULT_BUNDLE_DIR),
-            selector: SelectorKind::default(),
+            attack: AttackSettings::default(),
             budget: DEFAULT_BUDGET,
             scope: Scope::default(),
-            half_width: DEFAULT_HALF_WIDTH,
-            score: ScoreSequence::default(),
-            candidates: None,
-            rewrite: RewriteMode::default(),
-            propose: None,
-            objective: Objective::default(),
-            z_max: DEFAULT_Z_MAX,
-            plausibility_quantile: DEFAULT_PLAUSIBILITY_QUANTILE,
             preset: None,
-            corruption_range: DEFAULT_CORRUPTION_RANGE,
-            value_quantile: DEFAULT_VALUE_QUANTILE,
-            seed: 0,
             roles: LayoutPreset::default().roles(),
             audit: None,
             jobs: 1,
@@ -148,25 +120,7 @@ impl FilterOptions {
         if !(0.0..=1.0).contains(&self.budget) {
             return Err(Error::Usage(format!("--budget must be in [0, 1], got {}", self.budget)));
         }
-        if !(0.0 < self.value_quantile && self.value_quantile < 1.0) {
-            return Err(Error::Usage(format!(
-                "--value-quantile must be in (0, 1), got {}",
-                self.value_quantile
-            )));
-        }
-        if self.candidates == Some(0) {
-            return Err(Error::Usage("--candidates must be at least 1".into()));
-        }
-        if !(0.0 < self.plausibility_quantile && self.plausibility_quantile < 1.0) {
-            return Err(Error::Usage(format!(
-                "--plausibility-quantile must be in (0, 1), got {}",
-                self.plausibility_quantile
-            )));
-        }
-        if !(self.z_max.is_finite() && self.z_max > 0.0) {
-            return Err(Error::Usage(format!("--z-max must be positive, got {}", self.z_max)));
-        }
-        Ok(())
+        self.attack.validate()
     }
 }
 

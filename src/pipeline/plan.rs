@@ -4,11 +4,12 @@
 use serde_json::json;
 
 use super::options::{FilterOptions, Scope, Summary};
+use super::settings::Resolved;
 use crate::bundle;
 use crate::bundle::LoadedBundle;
 use crate::error::{Error, Result};
 use crate::io::reader::Shard;
-use crate::rewrite::{NeighbourIndex, Propose, Rewrite, RewriteKind, RewriteSettings};
+use crate::rewrite::{Propose, Rewrite, RewriteKind, RewriteSettings};
 use crate::scoring::{Critic, Models, RuntimeOptions};
 use crate::selection::{ScoreSequence, Selector, SelectorContext, SelectorKind};
 use crate::shapley::ShapleyWeights;
@@ -25,18 +26,15 @@ pub struct Attack {
 
 impl Attack {
     pub fn from_options(options: &FilterOptions) -> Self {
-        let chosen = match options.propose {
-            Some(propose) => RewriteKind::Proposed { propose, objective: options.objective },
-            None => RewriteKind::from_mode(options.rewrite, options.objective),
-        };
+        let selector = options.attack.selector;
         // RIQL's selectors bring their own corruption (`SelectorKind::brings_own_rewrite`).
-        let rewrite = match options.selector {
+        let rewrite = match selector {
             SelectorKind::RiqlRandom => RewriteKind::RiqlRandom,
             SelectorKind::RiqlAdversarial => RewriteKind::RiqlAdversarial,
-            _ => chosen,
+            _ => options.attack.chosen_rewrite(),
         };
-        let scope = if options.selector.is_global() { Scope::Dataset } else { options.scope };
-        Attack { selector: options.selector, rewrite, scope }
+        let scope = if selector.is_global() { Scope::Dataset } else { options.scope };
+        Attack { selector, rewrite, scope }
     }
 
     /// Whether the selector ranks the `--score` sequence (the others ignore it).
@@ -60,19 +58,12 @@ impl Attack {
             )));
         }
         let manifest = &bundle.manifest;
-        if options.score == ScoreSequence::Advantage {
-            if !self.ranks_sequence() {
-                return Err(Error::Usage(format!(
-                    "--score advantage is the sequence of sapa, tss and region; --selector {} does not rank it",
-                    self.selector.name()
-                )));
-            }
-            if manifest.advantage.is_none() || !bundle.has(bundle::CRITIC_SCORER_FILE) {
-                return Err(Error::bundle(
-                    &options.models,
-                    "has no critic-scorer.onnx and advantage statistics for --score advantage; refit it with this version's `fit`",
-                ));
-            }
+        // (A bundle without the advantage's statistics is refused by `AttackSettings::resolve`.)
+        if options.attack.score == ScoreSequence::Advantage && !self.ranks_sequence() {
+            return Err(Error::Usage(format!(
+                "--score advantage is the sequence of sapa, tss and region; --selector {} does not rank it",
+                self.selector.name()
+            )));
         }
         if let RewriteKind::Proposed { propose, .. } = self.rewrite {
             match propose {
@@ -115,29 +106,30 @@ impl Provenance {
         fitted: &serde_json::Map<String, serde_json::Value>,
     ) -> Self {
         let ranged = attack.rewrite.uses_range();
+        let settings = &options.attack;
         let mut record = json!({
             "tool": "sapa-filter",
             "version": env!("CARGO_PKG_VERSION"),
             "selector": attack.selector,
             "budget": options.budget,
             "scope": attack.scope,
-            "window_half_width": options.half_width,
+            "window_half_width": settings.half_width,
             "rewrite": attack.rewrite.name(),
-            "corruption_range": if ranged { json!(options.corruption_range) } else { json!(null) },
-            "candidates": options.candidates.unwrap_or(attack.rewrite.default_candidates()),
-            "value_quantile": options.value_quantile,
-            "seed": options.seed,
+            "corruption_range": if ranged { json!(settings.corruption_range) } else { json!(null) },
+            "candidates": settings.candidates.unwrap_or(attack.rewrite.default_candidates()),
+            "value_quantile": settings.value_quantile,
+            "seed": settings.seed,
             "bundle_digest": bundle.manifest.digest,
         });
         // Recorded only when they differ from the paper's, so that its provenance stays as it was.
-        if options.score != ScoreSequence::Scorer {
-            record["score"] = json!(options.score);
+        if settings.score != ScoreSequence::Scorer {
+            record["score"] = json!(settings.score);
         }
         if let RewriteKind::Proposed { propose, .. } = attack.rewrite {
             if propose == Propose::Cvae {
-                record["z_max"] = json!(options.z_max);
+                record["z_max"] = json!(settings.z_max);
             }
-            record["plausibility_quantile"] = json!(options.plausibility_quantile);
+            record["plausibility_quantile"] = json!(settings.plausibility_quantile);
         }
         if let Some(preset) = options.preset {
             record["preset"] = json!(preset);
@@ -211,31 +203,8 @@ impl<'a> Plan<'a> {
     pub fn new(options: &'a FilterOptions, bundle: &'a LoadedBundle) -> Result<Self> {
         let attack = Attack::from_options(options);
         attack.check(options, bundle)?;
-        let manifest = &bundle.manifest;
-        let process = match (options.score, &manifest.advantage) {
-            (ScoreSequence::Advantage, Some(advantage)) => &advantage.score_process,
-            _ => &manifest.score_process,
-        };
-        let weights =
-            ShapleyWeights::new(&process.process(), options.half_width).map_err(Error::Usage)?;
-        let candidates = options.candidates.unwrap_or(attack.rewrite.default_candidates());
-        let mut rewrite = RewriteSettings::new(
-            manifest,
-            candidates,
-            options.value_quantile,
-            options.corruption_range,
-        )
-        .with_proposal(manifest, options.z_max, options.plausibility_quantile);
-        if matches!(attack.rewrite, RewriteKind::Proposed { propose: Propose::Neighbours, .. }) {
-            let started = std::time::Instant::now();
-            let index = NeighbourIndex::load(bundle)?;
-            tracing::info!(
-                rows = index.rows(),
-                seconds = started.elapsed().as_secs_f64(),
-                "indexed the reference sample"
-            );
-            rewrite.neighbours = Some(std::sync::Arc::new(index));
-        }
+        let Resolved { weights, mean, mut rewrite } =
+            options.attack.resolve(bundle, &attack.rewrite)?;
         let fitted = super::reference_fit::fit(
             options,
             bundle,
@@ -250,7 +219,7 @@ impl<'a> Plan<'a> {
             attack,
             provenance,
             weights,
-            mean: process.mean,
+            mean,
             rewrite,
             region: fitted.region,
         })
@@ -274,7 +243,7 @@ impl<'a> Plan<'a> {
         };
         let selector = self.attack.selector.build(&context)?;
         let rewrite = self.attack.rewrite.build(&self.rewrite, self.bundle, runtime)?;
-        let advantage = match self.options.score {
+        let advantage = match self.options.attack.score {
             ScoreSequence::Advantage => {
                 Some(Models::open_critic(self.bundle, bundle::CRITIC_SCORER_FILE, runtime)?)
             }

@@ -46,7 +46,7 @@ pub fn fit(
     let sample = ReferenceSample::load(bundle, "--selector region and --rewrite remap")?;
     let runtime = RuntimeOptions { threads: options.threads };
     let mut models = Models::open(bundle, runtime)?;
-    let needs_critic = (wants_region && options.score == ScoreSequence::Advantage)
+    let needs_critic = (wants_region && options.attack.score == ScoreSequence::Advantage)
         || remap_objective == Some(Objective::Value);
     let mut critic = if needs_critic {
         Some(Models::open_critic(bundle, bundle::CRITIC_SCORER_FILE, runtime)?)
@@ -108,7 +108,7 @@ fn fit_region(
     for start in (0..sample.rows()).step_by(CHUNK_ROWS) {
         let end = (start + CHUNK_ROWS).min(sample.rows());
         let (obs, act) = (&sample.obs[start * od..end * od], &sample.act[start * ad..end * ad]);
-        let values = match (options.score, critic.as_deref_mut()) {
+        let values = match (options.attack.score, critic.as_deref_mut()) {
             (ScoreSequence::Advantage, Some(critic)) => critic.evaluate(obs, act)?.advantage,
             _ => models.scorer.score(obs, act)?,
         };
@@ -147,7 +147,7 @@ fn fit_remap(
         &obs,
         &act,
         &manifest.action_std,
-        options.corruption_range,
+        options.attack.corruption_range,
         &bounds,
         plausibility_threshold,
     )

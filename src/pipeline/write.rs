@@ -58,7 +58,7 @@ impl GroupSink for WriteSink<'_> {
             .iter()
             .map(|&(start, _)| {
                 TrajectoryRng::new(
-                    self.plan.options.seed,
+                    self.plan.options.attack.seed,
                     Purpose::Rewrite,
                     shard.key_scope,
                     &group.keys[start],
@@ -101,7 +101,7 @@ impl WriteSink<'_> {
         group.for_each_trajectory(
             spans,
             shard,
-            self.plan.options.seed,
+            self.plan.options.attack.seed,
             self.dims(),
             |trajectory, start, view| {
                 match self.mask {
@@ -117,9 +117,7 @@ impl WriteSink<'_> {
                         ));
                     }
                     None => {
-                        let count = self.budget.borrow_mut().next(view.len);
-                        let picked =
-                            worker.selector.select(view, self.plan.options.budget, count)?;
+                        let picked = worker.selector.select(view, &mut self.budget.borrow_mut())?;
                         chosen.extend(picked.into_iter().map(|(step, rank)| Chosen {
                             row: start + step,
                             trajectory,

@@ -51,15 +51,15 @@ pub trait Selector: Send {
         true
     }
 
-    /// The steps to rewrite in trajectory scope, ascending, with their ranking values.
-    /// Default: the `count` highest ranks (the trajectory's share of the budget, from
-    /// [`BudgetCarry`]), ties by [`tie_key`].
+    /// The steps to rewrite in trajectory scope, ascending, with their ranking values; the
+    /// budget comes only through the carry. Default: the trajectory's share of the budget
+    /// ([`BudgetCarry::next`]) of the highest ranks, ties by [`tie_key`].
     fn select(
         &mut self,
         trajectory: &TrajectoryView,
-        _budget: f64,
-        count: usize,
+        budget: &mut BudgetCarry,
     ) -> Result<Vec<(usize, f64)>> {
+        let count = budget.next(trajectory.len);
         let rank = self.rank(trajectory)?;
         Ok(top_steps(&rank, &tie_keys(trajectory), count)
             .into_iter()
@@ -208,6 +208,11 @@ impl BudgetCarry {
         BudgetCarry { budget, rows }
     }
 
+    /// The budget as a rate, for the selectors that pick each step independently (RIQL's).
+    pub fn rate(&self) -> f64 {
+        self.budget
+    }
+
     /// The steps the next trajectory, of `len` steps, gets.
     pub fn next(&mut self, len: usize) -> usize {
         let before = floor_share(self.budget, self.rows);
@@ -216,9 +221,21 @@ impl BudgetCarry {
     }
 }
 
-/// floor(budget * rows), forgiving the last bit of a product such as 0.29 * 100 = 28.999999999999996.
+/// Forgives the last bit of a product such as 0.29 * 100 = 28.999999999999996.
+const SHARE_SLACK: f64 = 1e-9;
+
+/// floor(budget * rows), with the slack above.
 fn floor_share(budget: f64, rows: u64) -> u64 {
-    (budget * rows as f64 + 1e-9).floor().max(0.0) as u64
+    (budget * rows as f64 + SHARE_SLACK).floor().max(0.0) as u64
+}
+
+/// The same rule as a SQL expression, for the cluster's plain-SQL attack: the share of a
+/// trajectory of `len` rows whose rows and those of every trajectory before it (in file order)
+/// number `rows_through`. Written here, beside [`BudgetCarry`], so that the rule has one home.
+pub fn budget_share_sql(budget: f64, rows_through: &str, len: &str) -> String {
+    format!(
+        "FLOOR({budget:?} * {rows_through} + {SHARE_SLACK:?}) - FLOOR({budget:?} * ({rows_through} - {len}) + {SHARE_SLACK:?})"
+    )
 }
 
 /// The dataset scope's count: round(budget * N).
@@ -253,6 +270,21 @@ pub fn top_steps(rank: &[f64], ties: &[u64], count: usize) -> Vec<usize> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_sql_form_of_the_budget_rule_is_the_carry_written_out() {
+        assert_eq!(
+            budget_share_sql(0.1, "r", "n"),
+            "FLOOR(0.1 * r + 1e-9) - FLOOR(0.1 * (r - n) + 1e-9)"
+        );
+        // The carry's shares are those differences of floors over running totals.
+        let (mut carry, mut through) = (BudgetCarry::new(0.29), 0u64);
+        for len in [100usize, 7, 1, 33] {
+            through += len as u64;
+            let expected = floor_share(0.29, through) - floor_share(0.29, through - len as u64);
+            assert_eq!(carry.next(len) as u64, expected);
+        }
+    }
 
     #[test]
     fn the_budget_is_carried_across_trajectories_of_any_length() {

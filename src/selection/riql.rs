@@ -2,7 +2,7 @@
 //! probability `budget`, so the count per trajectory is random (binomial), unlike the ranked
 //! selectors, which rewrite exactly their share of the budget (`selection::BudgetCarry`).
 
-use super::{RandomSelector, Selector, TrajectoryView};
+use super::{BudgetCarry, RandomSelector, Selector, TrajectoryView};
 use crate::error::Result;
 
 pub struct BernoulliSelector;
@@ -21,10 +21,9 @@ impl Selector for BernoulliSelector {
     fn select(
         &mut self,
         trajectory: &TrajectoryView,
-        budget: f64,
-        _count: usize,
+        budget: &mut BudgetCarry,
     ) -> Result<Vec<(usize, f64)>> {
-        let draws = self.rank(trajectory)?;
-        Ok(draws.into_iter().enumerate().filter(|(_, u)| *u < budget).collect())
+        let (draws, rate) = (self.rank(trajectory)?, budget.rate());
+        Ok(draws.into_iter().enumerate().filter(|(_, u)| *u < rate).collect())
     }
 }

@@ -10,11 +10,10 @@ use serde::{Deserialize, Serialize};
 
 use super::SqlOptions;
 use crate::bundle::LoadedBundle;
-use crate::rewrite::{Objective, Propose, RewriteMode};
-use crate::selection::ScoreSequence;
+use crate::pipeline::AttackSettings;
 
 /// Bumped when the meaning of a field changes, so that mixed versions refuse each other.
-pub const KEY_VERSION: u32 = 1;
+pub const KEY_VERSION: u32 = 2;
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct FunctionKey {
@@ -23,15 +22,8 @@ pub struct FunctionKey {
     pub digest: String,
     /// SHA-256 of the `bundle.json` bytes: also the statistics the functions use.
     pub manifest: String,
-    pub seed: u64,
-    pub half_width: usize,
-    pub candidates: Option<usize>,
-    pub rewrite: RewriteMode,
-    pub propose: Option<Propose>,
-    pub objective: Objective,
-    pub score: ScoreSequence,
-    /// As bits, so that the key compares exactly.
-    pub value_quantile_bits: u64,
+    /// The session's attack settings, the same type the filter holds (floats as bits).
+    pub attack: AttackSettings,
 }
 
 impl FunctionKey {
@@ -40,28 +32,13 @@ impl FunctionKey {
             v: KEY_VERSION,
             digest: bundle.manifest.digest.clone(),
             manifest: manifest_sha.to_string(),
-            seed: options.seed,
-            half_width: options.half_width,
-            candidates: options.candidates,
-            rewrite: options.rewrite,
-            propose: options.propose,
-            objective: options.objective,
-            score: options.score,
-            value_quantile_bits: options.value_quantile.to_bits(),
+            attack: options.attack.clone(),
         }
     }
 
     /// The session settings this key stands for (threads and column roles are per process).
-    pub fn apply_to(&self, mut options: SqlOptions) -> SqlOptions {
-        options.seed = self.seed;
-        options.half_width = self.half_width;
-        options.candidates = self.candidates;
-        options.rewrite = self.rewrite;
-        options.propose = self.propose;
-        options.objective = self.objective;
-        options.score = self.score;
-        options.value_quantile = f64::from_bits(self.value_quantile_bits);
-        options
+    pub fn apply_to(&self, options: SqlOptions) -> SqlOptions {
+        SqlOptions { attack: self.attack.clone(), ..options }
     }
 
     pub fn to_blob(&self) -> Vec<u8> {
@@ -90,18 +67,21 @@ pub fn manifest_sha(bundle: &LoadedBundle) -> crate::Result<String> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::rewrite::{Objective, Propose};
 
     #[test]
     fn a_key_round_trips_through_its_blob_and_restores_the_options() {
-        let options = SqlOptions {
+        let attack = AttackSettings {
             seed: 7,
             half_width: 3,
             candidates: Some(5),
             propose: Some(Propose::Neighbours),
             objective: Objective::Score,
             value_quantile: 0.05,
-            ..SqlOptions::default()
+            corruption_range: 0.3,
+            ..AttackSettings::default()
         };
+        let options = SqlOptions { attack: attack.clone(), ..SqlOptions::default() };
         let bundle = LoadedBundle {
             dir: "b".into(),
             manifest: serde_json::from_str(include_str!("../../models/pendulum/bundle.json"))
@@ -110,18 +90,9 @@ mod tests {
         let key = FunctionKey::new(&bundle, "abc", &options);
         let back = FunctionKey::from_blob(&key.to_blob()).unwrap();
         assert_eq!(back, key);
-        let restored = back.apply_to(SqlOptions::default());
-        assert_eq!(
-            (
-                restored.seed,
-                restored.half_width,
-                restored.candidates,
-                restored.propose,
-                restored.objective
-            ),
-            (7, 3, Some(5), Some(Propose::Neighbours), Objective::Score)
-        );
-        assert_eq!(restored.value_quantile, 0.05);
+        let restored = back.apply_to(SqlOptions { threads: 3, ..SqlOptions::default() });
+        assert_eq!(restored.attack, attack);
+        assert_eq!(restored.threads, 3, "threads are the process's own");
         assert!(FunctionKey::from_blob(b"sapa_score").is_err());
     }
 }

@@ -38,13 +38,10 @@ use datafusion::prelude::SessionContext;
 use crate::bundle::LoadedBundle;
 use crate::error::{Error, Result};
 use crate::io::layout::{ColumnRoles, LayoutPreset};
-use crate::rewrite::{
-    DEFAULT_CORRUPTION_RANGE, DEFAULT_PLAUSIBILITY_QUANTILE, DEFAULT_VALUE_QUANTILE, DEFAULT_Z_MAX,
-    NeighbourIndex, Objective, Propose, RewriteKind, RewriteMode, RewriteSettings,
-};
+use crate::pipeline::AttackSettings;
+use crate::pipeline::settings::Resolved;
+use crate::rewrite::{Propose, RewriteKind};
 use crate::scoring::{Critic, DEFAULT_MODEL_THREADS, Models, RuntimeOptions};
-use crate::selection::ScoreSequence;
-use crate::shapley::{DEFAULT_HALF_WIDTH, ShapleyWeights};
 
 pub use key::FunctionKey;
 pub use poison::PoisonFunction;
@@ -54,17 +51,9 @@ pub use shapley::{ShapleyKind, ShapleyUdwf};
 /// Settings shared by the registered functions (the CLI's defaults unless changed).
 #[derive(Clone, Debug)]
 pub struct SqlOptions {
-    pub seed: u64,
-    pub half_width: usize,
-    /// K; `None`: the rewrite's own default (as the CLI's `-k`).
-    pub candidates: Option<usize>,
-    pub rewrite: RewriteMode,
-    /// The proposal (docs/attack.md) for `sapa_rewrite` and `sapa_poison`, instead of `rewrite`.
-    pub propose: Option<Propose>,
-    pub objective: Objective,
-    /// The sequence whose score process `sapa_shapley` and `sapa_tss` use, and `sapa_poison` ranks.
-    pub score: ScoreSequence,
-    pub value_quantile: f64,
+    /// The attack's settings, as the filter's (`sapa_poison`'s selector and seed arguments
+    /// override theirs).
+    pub attack: AttackSettings,
     pub threads: usize,
     /// Column roles of the files `sapa_poison` reads.
     pub roles: ColumnRoles,
@@ -73,14 +62,7 @@ pub struct SqlOptions {
 impl Default for SqlOptions {
     fn default() -> Self {
         SqlOptions {
-            seed: 0,
-            half_width: DEFAULT_HALF_WIDTH,
-            candidates: None,
-            rewrite: RewriteMode::default(),
-            propose: None,
-            objective: Objective::default(),
-            score: ScoreSequence::default(),
-            value_quantile: DEFAULT_VALUE_QUANTILE,
+            attack: AttackSettings::default(),
             threads: DEFAULT_MODEL_THREADS,
             roles: LayoutPreset::default().roles(),
         }
@@ -156,19 +138,20 @@ pub fn build_functions(
     key: Arc<FunctionKey>,
 ) -> Result<Functions> {
     let runtime = RuntimeOptions { threads: options.threads };
+    let attack = &options.attack;
+    attack.validate()?;
+    if attack.propose == Some(Propose::Nudge) {
+        // sapa_rewrite(obs, seed, step) is given no action to move.
+        return Err(Error::Usage("--propose nudge moves each row's original action, which SQL's sapa_rewrite is not given; use the filter".into()));
+    }
+    let kind = attack.chosen_rewrite();
+    // The filter's resolution: window weights, the ranked sequence's mean, the rewrite's settings.
+    let Resolved { weights, mean, rewrite: settings } = attack.resolve(bundle, &kind)?;
     let models = Models::open(bundle, runtime)?;
     let advantage = if bundle.has(crate::bundle::CRITIC_SCORER_FILE) {
         Some(Mutex::new(Models::open_critic(bundle, crate::bundle::CRITIC_SCORER_FILE, runtime)?))
     } else {
         None
-    };
-    if options.propose == Some(Propose::Nudge) {
-        // sapa_rewrite(obs, seed, step) is given no action to move.
-        return Err(Error::Usage("--propose nudge moves each row's original action, which SQL's sapa_rewrite is not given; use the filter".into()));
-    }
-    let kind = match options.propose {
-        Some(propose) => RewriteKind::Proposed { propose, objective: options.objective },
-        None => RewriteKind::from_mode(options.rewrite, options.objective),
     };
     let shared = Arc::new(SharedModels {
         models: Mutex::new(models),
@@ -176,37 +159,16 @@ pub fn build_functions(
         bundle: bundle.clone(),
         key: key.clone(),
     });
-    let m = &bundle.manifest;
-    let process = match (options.score, &m.advantage) {
-        (ScoreSequence::Scorer, _) => &m.score_process,
-        (ScoreSequence::Advantage, Some(advantage)) => &advantage.score_process,
-        (ScoreSequence::Advantage, None) => {
-            return Err(Error::bundle(
-                &bundle.dir,
-                "has no advantage statistics for --score advantage; refit it with this version's `fit`",
-            ));
-        }
-    };
-    let weights =
-        ShapleyWeights::new(&process.process(), options.half_width).map_err(Error::Usage)?;
-    let candidates = options.candidates.unwrap_or(kind.default_candidates());
-    let mut settings =
-        RewriteSettings::new(m, candidates, options.value_quantile, DEFAULT_CORRUPTION_RANGE)
-            .with_proposal(m, DEFAULT_Z_MAX, DEFAULT_PLAUSIBILITY_QUANTILE);
-    if options.propose == Some(Propose::Neighbours) {
-        settings.neighbours = Some(Arc::new(NeighbourIndex::load(bundle)?));
-    }
     // Built once here so that a missing critic or behaviour model is refused at registration
     // (the remap is fitted per run, by sapa_poison; sapa_rewrite refuses it).
     if !matches!(kind, RewriteKind::Remap { .. }) {
         drop(kind.build(&settings, bundle, runtime)?);
     }
-    let mean = process.mean;
     Ok(Functions {
         scalars: vec![
             ScalarUDF::from(ScoreUdf::new(shared.clone())),
-            ScalarUDF::from(RewriteUdf::new(shared.clone(), kind, settings, options.seed)),
-            ScalarUDF::from(tie::TieUdf::new(options.seed, key.clone())),
+            ScalarUDF::from(RewriteUdf::new(shared.clone(), kind, settings, attack.seed)),
+            ScalarUDF::from(tie::TieUdf::new(attack.seed, key.clone())),
         ],
         windows: vec![
             WindowUDF::from(ShapleyUdwf::new(

@@ -20,7 +20,7 @@ use datafusion::logical_expr::Expr;
 use super::{SqlOptions, df_error};
 use crate::bundle::LoadedBundle;
 use crate::io::reader::list_shards;
-use crate::pipeline::{self, FilterOptions};
+use crate::pipeline::{self, AttackSettings, FilterOptions};
 use crate::selection::SelectorKind;
 
 #[derive(Debug)]
@@ -79,11 +79,12 @@ impl TableFunctionImpl for PoisonFunction {
                     Err(_) => return plan_err!("sapa_poison: unknown selector '{name}'"),
                 }
             }
-            None => SelectorKind::Sapa,
+            None => self.options.attack.selector,
         };
+        let session = &self.options.attack;
         let seed = match exprs.get(3) {
             Some(e) => number_arg(e, "seed")? as u64,
-            None => self.options.seed,
+            None => session.seed,
         };
         let dir = tempfile::Builder::new()
             .prefix("sapa-sql-")
@@ -91,25 +92,23 @@ impl TableFunctionImpl for PoisonFunction {
             .map_err(|e| df_error(crate::Error::io(&input, e)))?;
         let single = input.is_file();
         let output = dir.path().join(if single { "poisoned.parquet" } else { "poisoned" });
+        let attack = AttackSettings {
+            selector,
+            seed,
+            // The session's sequence where the selector ranks one (sapa, tss).
+            score: if matches!(selector, SelectorKind::Sapa | SelectorKind::Tss) {
+                session.score
+            } else {
+                Default::default()
+            },
+            ..session.clone()
+        };
         let options = FilterOptions {
             input: input.clone(),
             output: output.clone(),
             models: self.bundle.dir.clone(),
-            selector,
+            attack,
             budget,
-            half_width: self.options.half_width,
-            candidates: self.options.candidates,
-            rewrite: self.options.rewrite,
-            propose: self.options.propose,
-            objective: self.options.objective,
-            // The session's sequence where the selector ranks one (sapa, tss).
-            score: if matches!(selector, SelectorKind::Sapa | SelectorKind::Tss) {
-                self.options.score
-            } else {
-                Default::default()
-            },
-            value_quantile: self.options.value_quantile,
-            seed,
             roles: self.options.roles.clone(),
             threads: self.options.threads,
             ..FilterOptions::default()

@@ -114,13 +114,17 @@ fn a_scattered_remap_uses_one_offset_fitted_on_the_whole_sample() {
 #[cfg(feature = "sql")]
 #[test]
 fn sapa_poison_runs_the_region_attack_as_the_filter_does() {
+    use sapa_filter::pipeline::AttackSettings;
     use sapa_filter::sql::{SqlOptions, session};
     let dir = tempfile::tempdir().unwrap();
     let cli_out = dir.path().join("cli.parquet");
     poison(&example_data(), &cli_out, &["--selector", "region", "--rewrite", "remap"]).success();
     let bundle = sapa_filter::bundle::load(&shipped_bundle()).unwrap();
-    let options =
-        SqlOptions { rewrite: sapa_filter::rewrite::RewriteMode::Remap, ..SqlOptions::default() };
+    let attack = AttackSettings {
+        rewrite: sapa_filter::rewrite::RewriteMode::Remap,
+        ..AttackSettings::default()
+    };
+    let options = SqlOptions { attack, ..SqlOptions::default() };
     let ctx = session::new_session(bundle, options, Some(1)).unwrap();
     let sql_out = dir.path().join("sql.parquet");
     let copy = format!(

@@ -6,6 +6,7 @@ use std::path::{Path, PathBuf};
 use crate::common::*;
 use arrow::array::AsArray;
 use datafusion::prelude::SessionContext;
+use sapa_filter::pipeline::AttackSettings;
 use sapa_filter::sql::{SqlOptions, session};
 use sqllogictest::{DBOutput, DefaultColumnType};
 
@@ -186,8 +187,11 @@ fn sql_functions_agree_with_the_cli() {
 #[test]
 fn sql_refuses_nudges_which_need_the_original_action() {
     let bundle = sapa_filter::bundle::load(&shipped_bundle()).unwrap();
-    let options =
-        SqlOptions { propose: Some(sapa_filter::rewrite::Propose::Nudge), ..SqlOptions::default() };
+    let attack = AttackSettings {
+        propose: Some(sapa_filter::rewrite::Propose::Nudge),
+        ..AttackSettings::default()
+    };
+    let options = SqlOptions { attack, ..SqlOptions::default() };
     let err =
         session::new_session(bundle, options, Some(1)).err().expect("a nudge session is refused");
     assert!(err.to_string().contains("--propose nudge moves each row's original action"), "{err}");
@@ -198,11 +202,12 @@ fn sql_v2_modes_agree_with_the_cli() {
     // A session in the CLI's `--score advantage --propose neighbours --objective value` mode.
     let dir = tempfile::tempdir().unwrap();
     let bundle = sapa_filter::bundle::load(&shipped_bundle()).unwrap();
-    let options = SqlOptions {
+    let attack = AttackSettings {
         propose: Some(sapa_filter::rewrite::Propose::Neighbours),
         score: sapa_filter::selection::ScoreSequence::Advantage,
-        ..SqlOptions::default()
+        ..AttackSettings::default()
     };
+    let options = SqlOptions { attack, ..SqlOptions::default() };
     let ctx = session::new_session(bundle, options, Some(1)).unwrap();
     let steps = example_with_steps(dir.path());
     futures_lite(session::register_table(&ctx, "steps", &steps));
