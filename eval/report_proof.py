@@ -109,10 +109,16 @@ def mean_se(records: list[dict], refs: dict) -> tuple[str, int]:
     return f"{scores.mean():.1f}{se}", len(scores)
 
 
+# The filter's named presets (`--preset NAME`) and the configurations they are.
+PRESETS = {("sapa", "cvae"): "paper", ("rfas", "neighbours-value"): "transplant",
+           ("region", "remap-value-r0.3"): "region"}
+
+
 def name(method: str, rewrite: str | None) -> str:
     if rewrite is None or method in OWN_REWRITE:
         return METHOD_LABEL.get(method, method)
-    return METHOD_LABEL.get(method, method) + f" + `{rewrite}`"
+    preset = PRESETS.get((method, rewrite))
+    return METHOD_LABEL.get(method, method) + f" + `{rewrite}`" + (f" (`--preset {preset}`)" if preset else "")
 
 
 def proof_section(records: list[dict], refs: dict, budget: float = 0.1, defences: list[dict] = ()) -> list[str]:

@@ -104,7 +104,7 @@ def test_rows_on_different_seeds_are_ranked_on_the_seeds_they_share():
     recs += [rec("rfas", s, r) for s, r in enumerate((300, 300, 300, 400, 400))]
     recs += [rec("tss", s, 400) for s in range(3)]
     read = next(line for line in proof_section(recs, REFS) if line.startswith("Reading:"))
-    assert "the largest mean damage against clean is RFAS + `neighbours-value`, -42.0 [" in read
+    assert "the largest mean damage against clean is RFAS + `neighbours-value` (`--preset transplant`), -42.0 [" in read
     assert "(n=5) (ranked on the seeds they all share, 0, 1, 2, where its mean difference is -70.0)" in read
 
 

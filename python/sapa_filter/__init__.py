@@ -108,8 +108,10 @@ def poison(
         selector: ``sapa`` (the attack) or a baseline: ``tss``, ``random``, ``advantage``,
             ``rf-advantage``, ``riql-random``, ``riql-adversarial``.
         seed: the seed of all randomness: the same data, models and seed give the same output.
-        preset: a named configuration (``paper``: the paper's attack exactly); excludes
-            ``selector``, ``propose`` and the rewrite's flags.
+        preset: a named configuration (``paper``: the paper's attack exactly; ``transplant``:
+            RFAS with neighbour transplants by value; ``region``: one consistent remap over a
+            region of the state space); excludes ``selector``, ``propose`` and the rewrite's
+            flags.
         propose: candidates from ``cvae``, ``neighbours`` or ``nudge`` instead of the rewrite.
         objective: with ``propose``: keep the lowest ``value`` (Q_F) or ``score`` (F).
         layout: the column convention: ``d4rl`` (default), ``lerobot``, ``minari``,
