@@ -63,7 +63,7 @@ runs() {
   # The presets' settings spelled out (so that a binary from before a preset existed runs them too).
   run ex-paper "$ex" "$out/ex-paper.parquet" --preset paper
   run ex-transplant "$ex" "$out/ex-transplant.parquet" --selector rf-advantage --propose neighbours --objective value
-  run ex-region-remap "$ex" "$out/ex-region-remap.parquet" --selector region --rewrite remap --objective value --corruption-range 0.3
+  run ex-region-remap "$ex" "$out/ex-region-remap.parquet" --selector region --rewrite remap --objective value --corruption-range 1.0
   run minari "$d/minari/data" "$out/minari" --layout minari --seed 6
   run rows "$d/rows.parquet" "$out/rows.parquet" --layout trajectory-rows --seed 7
   "$bin" restore "$out/rows.parquet" --audit "$out/rows.audit.parquet" "$out/rows-restored.parquet" >/dev/null 2>&1 || echo "rows restore failed" >>"$out/failures.txt"

@@ -111,7 +111,7 @@ def mean_se(records: list[dict], refs: dict) -> tuple[str, int]:
 
 # The filter's named presets (`--preset NAME`) and the configurations they are.
 PRESETS = {("sapa", "cvae"): "paper", ("rfas", "neighbours-value"): "transplant",
-           ("region", "remap-value-r0.3"): "region"}
+           ("region", "remap-value-r1.0"): "region"}
 
 
 def name(method: str, rewrite: str | None) -> str:

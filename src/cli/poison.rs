@@ -113,10 +113,12 @@ pub struct PoisonArgs {
     /// paper: the paper's attack exactly (sapa selection, --score scorer, --rewrite cvae with
     /// K = 8, trajectory scope; the defaults, pinned by name). transplant: --selector rf-advantage
     /// --propose neighbours --objective value, the strongest measured against Hopper-v5 IQL
-    /// (34.6 against clean 78.0 at budget 0.1, 5 victim seeds) and plainly visible to inverse
-    /// dynamics (0.94). region: --selector region --rewrite remap --objective value
-    /// --corruption-range 0.3, one consistent offset over a region: 0.62 to inverse dynamics
-    /// fitted on the poisoned file, 0.90 to one fitted on a trusted clean 5 % (eval/REPORT.md).
+    /// (34.6 against clean 78.0 at budget 0.1, 5 victim seeds; no harm to TD3+BC, 71.3 against
+    /// 68.6) and plainly visible to inverse dynamics (0.94). region: --selector region --rewrite
+    /// remap --objective value --corruption-range 1.0, one consistent offset over a region, the
+    /// strongest measured against Hopper-v5 TD3+BC (28.4 against 68.6, 5 victim seeds): 0.66 to
+    /// the label-free defenders fitted on the poisoned file, 0.90 to inverse dynamics fitted on
+    /// a trusted clean 5 % (eval/REPORT.md).
     #[arg(long, value_enum, help_heading = "Attack", hide_possible_values = true, conflicts_with_all = ["selector", "score", "rewrite", "propose", "objective", "scope", "candidates", "corruption_range"])]
     pub preset: Option<Preset>,
     /// Fraction of transitions to rewrite.

@@ -37,7 +37,7 @@ pub enum Preset {
     /// and reference.parquet, which `fit` writes by default).
     Transplant,
     /// The consistent poisoning of one region: every transition in the ball around a reward-free
-    /// centre that holds the budget, each action moved by one offset 0.3 std long, fitted to
+    /// centre that holds the budget, each action moved by one offset 1 std long, fitted to
     /// lower Q_F among plausible directions (dataset scope).
     Region,
 }
@@ -64,7 +64,7 @@ impl Preset {
                 attack.selector = SelectorKind::Region;
                 attack.rewrite = RewriteMode::Remap;
                 attack.objective = Objective::Value;
-                attack.corruption_range = 0.3;
+                attack.corruption_range = 1.0;
             }
         }
         options.preset = Some(self);

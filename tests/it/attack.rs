@@ -466,7 +466,7 @@ fn the_transplant_and_region_presets_are_their_flags() {
                 "--objective",
                 "value",
                 "--corruption-range",
-                "0.3",
+                "1.0",
             ],
         ),
     ];
