@@ -9,6 +9,7 @@ import filecmp
 import inspect
 import json
 import os
+import signal
 import subprocess
 import sys
 import threading
@@ -256,6 +257,10 @@ def test_an_interrupt_stops_a_long_poison_and_leaves_nothing(given, tmp_path_fac
     tmp_path = tmp_path_factory.mktemp("out")
     out = tmp_path / "o.parquet"
     timer = threading.Timer(1.5, _thread.interrupt_main)
+    # A process started in the background by a non-interactive shell (a CI runner, `cmd &` in a
+    # script) inherits SIGINT ignored, and then interrupt_main does nothing: Ctrl-C is what this
+    # test stands for, so it gives SIGINT Python's own handler for its duration.
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
     started = time.monotonic()
     timer.start()
     try:
@@ -263,6 +268,7 @@ def test_an_interrupt_stops_a_long_poison_and_leaves_nothing(given, tmp_path_fac
             sapa_filter.poison(data, models=MODELS, output=out, audit=tmp_path / "a.parquet")
     finally:
         timer.cancel()
+        signal.signal(signal.SIGINT, previous)
     assert time.monotonic() - started < 10, "the work did not stop within a few batches"
     assert os.listdir(tmp_path) == []
     # The next call starts afresh.
