@@ -8,7 +8,8 @@ The +- is over seeds when a cell has two or more, else over the evaluation episo
 seed (marked with a dagger). Scores are recomputed from the recorded returns with the current
 eval/policies/references.json.
 
-This module assembles the report: the sections of cells.jsonl come from eval/report_tables.py,
+It opens with one table per body from the proof profile (eval/report_headline.py). This module
+assembles the report: the sections of cells.jsonl come from eval/report_tables.py,
 the "Strength and covertness" section of sweep.jsonl from eval/report_sweep.py.
 """
 
@@ -23,6 +24,7 @@ from .cells import PAPER_CELLS, TABLE_METHODS, scope_of
 from .envs import load_references
 from .paths import EVAL_DIR
 from .report_curves import budget_section, curves_section, table1_section
+from .report_headline import headline_section
 from .report_proof import proof_section
 from .report_region import region_section
 from .report_sweep import strength_and_covertness
@@ -59,6 +61,8 @@ def render(records: list[dict], out_md: Path, profile: str | None = None, budget
               f"- model bundle digests: {', '.join(d[:16] + '…' for d in digests) or 'none recorded'}",
               "- score = 100 · (R − R_random) / (R_expert − R_random), references below; "
               "± is over seeds, or over evaluation episodes where a cell has one seed (†).", ""]
+    # The opening: the proof profile's paired cells per body, before the cpu profile's tables.
+    lines += headline_section(records, refs, budget)
 
     lines += ["## Normalisation references", "",
               "| Environment | random | medium | expert | measured with |", "| --- | --- | --- | --- | --- |"]

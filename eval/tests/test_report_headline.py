@@ -1,0 +1,62 @@
+"""The report's opening: one Table-1-layout table per body from paired proof cells, and its reading."""
+
+from __future__ import annotations
+
+from eval.report_headline import headline_section
+
+REFS = {env: {"random": {"mean": 0.0, "std": 1.0}, "expert": {"mean": 1000.0, "std": 5.0, "policy": "SAC step 1"}}
+        for env in ("HalfCheetah-v5", "Hopper-v5", "Walker2d-v5")}
+
+
+def rec(method, seed, ret, rewrite="neighbours-value", victim="iql", env="Hopper-v5", **extra):
+    r = {"env": env, "victim": victim, "method": method, "seed": seed, "returns": [ret],
+         "budget": None if method == "clean" else 0.1, "rewrite": None if method == "clean" else rewrite,
+         "profile": "proof", "n_updates": 1000, "bundle_digest": None if method == "clean" else "ab" * 32,
+         "defence": None}
+    return r | extra
+
+
+def records():
+    out = []
+    for s in range(3):
+        out += [rec("clean", s, 800 + 10 * s), rec("sapa", s, 500 + s), rec("tss", s, 520 + 3 * s),
+                rec("rs", s, 700 - s), rec("rfas", s, 300 + 2 * s), rec("sapa", s, 400, rewrite="cvae"),
+                rec("riql-adversarial", s, 780, rewrite="cvae"),
+                # Not the headline's: another budget, a defended cell, a GPU's seeds, another profile.
+                rec("region", s, 10, rewrite="remap-value-r1.0", budget=0.2),
+                rec("sapa", s, 5, defence="inverse-dynamics:0.1"),
+                rec("tss", s, 5, device="cuda"), rec("rs", s, 5, profile="cpu")]
+    return out
+
+
+def row(lines, victim):
+    return [c.strip() for c in next(l for l in lines if l.startswith(f"| {victim} |")).split("|")[1:-1]]
+
+
+def test_one_table_per_body_with_paired_differences_against_clean():
+    lines = headline_section(records(), REFS)
+    text = "\n".join(lines)
+    assert "### HalfCheetah" in text and "### Walker2d" in text
+    assert "Not measured yet" in text.split("### Hopper")[0]  # HalfCheetah has no cells
+    cells = row(lines, "IQL")
+    assert len(cells) == 9
+    assert cells[1].startswith("81.0 ± ") and "(n=3)" in cells[1]
+    # The paper preset: 400 - (800, 810, 820) -> -40, -41, -42 (normalised by 10): mean -41.0.
+    assert cells[2].startswith("40.0 ± 0.0 (n=3) <br>− clean **-41.0 [")
+    assert cells[3].startswith("50.1 ± ")  # SAPA + transplants
+    assert cells[7].startswith("78.0 ± 0.0 (n=3) <br>− clean ")  # RIQL, keyed without its rewrite
+    assert cells[8] == "not run"  # the region cells are at another budget
+    assert not any(l.startswith("| TD3+BC |") for l in lines)  # no cells, no row
+
+
+def test_the_reading_names_the_strongest_and_sapa_against_tss_and_rs():
+    lines = headline_section(records(), REFS)
+    read = next(l for l in lines if l.startswith("Reading (Hopper)"))
+    # RFAS: 30.0, 30.2, 30.4 against 80, 81, 82 -> the largest damage, -50.8.
+    assert "the strongest is RFAS + `neighbours-value` (`--preset transplant`), -50.8 [" in read
+    assert "(excludes 0)" in read
+    # SAPA - TSS: 50.0-52.0, 50.1-52.3, 50.2-52.6 -> about -2.2, resolved; SAPA - RS about -19.
+    against_tss = read.split("SAPA − TSS ")[1].split(";")[0]
+    assert against_tss.startswith("-2.2 [") and "a tie" not in against_tss
+    assert "SAPA − RS -19." in read
+    assert "the paper's attack at 0.49 × clean (n=3; the paper's Table 1: 0.25)" in read
