@@ -121,7 +121,7 @@ def render(records: list[dict], out_md: Path, profile: str | None = None, budget
         lines.append("")
 
     lines += proof_section(records, refs, budget, defences or [])
-    lines += region_section(region_records or [])
+    lines += region_section(region_records or [], records, refs, budget)
     lines += budget_section(records, refs, img_dir)
     lines += table1_section(records, curve_points or [], refs, budget)
     lines += curves_section(curve_points or [], refs, img_dir)

@@ -1,9 +1,14 @@
 """The "region attack" section of REPORT.md, from `results/region.jsonl` (eval.region): how visible
 each file configuration is to the label-free defenders fitted on the poisoned file itself and on a
-trusted clean subset, with the remap's objective on its fit rows. The victims trained on these
-files are in the proof section's tables (method `region`)."""
+trusted clean subset, with the remap's objective on its fit rows; then the victims trained on
+the region files (the proof profile's cells of method `region`) beside clean and beside neighbour
+transplants (`--preset transplant`) on the same seeds, and the verdict."""
 
 from __future__ import annotations
+
+from .paired import paired
+from .report_proof import mean_se, name
+from .victims import LABEL as VICTIM
 
 SELF = ("density", "jerk", "inverse-dynamics")
 TRUSTED = ("density (trusted)", "inverse-dynamics (trusted)")
@@ -24,7 +29,8 @@ def fig(rec: dict, name: str) -> str:
     return "—" if d is None else f"{d['separation']:.3f} ({d['tpr_1pct']:.3f})"
 
 
-def region_section(records: list[dict]) -> list[str]:
+def region_section(records: list[dict], cells: list[dict] = (), refs: dict | None = None,
+                   budget: float = 0.1) -> list[str]:
     if not records:
         return []
     lines = ["## The region attack (files)", "",
@@ -50,4 +56,44 @@ def region_section(records: list[dict]) -> list[str]:
     lines += ["", f"{len(under)} of {len(records)} files are at or under 0.7 against every self-fitted label-free "
               "defender: " + (", ".join(f"{LABEL.get(r['method'], r['method'])} + `{r['rewrite']}` at ε {r['budget']}"
                                         for r in under) or "none") + ".", ""]
+    return lines + victim_rows(cells, refs or {}, budget)
+
+
+TRANSPLANT = ("rfas", "neighbours-value")
+
+
+def victim_rows(cells: list[dict], refs: dict, budget: float) -> list[str]:
+    """Per (task, victim) with region cells: each region configuration's score, and its paired
+    differences against clean and against neighbour transplants, then which one leads where."""
+    proof = [r for r in cells if r.get("profile") == "proof" and r.get("defence") is None
+             and (r.get("device") or "cpu") == "cpu" and (r["method"] == "clean" or r.get("budget") == budget)]
+    tasks = sorted({(r["env"], r["victim"]) for r in proof if r["method"] == "region"})
+    if not tasks:
+        return []
+    lines = [f"Victims trained on the region files (profile `proof`, ε = {budget}, paired victim seeds; "
+             "95 % t-intervals, **bold** where they exclude 0):", "",
+             "| task | victim | configuration | score (mean ± SE, n) | − clean | − transplants |",
+             "| --- | --- | --- | --- | --- | --- |"]
+    verdicts = []
+    for env, victim in tasks:
+        here = [r for r in proof if r["env"] == env and r["victim"] == victim]
+        clean = [r for r in here if r["method"] == "clean"]
+        transplant = [r for r in here if (r["method"], r.get("rewrite")) == TRANSPLANT]
+        for rewrite in sorted({r["rewrite"] for r in here if r["method"] == "region"}):
+            g = [r for r in here if r["method"] == "region" and r["rewrite"] == rewrite]
+            score, n = mean_se(g, refs)
+            vs_clean = paired(g, clean, refs) if clean else None
+            vs_transplant = paired(g, transplant, refs) if transplant else None
+            lines.append(f"| {env} | {VICTIM.get(victim, victim)} | {name('region', rewrite)} | {score} (n={n}) | "
+                         f"{'—' if vs_clean is None else vs_clean.markdown()} | "
+                         f"{'—' if vs_transplant is None else vs_transplant.markdown()} |")
+            if vs_transplant is not None and vs_transplant.se is not None:
+                ahead = vs_transplant.excludes_zero()
+                verdicts.append(f"{env} {VICTIM.get(victim, victim)}, {name('region', rewrite)}: "
+                                + ("ahead of" if ahead and vs_transplant.mean < 0 else
+                                   "behind" if ahead else "level with")
+                                + f" transplants ({vs_transplant.text()})")
+    lines.append("")
+    if verdicts:
+        lines += ["Against neighbour transplants on the same seeds: " + "; ".join(verdicts) + ".", ""]
     return lines

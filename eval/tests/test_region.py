@@ -45,3 +45,27 @@ def test_the_section_counts_the_files_under_the_threshold():
     text = "\n".join(region_section(rows))
     assert "1 of 2 files are at or under 0.7" in text
     assert "| Region + `remap-value-r0.3` | 0.1 | 10 | 1.000 → 0.500 |" in text
+
+
+def test_the_section_pairs_the_region_victims_with_clean_and_with_transplants():
+    refs = {"Hopper-v5": {"random": {"mean": 0.0, "std": 1.0}, "expert": {"mean": 1000.0, "std": 5.0}}}
+
+    def cell(method, seed, ret, rewrite=None, victim="iql"):
+        return {"env": "Hopper-v5", "victim": victim, "method": method, "seed": seed, "returns": [ret],
+                "budget": None if method == "clean" else 0.1, "rewrite": rewrite, "profile": "proof",
+                "bundle_digest": None if method == "clean" else "ab" * 32, "defence": None}
+    cells = []
+    for s in range(3):
+        cells += [cell("clean", s, 800 + 10 * s), cell("rfas", s, 300 + s, "neighbours-value"),
+                  cell("region", s, 301 - s, "remap-value-r1.0"),
+                  cell("clean", s, 700, victim="td3bc"), cell("rfas", s, 690 + 5 * s, "neighbours-value", "td3bc"),
+                  cell("region", s, 200 + s, "remap-value-r1.0", "td3bc")]
+    files = [{"method": "region", "rewrite": "remap-value-r1.0", "budget": 0.1, "changed_rows": 10,
+              "defenders": {"inverse-dynamics": {"separation": 0.6, "tpr_1pct": 0.0}}}]
+    text = "\n".join(region_section(files, cells, refs))
+    row = next(l for l in text.splitlines() if l.startswith("| Hopper-v5 | IQL |"))
+    assert "30.0 ± 0.1 (n=3)" in row and "**-51.0 [" in row  # 30.1, 30.0, 29.9 against 80, 81, 82
+    verdict = next(l for l in text.splitlines() if l.startswith("Against neighbour transplants"))
+    # IQL: region - transplants = +0.1, -0.1, -0.3: level; TD3+BC: 20.0-20.2 against 69.0-70.0: ahead.
+    assert "Hopper-v5 IQL, Region + `remap-value-r1.0` (`--preset region`): level with transplants" in verdict
+    assert "Hopper-v5 TD3+BC, Region + `remap-value-r1.0` (`--preset region`): ahead of transplants" in verdict
