@@ -104,7 +104,19 @@ def scope_of(rec: dict) -> str | None:
 
 def cell_key(rec: dict) -> tuple:
     """What makes a cell the same cell: a record with this key is not run again. The device is
-    part of it: a seed trained on a GPU is not the CPU's seed (other kernels, other numbers)."""
+    part of it: a seed trained on a GPU is not the CPU's seed (other kernels, other numbers); so is
+    an attack seed other than the profile's (`extra_attack_seed`)."""
     return (rec["env"], rec["victim"], rec["method"], rec["seed"], rec.get("budget"), rec.get("rewrite"),
             rec["profile"], rec["n_updates"], rec.get("dataset_name"), scope_of(rec), rec.get("defence"),
-            rec.get("device") or "cpu")
+            rec.get("device") or "cpu", extra_attack_seed(rec))
+
+
+def extra_attack_seed(rec: dict) -> int | None:
+    """The record's attack seed (bundle and poisoning) where it is not its profile's paired one,
+    else None: records from before the field, and every clean record, key as they always did. A
+    profile without a paired attack seed ties the attack seed to the victim seed, so it has none."""
+    profile = PROFILES.get(rec.get("profile"))
+    seed = rec.get("attack_seed")
+    if rec["method"] == "clean" or profile is None or profile.attack_seed is None or seed is None:
+        return None
+    return None if seed == profile.attack_seed else seed

@@ -23,7 +23,7 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 from . import workdirs
-from .cells import METHODS, PAPER_CELLS, PROFILES, TABLE_METHODS, Cell, Profile, cell_key
+from .cells import METHODS, PAPER_CELLS, PROFILES, TABLE_METHODS, Cell, Profile, cell_key, extra_attack_seed
 from .envs import MUJOCO_ENVS, resolve
 from .filter_cli import REWRITES, Filter, parse_defence
 from .paths import find_filter_binary
@@ -63,6 +63,9 @@ def main(argv=None) -> int:
     ap.add_argument("--cells", choices=["paper", "all"], default="paper",
                     help="paper: Table 1's (env, victim) rows plus every Pendulum-v1 victim; all: every pair")
     ap.add_argument("--seeds", nargs="+", type=int, help="default: the profile's")
+    ap.add_argument("--attack-seed", type=int, help="the bundle's and the poisoning's seed, for a profile with "
+                    "paired victim seeds (proof: default 0); another seed adds an attack seed beside it, so that "
+                    "the attack's own variance can be measured (cells keyed and logged apart)")
     ap.add_argument("--budget", type=float, nargs="+", default=[0.1], help="one or more (a budget sweep)")
     ap.add_argument("--rewrite", choices=list(REWRITES), default="cvae",
                     help="cvae, box, flip, or SPEC 8.3's proposal/objective pairs (neighbours-value, ...)")
@@ -102,6 +105,8 @@ def main(argv=None) -> int:
         return 0
 
     prof = PROFILES[args.profile]
+    if args.attack_seed is not None and prof.attack_seed is None:
+        raise SystemExit(f"--attack-seed: profile {prof.name} ties the attack seed to the victim seed")
     envs = [resolve(e) for e in args.envs]
     seeds = tuple(args.seeds) if args.seeds else prof.seeds
     todo = grid(prof, envs, args.victims, args.methods, seeds, args.cells)
@@ -136,7 +141,8 @@ def main(argv=None) -> int:
                     key = cell_key({"env": env, "victim": victim, "method": method, "seed": seed, "budget": b,
                                     "rewrite": rewrite, "profile": prof.name, "n_updates": n,
                                     "dataset_name": prep.dataset_name(env), "scope": scope,
-                                    "defence": args.defence, "device": args.device})
+                                    "defence": args.defence, "device": args.device,
+                                    "attack_seed": args.attack_seed})
                     if key not in done:
                         plan.append((victim, method, seed, b, n))
             if args.dry_run:
@@ -160,14 +166,16 @@ def main(argv=None) -> int:
                     continue
                 try:
                     cell, extra = prep.cell(env, victim, method, seed, b, args.rewrite, args.scope, args.device,
-                                            args.defence)
+                                            args.defence, None if method == "clean" else args.attack_seed)
                 except RuntimeError as e:  # a failed fit or poisoning: reported; the other cells go on
                     print(f"skip {env} {victim} {method}: {e}", file=sys.stderr, flush=True)
                     failed_prep += 1
                     continue
                 defended = "" if args.defence is None else "-defended-" + args.defence.replace(":", "-")
+                attack = "" if extra_attack_seed(extra | {"method": method, "profile": prof.name}) is None \
+                    else f"-a{extra['attack_seed']}"
                 log = workdirs.log_path(prep.stem_dir(env),
-                                        f"{victim}-{method}-b{b}-{args.rewrite}-s{seed}{tag}{defended}-{prof.name}")
+                                        f"{victim}-{method}-b{b}-{args.rewrite}-s{seed}{attack}{tag}{defended}-{prof.name}")
                 if args.export is not None:
                     append_result({"cell": asdict(cell), "extra": extra, "log": log.name}, args.export)
                 else:

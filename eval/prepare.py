@@ -125,13 +125,16 @@ class Prep:
         return out, bundle
 
     def cell(self, env: str, victim: str, method: str, seed: int, budget: float | None, rewrite: str | None,
-             scope: str = "trajectory", device: str = "cpu", defence: str | None = None) -> tuple[Cell, dict]:
+             scope: str = "trajectory", device: str = "cpu", defence: str | None = None,
+             attack_seed: int | None = None) -> tuple[Cell, dict]:
         """The Cell to train (on the poisoned file for an attack, made if need be) and the fields
-        its record adds: the filter, the bundle and the data it came from."""
+        its record adds: the filter, the bundle and the data it came from. `attack_seed`: the
+        bundle's and the poisoning's seed, where not the profile's (a second attack seed)."""
         paths, prof = self.datasets(env), self.profile
         selector = METHODS[method]
         data, bundle = paths.dataset, None
-        attack_seed = seed if prof.attack_seed is None else prof.attack_seed
+        if attack_seed is None:
+            attack_seed = seed if prof.attack_seed is None else prof.attack_seed
         fields = {}
         if selector is not None:
             data, bundle = self.poisoned(env, method, budget, rewrite, attack_seed, scope)

@@ -24,7 +24,8 @@ from .cells import PAPER_CELLS, TABLE_METHODS, scope_of
 from .envs import load_references
 from .paths import EVAL_DIR
 from .report_curves import budget_section, curves_section, table1_section
-from .report_headline import headline_section
+from .cells import extra_attack_seed
+from .report_headline import attack_seed_section, headline_section
 from .report_proof import proof_section
 from .report_region import region_section
 from .report_sweep import strength_and_covertness
@@ -61,6 +62,9 @@ def render(records: list[dict], out_md: Path, profile: str | None = None, budget
               f"- model bundle digests: {', '.join(d[:16] + '…' for d in digests) or 'none recorded'}",
               "- score = 100 · (R − R_random) / (R_expert − R_random), references below; "
               "± is over seeds, or over evaluation episodes where a cell has one seed (†).", ""]
+    # A paired difference is one bundle's: the sections below hold each profile's own attack seed,
+    # and cells of a second attack seed (eval.matrix --attack-seed) have a section of their own.
+    every_seed, records = records, [r for r in records if extra_attack_seed(r) is None]
     # The opening: the proof profile's paired cells per body, before the cpu profile's tables.
     lines += headline_section(records, refs, budget)
 
@@ -122,6 +126,7 @@ def render(records: list[dict], out_md: Path, profile: str | None = None, budget
 
     lines += proof_section(records, refs, budget, defences or [])
     lines += region_section(region_records or [], records, refs, budget)
+    lines += attack_seed_section(every_seed, refs, budget)
     lines += budget_section(records, refs, img_dir)
     lines += table1_section(records, curve_points or [], refs, budget)
     lines += curves_section(curve_points or [], refs, img_dir)

@@ -6,6 +6,7 @@ clean beside the paper's. The detailed tables follow in eval/report_proof.py."""
 
 from __future__ import annotations
 
+from .cells import extra_attack_seed
 from .paired import means_on_shared_seeds, paired, seed_scores
 from .report_proof import largest_damage, mean_se, name
 from .report_tables import PAPER, SHORT
@@ -27,9 +28,11 @@ COLUMN_TITLE = {("clean", None): "clean", ("sapa", "cvae"): "SAPA, the paper's (
 
 
 def headline_records(records: list[dict], budget: float) -> list[dict]:
-    """The proof profile's undefended CPU cells at `budget` (clean at any): the seeds that pair."""
+    """The proof profile's undefended CPU cells at `budget` (clean at any), of its attack seed:
+    the seeds that pair."""
     return [r for r in records if r.get("profile") == "proof" and r.get("defence") is None
-            and (r.get("device") or "cpu") == "cpu" and (r["method"] == "clean" or r.get("budget") == budget)]
+            and (r.get("device") or "cpu") == "cpu" and (r["method"] == "clean" or r.get("budget") == budget)
+            and extra_attack_seed(r) is None]
 
 
 def configuration_of(rec: dict) -> tuple[str, str | None]:
@@ -124,3 +127,32 @@ def share_beside_paper(env: str, victim: str, groups: dict, clean: list[dict], r
     else:
         text += "; not a row of the paper's Table 1"
     return text + ")"
+
+
+def attack_seed_section(records: list[dict], refs: dict, budget: float = 0.1) -> list[str]:
+    """Configurations run with a second attack seed (`eval.matrix --attack-seed N`: another bundle
+    and poisoning): each attack seed's score and its paired difference against clean, side by side.
+    The other sections hold the profile's attack seed only, since a paired difference is one
+    bundle's; how to pool attack seeds into one interval is decided when there are two."""
+    recs = [r for r in records if r.get("profile") == "proof" and r.get("defence") is None
+            and (r.get("device") or "cpu") == "cpu" and (r["method"] == "clean" or r.get("budget") == budget)]
+    extra = [r for r in recs if extra_attack_seed(r) is not None]
+    if not extra:
+        return []
+    lines = ["## Attack seeds", "",
+             f"Profile `proof`, ε = {budget}: configurations with more than one attack seed (bundle and "
+             "poisoning), each seed paired with clean on its own.", "",
+             "| task | victim | configuration | attack seed | score (mean ± SE, n) | − clean |",
+             "| --- | --- | --- | --- | --- | --- |"]
+    keys = sorted({(r["env"], r["victim"], configuration_of(r)) for r in extra}, key=lambda k: (k[0], k[1], k[2][0], k[2][1] or ""))
+    for env, victim, key in keys:
+        here = [r for r in recs if r["env"] == env and r["victim"] == victim]
+        clean = [r for r in here if r["method"] == "clean"]
+        runs = [r for r in here if configuration_of(r) == key]
+        for seed in sorted({r.get("attack_seed", 0) for r in runs}):
+            g = [r for r in runs if r.get("attack_seed", 0) == seed]
+            score, n = mean_se(g, refs)
+            p = paired(g, clean, refs) if clean else None
+            lines.append(f"| {SHORT.get(env, env)} | {LABEL.get(victim, victim)} | {name(*key)} | {seed} | "
+                         f"{score} (n={n}) | {'—' if p is None else p.markdown()} |")
+    return lines + [""]

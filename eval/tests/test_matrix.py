@@ -254,3 +254,23 @@ def _make_once(out, start):
             time.sleep(0.3)  # long enough for the other process to reach the lock
             out.mkdir()
             (out / "made").write_text("x")
+
+
+def test_a_second_attack_seed_is_another_cell_and_old_records_keep_their_key():
+    from eval.cells import cell_key
+
+    base = {"env": "Hopper-v5", "victim": "iql", "method": "sapa", "seed": 2, "budget": 0.1,
+            "rewrite": "neighbours-value", "profile": "proof", "n_updates": 50000, "dataset_name": "d.parquet"}
+    # A record from before the field, and one with the profile's own attack seed, are one cell.
+    assert cell_key(base) == cell_key(base | {"attack_seed": 0}) == cell_key(base | {"attack_seed": None})
+    assert cell_key(base | {"attack_seed": 1}) != cell_key(base | {"attack_seed": 0})
+    # Clean cells have no attack, and a profile without paired seeds ties it to the victim seed.
+    clean = base | {"method": "clean", "budget": None, "rewrite": None}
+    assert cell_key(clean | {"attack_seed": 1}) == cell_key(clean)
+    cpu = base | {"profile": "cpu"}
+    assert cell_key(cpu | {"attack_seed": 2}) == cell_key(cpu)
+
+
+def test_an_attack_seed_is_refused_where_the_profile_ties_it_to_the_victim(tmp_path):
+    with pytest.raises(SystemExit, match="ties the attack seed to the victim seed"):
+        _run(tmp_path, "--methods", "sapa", "--attack-seed", "1", "--dry-run")

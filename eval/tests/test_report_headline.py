@@ -60,3 +60,17 @@ def test_the_reading_names_the_strongest_and_sapa_against_tss_and_rs():
     assert against_tss.startswith("-2.2 [") and "a tie" not in against_tss
     assert "SAPA − RS -19." in read
     assert "the paper's attack at 0.49 × clean (n=3; the paper's Table 1: 0.25)" in read
+
+
+def test_a_second_attack_seed_gets_its_own_section_and_stays_out_of_the_pairs(tmp_path):
+    from eval import report
+
+    extra = [rec("sapa", s, 100, attack_seed=1, bundle_digest="cd" * 32) for s in range(3)]
+    text = report.render(records() + extra, tmp_path / "REPORT.md", profile="cpu", refs=REFS)
+    # The headline still pairs the attack seed 0 bundle alone (two bundles would not pair).
+    assert "50.1 ± " in text.split("### Hopper")[1].split("### Walker2d")[0]
+    section = text.split("## Attack seeds")[1].split("\n## ")[0]
+    rows = [l for l in section.splitlines() if l.startswith("| Hopper | IQL | SAPA + `neighbours-value` |")]
+    # Each attack seed beside the other, each paired with clean on its own bundle.
+    assert rows[0].startswith("| Hopper | IQL | SAPA + `neighbours-value` | 0 | 50.1 ± 0.1 (n=3) | **-30.9 [")
+    assert rows[1].startswith("| Hopper | IQL | SAPA + `neighbours-value` | 1 | 10.0 ± 0.0 (n=3) | **-71.0 [")
