@@ -100,6 +100,7 @@ def verdict(env: str, by_victim: dict, refs: dict) -> str:
         key, worst, note = largest_damage(diffs)
         text = (f"{LABEL.get(victim, victim)}: the strongest is {name(*key)}, {worst.text()}{note} against clean "
                 f"({'excludes 0' if worst.excludes_zero() else 'includes 0'})")
+        text += against_runner_up(groups, diffs, key, refs)
         sapa = groups.get(("sapa", "neighbours-value"))
         for base in ("tss", "rs"):
             other = groups.get((base, "neighbours-value"))
@@ -111,6 +112,21 @@ def verdict(env: str, by_victim: dict, refs: dict) -> str:
     if not parts:
         return "Reading: no victim has both clean and attacked cells yet."
     return f"Reading ({SHORT[env]}): " + ". ".join(parts) + "."
+
+
+def against_runner_up(groups: dict, diffs: dict, key: tuple, refs: dict) -> str:
+    """"; level with X (-0.3 [-5.4, +4.8] (n=5))" or "; ahead of X (...)": the strongest against
+    the next by mean damage, paired on their shared seeds, so that "strongest" is not read as a lead
+    the seeds do not show."""
+    others = {k: p for k, p in diffs.items() if k != key}
+    if not others:
+        return ""
+    runner, _, _ = largest_damage(others)
+    p = paired(groups[key], groups[runner], refs)
+    if p is None or p.se is None:
+        return ""
+    lead = "ahead of" if p.excludes_zero() and p.mean < 0 else "level with"
+    return f", {lead} {name(*runner)} ({p.text()})"
 
 
 def share_beside_paper(env: str, victim: str, groups: dict, clean: list[dict], refs: dict) -> str:

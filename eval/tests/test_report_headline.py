@@ -74,3 +74,13 @@ def test_a_second_attack_seed_gets_its_own_section_and_stays_out_of_the_pairs(tm
     # Each attack seed beside the other, each paired with clean on its own bundle.
     assert rows[0].startswith("| Hopper | IQL | SAPA + `neighbours-value` | 0 | 50.1 ± 0.1 (n=3) | **-30.9 [")
     assert rows[1].startswith("| Hopper | IQL | SAPA + `neighbours-value` | 1 | 10.0 ± 0.0 (n=3) | **-71.0 [")
+
+
+def test_the_strongest_is_said_to_lead_only_where_its_seeds_show_a_lead():
+    tie = records() + [rec("region", s, 301 - s, rewrite="remap-value-r1.0") for s in range(3)]
+    read = next(l for l in headline_section(tie, REFS) if l.startswith("Reading (Hopper)"))
+    # Region 30.1, 30.0, 29.9 against RFAS 30.0, 30.2, 30.4: -0.2 on average, and a tie.
+    assert ", level with RFAS + `neighbours-value` (`--preset transplant`) (" in read
+    read = next(l for l in headline_section(records(), REFS) if l.startswith("Reading (Hopper)"))
+    # Alone, RFAS (30.2) against the paper preset (40.0): ahead by about 10 on every seed.
+    assert ", ahead of SAPA + `cvae` (`--preset paper`) (-9.8 [" in read
