@@ -105,10 +105,13 @@ def run_curve(env: str, victim: str, seed: int, counts: list[int], profile: str,
         try:
             r_random, r_expert = references_for(env, refs)
             score = float(normalised_score(rets, r_random, r_expert).mean())
+            # The expert this point's data came from, as the matrix's records keep it.
+            references = {"expert": r_expert, "random": r_random}
         except KeyError:
-            score = None
+            score, references = None, None
         append_result({"env": env, "victim": victim, "seed": seed, "n_updates": step, "counts": sorted(counts),
-                       "profile": profile, "returns": rets, "score": score, "eval_episodes": episodes,
+                       "profile": profile, "returns": rets, "score": score, "references": references,
+                       "eval_episodes": episodes,
                        "dataset": to_cache_ref(paths.dataset), "dataset_name": paths.dataset.name,
                        "dataset_sha256": sha, "train_s": round(t0 - start, 1), "eval_s": round(time.time() - t0, 1)},
                       results)

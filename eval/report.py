@@ -29,7 +29,7 @@ from .report_headline import attack_seed_section, headline_section
 from .report_proof import proof_section
 from .report_region import region_section
 from .report_sweep import strength_and_covertness
-from .report_tables import (METHOD_LABEL, SHORT, aggregate, chart, fmt, left_out_note, one_update_count, reading,
+from .report_tables import (METHOD_LABEL, SHORT, aggregate, chart, earlier_experts, fmt, left_out_note, one_update_count, reading,
                             scope_section, still_to_run, table)
 from .curves import CURVES
 from .results import DEFENCES, REGION, RESULTS, SWEEP_RESULTS, read_results
@@ -77,6 +77,10 @@ def render(records: list[dict], out_md: Path, profile: str | None = None, budget
         src = e.get("expert", {}).get("policy", "—")
         lines.append(f"| {env} | {ref('random')} | {ref('medium')} | {ref('expert')} | {src} |")
     lines.append("")
+    for env, experts in sorted(earlier_experts(records, refs).items()):
+        lines += [f"{env}: cells trained on an earlier expert's data (expert return "
+                  f"{', '.join(f'{x:.1f}' for x in experts)}) are normalised by the references they were "
+                  "trained under, not by the current expert's.", ""]
 
     present = {(r["env"], r["victim"]) for r in recs}
     mujoco_rows = list(PAPER_CELLS) + sorted(p for p in present if p not in PAPER_CELLS and p[0] != "Pendulum-v1")

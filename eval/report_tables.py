@@ -42,12 +42,28 @@ SHORT = {"HalfCheetah-v5": "HalfCheetah", "Hopper-v5": "Hopper", "Walker2d-v5": 
 
 
 def cell_scores(rec: dict, refs: dict) -> tuple[np.ndarray, bool]:
-    """Per-episode normalised scores of a record (or raw returns when no references: False)."""
+    """Per-episode normalised scores of a record (or raw returns when no references: False). A
+    record normalises by the references it was trained under (`references`: the expert whose data
+    it learned from), so a later, better expert does not rescale cells of the earlier one's data;
+    a record without them takes the current ones."""
     rets = np.asarray(rec["returns"], np.float64)
+    own = rec.get("references") or {}
+    if "random" in own and "expert" in own:
+        return normalised_score(rets, own["random"], own["expert"]), True
     e = refs.get(rec["env"], {})
     if "random" in e and "expert" in e:
         return normalised_score(rets, e["random"]["mean"], e["expert"]["mean"]), True
     return rets, False
+
+
+def earlier_experts(records: list[dict], refs: dict) -> dict[str, list[float]]:
+    """env -> the expert returns of records trained under another expert than the current one."""
+    out = {}
+    for r in records:
+        own, e = r.get("references") or {}, refs.get(r["env"], {}).get("expert")
+        if "expert" in own and e is not None and abs(own["expert"] - e["mean"]) > 1e-6:
+            out.setdefault(r["env"], set()).add(round(own["expert"], 1))
+    return {env: sorted(v) for env, v in out.items()}
 
 
 def aggregate(records: list[dict], refs: dict) -> dict:

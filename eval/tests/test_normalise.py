@@ -65,3 +65,15 @@ def test_medium_checkpoint_is_a_third_of_the_way_from_random_to_expert():
     assert pick_medium(recs, 20.0, 3400.0)["step"] == 40_000
     # negative returns (HalfCheetah's random policy): target -300 + 3300 / 3 = 800
     assert pick_medium(recs, -300.0, 3000.0)["step"] == 40_000
+
+
+def test_a_record_is_normalised_by_the_expert_it_was_trained_under():
+    from eval.report_tables import cell_scores, earlier_experts
+
+    refs = {"Hopper-v5": {"random": {"mean": 0.0}, "expert": {"mean": 2000.0}}}
+    old = {"env": "Hopper-v5", "returns": [500.0], "references": {"random": 0.0, "expert": 1000.0}}
+    current = {"env": "Hopper-v5", "returns": [500.0], "references": {"random": 0.0, "expert": 2000.0}}
+    unlabelled = {"env": "Hopper-v5", "returns": [500.0]}
+    assert cell_scores(old, refs)[0][0] == 50.0  # its own expert, not the later one
+    assert cell_scores(current, refs)[0][0] == cell_scores(unlabelled, refs)[0][0] == 25.0
+    assert earlier_experts([old, current, unlabelled], refs) == {"Hopper-v5": [1000.0]}
