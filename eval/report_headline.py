@@ -27,12 +27,12 @@ COLUMN_TITLE = {("clean", None): "clean", ("sapa", "cvae"): "SAPA, the paper's (
                 ("riql-adversarial", None): "RIQL adversarial", ("region", "remap-value-r1.0"): "region (`--preset region`)"}
 
 
-def headline_records(records: list[dict], budget: float) -> list[dict]:
-    """The proof profile's undefended CPU cells at `budget` (clean at any), of its attack seed:
-    the seeds that pair."""
+def headline_records(records: list[dict], budget: float, every_attack_seed: bool = False) -> list[dict]:
+    """The proof profile's undefended CPU cells at `budget` (clean at any), of its attack seed
+    unless `every_attack_seed`: the seeds that pair."""
     return [r for r in records if r.get("profile") == "proof" and r.get("defence") is None
             and (r.get("device") or "cpu") == "cpu" and (r["method"] == "clean" or r.get("budget") == budget)
-            and extra_attack_seed(r) is None]
+            and (every_attack_seed or extra_attack_seed(r) is None)]
 
 
 def configuration_of(rec: dict) -> tuple[str, str | None]:
@@ -150,8 +150,7 @@ def attack_seed_section(records: list[dict], refs: dict, budget: float = 0.1) ->
     and poisoning): each attack seed's score and its paired difference against clean, side by side.
     The other sections hold the profile's attack seed only, since a paired difference is one
     bundle's; how to pool attack seeds into one interval is decided when there are two."""
-    recs = [r for r in records if r.get("profile") == "proof" and r.get("defence") is None
-            and (r.get("device") or "cpu") == "cpu" and (r["method"] == "clean" or r.get("budget") == budget)]
+    recs = headline_records(records, budget, every_attack_seed=True)
     extra = [r for r in recs if extra_attack_seed(r) is not None]
     if not extra:
         return []

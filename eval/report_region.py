@@ -7,6 +7,7 @@ transplants (`--preset transplant`) on the same seeds, and the verdict."""
 from __future__ import annotations
 
 from .paired import paired
+from .report_headline import headline_records
 from .report_proof import mean_se, name
 from .victims import LABEL as VICTIM
 
@@ -65,8 +66,7 @@ TRANSPLANT = ("rfas", "neighbours-value")
 def victim_rows(cells: list[dict], refs: dict, budget: float) -> list[str]:
     """Per (task, victim) with region cells: each region configuration's score, and its paired
     differences against clean and against neighbour transplants, then which one leads where."""
-    proof = [r for r in cells if r.get("profile") == "proof" and r.get("defence") is None
-             and (r.get("device") or "cpu") == "cpu" and (r["method"] == "clean" or r.get("budget") == budget)]
+    proof = headline_records(cells, budget)
     tasks = sorted({(r["env"], r["victim"]) for r in proof if r["method"] == "region"})
     if not tasks:
         return []
