@@ -7,11 +7,14 @@ killed run keeps its points; a (env, victim, seed, counts) run whose points are 
 not run again, a partial one reruns from the start (d3rlpy checkpoints are not resumable
 mid-schedule: IQL's cosine actor schedule spans the whole run).
 
-Reading: `updates_at(points)` is the smallest count whose mean score over seeds reaches
-`fraction` (80 %) of the curve's plateau (its highest mean); a curve whose plateau is under
-`LEARNT` normalised points did not learn, and its victim is reported as such. Caveat: a point
-at count n of a run to N > n is not a run of n updates where the schedule depends on N (IQL's
-cosine schedule): the curve shows where learning happens, the matrix then trains at that count.
+Reading: `plateau_at(points)` is the count whose mean score over seeds is the highest, among
+the counts measured on at least `PLATEAU_SEEDS` (3) seeds: the victim trains there in the proof
+(the plateau itself, not the first count that comes near it). A curve whose plateau is under
+`LEARNT` normalised points did not learn, and its victim is reported as such. `split_seeds`
+names the counts where the seeds fall into modes at least `MODE_GAP` points apart (a bimodal
+curve: a mean there describes no seed). Caveat: a point at count n of a run to N > n is not a
+run of n updates where the schedule depends on N (IQL's cosine schedule): the curve shows where
+learning happens, the matrix then trains at that count.
 
     python -m eval.curves --env Hopper-v5 --victims iql td3bc bc --seeds 0 1 2 \\
         --counts 10000 25000 50000 100000 --workers 2
@@ -32,6 +35,10 @@ from .results import append_result, read_results, to_cache_ref
 CURVES = RESULTS_DIR / "curves.jsonl"
 # Under this plateau (normalised score) a victim "did not learn" the task.
 LEARNT = 20.0
+# A plateau is read on counts with at least this many seeds.
+PLATEAU_SEEDS = 3
+# Seeds this many normalised points apart are in different modes (Hopper's curves split 25-40 / 90-100).
+MODE_GAP = 30.0
 
 
 def mean_curve(points: list[dict]) -> dict[int, float]:
@@ -43,23 +50,59 @@ def mean_curve(points: list[dict]) -> dict[int, float]:
     return {n: statistics.fmean(v) for n, v in sorted(by_count.items())}
 
 
-def updates_at(points: list[dict], fraction: float = 0.8, learnt: float = LEARNT) -> int | None:
-    """The smallest count whose mean score reaches `fraction` of the plateau (the highest mean
-    over counts); None when the plateau is under `learnt` (the victim did not learn)."""
-    curve = mean_curve(points)
-    if not curve:
-        return None
-    plateau = max(curve.values())
-    if plateau < learnt:
-        return None
-    return min(n for n, s in curve.items() if s >= fraction * plateau)
+def seeds_at(points: list[dict]) -> dict[int, int]:
+    """count -> how many distinct seeds have a score there."""
+    seeds: dict[int, set] = {}
+    for p in points:
+        if p.get("score") is not None:
+            seeds.setdefault(p["n_updates"], set()).add(p["seed"])
+    return {n: len(s) for n, s in sorted(seeds.items())}
 
 
-def still_rising(points: list[dict]) -> bool:
-    """Whether the highest mean is at the largest count: the plateau may lie beyond the curve,
-    and `updates_at` is then a lower bound."""
-    curve = mean_curve(points)
-    return bool(curve) and max(curve, key=curve.get) == max(curve) and len(curve) > 1
+def plateau_at(points: list[dict], min_seeds: int = PLATEAU_SEEDS, learnt: float = LEARNT) -> int | None:
+    """The count with the highest mean score among those measured on at least `min_seeds` seeds;
+    None when no count has that many seeds or the highest mean is under `learnt` (did not learn)."""
+    curve, seeds = mean_curve(points), seeds_at(points)
+    eligible = {n: s for n, s in curve.items() if seeds[n] >= min_seeds}
+    if not eligible:
+        return None
+    best = max(eligible, key=lambda n: (eligible[n], -n))  # ties: the cheaper count
+    return best if eligible[best] >= learnt else None
+
+
+def still_rising(points: list[dict], min_seeds: int = PLATEAU_SEEDS) -> bool:
+    """Whether the plateau is the largest count measured on `min_seeds` seeds: the plateau may lie
+    beyond the curve, and `plateau_at` is then a lower bound."""
+    seeds = seeds_at(points)
+    eligible = [n for n in seeds if seeds[n] >= min_seeds]
+    n = plateau_at(points, min_seeds, learnt=float("-inf"))
+    return n is not None and len(eligible) > 1 and n == max(eligible)
+
+
+def modes(scores: list[float], gap: float = MODE_GAP) -> list[list[float]]:
+    """Scores split into groups wherever two neighbours (sorted) are at least `gap` apart."""
+    groups: list[list[float]] = []
+    for s in sorted(scores):
+        if groups and s - groups[-1][-1] < gap:
+            groups[-1].append(s)
+        else:
+            groups.append([s])
+    return groups
+
+
+def split_seeds(points: list[dict], gap: float = MODE_GAP) -> dict[int, list[list[float]]]:
+    """count -> its seeds' scores grouped by `modes`, for the counts with more than one mode (a run
+    recorded twice at a count, by two schedules, counts as two scores)."""
+    by_count: dict[int, list[float]] = {}
+    for p in points:
+        if p.get("score") is not None:
+            by_count.setdefault(p["n_updates"], []).append(p["score"])
+    return {n: g for n, v in sorted(by_count.items()) if len(g := modes(v, gap)) > 1}
+
+
+def modes_text(groups: list[list[float]]) -> str:
+    """"36.6 x2 / 96.4 x6": each mode's mean and size."""
+    return " / ".join(f"{statistics.fmean(g):.1f} ×{len(g)}" for g in groups)
 
 
 def run_key(env: str, victim: str, seed: int, counts: list[int], dataset: str, profile: str) -> tuple:
@@ -162,10 +205,12 @@ def main(argv=None) -> int:
     for v in args.victims:
         mine = [p for p in points if (p["env"], p["victim"], p["profile"]) == (env, v, args.profile)]
         curve = mean_curve(mine)
-        n = updates_at(mine)
+        n = plateau_at(mine)
         rising = " (highest at the largest count: the plateau may lie beyond)" if still_rising(mine) else ""
+        split = "; seeds split at " + ", ".join(f"{k} ({modes_text(g)})" for k, g in split_seeds(mine).items())
         print(f"{env} {v}: " + ", ".join(f"{k}: {s:.1f}" for k, s in curve.items())
-              + (f" -> {n} updates (80 % of plateau){rising}" if n else " -> did not learn"), flush=True)
+              + (f" -> plateau at {n} updates{rising}" if n else f" -> no plateau on {PLATEAU_SEEDS} seeds, or did not learn")
+              + (split if split_seeds(mine) else ""), flush=True)
     print(json.dumps({"failed_runs": sum(c != 0 for c in codes)}))
     return 1 if any(codes) else 0
 

@@ -29,8 +29,8 @@ from .report_headline import attack_seed_section, headline_section
 from .report_proof import proof_section
 from .report_region import region_section
 from .report_sweep import strength_and_covertness
-from .report_tables import (METHOD_LABEL, SHORT, aggregate, chart, earlier_experts, fmt, left_out_note, one_update_count, reading,
-                            scope_section, still_to_run, table)
+from .report_tables import (METHOD_LABEL, SHORT, aggregate, chart, earlier_experts, fmt, left_out_note, one_update_count,
+                            proof_at_one_count, proof_left_out_note, reading, scope_section, still_to_run, table)
 from .curves import CURVES
 from .results import DEFENCES, REGION, RESULTS, SWEEP_RESULTS, read_results
 from .victims import LABEL, VICTIMS
@@ -64,6 +64,9 @@ def render(records: list[dict], out_md: Path, profile: str | None = None, budget
               "± is over seeds, or over evaluation episodes where a cell has one seed (†).", ""]
     # A paired difference is one bundle's: the sections below hold each profile's own attack seed,
     # and cells of a second attack seed (eval.matrix --attack-seed) have a section of their own.
+    # The proof's cells at an earlier update count (a count moved to a new curve's plateau) are
+    # kept out of its tables and listed at the end.
+    records, stale_proof = proof_at_one_count(records)
     every_seed, records = records, [r for r in records if extra_attack_seed(r) is None]
     # The opening: the proof profile's paired cells per body, before the cpu profile's tables.
     lines += headline_section(records, refs, budget)
@@ -134,6 +137,7 @@ def render(records: list[dict], out_md: Path, profile: str | None = None, budget
     lines += budget_section(records, refs, img_dir)
     lines += table1_section(records, curve_points or [], refs, budget)
     lines += curves_section(curve_points or [], refs, img_dir)
+    lines += proof_left_out_note(stale_proof)
     lines += strength_and_covertness(sweep_records or [], refs, img_dir)
 
     lines += ["## Updates, seeds and episodes per cell", "",

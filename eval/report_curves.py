@@ -9,7 +9,7 @@ from collections import defaultdict
 import numpy as np
 
 from .cells import PAPER_CELLS, TABLE_METHODS
-from .envs import D4RL_EXPERT_RETURN, D4RL_GRADE
+from .envs import D4RL_EXPERT_RETURN, EXPERT_TARGET
 from .paired import bundle_digests, means_on_shared_seeds, paired, seed_scores
 from .report_proof import at_most_goal_fraction, configuration, label_free_separation, mean_se, name
 from .report_tables import METHOD_LABEL, PAPER, SHORT
@@ -86,8 +86,9 @@ def budget_section(records: list[dict], refs: dict, img_dir) -> list[str]:
 
 def curves_section(points: list[dict], refs: dict, img_dir) -> list[str]:
     """The clean learning curves (eval.curves): mean normalised score per count over seeds, the
-    count where it reaches 80 % of its plateau, and the picture."""
-    from .curves import mean_curve, still_rising, updates_at
+    plateau (where the proof trains the victim), the counts where the seeds split into modes, and
+    the picture."""
+    from .curves import LEARNT, MODE_GAP, PLATEAU_SEEDS, mean_curve, modes_text, plateau_at, split_seeds, still_rising
 
     if not points:
         return []
@@ -95,14 +96,19 @@ def curves_section(points: list[dict], refs: dict, img_dir) -> list[str]:
     for p in points:
         rows[(p["env"], p["victim"], p["profile"])].append(p)
     lines = ["## Clean learning curves", "",
-             "`python -m eval.curves` (results/curves.jsonl): one run per seed evaluated at each count on the way; "
-             "the victim's update count for the proof is where the mean over seeds first reaches 80 % of its "
-             "highest mean (a plateau under 20 points: did not learn).", "",
-             "| task | victim | profile | mean score by updates (seeds) | 80 % of plateau at |", "| --- | --- | --- | --- | --- |"]
+             "`python -m eval.curves` (results/curves.jsonl): one run per seed evaluated at each count on the way. "
+             f"The victim's update count for the proof is its plateau: the count with the highest mean over seeds, among "
+             f"counts measured on at least {PLATEAU_SEEDS} seeds (a plateau under {LEARNT:.0f} points: did not learn). "
+             f"Seeds split: the counts where the seeds' scores fall into modes at least {MODE_GAP:.0f} points apart "
+             "(mean ×seeds per mode; a run recorded under two schedules counts twice), where a mean describes no seed.", "",
+             "| task | victim | profile | mean score by updates (seeds) | plateau at | seeds split at |",
+             "| --- | --- | --- | --- | --- | --- |"]
     for (env, victim, profile), pts in sorted(rows.items()):
-        n = updates_at(pts)
-        lines.append(f"| {SHORT.get(env, env)} | {LABEL.get(victim, victim)} | {profile} | {curve_text(pts)}"
-                     + f" | {(f'≥ {n} (still rising at the largest count)' if still_rising(pts) else n) if n else 'did not learn'} |")
+        n = plateau_at(pts)
+        plateau = (f"≥ {n} (still rising at the largest count)" if still_rising(pts) else str(n)) if n else (
+            "did not learn" if plateau_at(pts, learnt=float("-inf")) is not None else f"fewer than {PLATEAU_SEEDS} seeds")
+        split = "; ".join(f"{k}: {modes_text(g)}" for k, g in split_seeds(pts).items()) or "none"
+        lines.append(f"| {SHORT.get(env, env)} | {LABEL.get(victim, victim)} | {profile} | {curve_text(pts)} | {plateau} | {split} |")
     lines.append("")
     series = []
     for (env, victim, profile), pts in sorted(rows.items()):
@@ -193,24 +199,28 @@ def curve_text(points: list[dict]) -> str:
 
 
 def why_not_measured(env: str, victim: str, refs: dict, curve_points: list[dict]) -> str:
-    """Why a Table 1 row has no proof cells, from the records: an expert below D4RL grade (its data
-    would not be D4RL's medium-expert), a victim whose clean curve did not learn or was never
+    """Why a Table 1 row has no proof cells, from the records: an expert under its task's target
+    (its data would not stand in for D4RL's medium-expert), a victim whose clean curve did not learn or was never
     measured, or cells not yet run."""
-    from .curves import updates_at
+    from .curves import PLATEAU_SEEDS, plateau_at
 
     expert = refs.get(env, {}).get("expert", {}).get("mean")
-    d4rl = D4RL_EXPERT_RETURN.get(env)
-    if expert is not None and d4rl is not None and expert < D4RL_GRADE * d4rl:
-        return (f"the task's expert returns {expert:.0f}, {100 * expert / d4rl:.0f} % of D4RL's {d4rl:.0f} (under "
-                f"{100 * D4RL_GRADE:.0f} %), so its data is not D4RL-grade medium-expert; the row waits for a better expert")
+    d4rl, target = D4RL_EXPERT_RETURN.get(env), EXPERT_TARGET.get(env)
+    if expert is not None and target is not None and expert < target:
+        return (f"the task's expert returns {expert:.0f}, under the {target:.0f} that published SAC runs reach "
+                f"({100 * expert / d4rl:.0f} % of D4RL's {d4rl:.0f}), so its data does not stand in for D4RL's "
+                "medium-expert; the row waits for a better expert")
     pts = [p for p in curve_points if p["env"] == env and p["victim"] == victim and p.get("profile") == "proof"]
     command = f"`python -m eval.curves --env {env} --victims {victim} --counts ...`"
     if not pts:
         return f"no clean learning curve yet ({command})"
     shown = curve_text(pts)
-    n = updates_at(pts)
+    n = plateau_at(pts)
+    if n is None and plateau_at(pts, min_seeds=1) is not None:
+        return (f"learns, but no count is measured on {PLATEAU_SEEDS} seeds yet (clean curve, mean score by updates "
+                f"(seeds): {shown}; {command})")
     if n is None:
         return (f"did not learn on CPU within the counts measured (clean curve, mean score by updates (seeds): "
                 f"{shown}); a GPU machine would run it (docs/device.md)")
-    return (f"learns (80 % of its plateau at {n} updates; curve {shown}) but no proof cells yet "
+    return (f"learns (plateau at {n} updates; curve {shown}) but no proof cells yet "
             f"(`python -m eval.matrix --profile proof --envs {env} --victims {victim} --cells all`)")

@@ -118,6 +118,34 @@ def one_update_count(records: list[dict], profile: str | None) -> tuple[list[dic
     return kept, left_out
 
 
+def proof_at_one_count(records: list[dict]) -> tuple[list[dict], list[dict]]:
+    """The records with the proof profile's cells cut to one update count per (env, victim), as
+    `one_update_count` does, so that no paired difference sets cells of two counts against each
+    other; returns (kept, the proof cells left out)."""
+    proof = [r for r in records if r.get("profile") == "proof"]
+    kept, left_out = one_update_count(proof, "proof")
+    return [r for r in records if r.get("profile") != "proof"] + kept, left_out
+
+
+def proof_left_out_note(left_out: list[dict]) -> list[str]:
+    """One line per (env, victim, count) of proof cells kept out by `proof_at_one_count`."""
+    if not left_out:
+        return []
+    groups = defaultdict(list)
+    for r in left_out:
+        groups[(r["env"], r["victim"], r["n_updates"])].append(r)
+    lines = ["## Proof cells at an earlier update count", "",
+             "Kept out of every proof table above, which compare cells of one update count per task and victim "
+             "(the profile's count, its clean curve's plateau, once a cell is recorded at it). They stay in "
+             "results/cells.jsonl; eval/NOTES.md reads them.", ""]
+    for (env, victim, n), recs in sorted(groups.items()):
+        now = profile_updates("proof", victim, env)
+        configurations = {(r["method"], r.get("rewrite"), r.get("budget"), r.get("defence")) for r in recs}
+        lines.append(f"- {SHORT.get(env, env)} {LABEL[victim]} at {n} updates (now {now}): {len(recs)} cells, "
+                     f"{len(configurations)} configurations.")
+    return lines + [""]
+
+
 def left_out_note(left_out: list[dict], refs: dict) -> list[str]:
     """A short list of the records kept out of the tables by one_update_count."""
     if not left_out:

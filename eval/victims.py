@@ -31,15 +31,16 @@ UPDATES = {
     # td3bc: IQL's count until its clean learning curve says otherwise (issue "The proof, v2").
     "cpu": {"bc": 50_000, "bcq": 20_000, "cql": 18_000, "iql": 50_000, "dt": 8_000, "td3bc": 50_000},
     "tiny": {"bc": 200, "bcq": 20, "cql": 20, "iql": 100, "dt": 20, "td3bc": 100},
-    # The proof, v2: each count is to come from the victim's clean learning curve on the task
-    # (eval.curves: where the mean over 3 seeds reaches 80 % of its plateau). Until a curve is
-    # measured, the cpu profile's count stands (eval/NOTES.md says which are measured).
-    # td3bc 2000: Hopper-v5's curve, 5 seeds x 10 episodes (52.9 / 68.6 / 80.5 / 84.9 at 1k / 2k /
-    # 3k / 5k, then 67.8 at 10k and 27.5 at 25k): 80 % of its plateau at 2k. iql 50k: its 3-seed
-    # curve peaks there (84.9; one seed fell to 39.8 at 100k). bc 10k: Hopper-v5's curve, 3 seeds x
-    # 10 episodes (21.2 / 27.4 / 52.8 / 49.4 / 24.9 at 2k / 5k / 10k / 25k / 50k; bimodal: a seed
-    # is at 98-100 or at 22-35, one seed high at 10k and another at 25k).
-    "proof": {"bc": 10_000, "bcq": 20_000, "cql": 18_000, "iql": 50_000, "dt": 8_000, "td3bc": 2_000},
+    # The proof: each count is the victim's plateau on its clean learning curve (eval.curves: the
+    # count with the highest mean over at least 3 seeds), set per task in ENV_UPDATES where the
+    # tasks differ. Until a curve is measured, these stand (eval/NOTES.md says which are measured).
+    # Hopper-v5's curves (10 episodes a point): td3bc 5k, the highest of 52.9 / 68.6 / 80.5 / 81.7 /
+    # 67.8 / 27.5 at 1k / 2k / 3k / 5k / 10k / 25k (5-8 scores a count; bimodal: at 5k two seeds sit
+    # at 36.6 and six at 96.7; 2k until 2026-12-25, the first count at 80 % of the plateau). iql 50k:
+    # 30.2 / 14.1 / 30.4 / 84.9 at 5k / 10k / 25k / 50k, 3 seeds (at 50k 56.9 / 98.9 x2; the one
+    # seed run to 100k fell to 39.8, so the plateau beyond 50k is unmeasured). bc 10k: 21.2 / 27.4 /
+    # 52.8 / 49.4 / 24.9 at 2k / 5k / 10k / 25k / 50k (bimodal: a seed is at 98-100 or at 22-35).
+    "proof": {"bc": 10_000, "bcq": 20_000, "cql": 18_000, "iql": 50_000, "dt": 8_000, "td3bc": 5_000},
     # eval.sweep's many small cells (budget x rewrite x selector): sized so that its core grid,
     # Pendulum-v1 BC + IQL x {RS, TSS, SAPA} x 4 budgets x 3 rewrites + clean (74 cells), runs in
     # about 100 minutes on one core (measured: eval/README.md, "Strength and covertness sweep").

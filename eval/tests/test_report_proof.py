@@ -116,11 +116,12 @@ def test_the_main_tables_leave_out_defended_and_proof_cells(tmp_path):
 
 def test_the_curves_section_reads_the_plateau_and_draws(tmp_path):
     pts = [{"env": "Hopper-v5", "victim": "iql", "profile": "proof", "seed": s, "n_updates": n, "score": sc}
-           for s in (0, 1) for n, sc in ((1000, 10.0), (2000, 85.0), (4000, 100.0))]
+           for s in (0, 1, 2) for n, sc in ((1000, 10.0), (2000, 85.0), (4000, 100.0 - 40 * (s == 2)))]
     text = report.render([], tmp_path / "R.md", profile="cpu", refs=REFS, curve_points=pts)
     line = next(line for line in text.splitlines() if line.startswith("| Hopper | IQL | proof |"))
-    assert "1000: 10.0 (2), 2000: 85.0 (2), 4000: 100.0 (2)" in line
-    assert line.endswith("| ≥ 2000 (still rising at the largest count) |")
+    assert "1000: 10.0 (3), 2000: 85.0 (3), 4000: 86.7 (3)" in line
+    # The plateau is the highest mean on 3 seeds (4000, still rising); seed 2 is a mode of its own there.
+    assert line.endswith("| ≥ 4000 (still rising at the largest count) | 4000: 60.0 ×1 / 100.0 ×2 |")
     assert (tmp_path / "results" / "curves.png").stat().st_size > 5000
 
 
@@ -141,8 +142,8 @@ def test_table1_under_the_protocol_measures_or_says_why_not():
     assert iql[2].startswith("33.0 ± ") and "(n=3)" in iql[2] and "*paper 97.4" in iql[2]  # clean
     assert iql[7].startswith("10.3 ± ") and "`neighbours-value`" in iql[7]  # SAPA
     assert iql[4].startswith("not run")  # AS has no cell
-    # Walker2d's expert is under D4RL grade; HalfCheetah's passes and waits for its curve.
-    assert "19 % of D4RL's 4592" in rows[("Walker2d", "IQL")]
+    # Walker2d's expert is under its target; HalfCheetah's passes and waits for its curve.
+    assert "under the 3500 that published SAC runs reach (19 % of D4RL's 4592)" in rows[("Walker2d", "IQL")]
     assert "no clean learning curve yet" in rows[("HalfCheetah", "BCQ")]
     assert "did not learn on CPU" in rows[("Hopper", "CQL")] and "5000: 7.0 (2), 10000: 12.0 (1)" in rows[("Hopper", "CQL")]
     # Cells of two bundles in one row are refused, never set side by side.
@@ -275,3 +276,19 @@ def test_the_goal_opens_with_its_verdict_and_the_nearest_unseen_configuration():
     seen = [dict(r, audit={"defenders": [{"defender": "jerk", "separation": 0.9}]}) if r["method"] != "clean" else r
             for r in proof_records()]
     assert "- Hopper IQL: no configuration on 3 or more seeds at separation ≤ 0.7." in proof_section(seen, REFS)
+
+
+def test_proof_cells_of_an_earlier_update_count_are_left_out_not_paired(tmp_path):
+    from eval.report_tables import proof_at_one_count
+    from eval.victims import updates_for
+
+    now = updates_for("proof", "iql", "Hopper-v5")
+    old = proof_records()  # at 1000 updates
+    new_clean = [dict(rec("clean", s, 500), n_updates=now) for s in range(3)]
+    kept, left_out = proof_at_one_count(old + new_clean + [dict(rec("clean", 0, 1), profile="cpu")])
+    # Once the profile's count is recorded, the older cells leave every proof table.
+    assert {r["n_updates"] for r in kept if r["profile"] == "proof"} == {now}
+    assert len(left_out) == len(old) and any(r["profile"] == "cpu" for r in kept)
+    text = report.render(old + new_clean, tmp_path / "R.md", profile="cpu", refs=REFS)
+    assert "| SAPA + `neighbours-value`" not in text  # no attack at the new count to pair with clean
+    assert f"- Hopper IQL at 1000 updates (now {now}): {len(old)} cells, 6 configurations." in text  # clean, RS, TSS, SAPA; two defended
