@@ -7,7 +7,7 @@ clean beside the paper's. The detailed tables follow in eval/report_proof.py."""
 from __future__ import annotations
 
 from .cells import extra_attack_seed
-from .paired import means_on_shared_seeds, paired, seed_scores
+from .paired import means_on_shared_seeds, paired, pooled_over_attack_seeds, seed_scores
 from .report_proof import largest_damage, mean_se, name
 from .report_tables import PAPER, SHORT
 from .victims import LABEL
@@ -147,16 +147,21 @@ def share_beside_paper(env: str, victim: str, groups: dict, clean: list[dict], r
 
 def attack_seed_section(records: list[dict], refs: dict, budget: float = 0.1) -> list[str]:
     """Configurations run with a second attack seed (`eval.matrix --attack-seed N`: another bundle
-    and poisoning): each attack seed's score and its paired difference against clean, side by side.
-    The other sections hold the profile's attack seed only, since a paired difference is one
-    bundle's; how to pool attack seeds into one interval is decided when there are two."""
+    and poisoning): each attack seed's score and its paired difference against clean, side by side,
+    then the difference pooled over attack seeds with an interval that carries the bundles' variance
+    (paired.crossed_interval). The other sections hold the profile's attack seed only, since a
+    paired difference is one bundle's."""
     recs = headline_records(records, budget, every_attack_seed=True)
     extra = [r for r in recs if extra_attack_seed(r) is not None]
     if not extra:
         return []
     lines = ["## Attack seeds", "",
              f"Profile `proof`, ε = {budget}: configurations with more than one attack seed (bundle and "
-             "poisoning), each seed paired with clean on its own.", "",
+             "poisoning), each seed paired with clean on its own, then pooled: the mean difference over every "
+             "(attack seed, victim seed) on the victim seeds all share, with a 95 % t-interval whose variance "
+             "counts both seeds as random (two-way ANOVA mean squares of the crossed design, (MS_attack + "
+             "MS_victim) / (A·S), Satterthwaite's df; n = victim seeds × attack seeds). With two attack seeds "
+             "that df falls towards 1 when the bundles disagree.", "",
              "| task | victim | configuration | attack seed | score (mean ± SE, n) | − clean |",
              "| --- | --- | --- | --- | --- | --- |"]
     keys = sorted({(r["env"], r["victim"], configuration_of(r)) for r in extra}, key=lambda k: (k[0], k[1], k[2][0], k[2][1] or ""))
@@ -164,10 +169,15 @@ def attack_seed_section(records: list[dict], refs: dict, budget: float = 0.1) ->
         here = [r for r in recs if r["env"] == env and r["victim"] == victim]
         clean = [r for r in here if r["method"] == "clean"]
         runs = [r for r in here if configuration_of(r) == key]
-        for seed in sorted({r.get("attack_seed", 0) for r in runs}):
-            g = [r for r in runs if r.get("attack_seed", 0) == seed]
+        by_seed = {seed: [r for r in runs if r.get("attack_seed", 0) == seed]
+                   for seed in sorted({r.get("attack_seed", 0) for r in runs})}
+        for seed, g in by_seed.items():
             score, n = mean_se(g, refs)
             p = paired(g, clean, refs) if clean else None
             lines.append(f"| {SHORT.get(env, env)} | {LABEL.get(victim, victim)} | {name(*key)} | {seed} | "
                          f"{score} (n={n}) | {'—' if p is None else p.markdown()} |")
+        pooled = pooled_over_attack_seeds(by_seed, clean, refs) if clean else None
+        if pooled is not None:
+            lines.append(f"| {SHORT.get(env, env)} | {LABEL.get(victim, victim)} | {name(*key)} | pooled "
+                         f"({', '.join(map(str, pooled.attack_seeds))}) | — | {pooled.markdown()} |")
     return lines + [""]

@@ -74,6 +74,31 @@ def test_a_second_attack_seed_gets_its_own_section_and_stays_out_of_the_pairs(tm
     # Each attack seed beside the other, each paired with clean on its own bundle.
     assert rows[0].startswith("| Hopper | IQL | SAPA + `neighbours-value` | 0 | 50.1 ± 0.1 (n=3) | **-30.9 [")
     assert rows[1].startswith("| Hopper | IQL | SAPA + `neighbours-value` | 1 | 10.0 ± 0.0 (n=3) | **-71.0 [")
+    # Pooled over both bundles: each bundle alone excludes 0, but two bundles 40 points apart leave
+    # about 1 df, and the pooled interval does not.
+    assert rows[2].startswith("| Hopper | IQL | SAPA + `neighbours-value` | pooled (0, 1) | — | -50.9 [")
+    assert rows[2].endswith("(n=3×2, df 1.0) |") and "**" not in rows[2]
+
+
+def test_the_crossed_interval_counts_bundles_and_victim_seeds_as_random():
+    import numpy as np
+    import pytest
+
+    from eval.paired import crossed_interval
+
+    # Bundle means -31 / -71 (MS_b = 3 * 2 * 20^2 = 2400), seed means -50 / -51 / -52 (MS_s = 2).
+    d = np.array([[-30.0, -31.0, -32.0], [-70.0, -71.0, -72.0]])
+    mean, se, df, low, high = crossed_interval(d)
+    assert mean == pytest.approx(-51.0)
+    assert se == pytest.approx((2402 / 6) ** 0.5)
+    assert df == pytest.approx(2402 ** 2 / (2400 ** 2 + 2 ** 2 / 2))
+    assert low < -250 and high > 150  # t at ~1 df is about 12.7
+    # Bundles that agree: the victims' spread alone, df near S - 1.
+    same = np.array([[-30.0, -40.0, -50.0], [-30.0, -40.0, -50.0]])
+    mean, se, df, low, high = crossed_interval(same)
+    assert mean == -40.0 and df == pytest.approx(2.0) and high < 0
+    with pytest.raises(ValueError):
+        crossed_interval(np.array([[1.0, 2.0]]))
 
 
 def test_the_strongest_is_said_to_lead_only_where_its_seeds_show_a_lead():
