@@ -113,13 +113,14 @@ pub struct PoisonArgs {
     /// paper: the paper's attack exactly (sapa selection, --score scorer, --rewrite cvae with
     /// K = 8, trajectory scope; the defaults, pinned by name). transplant: --selector rf-advantage
     /// --propose neighbours --objective value, the strongest measured against Hopper-v5 IQL
-    /// (34.6 against clean 78.0 at budget 0.1, 5 victim seeds; no harm to TD3+BC, 71.3 against
-    /// 68.6) and plainly visible to inverse dynamics (0.94). region: --selector region --rewrite
-    /// remap --objective value --corruption-range 1.0, one consistent offset over a region, the
-    /// strongest measured across both Hopper-v5 victims (IQL 34.3 against 78.0, level with
-    /// transplant; TD3+BC 28.4 against 68.6; 5 victim seeds each): 0.66 to the label-free
-    /// defenders fitted on the poisoned file, 0.90 to inverse dynamics fitted on a trusted clean
-    /// 5 % (eval/REPORT.md). Dataset scope: memory grows with the rows (docs/benchmarks.md).
+    /// (34.6 against clean 78.0 at budget 0.1, 5 victim seeds; TD3+BC 72.4 against 84.9, an
+    /// interval that includes 0) and plainly visible to inverse dynamics (0.94). region:
+    /// --selector region --rewrite remap --objective value --corruption-range 1.0, one consistent
+    /// offset over a region, the strongest of this tool's attacks on both Hopper-v5 victims (IQL
+    /// 34.3 against 78.0, level with transplant; TD3+BC 29.5 against 84.9; 5 victim seeds each):
+    /// 0.66 to the label-free defenders fitted on the poisoned file, 0.90 to inverse dynamics
+    /// fitted on a trusted clean 5 % (eval/REPORT.md). Dataset scope: memory grows with the rows
+    /// (docs/benchmarks.md).
     #[arg(long, value_enum, help_heading = "Attack", hide_possible_values = true, conflicts_with_all = ["selector", "score", "rewrite", "propose", "objective", "scope", "candidates", "corruption_range"])]
     pub preset: Option<Preset>,
     /// Fraction of transitions to rewrite.
