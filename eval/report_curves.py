@@ -191,10 +191,9 @@ def table1_section(records: list[dict], curve_points: list[dict], refs: dict, bu
 def curve_text(points: list[dict]) -> str:
     """"count: mean (seeds), ..." of one curve; seeds per count, because a run stopped early
     reaches fewer counts than the others."""
-    from .curves import mean_curve
+    from .curves import mean_curve, seeds_at
 
-    curve = mean_curve(points)
-    seeds = {n: len({p["seed"] for p in points if p["n_updates"] == n and p.get("score") is not None}) for n in curve}
+    curve, seeds = mean_curve(points), seeds_at(points)
     return ", ".join(f"{n}: {s:.1f} ({seeds[n]})" for n, s in curve.items())
 
 

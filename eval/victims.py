@@ -16,6 +16,8 @@ import time
 
 import numpy as np
 
+from .batches import vectorise_sampling
+
 from . import dataset as ds
 
 VICTIMS = ["bc", "bcq", "cql", "iql", "dt", "td3bc"]
@@ -186,7 +188,9 @@ def train(victim: str, t: ds.Transitions, n_updates: int, seed: int, env_id: str
         if on_step is not None:
             on_step(algo_, step)
 
-    algo.fit(to_mdp(t), n_steps=n_updates, n_steps_per_epoch=steps_per_epoch(n_updates),
+    data = to_mdp(t)
+    vectorise_sampling(data, algo)  # the same batches, about 1.6x TD3+BC's and BC's updates/s (eval/batches.py)
+    algo.fit(data, n_steps=n_updates, n_steps_per_epoch=steps_per_epoch(n_updates),
              logger_adapter=d3rlpy.logging.NoopAdapterFactory(), show_progress=False,
              save_interval=10**9, callback=callback)
     if last_step != n_updates:
