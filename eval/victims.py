@@ -52,7 +52,12 @@ UPDATES = {
 ENV_UPDATES = {"cpu": {"Pendulum-v1": {"bc": 20_000, "bcq": 5_000, "cql": 5_000, "iql": 20_000, "dt": 2_000,
                                        "td3bc": 20_000}},
                "proof": {"Pendulum-v1": {"bc": 20_000, "bcq": 5_000, "cql": 5_000, "iql": 20_000, "dt": 2_000,
-                                         "td3bc": 20_000}},
+                                         "td3bc": 20_000},
+                         # Walker2d-v5's curves (3 seeds, 10 episodes a point): td3bc 6.7 / 9.2 / 14.0 /
+                         # 23.6 / 107.9 at 1k / 2k / 5k / 10k / 25k; bc 3.3 / 55.3 / 57.7 / 59.6 / 66.7 at
+                         # 2k / 5k / 10k / 25k / 50k (seeds split at 10k and 50k). Both highest at the
+                         # largest count measured; IQL's curve is not measured here.
+                         "Walker2d-v5": {"td3bc": 25_000, "bc": 50_000}},
                "sweep": {"Pendulum-v1": {"bc": 6_000, "iql": 6_000}}}
 # Where the cpu profile departs from the reproduction hyperparameters, and why (README, "CPU sizing"):
 # BCQ samples 10 actions per state instead of 100 (3.0 -> 13.7 updates/s); DT drops dropout
