@@ -16,6 +16,7 @@ import time
 import numpy as np
 
 from . import dataset as ds
+from .batches import vectorise_sampling
 from .envs import ENVS, resolve
 from .victims import VICTIMS, config, quiet, set_threads, to_mdp, updates_for
 
@@ -52,7 +53,7 @@ def parse_settings(pairs: list[str]) -> dict:
 
 
 def measure(victim: str, env_id: str, seconds: float, threads: int, probe: int, profile: str,
-            eval_episodes: int = 0, settings: dict | None = None) -> dict:
+            eval_episodes: int = 0, settings: dict | None = None, sampler: str = "vectorised") -> dict:
     set_threads(threads)
     quiet()
     import d3rlpy
@@ -62,6 +63,8 @@ def measure(victim: str, env_id: str, seconds: float, threads: int, probe: int, 
     import dataclasses
 
     algo = dataclasses.replace(config(victim, 10**6, env_id, profile), **(settings or {})).create(device=False)
+    if sampler == "vectorised":
+        vectorise_sampling(data, algo)
     kw = dict(logger_adapter=d3rlpy.logging.NoopAdapterFactory(), show_progress=False, save_interval=10**9)
     algo.fit(data, n_steps=probe, n_steps_per_epoch=probe, **kw)  # build + warm up
     t = time.time()
@@ -72,7 +75,8 @@ def measure(victim: str, env_id: str, seconds: float, threads: int, probe: int, 
     t = time.time()
     algo.fit(data, n_steps=n, n_steps_per_epoch=n, **kw)
     dt = time.time() - t
-    out = {"victim": victim, "env": env_id, "config": profile, "settings": settings or {}, "threads": threads, "updates": n,
+    out = {"victim": victim, "env": env_id, "config": profile, "settings": settings or {}, "sampler": sampler,
+           "threads": threads, "updates": n,
            "seconds": round(dt, 1), "updates_per_s": round(n / dt, 1)}
     if eval_episodes:
         from .victims import evaluate
@@ -93,6 +97,8 @@ def main(argv=None) -> None:
     ap.add_argument("--eval-episodes", type=int, default=0, help="also time this many evaluation episodes")
     ap.add_argument("--config", choices=["full", "cpu"], default="cpu",
                     help="hyperparameters: the reproduction's (full) or the cpu profile's")
+    ap.add_argument("--sampler", choices=["vectorised", "d3rlpy"], default="vectorised",
+                    help="how mini-batches are drawn: eval/batches.py's (what victims use) or d3rlpy's own loop")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                     help="override a field of the victim's d3rlpy config (e.g. n_action_samples=4, "
                          "batch_size=128, compile_graph=true)")
@@ -103,7 +109,8 @@ def main(argv=None) -> None:
         ap.error(str(e))
     for v in args.victims:
         env_id = resolve(args.env)
-        r = measure(v, env_id, args.seconds, args.threads, args.probe, args.config, args.eval_episodes, settings)
+        r = measure(v, env_id, args.seconds, args.threads, args.probe, args.config, args.eval_episodes, settings,
+                    args.sampler)
         n = updates_for("cpu", v, env_id)
         r["cpu_profile_updates"] = n
         r["cpu_profile_minutes"] = round(n / r["updates_per_s"] / 60, 1)
