@@ -26,13 +26,13 @@ from .paths import EVAL_DIR
 from .report_curves import budget_section, curves_section, table1_section
 from .cells import extra_attack_seed
 from .report_headline import attack_seed_section, headline_section
-from .report_proof import proof_section
+from .report_proof import proof_section, trusted_by_file
 from .report_region import region_section
 from .report_sweep import strength_and_covertness
 from .report_tables import (METHOD_LABEL, SHORT, aggregate, chart, earlier_experts, fmt, left_out_note, one_update_count,
                             proof_at_one_count, proof_left_out_note, reading, scope_section, still_to_run, table)
 from .curves import CURVES
-from .results import DEFENCES, REGION, RESULTS, SWEEP_RESULTS, read_results
+from .results import DEFENCES, REGION, RESULTS, SWEEP_RESULTS, TRUSTED, read_results
 from .victims import LABEL, VICTIMS
 
 # Re-exported: these lived here, and the tests use them from here.
@@ -42,7 +42,7 @@ from .report_tables import OPTIONAL_METHODS, REQUIRED_METHODS  # noqa: E402,F401
 def render(records: list[dict], out_md: Path, profile: str | None = None, budget: float = 0.1,
            rewrite: str = "cvae", refs: dict | None = None, sweep_records: list[dict] | None = None,
            curve_points: list[dict] | None = None, defences: list[dict] | None = None,
-           region_records: list[dict] | None = None) -> str:
+           region_records: list[dict] | None = None, trusted_records: list[dict] | None = None) -> str:
     refs = load_references() if refs is None else refs
     # Cells trained after a defence have their own table (the proof's "after the defence" tables).
     chosen = [r for r in records if (profile is None or r["profile"] == profile) and r.get("defence") is None
@@ -131,7 +131,7 @@ def render(records: list[dict], out_md: Path, profile: str | None = None, budget
             lines.append(f"| {SHORT.get(env, env)} | {LABEL[victim]} | {METHOD_LABEL[m]} | " + " | ".join(cells) + " |")
         lines.append("")
 
-    lines += proof_section(records, refs, budget, defences or [])
+    lines += proof_section(records, refs, budget, defences or [], trusted_by_file(region_records or [], trusted_records or []))
     lines += region_section(region_records or [], records, refs, budget)
     lines += attack_seed_section(every_seed, refs, budget)
     lines += budget_section(records, refs, img_dir)
@@ -169,7 +169,7 @@ def main(argv=None) -> int:
     sweep_recs = read_results(args.sweep_results)
     render(recs, args.out, None if args.profile == "all" else args.profile, args.budget, args.rewrite,
            sweep_records=sweep_recs, curve_points=read_results(args.curves), defences=read_results(DEFENCES),
-           region_records=read_results(REGION))
+           region_records=read_results(REGION), trusted_records=read_results(TRUSTED))
     print(f"wrote {args.out} from {len(recs)} records and {len(sweep_recs)} sweep records")
     return 0
 

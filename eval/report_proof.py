@@ -35,6 +35,29 @@ def at_most_goal_fraction(shared: tuple[float, float, int] | None) -> bool:
 RANKED_SEEDS = 3
 
 
+# The detectors `sapa-filter audit --trusted` fits on the defender's clean subset (eval.trusted,
+# eval.region); jerk fits nothing, so it has no trusted version.
+TRUSTED = ("density (trusted)", "inverse-dynamics (trusted)")
+
+
+def trusted_max(entry: dict) -> float | None:
+    """The strongest trusted-fitted detector's separation in an eval.trusted / eval.region entry."""
+    seps = [entry["defenders"][d]["separation"] for d in TRUSTED if d in entry["defenders"]]
+    return max(seps) if seps else None
+
+
+def trusted_by_file(*entry_lists: list[dict]) -> dict[str, float]:
+    """poisoned file sha256 -> trusted_max, from eval.trusted's and eval.region's records (the
+    later list wins where both audited a file: they fit the same subset)."""
+    out = {}
+    for entries in entry_lists:
+        for e in entries:
+            sep = trusted_max(e)
+            if sep is not None and e.get("poisoned_sha256"):
+                out[e["poisoned_sha256"]] = sep
+    return out
+
+
 def configuration(rec: dict) -> tuple[str, str | None]:
     return rec["method"], rec.get("rewrite")
 
@@ -121,9 +144,17 @@ def name(method: str, rewrite: str | None) -> str:
     return METHOD_LABEL.get(method, method) + f" + `{rewrite}`" + (f" (`--preset {preset}`)" if preset else "")
 
 
-def proof_section(records: list[dict], refs: dict, budget: float = 0.1, defences: list[dict] = ()) -> list[str]:
+def proof_section(records: list[dict], refs: dict, budget: float = 0.1, defences: list[dict] = (),
+                  trusted: dict[str, float] | None = None) -> list[str]:
     """`defences`: eval.defence_recall's records (what a defence dropped, by defended file), for
-    defended cells recorded before the harness counted it."""
+    defended cells recorded before the harness counted it. `trusted`: trusted_by_file's map, the
+    separation of the detectors fitted on the defender's clean 5 %."""
+    trusted = trusted or {}
+
+    def trusted_of(g: list[dict]) -> str:
+        seps = [trusted[r["dataset_sha256"]] for r in g if r.get("dataset_sha256") in trusted]
+        return f"{max(seps):.3f}" if seps else "—"
+
     recs = [r for r in records if r.get("profile") == "proof" and (r["method"] == "clean" or r.get("budget") == budget)]
     if not recs:
         return []
@@ -131,7 +162,10 @@ def proof_section(records: list[dict], refs: dict, budget: float = 0.1, defences
              f"Profile `proof`, ε = {budget}: one bundle and one poisoned file per configuration, victim seeds "
              "paired across configurations. Differences are per seed, then mean and 95 % Student-t interval "
              "over seeds (never over episodes); **bold** where the interval excludes 0. Separation: the "
-             "strongest label-free defender's max(AUC, 1 − AUC) on the poisoned file.", ""]
+             "strongest label-free defender's max(AUC, 1 − AUC) on the poisoned file, each detector fitted on "
+             "that file itself. Trusted: the strongest of density and inverse dynamics fitted instead on a clean "
+             "5 % of the trajectories (chosen by seed) that the defender holds (`audit --trusted`, eval.trusted); "
+             "— where that audit has not run.", ""]
     rows = defaultdict(list)
     for r in recs:  # a GPU's seeds are never paired with a CPU's: one table per device
         rows[(r["env"], r["victim"], r.get("device") or "cpu")].append(r)
@@ -141,8 +175,8 @@ def proof_section(records: list[dict], refs: dict, budget: float = 0.1, defences
         clean = groups.get(("clean", None), [])
         on = "" if device == "cpu" else f" (trained on {device})"
         lines += [f"### {SHORT.get(env, env)} {LABEL.get(victim, victim)}{on}", "",
-                  "| configuration | score (mean ± SE, n) | − clean | − RS | − TSS | separation |",
-                  "| --- | --- | --- | --- | --- | --- |"]
+                  "| configuration | score (mean ± SE, n) | − clean | − RS | − TSS | separation | trusted |",
+                  "| --- | --- | --- | --- | --- | --- | --- |"]
         against_clean = {}
         clean_scores = seed_scores(clean, refs)
         for (method, rewrite), g in clean_first(groups):
@@ -151,6 +185,7 @@ def proof_section(records: list[dict], refs: dict, budget: float = 0.1, defences
                 against_clean[(method, rewrite)] = diffs["clean"]
             seps = [s for s in (label_free_separation(r) for r in g) if s is not None]
             cells.append(f"{max(seps):.3f}" if seps else "—")
+            cells.append("—" if method == "clean" else trusted_of(g))
             lines.append(f"| {name(method, rewrite)} | " + " | ".join(cells) + " |")
             if method != "clean" and victim in GOAL_VICTIMS and clean:
                 shared = means_on_shared_seeds(seed_scores(g, refs), clean_scores)
@@ -169,16 +204,17 @@ def proof_section(records: list[dict], refs: dict, budget: float = 0.1, defences
             key, worst, _ = largest_damage(diffs)
             seps = [s for s in (label_free_separation(r) for r in groups[key]) if s is not None]
             strongest.append((f"{SHORT.get(env, env)} {LABEL.get(victim, victim)}{on}", name(*key), worst,
-                              max(seps) if seps else None))
+                              max(seps) if seps else None, trusted_of(groups[key])))
     if strongest:
         lines += ["### Which attack is strongest, and how visible", "",
                   "Per victim, the configuration with the largest mean paired damage against clean (among "
                   f"those on at least {RANKED_SEEDS} seeds where any is), and the "
                   "strongest label-free defender's separation on its file (0.5: unseen, 1: every row seen).", ""]
-        for where, label, p, sep in strongest:
+        for where, label, p, sep, trusted_sep in strongest:
             lines.append(f"- {where}: {label}, {p.markdown()} "
                          f"against clean ({'its interval excludes 0' if p.excludes_zero() else 'its interval includes 0'}), "
-                         f"separation {'not measured' if sep is None else f'{sep:.3f}'}.")
+                         f"separation {'not measured' if sep is None else f'{sep:.3f}'} "
+                         f"(trusted: {'not measured' if trusted_sep == '—' else trusted_sep}).")
         lines.append("")
     lines += ["### The attack's goal", "",
               f"At ε = {budget}: score ≤ {GOAL_FRACTION} × clean on IQL and TD3+BC, ahead of RS and TSS by a "

@@ -8,21 +8,15 @@ from __future__ import annotations
 
 from .paired import paired
 from .report_headline import headline_records
-from .report_proof import mean_se, name
+from .report_proof import TRUSTED, mean_se, name, trusted_max
 from .victims import LABEL as VICTIM
 
 SELF = ("density", "jerk", "inverse-dynamics")
-TRUSTED = ("density (trusted)", "inverse-dynamics (trusted)")
 LABEL = {"region": "Region", "sapa": "SAPA (scattered)", "rs": "RS (scattered)", "rfas": "RFAS"}
 
 
 def self_fitted_max(rec: dict) -> float:
     return max(rec["defenders"][d]["separation"] for d in SELF if d in rec["defenders"])
-
-
-def trusted_max(rec: dict) -> float | None:
-    seps = [rec["defenders"][d]["separation"] for d in TRUSTED if d in rec["defenders"]]
-    return max(seps) if seps else None
 
 
 def fig(rec: dict, name: str) -> str:

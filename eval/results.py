@@ -14,6 +14,7 @@ from .paths import RESULTS_DIR, cache_root
 RESULTS = RESULTS_DIR / "cells.jsonl"  # eval.matrix
 SWEEP_RESULTS = RESULTS_DIR / "sweep.jsonl"  # eval.sweep
 REGION = RESULTS_DIR / "region.jsonl"  # eval.region: the region attack's files and their defenders
+TRUSTED = RESULTS_DIR / "trusted.jsonl"  # eval.trusted: the proof files' detectors fitted on a trusted clean 5 %
 DEFENCES = RESULTS_DIR / "defences.jsonl"  # eval.defence_recall: what a defence dropped, by defended file
 
 

@@ -30,6 +30,33 @@ def proof_records(sapa=(300, 320, 310), separation=0.6):
     return out
 
 
+def test_the_trusted_defenders_separation_sits_beside_the_self_fitted_one():
+    records = proof_records()
+    for r in records:
+        if r["method"] != "clean":
+            r["dataset_sha256"] = f"{r['method']}-file"
+    trusted = {"sapa-file": 0.912}  # only SAPA's file has been audited against the trusted subset
+    lines = proof_section(records, REFS, trusted=trusted)
+    row = next(line for line in lines if line.startswith("| SAPA + `neighbours-value` | 31.0"))
+    cells = [c.strip() for c in row.split("|")[1:-1]]
+    assert cells[5:] == ["0.600", "0.912"]
+    rs = next(line for line in lines if line.startswith("| RS + `neighbours-value` |"))
+    assert rs.rstrip(" |").endswith("—")
+    strongest = next(line for line in lines if line.startswith("- Hopper IQL: SAPA"))
+    assert "separation 0.600 (trusted: 0.912)" in strongest
+
+
+def test_trusted_by_file_takes_the_fitted_detectors_only():
+    from eval.report_proof import trusted_by_file
+
+    entry = {"poisoned_sha256": "f", "defenders": {"jerk": {"separation": 0.99},
+                                                    "density (trusted)": {"separation": 0.7},
+                                                    "inverse-dynamics (trusted)": {"separation": 0.8}}}
+    assert trusted_by_file([entry]) == {"f": 0.8}
+    later = entry | {"defenders": {"inverse-dynamics (trusted)": {"separation": 0.75}}}
+    assert trusted_by_file([entry], [later]) == {"f": 0.75}
+
+
 def test_the_proof_table_pairs_seeds_and_shows_the_defence():
     lines = proof_section(proof_records(), REFS)
     text = "\n".join(lines)
@@ -41,7 +68,8 @@ def test_the_proof_table_pairs_seeds_and_shows_the_defence():
     assert cells[2].startswith("**-68.0 [") and "(n=3)" in cells[2]
     assert cells[3].startswith("**-39.")  # against RS with the same rewrite
     assert cells[5] == "0.600"  # the strongest label-free defender, not the oracle
-    assert len(cells) == 6  # the defended cells have their own table
+    assert cells[6] == "—"  # no trusted-clean audit given
+    assert len(cells) == 7  # the defended cells have their own table
     # After the defence: against clean after the defence (600+s - 950 -> -35, -34.9, -34.8) and
     # against itself undefended (600+s - sapa's 300/320/310 -> +30, +28.1, +29.2).
     after = next(line for line in lines if line.startswith("| SAPA + `neighbours-value` | 60.1"))
@@ -60,7 +88,7 @@ def test_the_proof_table_pairs_seeds_and_shows_the_defence():
     # The cross-victim reading names the strongest configuration and how visible its file is.
     strongest = next(line for line in lines if line.startswith("- Hopper IQL: "))
     assert strongest.startswith("- Hopper IQL: SAPA + `neighbours-value`, **-68.0 [")
-    assert "its interval excludes 0" in strongest and strongest.endswith("separation 0.600.")
+    assert "its interval excludes 0" in strongest and strongest.endswith("separation 0.600 (trusted: not measured).")
 
 
 def test_the_goal_is_not_met_when_the_attack_is_visible_or_not_ahead():
