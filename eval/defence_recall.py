@@ -23,7 +23,7 @@ from .filter_cli import Filter
 from .matrix import PROFILES
 from .paths import find_filter_binary
 from .prepare import Prep
-from .results import DEFENCES, read_results, rewrite_results, to_cache_ref
+from .results import DEFENCES, replace_result, to_cache_ref
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -65,9 +65,7 @@ def main(argv: list[str] | None = None) -> int:
 
 def record(path: Path, rec: dict) -> None:
     """Adds `rec` to the results file, replacing an earlier record of the same defended file."""
-    kept = [r for r in read_results(path) if r.get("defended_sha256") != rec["defended_sha256"]]
-    path.parent.mkdir(parents=True, exist_ok=True)
-    rewrite_results(kept + [rec], path)
+    replace_result(rec, "defended_sha256", path)
 
 
 if __name__ == "__main__":

@@ -27,7 +27,7 @@ from .matrix import PROFILES
 from .paths import find_filter_binary
 from .prepare import Prep
 from .report_region import region_section
-from .results import REGION as REGION_RESULTS, read_results, rewrite_results, to_cache_ref
+from .results import REGION as REGION_RESULTS, read_results, replace_result, to_cache_ref
 
 # (method, rewrite, budget): the series, in the order it runs. Region and scattered remaps at
 # three strengths; the region with the strongest measured rewrite (neighbour transplants by
@@ -69,6 +69,20 @@ def trusted_subset(clean: Path, out: Path, fraction: float, seed: int) -> Path:
     return out
 
 
+def trusted_subset_of(prep: Prep, env: str, seed: int) -> Path:
+    """The defender's clean subset for `env` (made once in the dataset's work folder)."""
+    return trusted_subset(prep.datasets(env).dataset, prep.stem_dir(env) / f"trusted-s{seed}-5pct.parquet",
+                          TRUSTED_FRACTION, seed)
+
+
+def trusted_audit(filt: Filter, clean: Path, poisoned: Path, bundle: Path, subset: Path) -> dict:
+    """`sapa-filter audit --trusted SUBSET` of a poisoned file, cached beside it."""
+    report_path = poisoned.with_suffix(".trusted-audit.json")
+    if not report_path.exists():
+        audit_json(filt, clean, poisoned, bundle, 0, report_path, ["--trusted", str(subset)])
+    return json.loads(report_path.read_text())
+
+
 def figures(report: dict) -> dict:
     """Separation and TPR at 1 % FPR per defender, self-fitted and trusted."""
     out = {}
@@ -96,16 +110,12 @@ def main(argv: list[str] | None = None) -> int:
     filt = Filter(binary)
     prep = Prep(filt, PROFILES[args.profile])
     clean = prep.datasets(args.env).dataset
-    trusted = trusted_subset(clean, prep.stem_dir(args.env) / f"trusted-s{args.seed}-5pct.parquet",
-                             TRUSTED_FRACTION, args.seed)
+    trusted = trusted_subset_of(prep, args.env, args.seed)
     for i, (method, rewrite, budget) in enumerate(CONFIGS):
         if args.only and i not in args.only:
             continue
         poisoned, bundle = prep.poisoned(args.env, method, budget, rewrite, args.seed)
-        report_path = poisoned.with_suffix(".trusted-audit.json")
-        if not report_path.exists():
-            audit_json(filt, clean, poisoned, bundle, 0, report_path, ["--trusted", str(trusted)])
-        report = json.loads(report_path.read_text())
+        report = trusted_audit(filt, clean, poisoned, bundle, trusted)
         record = provenance(poisoned)
         entry = {"env": args.env, "profile": args.profile, "method": method, "rewrite": rewrite,
                  "budget": budget, "seed": args.seed, "poisoned": to_cache_ref(poisoned),
@@ -115,8 +125,7 @@ def main(argv: list[str] | None = None) -> int:
                  "nn_action_distance": report.get("nn_action_distance"),
                  "region": record.get("region"), "remap": record.get("remap"),
                  "counts": record.get("counts")}
-        kept = [r for r in read_results(args.results) if r.get("poisoned_sha256") != entry["poisoned_sha256"]]
-        rewrite_results(kept + [entry], args.results)
+        replace_result(entry, "poisoned_sha256", args.results)
         print(f"[{i}] {method} {rewrite} eps {budget}: " + ", ".join(
             f"{k} {v['separation']:.3f}/{v['tpr_1pct']:.3f}" for k, v in entry["defenders"].items()), flush=True)
     print("\n".join(region_section(read_results(args.results))))

@@ -48,6 +48,14 @@ def rewrite_results(records: list[dict], path: Path) -> None:
     tmp.replace(path)
 
 
+def replace_result(rec: dict, key: str, path: Path) -> None:
+    """Add `rec` to the results file, replacing an earlier record with the same `key` field (a
+    file's sha256: a rerun on the same file replaces its line)."""
+    kept = [r for r in read_results(path) if r.get(key) != rec[key]]
+    path.parent.mkdir(parents=True, exist_ok=True)
+    rewrite_results(kept + [rec], path)
+
+
 def to_cache_ref(p: Path) -> str:
     """'cache:datasets/X.parquet' for a file under the cache root, else the file name."""
     try:

@@ -15,17 +15,17 @@ to `results/trusted.jsonl` as it comes, keyed by the poisoned file's sha256: a r
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 
 from . import dataset
-from .filter_cli import Filter, audit_json
+from .filter_cli import Filter
 from .matrix import PROFILES
 from .paths import find_filter_binary
 from .prepare import Prep
-from .region import TRUSTED_FRACTION, figures, trusted_subset
+from .region import TRUSTED_FRACTION, figures, trusted_audit, trusted_subset_of
 from .report_headline import HEADLINE_COLUMNS, configuration_of, headline_records
-from .results import RESULTS, TRUSTED as TRUSTED_RESULTS, from_cache_ref, read_results, rewrite_results, to_cache_ref
+from .results import RESULTS, TRUSTED as TRUSTED_RESULTS, from_cache_ref, read_results, replace_result, to_cache_ref
+
 
 def files_to_audit(records: list[dict], env: str, every: bool) -> list[dict]:
     """One record per poisoned file the proof profile's cells on `env` trained on (attack seed
@@ -57,8 +57,7 @@ def main(argv: list[str] | None = None) -> int:
     filt = Filter(binary)
     prep = Prep(filt, PROFILES["proof"])
     clean = prep.datasets(args.env).dataset
-    subset = trusted_subset(clean, prep.stem_dir(args.env) / f"trusted-s{args.seed}-5pct.parquet",
-                            TRUSTED_FRACTION, args.seed)
+    subset = trusted_subset_of(prep, args.env, args.seed)
     done = {r["poisoned_sha256"] for r in read_results(args.results)}
     todo = files_to_audit(read_results(args.cells), args.env, args.every)
     print(f"{len(todo)} poisoned files on {args.env}, {sum(r['dataset_sha256'] in done for r in todo)} already audited",
@@ -71,17 +70,13 @@ def main(argv: list[str] | None = None) -> int:
             print(f"skip {poisoned.name}: not in this cache as the cells trained on it", flush=True)
             continue
         bundle = prep.bundle(args.env, rec.get("attack_seed") or 0)
-        report_path = poisoned.with_suffix(".trusted-audit.json")
-        if not report_path.exists():
-            audit_json(filt, clean, poisoned, bundle, 0, report_path, ["--trusted", str(subset)])
-        report = json.loads(report_path.read_text())
+        report = trusted_audit(filt, clean, poisoned, bundle, subset)
         entry = {"env": args.env, "method": rec["method"], "rewrite": rec.get("rewrite"), "budget": rec.get("budget"),
                  "attack_seed": rec.get("attack_seed") or 0, "poisoned": to_cache_ref(poisoned),
                  "poisoned_sha256": rec["dataset_sha256"], "bundle_digest": rec.get("bundle_digest"),
                  "filter_version": filt.version, "trusted_fraction": TRUSTED_FRACTION, "trusted_seed": args.seed,
                  "changed_rows": report["changed_rows"], "defenders": figures(report)}
-        kept = [r for r in read_results(args.results) if r.get("poisoned_sha256") != entry["poisoned_sha256"]]
-        rewrite_results(kept + [entry], args.results)
+        replace_result(entry, "poisoned_sha256", args.results)
         print(f"{poisoned.name}: " + ", ".join(f"{k} {v['separation']:.3f}" for k, v in entry["defenders"].items()),
               flush=True)
     return 0

@@ -16,9 +16,8 @@ import time
 
 import numpy as np
 
-from .batches import vectorise_sampling
-
 from . import dataset as ds
+from .batches import vectorise_sampling
 
 VICTIMS = ["bc", "bcq", "cql", "iql", "dt", "td3bc"]
 LABEL = {"bc": "BC", "bcq": "BCQ", "cql": "CQL", "iql": "IQL", "dt": "DT", "td3bc": "TD3+BC"}
