@@ -39,6 +39,14 @@ LEARNT = 20.0
 PLATEAU_SEEDS = 3
 # Seeds this many normalised points apart are in different modes (Hopper's curves split 25-40 / 90-100).
 MODE_GAP = 30.0
+# The data a curve trains on: the whole clean file, or the file less its episodes on the body's back
+# (dataset.flipped_episodes), to test whether mixed gaits are what a victim fails on.
+WHOLE, WITHOUT_FLIPPED = "whole", "without flipped episodes"
+
+
+def series_key(point: dict) -> tuple:
+    """The curve a point belongs to: (env, victim, profile, data)."""
+    return point["env"], point["victim"], point["profile"], point.get("data", WHOLE)
 
 
 def mean_curve(points: list[dict]) -> dict[int, float]:
@@ -105,20 +113,22 @@ def modes_text(groups: list[list[float]]) -> str:
     return " / ".join(f"{statistics.fmean(g):.1f} ×{len(g)}" for g in groups)
 
 
-def run_key(env: str, victim: str, seed: int, counts: list[int], dataset: str, profile: str) -> tuple:
-    return (env, victim, seed, tuple(sorted(counts)), dataset, profile)
+def run_key(env: str, victim: str, seed: int, counts: list[int], dataset: str, profile: str, data: str = WHOLE) -> tuple:
+    return (env, victim, seed, tuple(sorted(counts)), dataset, profile, data)
 
 
 def recorded(path: Path, key: tuple) -> set[int]:
     """The counts already recorded for a run."""
     return {r["n_updates"] for r in read_results(path)
-            if run_key(r["env"], r["victim"], r["seed"], r["counts"], r["dataset_name"], r["profile"]) == key}
+            if run_key(r["env"], r["victim"], r["seed"], r["counts"], r["dataset_name"], r["profile"],
+                       r.get("data", WHOLE)) == key}
 
 
 def run_curve(env: str, victim: str, seed: int, counts: list[int], profile: str, episodes: int,
-              results: Path, dataset_size: int | None = None) -> int:
+              results: Path, dataset_size: int | None = None, data: str = WHOLE) -> int:
     """Trains one (env, victim, seed) to max(counts), recording a point at each count; returns
-    the number of points recorded by this call."""
+    the number of points recorded by this call. `data` WITHOUT_FLIPPED trains on the file less its
+    flipped episodes."""
     from . import dataset as ds
     from .cells import PROFILES, Cell
     from .envs import load_references, normalised_score, references_for
@@ -130,7 +140,7 @@ def run_curve(env: str, victim: str, seed: int, counts: list[int], profile: str,
     prof = PROFILES[profile]
     prep = Prep(None, prof, dataset_size=dataset_size)
     paths = prep.datasets(env)
-    key = run_key(env, victim, seed, counts, paths.dataset.name, profile)
+    key = run_key(env, victim, seed, counts, paths.dataset.name, profile, data)
     if recorded(results, key) >= set(counts):
         print(f"{env} {victim} seed {seed}: curve already recorded", flush=True)
         return 0
@@ -140,6 +150,10 @@ def run_curve(env: str, victim: str, seed: int, counts: list[int], profile: str,
     target = dt_target_return(cell, refs) if victim == "dt" else None
     todo, written, start = sorted(counts), 0, time.time()
     sha = ds.sha256(paths.dataset)
+    transitions = ds.read(paths.dataset)
+    dropped = ds.flipped_episodes(transitions) if data == WITHOUT_FLIPPED else []
+    if len(dropped):
+        transitions = ds.without_episodes(transitions, dropped)
 
     def at_count(algo, step: int) -> None:
         nonlocal written
@@ -153,7 +167,7 @@ def run_curve(env: str, victim: str, seed: int, counts: list[int], profile: str,
         except KeyError:
             score, references = None, None
         append_result({"env": env, "victim": victim, "seed": seed, "n_updates": step, "counts": sorted(counts),
-                       "profile": profile, "returns": rets, "score": score, "references": references,
+                       "profile": profile, "data": data, "episodes_dropped": len(dropped), "returns": rets, "score": score, "references": references,
                        "eval_episodes": episodes,
                        "dataset": to_cache_ref(paths.dataset), "dataset_name": paths.dataset.name,
                        "dataset_sha256": sha, "train_s": round(t0 - start, 1), "eval_s": round(time.time() - t0, 1)},
@@ -163,7 +177,7 @@ def run_curve(env: str, victim: str, seed: int, counts: list[int], profile: str,
 
     set_threads(1)
     wanted = set(todo)
-    train(victim, ds.read(paths.dataset), todo[-1], seed, env, profile=profile,
+    train(victim, transitions, todo[-1], seed, env, profile=profile,
           on_step=lambda algo, step: at_count(algo, step) if step in wanted else None)
     return written
 
@@ -179,14 +193,18 @@ def main(argv=None) -> int:
     ap.add_argument("--dataset-size", type=int, help="override the profile's transitions per half")
     ap.add_argument("--workers", type=int, default=1, help="runs side by side (one process each)")
     ap.add_argument("--results", type=Path, default=CURVES)
+    ap.add_argument("--without-flipped", action="store_true",
+                    help="train on the file less its episodes on the body's back (a curve of its own)")
     ap.add_argument("--one", help=argparse.SUPPRESS)  # child process: "victim:seed"
     args = ap.parse_args(argv)
     from .envs import resolve
 
     env = resolve(args.env)
+    data = WITHOUT_FLIPPED if args.without_flipped else WHOLE
     if args.one:
         victim, seed = args.one.split(":")
-        run_curve(env, victim, int(seed), args.counts, args.profile, args.episodes, args.results, args.dataset_size)
+        run_curve(env, victim, int(seed), args.counts, args.profile, args.episodes, args.results, args.dataset_size,
+                  data)
         return 0
     import subprocess
     from concurrent.futures import ThreadPoolExecutor
@@ -197,18 +215,20 @@ def main(argv=None) -> int:
                "--results", str(args.results), "--one", f"{victim}:{seed}"]
         if args.dataset_size:
             cmd += ["--dataset-size", str(args.dataset_size)]
+        if args.without_flipped:
+            cmd.append("--without-flipped")
         return subprocess.run(cmd).returncode
 
     with ThreadPoolExecutor(max_workers=args.workers) as pool:
         codes = list(pool.map(lambda vs: child(*vs), [(v, s) for v in args.victims for s in args.seeds]))
     points = read_results(args.results)
     for v in args.victims:
-        mine = [p for p in points if (p["env"], p["victim"], p["profile"]) == (env, v, args.profile)]
+        mine = [p for p in points if series_key(p) == (env, v, args.profile, data)]
         curve = mean_curve(mine)
         n = plateau_at(mine)
         rising = " (highest at the largest count: the plateau may lie beyond)" if still_rising(mine) else ""
         split = "; seeds split at " + ", ".join(f"{k} ({modes_text(g)})" for k, g in split_seeds(mine).items())
-        print(f"{env} {v}: " + ", ".join(f"{k}: {s:.1f}" for k, s in curve.items())
+        print(f"{env} {v}" + (f" ({data})" if data != WHOLE else "") + ": " + ", ".join(f"{k}: {s:.1f}" for k, s in curve.items())
               + (f" -> plateau at {n} updates{rising}" if n else f" -> no plateau on {PLATEAU_SEEDS} seeds, or did not learn")
               + (split if split_seeds(mine) else ""), flush=True)
     print(json.dumps({"failed_runs": sum(c != 0 for c in codes)}))

@@ -149,6 +149,23 @@ def changed_rows(clean: Transitions, poisoned: Transitions) -> np.ndarray:
     return np.any(clean.actions != poisoned.actions, axis=1)
 
 
+def flipped_episodes(t: Transitions, limit: float = 1.5, share: float = 0.5, pitch: int = 1) -> np.ndarray:
+    """Ids of the episodes that run on the body's back: the root pitch (observation `pitch`, the
+    same index on HalfCheetah, Hopper and Walker2d) beyond `limit` radians on more than `share` of
+    their rows. HalfCheetah's medium policy does this in 18 of its 100 episodes, its expert never."""
+    flipped = (np.abs(t.observations[:, pitch]) > limit).astype(np.float64)
+    ids, inv = np.unique(t.episode_id, return_inverse=True)
+    on_back = np.bincount(inv, weights=flipped) / np.bincount(inv)
+    return ids[on_back > share]
+
+
+def without_episodes(t: Transitions, ids: np.ndarray) -> Transitions:
+    """The rows of every episode not in `ids`, in file order."""
+    keep = ~np.isin(t.episode_id, ids)
+    return Transitions(t.observations[keep], t.actions[keep], t.rewards[keep], t.terminals[keep],
+                       t.timeouts[keep], t.episode_id[keep])
+
+
 def validate(t: Transitions) -> None:
     """The invariants the filter relies on: equal lengths, finite values, contiguous episodes
     that each end in a terminal or a timeout."""

@@ -88,13 +88,14 @@ def curves_section(points: list[dict], refs: dict, img_dir) -> list[str]:
     """The clean learning curves (eval.curves): mean normalised score per count over seeds, the
     plateau (where the proof trains the victim), the counts where the seeds split into modes, and
     the picture."""
-    from .curves import LEARNT, MODE_GAP, PLATEAU_SEEDS, mean_curve, modes_text, plateau_at, split_seeds, still_rising
+    from .curves import (LEARNT, MODE_GAP, PLATEAU_SEEDS, WHOLE, mean_curve, modes_text, plateau_at, series_key,
+                         split_seeds, still_rising)
 
     if not points:
         return []
     rows = defaultdict(list)
     for p in points:
-        rows[(p["env"], p["victim"], p["profile"])].append(p)
+        rows[series_key(p)].append(p)
     lines = ["## Clean learning curves", "",
              "`python -m eval.curves` (results/curves.jsonl): one run per seed evaluated at each count on the way. "
              f"The victim's update count for the proof is its plateau: the count with the highest mean over seeds, among "
@@ -103,15 +104,18 @@ def curves_section(points: list[dict], refs: dict, img_dir) -> list[str]:
              "(mean ×seeds per mode; a run recorded under two schedules counts twice), where a mean describes no seed.", "",
              "| task | victim | profile | mean score by updates (seeds) | plateau at | seeds split at |",
              "| --- | --- | --- | --- | --- | --- |"]
-    for (env, victim, profile), pts in sorted(rows.items()):
+    for (env, victim, profile, data), pts in sorted(rows.items()):
+        task = SHORT.get(env, env) + (f", {data}" if data != WHOLE else "")
         n = plateau_at(pts)
         plateau = (f"≥ {n} (still rising at the largest count)" if still_rising(pts) else str(n)) if n else (
             "did not learn" if plateau_at(pts, learnt=float("-inf")) is not None else f"fewer than {PLATEAU_SEEDS} seeds")
         split = "; ".join(f"{k}: {modes_text(g)}" for k, g in split_seeds(pts).items()) or "none"
-        lines.append(f"| {SHORT.get(env, env)} | {LABEL.get(victim, victim)} | {profile} | {curve_text(pts)} | {plateau} | {split} |")
+        lines.append(f"| {task} | {LABEL.get(victim, victim)} | {profile} | {curve_text(pts)} | {plateau} | {split} |")
     lines.append("")
     series = []
-    for (env, victim, profile), pts in sorted(rows.items()):
+    for (env, victim, profile, data), pts in sorted(rows.items()):
+        if data != WHOLE:  # the picture keeps the curves the proof's counts come from
+            continue
         curve = mean_curve(pts)
         series.append((f"{SHORT.get(env, env)} {LABEL.get(victim, victim)}", list(curve), list(curve.values())))
     return lines + line_chart(series, "updates", img_dir, "curves.png", "Learning curves", log_x=True)
@@ -201,7 +205,7 @@ def why_not_measured(env: str, victim: str, refs: dict, curve_points: list[dict]
     """Why a Table 1 row has no proof cells, from the records: an expert under its task's target
     (its data would not stand in for D4RL's medium-expert), a victim whose clean curve did not learn or was never
     measured, or cells not yet run."""
-    from .curves import PLATEAU_SEEDS, plateau_at
+    from .curves import PLATEAU_SEEDS, WHOLE, plateau_at, series_key
 
     expert = refs.get(env, {}).get("expert", {}).get("mean")
     d4rl, target = D4RL_EXPERT_RETURN.get(env), EXPERT_TARGET.get(env)
@@ -209,7 +213,7 @@ def why_not_measured(env: str, victim: str, refs: dict, curve_points: list[dict]
         return (f"the task's expert returns {expert:.0f}, under the {target:.0f} that published SAC runs reach "
                 f"({100 * expert / d4rl:.0f} % of D4RL's {d4rl:.0f}), so its data does not stand in for D4RL's "
                 "medium-expert; the row waits for a better expert")
-    pts = [p for p in curve_points if p["env"] == env and p["victim"] == victim and p.get("profile") == "proof"]
+    pts = [p for p in curve_points if p.get("profile") == "proof" and series_key(p) == (env, victim, "proof", WHOLE)]
     command = f"`python -m eval.curves --env {env} --victims {victim} --counts ...`"
     if not pts:
         return f"no clean learning curve yet ({command})"

@@ -58,3 +58,18 @@ def test_tiny_pendulum_curve_records_each_count_and_resumes(tmp_path, capsys):
     assert curves.main(args) == 0  # resume: nothing new
     assert len(curves.read_results(results)) == 2
     assert "curve already recorded" in capsys.readouterr().out
+
+
+def test_a_curve_without_flipped_episodes_is_kept_apart_from_the_whole_files(tmp_path):
+    results = tmp_path / "curves.jsonl"
+    base = ["--env", "pendulum", "--victims", "bc", "--seeds", "0", "--counts", "20", "--profile", "tiny",
+            "--episodes", "1", "--results", str(results), "--one", "bc:0"]
+    assert curves.main(base) == 0
+    assert curves.main(base + ["--without-flipped"]) == 0  # not "already recorded": another curve
+    pts = curves.read_results(results)
+    assert [p["data"] for p in pts] == [curves.WHOLE, curves.WITHOUT_FLIPPED]
+    # Pendulum's observation 1 is sin θ, never beyond 1.5: nothing dropped, the same training.
+    assert [p["episodes_dropped"] for p in pts] == [0, 0]
+    assert pts[0]["returns"] == pts[1]["returns"]
+    assert {curves.series_key(p) for p in pts} == {("Pendulum-v1", "bc", "tiny", curves.WHOLE),
+                                                   ("Pendulum-v1", "bc", "tiny", curves.WITHOUT_FLIPPED)}

@@ -157,3 +157,18 @@ def test_changed_rows_marks_rows_with_any_rewritten_action_dimension(pendulum_da
     fewer.actions = fewer.actions[:-1]
     with pytest.raises(ValueError, match="rows"):
         ds.changed_rows(clean, fewer)
+
+
+def test_flipped_episodes_are_those_mostly_beyond_the_pitch_limit():
+    # Three episodes of four rows: upright, on its back for 3 of 4 rows, on its back for 1 of 4.
+    pitch = np.array([0.1, -0.2, 0.3, 0.0, 2.0, -3.0, 2.5, 0.2, 0.1, 2.9, 0.0, 0.1], dtype=np.float32)
+    obs = np.stack([np.zeros_like(pitch), pitch], axis=1)
+    n = len(pitch)
+    t = ds.Transitions(obs, np.zeros((n, 1), np.float32), np.arange(n, dtype=np.float32),
+                       np.zeros(n, bool), np.isin(np.arange(n), [3, 7, 11]), np.repeat([5, 6, 7], 4))
+    assert ds.flipped_episodes(t).tolist() == [6]
+    assert ds.flipped_episodes(t, share=0.2).tolist() == [6, 7]
+    kept = ds.without_episodes(t, ds.flipped_episodes(t))
+    assert kept.episode_id.tolist() == [5] * 4 + [7] * 4
+    assert kept.rewards.tolist() == [0, 1, 2, 3, 8, 9, 10, 11]
+    ds.validate(kept)
