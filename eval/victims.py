@@ -56,7 +56,11 @@ ENV_UPDATES = {"cpu": {"Pendulum-v1": {"bc": 20_000, "bcq": 5_000, "cql": 5_000,
                          # 23.6 / 107.9 at 1k / 2k / 5k / 10k / 25k; bc 3.3 / 55.3 / 57.7 / 59.6 / 66.7 at
                          # 2k / 5k / 10k / 25k / 50k (seeds split at 10k and 50k). Both highest at the
                          # largest count measured; IQL's curve is not measured here.
-                         "Walker2d-v5": {"td3bc": 25_000, "bc": 50_000}},
+                         "Walker2d-v5": {"td3bc": 25_000, "bc": 50_000},
+                         # HalfCheetah-v5's BC curve (3 seeds, 10 episodes): 24.5 / 32.1 / 30.4 / 45.6 /
+                         # 51.7 / 57.4 at 2k / 5k / 10k / 25k / 50k / 100k, highest at the largest count.
+                         # Its TD3+BC (15.1 at 50k) and IQL (3.0 at 50k, 2 seeds) have not learnt.
+                         "HalfCheetah-v5": {"bc": 100_000}},
                "sweep": {"Pendulum-v1": {"bc": 6_000, "iql": 6_000}}}
 # Where the cpu profile departs from the reproduction hyperparameters, and why (README, "CPU sizing"):
 # BCQ samples 10 actions per state instead of 100 (3.0 -> 13.7 updates/s); DT drops dropout
