@@ -92,8 +92,11 @@ class Cell:
     # (clean or poisoned); None: no defence.
     defence: str | None = None
 
-    def key(self) -> tuple:
-        return cell_key(asdict(self) | {"dataset_name": Path(self.clean_dataset).name})
+    def key(self, extra: dict | None = None) -> tuple:
+        """The cell's record key. The attack seed is not a field of the cell (it trains on the
+        poisoned file it names) but of the record's `extra`, and a second attack seed is another cell."""
+        return cell_key(asdict(self) | {"dataset_name": Path(self.clean_dataset).name,
+                                        "attack_seed": (extra or {}).get("attack_seed")})
 
 
 def scope_of(rec: dict) -> str | None:

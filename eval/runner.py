@@ -122,7 +122,7 @@ def run_cell_subprocess(cell: Cell, extra: dict, log: Path, results: Path) -> di
               f"is running it ({claim})", flush=True)
         return SKIPPED
     try:
-        if cell.key() in {cell_key(r) for r in read_results(results)}:
+        if cell.key(extra) in {cell_key(r) for r in read_results(results)}:
             print(f"skip {cell.env} {cell.victim} {cell.method} seed {cell.seed}: recorded meanwhile", flush=True)
             return SKIPPED
         return _run_claimed_cell(cell, extra, log, results)
@@ -139,7 +139,7 @@ def _run_claimed_cell(cell: Cell, extra: dict, log: Path, results: Path) -> dict
         r = subprocess.run([sys.executable, "-m", "eval.matrix", "--run-cell", json.dumps(asdict(cell)),
                             "--cell-out", str(out)], stdout=f, stderr=subprocess.STDOUT, cwd=REPO_ROOT, env=env)
     if r.returncode != 0 or not out.exists():
-        print(f"cell FAILED ({r.returncode}): {cell.key()}; log {log}", file=sys.stderr, flush=True)
+        print(f"cell FAILED ({r.returncode}): {cell.key(extra)}; log {log}", file=sys.stderr, flush=True)
         return None
     rec = json.loads(out.read_text()) | extra | {"finished": time.strftime("%Y-%m-%dT%H:%M:%S")}
     for k in ("dataset", "clean_dataset"):  # no machine paths in the committed results

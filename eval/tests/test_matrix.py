@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from eval import dataset as ds
-from eval import matrix
+from eval import matrix, runner
 from eval.victims import VICTIMS, evaluate, progress_lines, steps_per_epoch, train
 
 from .conftest import filter_binary, needs_filter
@@ -216,6 +216,26 @@ def test_a_cell_recorded_by_another_process_meanwhile_is_skipped(tmp_path, capsy
     assert matrix.run_cell_subprocess(cell, {}, log, results) == matrix.SKIPPED
     assert "recorded meanwhile" in capsys.readouterr().out
     assert not log.with_suffix(".claim").exists() and len(matrix.read_results(results)) == 1
+
+
+def test_a_second_attack_seed_is_not_taken_for_the_first_ones_record(tmp_path, capsys, monkeypatch):
+    # The proof's cells at attack seed 1 were once skipped as "recorded meanwhile" because the
+    # attack seed 0 record had the same key: the seed lives in the record's extra, not the cell.
+    cell = matrix.Cell("Pendulum-v1", "bc", "sapa", 0, 0.1, "neighbours-value", "proof", 200, 2,
+                       str(tmp_path / "poisoned.parquet"), str(tmp_path / "Pendulum-v1-medium-expert-20k-s0.parquet"))
+    results = tmp_path / "cells.jsonl"
+    first = dataclasses.asdict(cell) | {"dataset_name": "Pendulum-v1-medium-expert-20k-s0.parquet",
+                                        "returns": [0.0], "attack_seed": 0}
+    matrix.append_result(first, results)
+    assert cell.key({"attack_seed": 0}) == matrix.cell_key(first)
+    assert cell.key({"attack_seed": 1}) != matrix.cell_key(first)
+    ran = []
+    monkeypatch.setattr(runner, "_run_claimed_cell", lambda c, extra, log, res: ran.append(extra) or {"ok": 1})
+    log = tmp_path / "logs" / "bc-sapa-a1.log"
+    assert matrix.run_cell_subprocess(cell, {"attack_seed": 1}, log, results) == {"ok": 1}
+    assert ran == [{"attack_seed": 1}]
+    assert matrix.run_cell_subprocess(cell, {"attack_seed": 0}, log, results) == matrix.SKIPPED
+    assert "recorded meanwhile" in capsys.readouterr().out
 
 
 def test_epochs_divide_the_update_count():
