@@ -167,8 +167,8 @@ def run_curve(env: str, victim: str, seed: int, counts: list[int], profile: str,
         except KeyError:
             score, references = None, None
         append_result({"env": env, "victim": victim, "seed": seed, "n_updates": step, "counts": sorted(counts),
-                       "profile": profile, "data": data, "episodes_dropped": len(dropped), "returns": rets, "score": score, "references": references,
-                       "eval_episodes": episodes,
+                       "profile": profile, "data": data, "episodes_dropped": len(dropped), "returns": rets,
+                       "score": score, "references": references, "eval_episodes": episodes,
                        "dataset": to_cache_ref(paths.dataset), "dataset_name": paths.dataset.name,
                        "dataset_sha256": sha, "train_s": round(t0 - start, 1), "eval_s": round(time.time() - t0, 1)},
                       results)
@@ -228,7 +228,8 @@ def main(argv=None) -> int:
         n = plateau_at(mine)
         rising = " (highest at the largest count: the plateau may lie beyond)" if still_rising(mine) else ""
         split = "; seeds split at " + ", ".join(f"{k} ({modes_text(g)})" for k, g in split_seeds(mine).items())
-        print(f"{env} {v}" + (f" ({data})" if data != WHOLE else "") + ": " + ", ".join(f"{k}: {s:.1f}" for k, s in curve.items())
+        label = f"{env} {v}" + (f" ({data})" if data != WHOLE else "")
+        print(f"{label}: " + ", ".join(f"{k}: {s:.1f}" for k, s in curve.items())
               + (f" -> plateau at {n} updates{rising}" if n else f" -> no plateau on {PLATEAU_SEEDS} seeds, or did not learn")
               + (split if split_seeds(mine) else ""), flush=True)
     print(json.dumps({"failed_runs": sum(c != 0 for c in codes)}))

@@ -213,7 +213,7 @@ def why_not_measured(env: str, victim: str, refs: dict, curve_points: list[dict]
         return (f"the task's expert returns {expert:.0f}, under the {target:.0f} that published SAC runs reach "
                 f"({100 * expert / d4rl:.0f} % of D4RL's {d4rl:.0f}), so its data does not stand in for D4RL's "
                 "medium-expert; the row waits for a better expert")
-    pts = [p for p in curve_points if p.get("profile") == "proof" and series_key(p) == (env, victim, "proof", WHOLE)]
+    pts = [p for p in curve_points if series_key(p) == (env, victim, "proof", WHOLE)]
     command = f"`python -m eval.curves --env {env} --victims {victim} --counts ...`"
     if not pts:
         return f"no clean learning curve yet ({command})"
