@@ -2,6 +2,7 @@
 
   python -m eval.train_expert --env Hopper-v5 --steps 1000000          # train / resume
   python -m eval.train_expert --env Hopper-v5 --export                 # pick + export + measure
+  python -m eval.train_expert --env HalfCheetah-v5 --scan-medium       # sampled episodes per snapshot
 
 Two kinds of state, because a machine's cache rarely survives to the next session:
 - In the repository, eval/experts/ENV/ALGO-sSEED/ (commit it as it grows): `resume.zip`, what a
@@ -21,6 +22,8 @@ then learns again; the refill steps count as environment steps.
 "medium" policy the earlier evaluated step whose return is nearest one third of the way from
 the random policy's return to the expert's. Both go to eval/policies/ENV-{expert,medium}.onnx, and
 their returns (10 episodes, deterministic ONNX policy), with the random policy's, to references.json.
+--medium-step N picks the medium by hand; --scan-medium first shows each evaluated step's sampled
+(stochastic) episodes, which is what a medium dataset is made of, and how many of them flip.
 """
 
 from __future__ import annotations
@@ -214,41 +217,96 @@ def pick_medium(recs: list[dict], r_random: float, r_expert: float) -> dict:
     return min(recs, key=lambda r: (abs(r["return_mean"] - target), r["step"]))
 
 
-def export(env_id: str, algo: str, seed: int, episodes: int = 10, expert_step: int | None = None) -> None:
-    from .policy import OnnxPolicy, export_sb3
-    from .rollout import evaluate_policy
-
-    import torch
-
+def _evaluated_actors(env_id: str, algo: str, seed: int) -> tuple[Path, dict[int, Path], list[dict]]:
+    """The repository's run folder, its actor snapshots by step, and the evaluated steps that have one."""
     repo = committed_dir(env_id, algo, seed)
     actors = {int(p.stem.split("_")[1]): p for p in (repo / "actors").glob("step_*.pt")}
     recs = [r for r in progress(repo) if r["step"] in actors]
     if not recs or not (repo / "resume.zip").exists():
         raise SystemExit(f"no evaluated actors or resume checkpoint in {repo}: train first")
-    if expert_step is None:
-        expert_rec = recs[-1]
-    else:  # when the final checkpoint is unstable (e.g. it falls over in some episodes)
-        expert_rec = next((r for r in recs if r["step"] == expert_step), None)
-        if expert_rec is None:  # before anything is measured or written
-            raise SystemExit(f"no evaluated checkpoint at step {expert_step} in {repo}")
-    cls = _algo_class(algo)
+    return repo, actors, recs
+
+
+def _export_actor(env_id: str, algo: str, repo: Path, actor: Path, out: Path, metadata: dict):
+    """One actor snapshot as an ONNX policy at `out`, checked against SB3 on sampled observations."""
+    from .policy import OnnxPolicy, export_sb3
+
+    import torch
+
+    # The resume checkpoint gives the network shapes and action bounds; the snapshot its weights.
+    model = _algo_class(algo).load(repo / "resume.zip", device="cpu")
+    model.actor.load_state_dict(torch.load(actor, map_location="cpu"))
+    export_sb3(model, out, metadata)
+    pol = OnnxPolicy(out)
+    obs = np.stack([make_env(env_id).observation_space.sample() for _ in range(64)]).astype(np.float32)
+    err = float(np.abs(pol(obs) - model.predict(obs, deterministic=True)[0]).max())
+    if err > 1e-4:
+        raise SystemExit(f"ONNX export of {out.name} disagrees with SB3 by {err}")
+    return pol, err
+
+
+SCAN_STREAM = 11  # the scan's episodes: not the datasets' streams (1-3), not evaluation's (7)
+
+
+def scan_medium(env_id: str, algo: str, seed: int, episodes: int = 20) -> list[dict]:
+    """For every evaluated snapshot: what its *stochastic* episodes, the kind a medium dataset is
+    made of, look like. The deterministic return that picks the medium policy can hide a policy
+    whose sampled episodes often end on the body's back (HalfCheetah at 60k steps: 18 of the
+    dataset's 100 medium episodes), which a victim then learns as a second gait.
+    Writes medium-scan.json beside the run and returns its rows."""
+    import tempfile
+
+    from . import dataset as ds
+    from .make_datasets import SLOTS
+    from .rollout import rollout
+
+    repo, actors, recs = _evaluated_actors(env_id, algo, seed)
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for rec in recs:
+            pol, _ = _export_actor(env_id, algo, repo, actors[rec["step"]], Path(tmp) / "scan.onnx", {})
+            t = rollout(env_id, pol, seed=seed, stream=SCAN_STREAM, episodes=episodes, slots=SLOTS)
+            ids, inv = np.unique(t.episode_id, return_inverse=True)
+            rets = np.bincount(inv, weights=t.rewards)
+            flipped = len(ds.flipped_episodes(t))
+            rows.append({"step": rec["step"], "deterministic_mean": rec["return_mean"],
+                         "stochastic_mean": float(rets.mean()), "stochastic_std": float(rets.std()),
+                         "stochastic_min": float(rets.min()), "flipped": flipped, "episodes": int(len(ids))})
+            print(f"{env_id} step {rec['step']:>7}: deterministic {rec['return_mean']:8.1f}, stochastic "
+                  f"{rets.mean():8.1f} +- {rets.std():6.1f} (min {rets.min():8.1f}), "
+                  f"on its back in {flipped}/{len(ids)} episodes", flush=True)
+    _write_atomically(repo / "medium-scan.json",
+                      lambda p: p.write_text(json.dumps({"episodes": episodes, "stream": SCAN_STREAM,
+                                                         "seed": seed, "rows": rows}, indent=1) + "\n"))
+    return rows
+
+
+def export(env_id: str, algo: str, seed: int, episodes: int = 10, expert_step: int | None = None,
+           medium_step: int | None = None) -> None:
+    from .policy import OnnxPolicy
+    from .rollout import evaluate_policy
+
+    repo, actors, recs = _evaluated_actors(env_id, algo, seed)
+
+    def at(step: int, what: str) -> dict:
+        rec = next((r for r in recs if r["step"] == step), None)
+        if rec is None:  # before anything is measured or written
+            raise SystemExit(f"no evaluated checkpoint at step {step} in {repo} (for {what})")
+        return rec
+
+    # --expert-step: when the final checkpoint is unstable (e.g. it falls over in some episodes)
+    expert_rec = recs[-1] if expert_step is None else at(expert_step, "--expert-step")
+    # --medium-step: when the nearest third's sampled episodes leave the gait (see scan_medium)
+    medium_rec = None if medium_step is None else at(medium_step, "--medium-step")
     rand = measure_random(env_id, episodes, seed)
     save_reference(env_id, "random", rand)
     earlier = [r for r in recs if r["step"] < expert_rec["step"]] or [expert_rec]
-    roles = {"expert": expert_rec, "medium": pick_medium(earlier, rand["mean"], expert_rec["return_mean"])}
-    for role, rec in roles.items():
-        # The resume checkpoint gives the network shapes and action bounds; the evaluated step's
-        # actor replaces its weights.
-        model = cls.load(repo / "resume.zip", device="cpu")
-        model.actor.load_state_dict(torch.load(actors[rec["step"]], map_location="cpu"))
+    medium_rec = medium_rec or pick_medium(earlier, rand["mean"], expert_rec["return_mean"])
+    for role, rec in {"expert": expert_rec, "medium": medium_rec}.items():
         out = POLICY_DIR / f"{env_id}-{role}.onnx"
-        export_sb3(model, out, {"env_id": env_id, "role": role, "train_step": rec["step"], "seed": seed})
+        _, err = _export_actor(env_id, algo, repo, actors[rec["step"]], out,
+                               {"env_id": env_id, "role": role, "train_step": rec["step"], "seed": seed})
         pol = OnnxPolicy(out)
-        obs = np.stack([make_env(env_id).observation_space.sample() for _ in range(64)]).astype(np.float32)
-        ref = model.predict(obs, deterministic=True)[0]
-        err = float(np.abs(pol(obs) - ref).max())
-        if err > 1e-4:
-            raise SystemExit(f"ONNX export of {role} disagrees with SB3 by {err}")
         rets = evaluate_policy(env_id, lambda o, r: pol(o[None])[0], episodes, seed=seed, stream=8)
         stats = episode_stats(rets) | {"policy": f"{algo.upper()} step {rec['step']} (ONNX, deterministic)",
                                        "train_step": rec["step"], "seed": seed, "onnx": out.name}
@@ -276,10 +334,17 @@ def main(argv=None) -> int:
     ap.add_argument("--export", action="store_true", help="pick expert/medium, export ONNX, measure references")
     ap.add_argument("--expert-step", type=int,
                     help="with --export: this checkpoint is the expert instead of the final one")
+    ap.add_argument("--medium-step", type=int,
+                    help="with --export: this checkpoint is the medium policy instead of the nearest third")
+    ap.add_argument("--scan-medium", action="store_true",
+                    help="roll out every evaluated snapshot stochastically: return, and episodes on the body's back")
+    ap.add_argument("--scan-episodes", type=int, default=20)
     args = ap.parse_args(argv)
     env_id = resolve(args.env)
-    if args.export:
-        export(env_id, args.algo, args.seed, expert_step=args.expert_step)
+    if args.scan_medium:
+        scan_medium(env_id, args.algo, args.seed, args.scan_episodes)
+    elif args.export:
+        export(env_id, args.algo, args.seed, expert_step=args.expert_step, medium_step=args.medium_step)
     else:
         print(f"checkpoints: {run_dir(env_id, args.algo, args.seed)} (cache), "
               f"{committed_dir(env_id, args.algo, args.seed)} (repository)", flush=True)

@@ -98,3 +98,22 @@ def test_a_terminated_run_commits_its_state_before_it_exits(expert_dirs, tmp_pat
     import stable_baselines3 as sb3
 
     assert sb3.SAC.load(repo / "resume.zip", device="cpu").num_timesteps == step
+
+
+def test_the_medium_scan_rolls_out_every_snapshot_and_records_it(expert_dirs):
+    from eval.train_expert import export, scan_medium, train
+
+    _, repo = expert_dirs
+    train(ENV, "sac", 300, seed=0, **SHORT)
+    rows = scan_medium(ENV, "sac", 0, episodes=2)
+    assert [r["step"] for r in rows] == [100, 200, 300]
+    saved = json.loads((repo / "medium-scan.json").read_text())
+    assert saved["rows"] == rows and saved["episodes"] == 2
+    for r in rows:
+        assert r["episodes"] == 2 and r["flipped"] in (0, 1, 2)
+        assert r["stochastic_min"] <= r["stochastic_mean"]
+    # the same snapshots, the same sampled episodes: the scan is reproducible
+    assert scan_medium(ENV, "sac", 0, episodes=2) == rows
+    # a medium step with no snapshot is refused before anything is measured or written
+    with pytest.raises(SystemExit, match="no evaluated checkpoint at step 250"):
+        export(ENV, "sac", 0, medium_step=250)
