@@ -53,13 +53,16 @@ ENV_UPDATES = {"cpu": {"Pendulum-v1": {"bc": 20_000, "bcq": 5_000, "cql": 5_000,
                "proof": {"Pendulum-v1": {"bc": 20_000, "bcq": 5_000, "cql": 5_000, "iql": 20_000, "dt": 2_000,
                                          "td3bc": 20_000},
                          # Walker2d-v5's curves (3 seeds, 10 episodes a point): td3bc 6.7 / 9.2 / 14.0 /
-                         # 23.6 / 107.9 at 1k / 2k / 5k / 10k / 25k; bc 3.3 / 55.3 / 57.7 / 59.6 / 66.7 at
+                         # 23.6 / 107.9 / 113.1 at 1k / 2k / 5k / 10k / 25k / 50k (50k - 25k per seed
+                         # -15.9 / +10.1 / +21.3: more than the 5 points the rule allowed, so the rows,
+                         # left at 25k, sit below the plateau); bc 3.3 / 55.3 / 57.7 / 59.6 / 66.7 at
                          # 2k / 5k / 10k / 25k / 50k (seeds split at 10k and 50k). Both highest at the
                          # largest count measured; IQL's curve is not measured here.
                          "Walker2d-v5": {"td3bc": 25_000, "bc": 50_000},
                          # HalfCheetah-v5's BC curve (3 seeds, 10 episodes): 24.5 / 32.1 / 30.4 / 45.6 /
                          # 51.7 / 57.4 at 2k / 5k / 10k / 25k / 50k / 100k, highest at the largest count.
-                         # Its TD3+BC (15.1 at 50k) and IQL (3.0 at 50k, 2 seeds) have not learnt.
+                         # Its TD3+BC (15.1 at 50k) and IQL (3.0 at 50k, 2 seeds) have not learnt: 18 of
+                         # the 100 medium episodes run on the body's back (TD3+BC 36.3 without them).
                          "HalfCheetah-v5": {"bc": 100_000}},
                "sweep": {"Pendulum-v1": {"bc": 6_000, "iql": 6_000}}}
 # Where the cpu profile departs from the reproduction hyperparameters, and why (README, "CPU sizing"):
