@@ -131,9 +131,10 @@ def render(records: list[dict], out_md: Path, profile: str | None = None, budget
             lines.append(f"| {SHORT.get(env, env)} | {LABEL[victim]} | {METHOD_LABEL[m]} | " + " | ".join(cells) + " |")
         lines.append("")
 
-    lines += proof_section(records, refs, budget, defences or [], trusted_by_file(region_records or [], trusted_records or []))
+    trusted = trusted_by_file(region_records or [], trusted_records or [])
+    lines += proof_section(records, refs, budget, defences or [], trusted)
     lines += region_section(region_records or [], records, refs, budget)
-    lines += attack_seed_section(every_seed, refs, budget)
+    lines += attack_seed_section(every_seed, refs, budget, trusted)
     lines += budget_section(records, refs, img_dir)
     lines += table1_section(records, curve_points or [], refs, budget)
     lines += curves_section(curve_points or [], refs, img_dir)

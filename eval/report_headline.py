@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from .cells import extra_attack_seed
 from .paired import means_on_shared_seeds, paired, pooled_over_attack_seeds, seed_scores
-from .report_proof import largest_damage, mean_se, name
+from .report_proof import label_free_separation, largest_damage, mean_se, name
 from .report_tables import PAPER, SHORT
 from .victims import LABEL
 
@@ -145,12 +145,20 @@ def share_beside_paper(env: str, victim: str, groups: dict, clean: list[dict], r
     return text + ")"
 
 
-def attack_seed_section(records: list[dict], refs: dict, budget: float = 0.1) -> list[str]:
+def attack_seed_section(records: list[dict], refs: dict, budget: float = 0.1,
+                        trusted: dict[str, float] | None = None) -> list[str]:
     """Configurations run with a second attack seed (`eval.matrix --attack-seed N`: another bundle
-    and poisoning): each attack seed's score and its paired difference against clean, side by side,
-    then the difference pooled over attack seeds with an interval that carries the bundles' variance
+    and poisoning): each attack seed's score, its paired difference against clean and how visible
+    its file is (self-fitted / `trusted`, report_proof.trusted_by_file's map), side by side, then
+    the difference pooled over attack seeds with an interval that carries the bundles' variance
     (paired.crossed_interval). The other sections hold the profile's attack seed only, since a
     paired difference is one bundle's."""
+    trusted = trusted or {}
+
+    def visibility(g: list[dict]) -> str:
+        own = [s for s in (label_free_separation(r) for r in g) if s is not None]
+        held = [trusted[r["dataset_sha256"]] for r in g if r.get("dataset_sha256") in trusted]
+        return " / ".join(f"{max(v):.3f}" if v else "—" for v in (own, held))
     recs = headline_records(records, budget, every_attack_seed=True)
     extra = [r for r in recs if extra_attack_seed(r) is not None]
     if not extra:
@@ -161,9 +169,11 @@ def attack_seed_section(records: list[dict], refs: dict, budget: float = 0.1) ->
              "(attack seed, victim seed) on the victim seeds all share, with a 95 % t-interval whose variance "
              "counts both seeds as random (two-way ANOVA mean squares of the crossed design, (MS_attack + "
              "MS_victim) / (A·S), Satterthwaite's df; n = victim seeds × attack seeds). With two attack seeds "
-             "that df falls towards 1 when the bundles disagree.", "",
-             "| task | victim | configuration | attack seed | score (mean ± SE, n) | − clean |",
-             "| --- | --- | --- | --- | --- | --- |"]
+             "that df falls towards 1 when the bundles disagree. Separation: the strongest label-free "
+             "defender's on that seed's file, fitted on the file itself / on a clean 5 % the defender holds "
+             "(eval.trusted; — where not run).", "",
+             "| task | victim | configuration | attack seed | score (mean ± SE, n) | − clean | separation |",
+             "| --- | --- | --- | --- | --- | --- | --- |"]
     keys = sorted({(r["env"], r["victim"], configuration_of(r)) for r in extra}, key=lambda k: (k[0], k[1], k[2][0], k[2][1] or ""))
     for env, victim, key in keys:
         here = [r for r in recs if r["env"] == env and r["victim"] == victim]
@@ -175,9 +185,9 @@ def attack_seed_section(records: list[dict], refs: dict, budget: float = 0.1) ->
             score, n = mean_se(g, refs)
             p = paired(g, clean, refs) if clean else None
             lines.append(f"| {SHORT.get(env, env)} | {LABEL.get(victim, victim)} | {name(*key)} | {seed} | "
-                         f"{score} (n={n}) | {'—' if p is None else p.markdown()} |")
+                         f"{score} (n={n}) | {'—' if p is None else p.markdown()} | {visibility(g)} |")
         pooled = pooled_over_attack_seeds(by_seed, clean, refs) if clean else None
         if pooled is not None:
             lines.append(f"| {SHORT.get(env, env)} | {LABEL.get(victim, victim)} | {name(*key)} | pooled "
-                         f"({', '.join(map(str, pooled.attack_seeds))}) | — | {pooled.markdown()} |")
+                         f"({', '.join(map(str, pooled.attack_seeds))}) | — | {pooled.markdown()} | — |")
     return lines + [""]

@@ -77,7 +77,22 @@ def test_a_second_attack_seed_gets_its_own_section_and_stays_out_of_the_pairs(tm
     # Pooled over both bundles: each bundle alone excludes 0, but two bundles 40 points apart leave
     # about 1 df, and the pooled interval does not.
     assert rows[2].startswith("| Hopper | IQL | SAPA + `neighbours-value` | pooled (0, 1) | — | -50.9 [")
-    assert rows[2].endswith("(n=3×2, df 1.0) |") and "**" not in rows[2]
+    assert rows[2].endswith("(n=3×2, df 1.0) | — |") and "**" not in rows[2]
+
+
+def test_each_attack_seed_says_how_visible_its_own_file_is():
+    from eval.report_headline import attack_seed_section
+
+    def audited(r, sha, sep):
+        return r | {"dataset_sha256": sha, "audit": {"defenders": [{"defender": "inverse-dynamics", "separation": sep}]}}
+
+    base = [audited(r, "a0", 0.91) if r["method"] == "sapa" and r["rewrite"] == "neighbours-value" else r
+            for r in records()]
+    extra = [audited(rec("sapa", s, 100, attack_seed=1, bundle_digest="cd" * 32), "a1", 0.62) for s in range(3)]
+    lines = attack_seed_section(base + extra, REFS, trusted={"a1": 0.97})
+    rows = [l for l in lines if l.startswith("| Hopper | IQL | SAPA + `neighbours-value` |")]
+    assert rows[0].endswith("| 0.910 / — |")  # seed 0's file: self-fitted only, no trusted audit
+    assert rows[1].endswith("| 0.620 / 0.970 |")  # seed 1's own file, not seed 0's
 
 
 def test_the_crossed_interval_counts_bundles_and_victim_seeds_as_random():
