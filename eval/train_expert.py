@@ -283,7 +283,6 @@ def scan_medium(env_id: str, algo: str, seed: int, episodes: int = 20) -> list[d
 
 def export(env_id: str, algo: str, seed: int, episodes: int = 10, expert_step: int | None = None,
            medium_step: int | None = None) -> None:
-    from .policy import OnnxPolicy
     from .rollout import evaluate_policy
 
     repo, actors, recs = _evaluated_actors(env_id, algo, seed)
@@ -304,9 +303,8 @@ def export(env_id: str, algo: str, seed: int, episodes: int = 10, expert_step: i
     medium_rec = medium_rec or pick_medium(earlier, rand["mean"], expert_rec["return_mean"])
     for role, rec in {"expert": expert_rec, "medium": medium_rec}.items():
         out = POLICY_DIR / f"{env_id}-{role}.onnx"
-        _, err = _export_actor(env_id, algo, repo, actors[rec["step"]], out,
-                               {"env_id": env_id, "role": role, "train_step": rec["step"], "seed": seed})
-        pol = OnnxPolicy(out)
+        pol, err = _export_actor(env_id, algo, repo, actors[rec["step"]], out,
+                                 {"env_id": env_id, "role": role, "train_step": rec["step"], "seed": seed})
         rets = evaluate_policy(env_id, lambda o, r: pol(o[None])[0], episodes, seed=seed, stream=8)
         stats = episode_stats(rets) | {"policy": f"{algo.upper()} step {rec['step']} (ONNX, deterministic)",
                                        "train_step": rec["step"], "seed": seed, "onnx": out.name}
