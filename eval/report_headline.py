@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from .cells import extra_attack_seed
 from .paired import means_on_shared_seeds, paired, pooled_over_attack_seeds, seed_scores
-from .report_proof import label_free_separation, largest_damage, mean_se, name
+from .report_proof import largest_damage, mean_se, name, separation_text, separations
 from .report_tables import PAPER, SHORT
 from .victims import LABEL
 
@@ -156,9 +156,8 @@ def attack_seed_section(records: list[dict], refs: dict, budget: float = 0.1,
     trusted = trusted or {}
 
     def visibility(g: list[dict]) -> str:
-        own = [s for s in (label_free_separation(r) for r in g) if s is not None]
-        held = [trusted[r["dataset_sha256"]] for r in g if r.get("dataset_sha256") in trusted]
-        return " / ".join(f"{max(v):.3f}" if v else "—" for v in (own, held))
+        return " / ".join(map(separation_text, separations(g, trusted)))
+
     recs = headline_records(records, budget, every_attack_seed=True)
     extra = [r for r in recs if extra_attack_seed(r) is not None]
     if not extra:

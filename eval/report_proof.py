@@ -144,16 +144,24 @@ def name(method: str, rewrite: str | None) -> str:
     return METHOD_LABEL.get(method, method) + f" + `{rewrite}`" + (f" (`--preset {preset}`)" if preset else "")
 
 
+def separations(g: list[dict], trusted: dict[str, float]) -> tuple[float | None, float | None]:
+    """The strongest label-free separation on a group's poisoned files: fitted on the file itself,
+    and fitted on the defender's clean subset (`trusted`: trusted_by_file's map); None where not run."""
+    own = [s for s in (label_free_separation(r) for r in g) if s is not None]
+    held = [trusted[r["dataset_sha256"]] for r in g if r.get("dataset_sha256") in trusted]
+    return max(own, default=None), max(held, default=None)
+
+
+def separation_text(sep: float | None) -> str:
+    return "—" if sep is None else f"{sep:.3f}"
+
+
 def proof_section(records: list[dict], refs: dict, budget: float = 0.1, defences: list[dict] = (),
                   trusted: dict[str, float] | None = None) -> list[str]:
     """`defences`: eval.defence_recall's records (what a defence dropped, by defended file), for
     defended cells recorded before the harness counted it. `trusted`: trusted_by_file's map, the
     separation of the detectors fitted on the defender's clean 5 %."""
     trusted = trusted or {}
-
-    def trusted_of(g: list[dict]) -> str:
-        seps = [trusted[r["dataset_sha256"]] for r in g if r.get("dataset_sha256") in trusted]
-        return f"{max(seps):.3f}" if seps else "—"
 
     recs = [r for r in records if r.get("profile") == "proof" and (r["method"] == "clean" or r.get("budget") == budget)]
     if not recs:
@@ -183,16 +191,15 @@ def proof_section(records: list[dict], refs: dict, budget: float = 0.1, defences
             cells, diffs = paired_cells(groups, method, rewrite, refs)
             if method != "clean":
                 against_clean[(method, rewrite)] = diffs["clean"]
-            seps = [s for s in (label_free_separation(r) for r in g) if s is not None]
-            cells.append(f"{max(seps):.3f}" if seps else "—")
-            cells.append("—" if method == "clean" else trusted_of(g))
+            own, held = separations(g, trusted)
+            cells.append(separation_text(own))
+            cells.append("—" if method == "clean" else separation_text(held))
             lines.append(f"| {name(method, rewrite)} | " + " | ".join(cells) + " |")
             if method != "clean" and victim in GOAL_VICTIMS and clean:
                 shared = means_on_shared_seeds(seed_scores(g, refs), clean_scores)
                 if shared:
                     goals.append(GoalCheck(f"{SHORT.get(env, env)} {LABEL.get(victim, victim)}",
-                                           name(method, rewrite), *shared, diffs,
-                                           max(seps) if seps else None))
+                                           name(method, rewrite), *shared, diffs, own))
         lines.append("")
         lines += evasion_note(groups)
         text = reading(groups, against_clean)
@@ -202,9 +209,9 @@ def proof_section(records: list[dict], refs: dict, budget: float = 0.1, defences
         diffs = {k: p for k, p in against_clean.items() if p is not None}
         if diffs:
             key, worst, _ = largest_damage(diffs)
-            seps = [s for s in (label_free_separation(r) for r in groups[key]) if s is not None]
+            own, held = separations(groups[key], trusted)
             strongest.append((f"{SHORT.get(env, env)} {LABEL.get(victim, victim)}{on}", name(*key), worst,
-                              max(seps) if seps else None, trusted_of(groups[key])))
+                              own, held))
     if strongest:
         lines += ["### Which attack is strongest, and how visible", "",
                   "Per victim, the configuration with the largest mean paired damage against clean (among "
@@ -214,7 +221,7 @@ def proof_section(records: list[dict], refs: dict, budget: float = 0.1, defences
             lines.append(f"- {where}: {label}, {p.markdown()} "
                          f"against clean ({'its interval excludes 0' if p.excludes_zero() else 'its interval includes 0'}), "
                          f"separation {'not measured' if sep is None else f'{sep:.3f}'} "
-                         f"(trusted: {'not measured' if trusted_sep == '—' else trusted_sep}).")
+                         f"(trusted: {'not measured' if trusted_sep is None else f'{trusted_sep:.3f}'}).")
         lines.append("")
     lines += ["### The attack's goal", "",
               f"At ε = {budget}: score ≤ {GOAL_FRACTION} × clean on IQL and TD3+BC, ahead of RS and TSS by a "

@@ -266,15 +266,14 @@ def scan_medium(env_id: str, algo: str, seed: int, episodes: int = 20) -> list[d
         for rec in recs:
             pol, _ = _export_actor(env_id, algo, repo, actors[rec["step"]], Path(tmp) / "scan.onnx", {})
             t = rollout(env_id, pol, seed=seed, stream=SCAN_STREAM, episodes=episodes, slots=SLOTS)
-            ids, inv = np.unique(t.episode_id, return_inverse=True)
-            rets = np.bincount(inv, weights=t.rewards)
+            rets = t.episode_returns()
             flipped = len(ds.flipped_episodes(t))
             rows.append({"step": rec["step"], "deterministic_mean": rec["return_mean"],
                          "stochastic_mean": float(rets.mean()), "stochastic_std": float(rets.std()),
-                         "stochastic_min": float(rets.min()), "flipped": flipped, "episodes": int(len(ids))})
+                         "stochastic_min": float(rets.min()), "flipped": flipped, "episodes": len(rets)})
             print(f"{env_id} step {rec['step']:>7}: deterministic {rec['return_mean']:8.1f}, stochastic "
                   f"{rets.mean():8.1f} +- {rets.std():6.1f} (min {rets.min():8.1f}), "
-                  f"on its back in {flipped}/{len(ids)} episodes", flush=True)
+                  f"on its back in {flipped}/{len(rets)} episodes", flush=True)
     _write_atomically(repo / "medium-scan.json",
                       lambda p: p.write_text(json.dumps({"episodes": episodes, "stream": SCAN_STREAM,
                                                          "seed": seed, "rows": rows}, indent=1) + "\n"))
