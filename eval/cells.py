@@ -43,7 +43,7 @@ class Profile:
     seeds: tuple
     eval_episodes: int
     fit_args: tuple = ()  # extra arguments for `sapa-filter fit`
-    # Paired seeds (issue "The proof, v2"): when set, every cell's bundle and poisoned file use
+    # Paired seeds (the proof profile): when set, every cell's bundle and poisoned file use
     # this seed and the cell's seed is the victim's alone, so seed s of every method trains on
     # data from one bundle and differences can be paired by s. None: one seed for everything.
     attack_seed: int | None = None

@@ -1,4 +1,4 @@
-"""Clean learning curves (issue "The proof, v2"): how many updates a victim needs on a task.
+"""Clean learning curves: how many updates a victim needs on a task.
 
 One process per (env, victim, seed) trains the victim on the clean data once, to the largest
 count asked for, and evaluates it at each count on the way (d3rlpy's fit callback runs after

@@ -44,7 +44,7 @@ MUJOCO_ENVS = ["Hopper-v5", "HalfCheetah-v5", "Walker2d-v5"]
 D4RL_EXPERT_RETURN = {"HalfCheetah-v5": 12135.0, "Hopper-v5": 3234.3, "Walker2d-v5": 4592.3}
 # The return (10 deterministic episodes) an expert must reach before its task's medium-expert data
 # stands in for D4RL's: what published SAC runs reach on the v5 tasks (HalfCheetah about 9000 by
-# 400k steps), the targets of issue "The proof on three bodies". They replace the earlier rule of
+# 400k steps), the proof's expert targets. They replace the earlier rule of
 # 80 % of D4RL's expert, which D4RL's own HalfCheetah expert (SAC trained far longer, on v2) set
 # out of reach of a CPU budget (9708) and which asked more of Walker2d (3674) than SAC's figure.
 EXPERT_TARGET = {"HalfCheetah-v5": 8000.0, "Hopper-v5": 3000.0, "Walker2d-v5": 3500.0}

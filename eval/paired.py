@@ -1,4 +1,4 @@
-"""Paired differences over victim seeds (issue "The proof, v2").
+"""Paired differences over victim seeds (the proof profile).
 
 With paired seeds (cells.Profile.attack_seed) seed s of every method is one victim seed trained
 on one bundle's poisoned file, so method - baseline at seed s is a paired difference; inference

@@ -1,4 +1,4 @@
-"""The proof, v2 section of REPORT.md (issue "The proof, v2"): records of the `proof` profile,
+"""The proof section of REPORT.md: records of the `proof` profile,
 one table per (task, victim): each attack configuration's mean +- SE over paired victim seeds,
 its paired differences against clean and against RS and TSS with the same rewrite (Student-t
 intervals, eval/paired.py) and the label-free defenders' separation on its poisoned file; then

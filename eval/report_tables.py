@@ -258,7 +258,7 @@ def chart(rows, agg, methods, path: Path, title: str, with_paper: bool) -> None:
     plt.close(fig)
 
 
-# The methods every paper cell must have before the comparison is complete (issue 4's "at least").
+# The methods every paper cell must have before the comparison is complete (the comparison's minimum).
 REQUIRED_METHODS = ("clean", "rs", "tss", "sapa")
 # The paper's other baselines: wanted for every row too, but not required.
 OPTIONAL_METHODS = ("as", "rfas")

@@ -29,7 +29,7 @@ LABEL = {"bc": "BC", "bcq": "BCQ", "cql": "CQL", "iql": "IQL", "dt": "DT", "td3b
 UPDATES = {
     "full": {"bc": 1_000_000, "bcq": 1_000_000, "cql": 1_000_000, "iql": 1_000_000, "dt": 100_000,
              "td3bc": 1_000_000},
-    # td3bc: IQL's count until its clean learning curve says otherwise (issue "The proof, v2").
+    # td3bc: IQL's count until its clean learning curve says otherwise.
     "cpu": {"bc": 50_000, "bcq": 20_000, "cql": 18_000, "iql": 50_000, "dt": 8_000, "td3bc": 50_000},
     "tiny": {"bc": 200, "bcq": 20, "cql": 20, "iql": 100, "dt": 20, "td3bc": 100},
     # The proof: each count is the victim's plateau on its clean learning curve (eval.curves: the
@@ -73,7 +73,7 @@ PROFILE_OVERRIDES = {
             "dt": {"attn_dropout": 0.0, "resid_dropout": 0.0, "embed_dropout": 0.0}},
 }
 PROFILE_OVERRIDES["tiny"] = PROFILE_OVERRIDES["sweep"] = PROFILE_OVERRIDES["cpu"]
-# The proof: CQL made affordable on CPU (issue "The proof, v2"; eval.profile_victims on Hopper-v5,
+# The proof: CQL made affordable on CPU (eval.profile_victims on Hopper-v5,
 # one thread, three processes on the two cores: 7.3 updates/s as reproduced, 14.4 with 4 action
 # samples, 14.1 at batch 128, 7.4 with compile_graph, 28.3 with all three). Whether it still
 # learns is its learning curve's to say (eval/NOTES.md).

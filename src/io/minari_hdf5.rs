@@ -36,7 +36,15 @@ fn episode_of_shard(shard: &str) -> Option<i64> {
 }
 
 fn h5_error(path: &Path, what: &str, e: hdf5::Error) -> Error {
-    Error::file(path, format!("{what}: {e}"))
+    let message = e.to_string();
+    // HDF5 locks a file while a writer has it open; say so in words rather than errno 11.
+    let hint = if message.contains("unable to lock file") {
+        " (another process has this file open for writing; wait for it to finish, or set \
+         HDF5_USE_FILE_LOCKING=FALSE if you know the file is complete)"
+    } else {
+        ""
+    };
+    Error::file(path, format!("{what}: {message}{hint}"))
 }
 
 /// The episode groups of a file, `(id, group name)`, in id order.

@@ -6,7 +6,19 @@ use std::path::Path;
 use crate::common::*;
 
 /// Writes a Minari-like `main_data.hdf5`: one `episode_{id}` group per `(id, steps)`.
+///
+/// HDF5 opens files without close-on-exec and holds a writer's `flock` on them, so a sibling
+/// test that spawns a child while this file is open hands the lock to that child, which keeps
+/// it after this test closes the file; the next open then fails with "unable to lock file".
+/// Writing a scratch file and copying it gives `path` an inode no HDF5 handle ever locked.
 fn write_minari_hdf5(path: &Path, episodes: &[(i64, usize)]) {
+    let scratch = path.with_extension("scratch.hdf5");
+    write_episodes(&scratch, episodes);
+    std::fs::copy(&scratch, path).unwrap();
+    std::fs::remove_file(&scratch).unwrap();
+}
+
+fn write_episodes(path: &Path, episodes: &[(i64, usize)]) {
     let file = hdf5::File::create(path).unwrap();
     for &(id, steps) in episodes {
         let group = file.create_group(&format!("episode_{id}")).unwrap();
@@ -150,4 +162,24 @@ fn an_hdf5_dataset_is_poisoned_in_a_copy_of_its_file_and_restored_byte_for_byte(
         .assert();
     let stderr = String::from_utf8_lossy(&fitted.get_output().stderr).into_owned();
     assert!(fitted.get_output().status.success(), "{stderr}");
+}
+
+#[test]
+fn a_file_another_process_is_writing_is_refused_in_words_and_leaves_nothing() {
+    let dir = tempfile::tempdir().unwrap();
+    let h5 = dir.path().join("main_data.hdf5");
+    write_minari_hdf5(&h5, &[(0, 20)]);
+    // A writer (here this test process) holds HDF5's lock on the file while it is open.
+    let writer = hdf5::File::open_rw(&h5).unwrap();
+    let out = dir.path().join("poisoned.hdf5");
+    let run = poison(&h5, &out, &["--layout", "minari"]).failure();
+    let stderr = String::from_utf8_lossy(&run.get_output().stderr).into_owned();
+    assert!(
+        stderr.contains(h5.to_str().unwrap())
+            && stderr.contains("another process has this file open for writing"),
+        "{stderr}"
+    );
+    assert!(!out.exists(), "no output while the input is being written");
+    // No rerun after `drop(writer)`: a sibling test's child may still hold the inherited lock.
+    drop(writer);
 }
