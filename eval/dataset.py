@@ -159,6 +159,11 @@ def flipped_episodes(t: Transitions, limit: float = 1.5, share: float = 0.5, pit
     return ids[on_back > share]
 
 
+def on_its_back(observations: np.ndarray, limit: float = 1.5, share: float = 0.5, pitch: int = 1) -> bool:
+    """One episode's observations [T, d] by `flipped_episodes`' test: True when it runs on its back."""
+    return bool(np.mean(np.abs(observations[:, pitch]) > limit) > share)
+
+
 def without_episodes(t: Transitions, ids: np.ndarray) -> Transitions:
     """The rows of every episode not in `ids`, in file order."""
     keep = ~np.isin(t.episode_id, ids)

@@ -4,7 +4,8 @@ For each environment:
   ENV-medium-expert-SIZE-sSEED.parquet  medium then expert transitions, SIZE of each
                                         (default 100k each; --d4rl for D4RL's 1M each)
   ENV-expert-small-sSEED.parquet        10 expert episodes from other seeds: the scorer's D_E
-Both sample from the stochastic policy (SAC's Gaussian, as D4RL's collection did). Files go to
+Both sample from the stochastic policy (SAC's Gaussian, as D4RL's collection did); a task in
+UPRIGHT_MEDIUM keeps only the medium episodes that stay upright, drawing others in their place. Files go to
 the cache ($SAPA_EVAL_DATA/datasets, default ~/.cache/sapa-filter/eval-data/datasets); their
 sha256 go to eval/datasets.sha256, which is committed.
 
@@ -21,6 +22,8 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
+
 from . import dataset as ds
 from .envs import MUJOCO_ENVS, resolve
 from .paths import POLICY_DIR, REPO_ROOT, checksums_path, dataset_dir
@@ -28,6 +31,13 @@ from .paths import POLICY_DIR, REPO_ROOT, checksums_path, dataset_dir
 STREAM = {"medium": 1, "expert": 2, "expert-small": 3}
 SLOTS = 16
 EXPERT_SMALL_EPISODES = 10
+# Tasks whose medium half keeps only the episodes that stay upright (`dataset.on_its_back`):
+# D4RL's medium policies run upright, and a medium SAC snapshot that sometimes rolls onto its
+# back (HalfCheetah-v5's, 18 of 100 episodes) mixes two gaits that the Q-learning victims fail
+# to stitch. A rejected episode is rolled out and left out, and the next one is drawn in its
+# place, so the half keeps its size; the count goes into the file's metadata. Adding a task
+# here changes its recipe, its files and their checksums.
+UPRIGHT_MEDIUM: set[str] = set()
 
 
 @dataclass(frozen=True)
@@ -78,11 +88,20 @@ def policy_digests(env_id: str) -> str:
                     if policy_path(env_id, role).exists())
 
 
-def _stale(path: Path, digests: str) -> bool:
+def _stale(path: Path, digests: str, recipe: str = "eval.make_datasets v1") -> bool:
     import pyarrow.parquet as pq
 
     meta = pq.read_schema(path).metadata or {}
-    return meta.get(b"sapa.eval.policies", b"").decode() != digests
+    return (meta.get(b"sapa.eval.policies", b"").decode() != digests
+            or meta.get(b"sapa.eval.recipe", recipe.encode()).decode() != recipe)
+
+
+def left_out(on_back: dict[int, bool], kept: int) -> int:
+    """How many rejected episodes came before the last of the `kept` episodes a half used: those
+    judged after it would not have been used either, so the count does not depend on the slots."""
+    upright = sorted(i for i, b in on_back.items() if not b)
+    last = upright[kept - 1] if kept else -1
+    return sum(1 for i, b in on_back.items() if b and i < last)
 
 
 def build(env_id: str, size: int, seed: int, out_dir: Path, slots: int = SLOTS) -> DatasetPaths:
@@ -91,16 +110,31 @@ def build(env_id: str, size: int, seed: int, out_dir: Path, slots: int = SLOTS) 
     d_name, e_name = names(env_id, size, seed)
     d_path, e_path = out_dir / d_name, out_dir / e_name
     digests = policy_digests(env_id)
-    for p in (d_path, e_path):  # made by other policies (re-exported experts): make it again
-        if p.exists() and _stale(p, digests):
-            print(f"{p.name} was made by other policies: rebuilding", file=sys.stderr)
+    upright = env_id in UPRIGHT_MEDIUM
+    recipe = "eval.make_datasets v1" + (", medium upright" if upright else "")
+    # Made by other policies (re-exported experts) or another recipe: make it again.
+    for p, wanted in ((d_path, recipe), (e_path, "eval.make_datasets v1")):
+        if p.exists() and _stale(p, digests, wanted):
+            print(f"{p.name} was made by other policies or recipe: rebuilding", file=sys.stderr)
             p.unlink()
+    # The expert-small file is the same whichever medium recipe: its metadata says v1 either way.
     meta = {"env_id": env_id, "seed": seed, "slots": slots, "recipe": "eval.make_datasets v1",
             "policies": digests}
     if not d_path.exists():
-        parts = [rollout(env_id, load_policy(env_id, role), seed=seed, stream=STREAM[role],
-                         transitions=size, slots=slots) for role in ("medium", "expert")]
-        ds.write(ds.Transitions.concat(parts), d_path, meta | {"kind": "medium-expert", "size_each": size})
+        on_back: dict[int, bool] = {}  # medium episode index -> on its back (upright tasks only)
+
+        def keep(index: int, observations) -> bool:
+            on_back[index] = ds.on_its_back(observations)
+            return not on_back[index]
+
+        parts = [rollout(env_id, load_policy(env_id, role), seed=seed, stream=STREAM[role], transitions=size,
+                         slots=slots, keep=keep if upright and role == "medium" else None)
+                 for role in ("medium", "expert")]
+        extra = {"recipe": recipe,
+                 "medium_on_its_back_left_out": left_out(on_back, len(np.unique(parts[0].episode_id)))} \
+            if upright else {}
+        ds.write(ds.Transitions.concat(parts), d_path,
+                 meta | {"kind": "medium-expert", "size_each": size} | extra)
     if not e_path.exists():
         t = rollout(env_id, load_policy(env_id, "expert"), seed=seed, stream=STREAM["expert-small"],
                     episodes=EXPERT_SMALL_EPISODES, slots=slots)

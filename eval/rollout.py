@@ -21,11 +21,16 @@ def episode_seed(seed: int, stream: int, index: int) -> int:
 
 def rollout(env_id: str, policy, *, seed: int, stream: int, transitions: int | None = None,
             episodes: int | None = None, stochastic: bool = True, noise: float = 0.0,
-            slots: int = 16) -> Transitions:
+            slots: int = 16, keep=None, max_rejected: int = 1000) -> Transitions:
     """Collect exactly `transitions` steps (the last episode cut and marked as a timeout) or
-    exactly `episodes` whole episodes. `policy.act(obs [N, d], eps or None, noise)` gives actions."""
+    exactly `episodes` whole episodes. `policy.act(obs [N, d], eps or None, noise)` gives actions.
+    `keep(index, observations [T, d]) -> bool`, when given, judges each finished episode (by its
+    launch index; the result's episode ids are renumbered 0..E-1 as always): a rejected one
+    is left out and counts for nothing, and the episodes kept are still taken in launch order, so
+    the result stays independent of `slots`. More than `max_rejected` rejections is an error."""
     if (transitions is None) == (episodes is None):
         raise ValueError("give exactly one of transitions, episodes")
+    rejected: set[int] = set()
     envs = [make_env(env_id) for _ in range(slots)]
     act_dim = envs[0].action_space.shape[0]
     done_eps: dict[int, dict] = {}
@@ -33,7 +38,9 @@ def rollout(env_id: str, policy, *, seed: int, stream: int, transitions: int | N
     launched, collected = 0, 0
 
     def want_more() -> bool:
-        return collected < transitions if transitions is not None else launched < episodes
+        if transitions is not None:
+            return collected < transitions
+        return launched - len(rejected) < episodes
 
     def launch(slot: int) -> None:
         nonlocal launched
@@ -63,6 +70,12 @@ def rollout(env_id: str, policy, *, seed: int, stream: int, transitions: int | N
                 ep["term"], ep["trunc"] = bool(term), bool(trunc)
                 done_eps[ep["index"]] = ep
                 del active[s]
+                if keep is not None and not keep(ep["index"], np.asarray(ep["obs"], np.float32)):
+                    rejected.add(ep["index"])
+                    collected -= len(ep["act"])
+                    if len(rejected) > max_rejected:
+                        raise RuntimeError(f"{env_id}: {len(rejected)} episodes rejected by `keep`, "
+                                           f"more than max_rejected ({max_rejected})")
                 if want_more():
                     launch(s)
             else:
@@ -72,6 +85,8 @@ def rollout(env_id: str, policy, *, seed: int, stream: int, transitions: int | N
 
     parts, total = [], 0
     for i in range(launched):
+        if i in rejected:
+            continue
         ep = done_eps[i]
         n = len(ep["act"])
         term = np.zeros(n, bool)

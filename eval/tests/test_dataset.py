@@ -172,3 +172,6 @@ def test_flipped_episodes_are_those_mostly_beyond_the_pitch_limit():
     assert kept.episode_id.tolist() == [5] * 4 + [7] * 4
     assert kept.rewards.tolist() == [0, 1, 2, 3, 8, 9, 10, 11]
     ds.validate(kept)
+    # One episode at a time (the rollout's test as it draws a medium half), the same verdicts.
+    assert [ds.on_its_back(obs[t.episode_id == i]) for i in (5, 6, 7)] == [False, True, False]
+    assert ds.on_its_back(obs[t.episode_id == 7], share=0.2)

@@ -93,3 +93,62 @@ def test_mujoco_datasets_from_onnx_policies(sac_hopper, tmp_path, monkeypatch):
 
     meta = pq.read_schema(p.dataset).metadata
     assert meta[b"sapa.eval.policies"].decode().startswith("medium:")
+
+
+def test_a_rollout_leaves_out_rejected_episodes_whatever_the_slots(sac_hopper):
+    _, path = sac_hopper
+    judged = []
+
+    def odd_only(index, observations):
+        judged.append(index)
+        assert observations.ndim == 2 and observations.shape[1] == 11
+        return index % 2 == 1
+
+    runs = [rollout("Hopper-v5", OnnxPolicy(path), seed=5, stream=1, transitions=300, slots=slots, keep=odd_only)
+            for slots in (1, 4)]
+    for r in runs:
+        ds.validate(r)
+        assert len(r) == 300  # the rejected episodes count for nothing
+    assert any(i % 2 == 0 for i in judged), "some episode was rejected"
+    np.testing.assert_array_equal(runs[0].observations, runs[1].observations)
+    np.testing.assert_array_equal(runs[0].episode_id, runs[1].episode_id)
+    # The kept episodes are the odd ones of the unfiltered rollout, in order (ids renumbered).
+    every = rollout("Hopper-v5", OnnxPolicy(path), seed=5, stream=1, transitions=2000, slots=4)
+    odd = np.concatenate([every.observations[every.episode_id == i]
+                          for i in np.unique(every.episode_id) if i % 2 == 1])
+    np.testing.assert_array_equal(runs[0].observations, odd[:300])
+    with pytest.raises(RuntimeError, match="rejected"):
+        rollout("Hopper-v5", OnnxPolicy(path), seed=5, stream=1, episodes=2, slots=2,
+                keep=lambda i, o: False, max_rejected=3)
+
+
+def test_an_upright_medium_half_keeps_its_size_and_says_what_it_left_out(sac_hopper, tmp_path, monkeypatch):
+    """make_datasets' upright recipe: the medium half's rejected episodes are replaced, the expert
+    half is untouched, and the metadata names the recipe and counts what was left out."""
+    import pyarrow.parquet as pq
+
+    from eval import make_datasets
+
+    _, path = sac_hopper
+    monkeypatch.setattr(make_datasets, "policy_path", lambda env_id, role: path)
+    plain = make_datasets.ensure("Hopper-v5", 400, 0, out_dir=tmp_path / "plain", checksums=tmp_path / "p.sha256")
+    # Hopper never rolls onto its back (it ends first): stand in a test that rejects odd lengths.
+    monkeypatch.setattr(make_datasets.ds, "on_its_back", lambda observations: len(observations) % 2 == 1)
+    monkeypatch.setattr(make_datasets, "UPRIGHT_MEDIUM", {"Hopper-v5"})
+    # The plain file in the upright recipe's place is made again, not reused.
+    import shutil
+
+    shutil.copytree(tmp_path / "plain", tmp_path / "up")
+    upright = make_datasets.ensure("Hopper-v5", 400, 0, out_dir=tmp_path / "up", checksums=tmp_path / "u.sha256")
+    t, before = ds.read(upright.dataset), ds.read(plain.dataset)
+    ds.validate(t)
+    assert len(t) == len(before) == 800
+    medium = t.episode_id[:400]
+    lengths = np.unique(medium, return_counts=True)[1]
+    assert np.all(lengths[:-1] % 2 == 0), "every whole medium episode kept is of even length"
+    meta = pq.read_schema(upright.dataset).metadata
+    assert meta[b"sapa.eval.recipe"] == b"eval.make_datasets v1, medium upright"
+    assert int(meta[b"sapa.eval.medium_on_its_back_left_out"]) > 0
+    assert b"sapa.eval.medium_on_its_back_left_out" not in pq.read_schema(plain.dataset).metadata
+    np.testing.assert_array_equal(t.observations[400:], before.observations[400:])  # the expert half
+    assert ds.sha256(upright.expert) == ds.sha256(plain.expert)
