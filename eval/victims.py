@@ -57,8 +57,10 @@ ENV_UPDATES = {"cpu": {"Pendulum-v1": {"bc": 20_000, "bcq": 5_000, "cql": 5_000,
                          # -15.9 / +10.1 / +21.3: more than the 5 points the rule allowed, so the rows,
                          # left at 25k, sit below the plateau); bc 3.3 / 55.3 / 57.7 / 59.6 / 66.7 at
                          # 2k / 5k / 10k / 25k / 50k (seeds split at 10k and 50k). Both highest at the
-                         # largest count measured; IQL's curve is not measured here.
-                         "Walker2d-v5": {"td3bc": 25_000, "bc": 50_000},
+                         # largest count measured. iql 50k: 23.0 / 93.5 / 65.0 at 25k / 50k / 100k
+                         # (seeds 61.9 / 113.0 / 105.7 at 50k; at 100k two of them fall to 49.4 and
+                         # 35.0 while one reaches 110.5): the plateau is 50k, the profile's count.
+                         "Walker2d-v5": {"td3bc": 25_000, "bc": 50_000, "iql": 50_000},
                          # HalfCheetah-v5's BC curve (3 seeds, 10 episodes): 24.5 / 32.1 / 30.4 / 45.6 /
                          # 51.7 / 57.4 at 2k / 5k / 10k / 25k / 50k / 100k, highest at the largest count.
                          # Its TD3+BC (15.1 at 50k) and IQL (3.0 at 50k, 2 seeds) have not learnt: 18 of

@@ -116,11 +116,12 @@ pub struct PoisonArgs {
     /// (34.6 against clean 78.0 at budget 0.1, 5 victim seeds; TD3+BC 72.4 against 84.9, an
     /// interval that includes 0) and plainly visible to inverse dynamics (0.94). region:
     /// --selector region --rewrite remap --objective value --corruption-range 1.0, one consistent
-    /// offset over a region, the strongest of this tool's attacks on both Hopper-v5 victims (IQL
-    /// 34.3 against 78.0, level with transplant; TD3+BC 29.5 against 84.9; 5 victim seeds each):
-    /// 0.66 to the label-free defenders fitted on the poisoned file, 0.90 to inverse dynamics
-    /// fitted on a trusted clean 5 % (eval/REPORT.md). Dataset scope: memory grows with the rows
-    /// (docs/benchmarks.md).
+    /// offset over a region: on one bundle the strongest of this tool's attacks on both Hopper-v5
+    /// victims (IQL 34.3 against 78.0, level with transplant; TD3+BC 29.5 against 84.9; 5 victim
+    /// seeds each), on a bundle fitted with another seed no harm to either (IQL 98.3, TD3+BC
+    /// 96.2): where the region falls decides it. 0.66 to the label-free defenders fitted on the
+    /// poisoned file, 0.90 to inverse dynamics fitted on a trusted clean 5 % (eval/REPORT.md).
+    /// Dataset scope: memory grows with the rows (docs/benchmarks.md).
     #[arg(long, value_enum, help_heading = "Attack", hide_possible_values = true, conflicts_with_all = ["selector", "score", "rewrite", "propose", "objective", "scope", "candidates", "corruption_range"])]
     pub preset: Option<Preset>,
     /// Fraction of transitions to rewrite.
