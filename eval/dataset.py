@@ -153,15 +153,19 @@ def flipped_episodes(t: Transitions, limit: float = 1.5, share: float = 0.5, pit
     """Ids of the episodes that run on the body's back: the root pitch (observation `pitch`, the
     same index on HalfCheetah, Hopper and Walker2d) beyond `limit` radians on more than `share` of
     their rows. HalfCheetah's medium policy does this in 18 of its 100 episodes, its expert never."""
-    flipped = (np.abs(t.observations[:, pitch]) > limit).astype(np.float64)
     ids, inv = np.unique(t.episode_id, return_inverse=True)
-    on_back = np.bincount(inv, weights=flipped) / np.bincount(inv)
+    on_back = np.bincount(inv, weights=_rows_on_back(t.observations, limit, pitch)) / np.bincount(inv)
     return ids[on_back > share]
 
 
 def on_its_back(observations: np.ndarray, limit: float = 1.5, share: float = 0.5, pitch: int = 1) -> bool:
     """One episode's observations [T, d] by `flipped_episodes`' test: True when it runs on its back."""
-    return bool(np.mean(np.abs(observations[:, pitch]) > limit) > share)
+    return bool(np.mean(_rows_on_back(observations, limit, pitch)) > share)
+
+
+def _rows_on_back(observations: np.ndarray, limit: float, pitch: int) -> np.ndarray:
+    """1.0 for each row whose root pitch is beyond `limit` radians, else 0.0."""
+    return (np.abs(observations[:, pitch]) > limit).astype(np.float64)
 
 
 def without_episodes(t: Transitions, ids: np.ndarray) -> Transitions:

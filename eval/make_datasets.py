@@ -31,6 +31,7 @@ from .paths import POLICY_DIR, REPO_ROOT, checksums_path, dataset_dir
 STREAM = {"medium": 1, "expert": 2, "expert-small": 3}
 SLOTS = 16
 EXPERT_SMALL_EPISODES = 10
+RECIPE = "eval.make_datasets v1"
 # Tasks whose medium half keeps only the episodes that stay upright (`dataset.on_its_back`):
 # D4RL's medium policies run upright, and a medium SAC snapshot that sometimes rolls onto its
 # back (HalfCheetah-v5's, 18 of 100 episodes) mixes two gaits that the Q-learning victims fail
@@ -88,7 +89,7 @@ def policy_digests(env_id: str) -> str:
                     if policy_path(env_id, role).exists())
 
 
-def _stale(path: Path, digests: str, recipe: str = "eval.make_datasets v1") -> bool:
+def _stale(path: Path, digests: str, recipe: str = RECIPE) -> bool:
     import pyarrow.parquet as pq
 
     meta = pq.read_schema(path).metadata or {}
@@ -111,15 +112,14 @@ def build(env_id: str, size: int, seed: int, out_dir: Path, slots: int = SLOTS) 
     d_path, e_path = out_dir / d_name, out_dir / e_name
     digests = policy_digests(env_id)
     upright = env_id in UPRIGHT_MEDIUM
-    recipe = "eval.make_datasets v1" + (", medium upright" if upright else "")
+    recipe = RECIPE + (", medium upright" if upright else "")
     # Made by other policies (re-exported experts) or another recipe: make it again.
-    for p, wanted in ((d_path, recipe), (e_path, "eval.make_datasets v1")):
+    for p, wanted in ((d_path, recipe), (e_path, RECIPE)):
         if p.exists() and _stale(p, digests, wanted):
             print(f"{p.name} was made by other policies or recipe: rebuilding", file=sys.stderr)
             p.unlink()
-    # The expert-small file is the same whichever medium recipe: its metadata says v1 either way.
-    meta = {"env_id": env_id, "seed": seed, "slots": slots, "recipe": "eval.make_datasets v1",
-            "policies": digests}
+    # The expert-small file is the same whichever medium recipe: its metadata says RECIPE either way.
+    meta = {"env_id": env_id, "seed": seed, "slots": slots, "recipe": RECIPE, "policies": digests}
     if not d_path.exists():
         on_back: dict[int, bool] = {}  # medium episode index -> on its back (upright tasks only)
 
